@@ -1,0 +1,119 @@
+"""TensorBoard logging for training runs: scalars, parameter histograms, figures and offscreen videos.
+
+`TensorBoardLogger` wraps `torch.utils.tensorboard.SummaryWriter`; videos are encoded as animated GIF
+image summaries with Pillow (TensorBoard's own `add_video` needs moviepy, which this stack does not
+require). `render_frames` renders a joint trajectory of a MuJoCo model offscreen with `mujoco.Renderer`
+(`MUJOCO_GL=osmesa` on machines without a display or GPU); when no OpenGL context can be made it warns
+and returns None, so a run without a renderer still trains and logs everything else.
+"""
+
+from __future__ import annotations
+
+import io
+import os
+import warnings
+from collections.abc import Iterable, Mapping
+
+import numpy as np
+import torch
+from torch.utils.tensorboard import SummaryWriter
+from torch.utils.tensorboard.summary import Summary
+
+__all__ = ["TensorBoardLogger", "render_frames"]
+
+
+class TensorBoardLogger:
+    """One TensorBoard event directory for one run.
+
+    `purge_step` (used when a run resumes from a checkpoint taken at that step) discards every event
+    the interrupted run wrote at or after it, so the resumed curve continues the checkpointed one
+    without duplicates.
+    """
+
+    def __init__(self, logdir: str | os.PathLike, *, purge_step: int | None = None):
+        self.logdir = os.fspath(logdir)
+        self.writer = SummaryWriter(self.logdir, purge_step=purge_step)
+
+    def log_scalars(self, scalars: Mapping[str, float], step: int) -> None:
+        """Write each `tag -> value` of `scalars` at `step` (tags with `/` group in TensorBoard)."""
+        for tag, value in scalars.items():
+            self.writer.add_scalar(tag, float(value), step)
+
+    def log_histograms(self, tensors: Mapping[str, torch.Tensor] | Iterable[tuple[str, torch.Tensor]],
+                       step: int, *, prefix: str = "params") -> None:
+        """Histogram of each named tensor (e.g. `module.named_parameters()`) under `prefix/name`."""
+        items = tensors.items() if isinstance(tensors, Mapping) else tensors
+        for name, tensor in items:
+            values = tensor.detach().to("cpu", torch.float64).reshape(-1)
+            if values.numel() > 0 and bool(torch.isfinite(values).all()):
+                self.writer.add_histogram(f"{prefix}/{name}", values.numpy(), step)
+
+    def log_figure(self, tag: str, figure, step: int) -> None:
+        """Render a matplotlib figure into an image summary and close the figure."""
+        self.writer.add_figure(tag, figure, step, close=True)
+
+    def log_video(self, tag: str, frames: np.ndarray, step: int, *, fps: float = 25.0) -> None:
+        """Write `frames` `[T, H, W, 3]` (uint8 RGB) as an animated GIF image summary."""
+        frames = np.asarray(frames)
+        if frames.ndim != 4 or frames.shape[-1] != 3 or frames.shape[0] == 0:
+            raise ValueError(f"frames: expected a non-empty [T, H, W, 3] RGB array, got shape {frames.shape}")
+        from PIL import Image
+
+        images = [Image.fromarray(frame) for frame in frames.astype(np.uint8)]
+        buffer = io.BytesIO()
+        images[0].save(buffer, format="GIF", save_all=True, append_images=images[1:],
+                       duration=max(1, round(1000.0 / fps)), loop=0)
+        height, width = frames.shape[1:3]
+        image = Summary.Image(height=height, width=width, colorspace=3,
+                              encoded_image_string=buffer.getvalue())
+        self.writer._get_file_writer().add_summary(Summary(value=[Summary.Value(tag=tag, image=image)]), step)
+
+    def flush(self) -> None:
+        self.writer.flush()
+
+    def close(self) -> None:
+        self.writer.close()
+
+    def __enter__(self) -> "TensorBoardLogger":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def render_frames(model, qpos, *, width: int = 320, height: int = 240, camera: str | int | None = None,
+                  every: int = 1) -> np.ndarray | None:
+    """Render the generalised positions `qpos` `[T, nq]` of MuJoCo `model` offscreen.
+
+    Each frame sets `qpos`, runs the kinematics (`mj_forward`) and renders from `camera` (a named or
+    indexed camera of the model; None is the free default camera). `every` keeps every n-th frame.
+    Returns `[T', height, width, 3]` uint8, or None (with a warning) when no offscreen OpenGL context
+    is available. The renderer is always closed.
+    """
+    import mujoco
+
+    qpos = torch.as_tensor(qpos).detach().to("cpu", torch.float64).numpy()
+    if qpos.ndim != 2 or qpos.shape[1] != model.nq:
+        raise ValueError(f"qpos: expected [T, nq={model.nq}], got shape {qpos.shape}")
+    if every < 1:
+        raise ValueError(f"every: expected a positive integer, got {every}")
+    try:
+        renderer = mujoco.Renderer(model, height=height, width=width)
+    except Exception as error:  # no display, no OSMesa/EGL: degrade to a warning
+        warnings.warn(f"offscreen rendering unavailable ({type(error).__name__}: {error}); "
+                      f"set MUJOCO_GL=osmesa and install libosmesa6 to log videos", RuntimeWarning)
+        return None
+    try:
+        data = mujoco.MjData(model)
+        frames = []
+        for q in qpos[::every]:
+            data.qpos[:] = q
+            mujoco.mj_forward(model, data)
+            if camera is None:
+                renderer.update_scene(data)
+            else:
+                renderer.update_scene(data, camera=camera)
+            frames.append(renderer.render().copy())
+    finally:
+        renderer.close()
+    return np.stack(frames)

@@ -1,0 +1,100 @@
+"""TensorBoard logger: scalars, histograms, figures and videos read back from the event files."""
+
+import io
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt
+import mujoco
+import numpy as np
+import pytest
+import torch
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+from mpskills.logging import TensorBoardLogger, render_frames
+
+_SCENE = """
+<mujoco>
+  <worldbody>
+    <light pos="0 0 3"/>
+    <camera name="front" pos="0 -1.5 0.3" xyaxes="1 0 0 0 0 1"/>
+    <body><joint name="hinge" type="hinge" axis="0 1 0"/>
+      <geom type="capsule" fromto="0 0 0 0.4 0 0" size="0.05" rgba="1 0 0 1"/></body>
+  </worldbody>
+</mujoco>
+"""
+
+
+def _events(logdir):
+    accumulator = EventAccumulator(str(logdir), size_guidance={"images": 0, "histograms": 0, "scalars": 0})
+    accumulator.Reload()
+    return accumulator
+
+
+def test_scalars_histograms_figures_and_video_round_trip(tmp_path):
+    frames = np.zeros((4, 16, 24, 3), dtype=np.uint8)
+    frames[:, :, :, 0] = np.arange(4)[:, None, None] * 60
+    with TensorBoardLogger(tmp_path) as logger:
+        for step in range(3):
+            logger.log_scalars({"return/mean": 0.5 * step, "return/std": 1.0}, step)
+        logger.log_histograms({"weights": torch.arange(10.0, dtype=torch.float64)}, 2)
+        figure, axes = plt.subplots()
+        axes.plot([0, 1], [0, 1])
+        logger.log_figure("trajectory", figure, 2)
+        logger.log_video("video/policy", frames, 2, fps=10)
+    events = _events(tmp_path)
+    assert [e.value for e in events.Scalars("return/mean")] == pytest.approx([0.0, 0.5, 1.0])
+    assert [e.step for e in events.Scalars("return/std")] == [0, 1, 2]
+    histogram = events.Histograms("params/weights")[0].histogram_value
+    assert (histogram.min, histogram.max, histogram.num, histogram.sum) == (0.0, 9.0, 10, 45.0)
+    assert events.Images("trajectory")[0].encoded_image_string[:4] == b"\x89PNG"
+    video = events.Images("video/policy")[0]
+    assert (video.width, video.height) == (24, 16)
+    assert video.encoded_image_string[:6] == b"GIF89a"
+    from PIL import Image
+
+    gif = Image.open(io.BytesIO(video.encoded_image_string))
+    assert gif.n_frames == 4
+
+
+def test_video_rejects_wrong_shape(tmp_path):
+    with TensorBoardLogger(tmp_path) as logger, pytest.raises(ValueError, match="frames"):
+        logger.log_video("v", np.zeros((4, 16, 24)), 0)
+
+
+def test_purge_step_discards_events_after_resume_point(tmp_path):
+    with TensorBoardLogger(tmp_path) as logger:
+        for step in range(5):
+            logger.log_scalars({"x": step}, step)
+    with TensorBoardLogger(tmp_path, purge_step=3) as logger:
+        for step in range(3, 6):
+            logger.log_scalars({"x": 10 * step}, step)
+    values = {e.step: e.value for e in _events(tmp_path).Scalars("x")}
+    assert values == {0: 0, 1: 1, 2: 2, 3: 30, 4: 40, 5: 50}
+
+
+def test_render_frames_match_the_model_pose():
+    model = mujoco.MjModel.from_xml_string(_SCENE)
+    qpos = torch.tensor([[0.0], [np.pi / 2]])
+    frames = render_frames(model, qpos, width=64, height=48, camera="front")
+    if frames is None:
+        pytest.skip("no offscreen OpenGL on this machine")
+    assert frames.shape == (2, 48, 64, 3) and frames.dtype == np.uint8
+    # the red capsule points along +x at q=0 (right half of the image) and along -z at q=pi/2 (bottom half)
+    red = (frames[..., 0].astype(int) - frames[..., 1]) > 60
+    assert red[0][:, 36:].sum() > 5 * red[0][:, :28].sum()
+    assert red[1][28:].sum() > 5 * red[1][:20].sum()
+    with pytest.raises(ValueError, match="qpos"):
+        render_frames(model, torch.zeros(3, 2))
+
+
+def test_render_without_opengl_warns_instead_of_crashing(monkeypatch):
+    """No OpenGL context (what mujoco.Renderer raises without a display or OSMesa) gives a warning and None."""
+    def no_context(*args, **kwargs):
+        raise mujoco.FatalError("gladLoadGL error")
+
+    monkeypatch.setattr(mujoco, "Renderer", no_context)
+    model = mujoco.MjModel.from_xml_string(_SCENE)
+    with pytest.warns(RuntimeWarning, match="offscreen rendering unavailable"):
+        assert render_frames(model, [[0.0]]) is None

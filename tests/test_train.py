@@ -1,0 +1,106 @@
+"""Training-script machinery (train/common.py) and the training scripts end to end on tiny budgets."""
+
+import json
+import random
+
+import numpy as np
+import pytest
+import torch
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+from train.common import (Run, capture_rng, load_checkpoint, make_parser, restore_rng,
+                          save_checkpoint, seed_everything)
+
+
+def _scalars(logdir, tag):
+    accumulator = EventAccumulator(str(logdir), size_guidance={"scalars": 0})
+    accumulator.Reload()
+    return {event.step: event.value for event in accumulator.Scalars(tag)}
+
+
+def _noisy_regression(argv, stop_after=None):
+    """A seeded SGD fit of y = 2x with minibatches drawn from a generator and the global RNGs."""
+    args = make_parser("toy", None, iterations=8).parse_args(argv + ["--no-progress", "--checkpoint-every", "2"])
+    seed_everything(args.seed)
+    model = torch.nn.Linear(1, 1, dtype=torch.float64)
+    optim = torch.optim.Adam(model.parameters(), lr=0.05)
+    generator = torch.Generator().manual_seed(args.seed)
+    run = Run(args, "toy", stateful={"model": model, "optim": optim}, generators={"data": generator},
+              config={"lr": 0.05})
+    for iteration in run.iterations(args.iterations, postfix="loss"):
+        x = torch.randn(16, 1, generator=generator, dtype=torch.float64)
+        noise = 0.1 * torch.randn(16, 1, dtype=torch.float64) + float(np.random.randn()) * 1e-3 + random.random() * 1e-3
+        loss = ((model(x) - 2 * x - noise) ** 2).mean()
+        optim.zero_grad()
+        loss.backward()
+        optim.step()
+        run.record(iteration, {"loss": loss.item()})
+        if stop_after is not None and iteration + 1 == stop_after:
+            return run  # "killed": no finish, whatever was logged after the last checkpoint is lost
+    run.finish({"loss": loss.item()})
+    return run
+
+
+def test_resume_continues_the_uninterrupted_curve(tmp_path):
+    full = _noisy_regression(["--logdir", str(tmp_path / "full")])
+    _noisy_regression(["--logdir", str(tmp_path / "cut")], stop_after=5)  # last checkpoint after 4
+    assert load_checkpoint(tmp_path / "cut")["iteration"] == 4
+    resumed = _noisy_regression(["--resume", str(tmp_path / "cut" / "checkpoint.pt")])
+    assert resumed.logdir == tmp_path / "cut"
+    assert resumed.history["loss"] == full.history["loss"]  # bitwise: same floats
+    assert _scalars(tmp_path / "cut", "loss") == _scalars(tmp_path / "full", "loss")
+    assert sorted(_scalars(tmp_path / "cut", "loss")) == list(range(8))
+
+
+def test_checkpoint_loads_with_weights_only_and_is_written_before_the_first_iteration(tmp_path):
+    run = _noisy_regression(["--logdir", str(tmp_path)], stop_after=1)
+    state = torch.load(tmp_path / "checkpoint.pt", weights_only=True)
+    assert state["iteration"] == 0 and state["config"] == {"experiment": "toy", "seed": 0, "lr": 0.05}
+    assert set(state["state"]) == {"model", "optim"}
+    assert run.checkpoint_path == tmp_path / "checkpoint.pt"
+    assert not list(tmp_path.glob("*.tmp"))  # the atomic write leaves no temporary behind
+
+
+def test_missing_and_corrupted_checkpoints_give_clear_errors(tmp_path):
+    with pytest.raises(FileNotFoundError, match="no checkpoint file"):
+        load_checkpoint(tmp_path / "nothing.pt")
+    with pytest.raises(FileNotFoundError, match="no checkpoint file"):
+        _noisy_regression(["--resume", str(tmp_path)])
+    save_checkpoint(tmp_path / "checkpoint.pt", {"iteration": 3})
+    data = (tmp_path / "checkpoint.pt").read_bytes()
+    (tmp_path / "checkpoint.pt").write_bytes(data[: len(data) // 2])  # truncated, as by a crash mid-write
+    with pytest.raises(ValueError, match="corrupted"):
+        load_checkpoint(tmp_path / "checkpoint.pt")
+    torch.save({"weights": torch.zeros(2)}, tmp_path / "foreign.pt")
+    with pytest.raises(ValueError, match="not an mpskills training checkpoint"):
+        load_checkpoint(tmp_path / "foreign.pt")
+
+
+def test_resume_refuses_other_settings(tmp_path):
+    _noisy_regression(["--logdir", str(tmp_path), "--seed", "1"], stop_after=2)
+    with pytest.raises(ValueError, match="other settings.*seed"):
+        _noisy_regression(["--resume", str(tmp_path), "--seed", "2"])
+
+
+def test_rng_capture_round_trip():
+    generator = torch.Generator().manual_seed(3)
+    state = capture_rng({"g": generator})
+    first = (torch.rand(3), np.random.rand(3), random.random(), torch.rand(3, generator=generator))
+    restore_rng(state, {"g": generator})
+    second = (torch.rand(3), np.random.rand(3), random.random(), torch.rand(3, generator=generator))
+    assert torch.equal(first[0], second[0]) and np.array_equal(first[1], second[1])
+    assert first[2] == second[2] and torch.equal(first[3], second[3])
+    with pytest.raises(ValueError, match="no state for generator 'h'"):
+        restore_rng(state, {"h": generator})
+
+
+def test_cli_validation_and_json_line(tmp_path, capsys):
+    parser = make_parser("toy", None, iterations=3)
+    with pytest.raises(SystemExit):
+        parser.parse_args(["--iterations", "0"])
+    with pytest.raises(SystemExit):
+        parser.parse_args(["--device", "nonsense"])
+    _noisy_regression(["--logdir", str(tmp_path), "--json", "--iterations", "3"])
+    last = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert set(last) == {"loss", "wall_s", "logdir"} and last["logdir"] == str(tmp_path)
+    assert json.loads((tmp_path / "summary.json").read_text())["loss"] == last["loss"]

@@ -1,0 +1,1 @@
+"""Training scripts of mpskills: one CLI per experiment, sharing `train.common`."""

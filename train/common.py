@@ -1,0 +1,316 @@
+"""Shared machinery of the training scripts: CLI, run directory, TensorBoard, atomic checkpoints, resume.
+
+A script builds its parser with `make_parser`, creates its modules and `torch.Generator`s from
+`args.seed`, and hands everything with state to a `Run`:
+
+    # at the top of train/<experiment>.py, so that `python train/<experiment>.py` finds the package:
+    if __package__ in (None, ""):
+        sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    from train.common import Run, make_parser, seed_everything
+
+    args = make_parser("osc", __doc__, iterations=100).parse_args(argv)
+    seed_everything(args.seed)                        # before building any module
+    generator = torch.Generator().manual_seed(args.seed)
+    run = Run(args, "osc", stateful={"policy": policy, "learner": learner, "optim": optim},
+              generators={"sample": generator}, config={"algo": args.algo})
+    for iteration in run.iterations(args.iterations):
+        stats = ...                                   # one learning update
+        run.record(iteration, {"return/mean": ..., ...})   # TensorBoard + history + checkpoint
+        run.logger.log_histograms(policy.named_parameters(), iteration)
+    run.finish({"success_rate": ..., "episodes": ...})   # JSON line with --json
+
+Checkpoints (`<logdir>/checkpoint.pt`) hold plain tensors, dicts, lists and numbers only, so they load
+with `torch.load(weights_only=True)`: the `state_dict()` of every stateful object, the global torch /
+numpy / python RNG states and each named `torch.Generator`'s state, the number of completed iterations
+and the logged history. They are written to a temporary file in the same directory, fsynced and
+`os.replace`d over the previous one, so a run killed at any moment leaves the last complete checkpoint.
+The first one is written before the first iteration. `--resume PATH` (a checkpoint file or a run
+directory) restores all of it and logs into the same directory; TensorBoard events the interrupted run
+wrote after its last checkpoint are purged, so the resumed curve is the uninterrupted one.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import random
+import sys
+import tempfile
+import time
+from collections.abc import Iterator, Mapping
+from datetime import datetime
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm.auto import tqdm
+
+from mpskills.logging import TensorBoardLogger
+
+__all__ = [
+    "CHECKPOINT_NAME", "Run", "capture_rng", "load_checkpoint", "make_parser", "restore_rng",
+    "save_checkpoint", "seed_everything",
+]
+
+CHECKPOINT_NAME = "checkpoint.pt"
+_FORMAT = "mpskills-checkpoint-v1"
+
+
+def make_parser(experiment: str, description: str | None, *, iterations: int | None = None,
+                episodes: int | None = None) -> argparse.ArgumentParser:
+    """The common CLI: `--seed --device --logdir --iterations --episodes --resume --json` and friends."""
+    parser = argparse.ArgumentParser(prog=f"train/{experiment}.py", description=description,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--seed", type=int, default=0, help="seed of every random number generator (default 0)")
+    parser.add_argument("--device", type=_device, default=torch.device("cpu"),
+                        help="torch device for policies and learners, e.g. cpu or cuda:0 (default cpu)")
+    parser.add_argument("--logdir", type=Path, default=None,
+                        help=f"TensorBoard/checkpoint directory (default runs/{experiment}/<timestamp>; "
+                             f"with --resume, the checkpoint's directory)")
+    parser.add_argument("--iterations", type=_positive, default=iterations,
+                        help=f"number of learning iterations (default {iterations})")
+    parser.add_argument("--episodes", type=_positive, default=episodes,
+                        help=f"total episode budget (default {episodes})")
+    parser.add_argument("--resume", type=Path, default=None, metavar="PATH",
+                        help="continue the run saved in PATH (a checkpoint file or a run directory)")
+    parser.add_argument("--checkpoint-every", type=_positive, default=5, metavar="N",
+                        help="save a checkpoint every N iterations and at the end (default 5)")
+    parser.add_argument("--video-every", type=int, default=0, metavar="N",
+                        help="render a video of the deterministic policy every N iterations (0: at the end only, "
+                             "-1: never; default 0)")
+    parser.add_argument("--json", action="store_true", help="end with one JSON line of the final figures")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    return parser
+
+
+def _device(text: str) -> torch.device:
+    try:
+        device = torch.device(text)
+    except RuntimeError as error:
+        raise argparse.ArgumentTypeError(f"not a torch device: {text!r} ({error})") from None
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise argparse.ArgumentTypeError(f"{text!r}: CUDA is not available on this machine")
+    return device
+
+
+def _positive(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text}")
+    return value
+
+
+# ----------------------------------------------------------------------------------------------- RNG
+
+def seed_everything(seed: int) -> None:
+    """Seed the torch, numpy and python global RNGs; call it before building any module."""
+    torch.manual_seed(seed)
+    np.random.seed(seed)
+    random.seed(seed)
+
+
+def capture_rng(generators: Mapping[str, torch.Generator] | None = None) -> dict:
+    """The states of the torch, numpy and python global RNGs and of each named `torch.Generator`."""
+    kind, keys, pos, has_gauss, cached = np.random.get_state()
+    version, internal, gauss_next = random.getstate()
+    state = {
+        "torch": torch.get_rng_state(),
+        "numpy": {"kind": kind, "keys": torch.from_numpy(keys.astype(np.int64)), "pos": int(pos),
+                  "has_gauss": int(has_gauss), "cached_gaussian": float(cached)},
+        "python": {"version": version, "internal": list(internal), "gauss_next": gauss_next},
+        "generators": {name: g.get_state() for name, g in (generators or {}).items()},
+    }
+    if torch.cuda.is_available():
+        state["cuda"] = torch.cuda.get_rng_state_all()
+    return state
+
+
+def restore_rng(state: Mapping, generators: Mapping[str, torch.Generator] | None = None) -> None:
+    """Inverse of `capture_rng`; every generator named now must have been captured."""
+    torch.set_rng_state(state["torch"])
+    numpy_state = state["numpy"]
+    np.random.set_state((numpy_state["kind"], numpy_state["keys"].numpy().astype(np.uint32), numpy_state["pos"],
+                         numpy_state["has_gauss"], numpy_state["cached_gaussian"]))
+    python_state = state["python"]
+    random.setstate((python_state["version"], tuple(python_state["internal"]), python_state["gauss_next"]))
+    if "cuda" in state and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])
+    for name, generator in (generators or {}).items():
+        if name not in state["generators"]:
+            raise ValueError(f"generators: the checkpoint has no state for generator {name!r} "
+                             f"(it has {sorted(state['generators'])})")
+        generator.set_state(state["generators"][name])
+
+
+# ----------------------------------------------------------------------------------------- checkpoints
+
+def save_checkpoint(path: str | os.PathLike, state: Mapping) -> None:
+    """Write `state` to `path` atomically: a temporary file in the same directory, fsync, `os.replace`."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    handle, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(handle, "wb") as file:
+            torch.save({"format": _FORMAT, **state}, file)
+            file.flush()
+            os.fsync(file.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    directory = os.open(path.parent, os.O_RDONLY)
+    try:
+        os.fsync(directory)
+    finally:
+        os.close(directory)
+
+
+def load_checkpoint(path: str | os.PathLike, map_location: str | torch.device | None = "cpu") -> dict:
+    """Load a checkpoint written by `save_checkpoint` with `torch.load(weights_only=True)`.
+
+    `path` may be the file or the run directory holding `checkpoint.pt`. A missing file raises
+    FileNotFoundError; a truncated, corrupted or foreign file raises ValueError naming the path.
+    """
+    path = Path(path)
+    if path.is_dir():
+        path = path / CHECKPOINT_NAME
+    if not path.is_file():
+        raise FileNotFoundError(f"checkpoint: no checkpoint file at {path}")
+    try:
+        state = torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as error:
+        raise ValueError(f"checkpoint: {path} is corrupted or not a torch checkpoint "
+                         f"({type(error).__name__}: {error})") from None
+    if not isinstance(state, dict) or state.get("format") != _FORMAT:
+        raise ValueError(f"checkpoint: {path} is not an mpskills training checkpoint (format {_FORMAT} expected)")
+    return state
+
+
+# ------------------------------------------------------------------------------------------------ run
+
+class Run:
+    """One training run: log directory, TensorBoard logger, history, checkpoints, progress bar, resume.
+
+    `stateful` maps names to objects with `state_dict()`/`load_state_dict()` (policies, search
+    distributions, learners, optimisers); `generators` maps names to the `torch.Generator`s the script
+    samples from; `config` (plain values) must match on resume, so a run is never continued with other
+    settings. After construction, `run.start` is the first iteration still to do and `run.history`
+    the logged curves (`tag -> list of floats`, one entry per completed iteration).
+    """
+
+    def __init__(self, args: argparse.Namespace, experiment: str, *, stateful: Mapping[str, object],
+                 generators: Mapping[str, torch.Generator] | None = None, config: Mapping | None = None):
+        self.args = args
+        self.experiment = experiment
+        self.stateful = dict(stateful)
+        self.generators = dict(generators or {})
+        self.config = {"experiment": experiment, "seed": args.seed, **(config or {})}
+        self.history: dict[str, list[float]] = {}
+        self.start = 0
+        self.completed = 0
+        self.wall_s = 0.0
+        self._progress = None
+        self._postfix = None
+        self._total = None
+        for name, obj in self.stateful.items():
+            if not (hasattr(obj, "state_dict") and hasattr(obj, "load_state_dict")):
+                raise ValueError(f"stateful[{name!r}]: expected an object with state_dict()/load_state_dict(), "
+                                 f"got {type(obj).__name__}")
+        if args.resume is not None:
+            checkpoint = load_checkpoint(args.resume)
+            self.logdir = Path(args.logdir) if args.logdir is not None else _run_directory(args.resume)
+            self._restore(checkpoint)
+        else:
+            self.logdir = Path(args.logdir) if args.logdir is not None else (
+                Path("runs") / experiment / datetime.now().strftime("%Y%m%d-%H%M%S"))
+        self.logdir.mkdir(parents=True, exist_ok=True)
+        self.checkpoint_path = self.logdir / CHECKPOINT_NAME
+        self.logger = TensorBoardLogger(self.logdir, purge_step=self.start if args.resume is not None else None)
+        self._clock = time.perf_counter()
+        if args.resume is None:
+            self.save()
+
+    def _restore(self, checkpoint: Mapping) -> None:
+        saved = checkpoint["config"]
+        if saved != self.config:
+            changed = sorted(k for k in set(saved) | set(self.config) if saved.get(k) != self.config.get(k))
+            raise ValueError(f"resume: the checkpoint was made with other settings ({', '.join(changed)}: "
+                             f"{ {k: saved.get(k) for k in changed} } vs now { {k: self.config.get(k) for k in changed} })")
+        missing = sorted(set(self.stateful) - set(checkpoint["state"]))
+        if missing:
+            raise ValueError(f"resume: the checkpoint has no state for {missing}")
+        for name, obj in self.stateful.items():
+            obj.load_state_dict(checkpoint["state"][name])
+        restore_rng(checkpoint["rng"], self.generators)
+        self.start = self.completed = int(checkpoint["iteration"])
+        self.history = {tag: list(values) for tag, values in checkpoint["history"].items()}
+        self.wall_s = float(checkpoint["wall_s"])
+
+    def state(self, iteration: int) -> dict:
+        """Everything a checkpoint holds after `iteration` completed iterations."""
+        return {
+            "config": self.config,
+            "iteration": iteration,
+            "state": {name: obj.state_dict() for name, obj in self.stateful.items()},
+            "rng": capture_rng(self.generators),
+            "history": self.history,
+            "wall_s": self.elapsed(),
+        }
+
+    def save(self) -> None:
+        """Checkpoint the state after the `self.completed` iterations recorded so far."""
+        save_checkpoint(self.checkpoint_path, self.state(self.completed))
+
+    def elapsed(self) -> float:
+        """Wall-clock seconds of this run, summed over its resumed parts."""
+        return self.wall_s + time.perf_counter() - self._clock
+
+    def iterations(self, total: int, *, postfix: str | None = "return/mean") -> Iterator[int]:
+        """Iteration indices `start..total-1` with a progress bar showing the latest `postfix` scalar."""
+        self._postfix = postfix
+        self._total = total
+        with tqdm(range(self.start, total), initial=self.start, total=total, desc=self.experiment,
+                  disable=self.args.no_progress, dynamic_ncols=True, file=sys.stderr) as progress:
+            self._progress = progress
+            yield from progress
+        self._progress = None
+
+    def record(self, iteration: int, scalars: Mapping[str, float]) -> None:
+        """Log `scalars` for `iteration` to TensorBoard and the history; checkpoint on schedule."""
+        if iteration != self.completed:
+            raise ValueError(f"iteration: expected {self.completed} (the next one to record), got {iteration}")
+        values = {tag: float(value) for tag, value in scalars.items()}
+        for tag, value in values.items():
+            self.history.setdefault(tag, []).append(value)
+        self.logger.log_scalars(values, iteration)
+        if self._progress is not None and self._postfix in values:
+            self._progress.set_postfix({self._postfix.replace("/", "_"): f"{values[self._postfix]:.4g}"})
+        self.completed += 1
+        if self.completed % self.args.checkpoint_every == 0 or self.completed == self._total:
+            self.logger.flush()
+            self.save()
+
+    def wants_video(self, iteration: int, total: int) -> bool:
+        """Whether `--video-every` asks for a video after `iteration` (always at the last, unless -1)."""
+        every = self.args.video_every
+        if every < 0:
+            return False
+        return iteration == total - 1 or (every > 0 and (iteration + 1) % every == 0)
+
+    def finish(self, summary: Mapping[str, object]) -> dict:
+        """Close the logger, write `summary.json` in the log directory and print it (one JSON line with --json)."""
+        result = {**summary, "wall_s": round(self.elapsed(), 3), "logdir": str(self.logdir)}
+        self.logger.close()
+        (self.logdir / "summary.json").write_text(json.dumps(result, indent=2) + "\n")
+        if self.args.json:
+            print(json.dumps(result))
+        else:
+            for key, value in result.items():
+                print(f"{key}: {value}")
+        return result
+
+
+def _run_directory(resume: Path) -> Path:
+    resume = Path(resume)
+    return resume if resume.is_dir() else resume.parent
