@@ -1,1 +1,4 @@
 """mpskills.policies."""
+
+from .gaussian import GaussianPolicy
+from .search import GaussianSearch

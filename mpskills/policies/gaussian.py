@@ -1,0 +1,131 @@
+"""Step-based Gaussian exploration policy ``pi(a | s) = N(a; mu_phi(s), diag(sigma^2))`` around any mean module."""
+
+from __future__ import annotations
+
+import math
+from typing import Sequence
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torch import nn
+
+_LOG_2PI = math.log(2.0 * math.pi)
+
+
+def _diag_normal_log_prob(x: torch.Tensor, mean: torch.Tensor, std: torch.Tensor) -> torch.Tensor:
+    """``log N(x; mean, diag(std^2))`` summed over the last dimension; all inputs broadcast, ``[*, D] -> [*]``."""
+    z = (x - mean) / std
+    return (-0.5 * z.square() - std.log() - 0.5 * _LOG_2PI).sum(-1)
+
+
+def _diag_normal_kl(
+    mean0: torch.Tensor, std0: torch.Tensor, mean1: torch.Tensor, std1: torch.Tensor
+) -> torch.Tensor:
+    """``KL(N(mean0, diag std0^2) || N(mean1, diag std1^2))`` summed over the last dimension, ``[*, D] -> [*]``.
+
+    ``KL = sum_d log(s1/s0) + (s0^2 + (m0 - m1)^2) / (2 s1^2) - 1/2``.
+    """
+    var_ratio = (std0 / std1).square()
+    mahalanobis = ((mean0 - mean1) / std1).square()
+    return 0.5 * (var_ratio + mahalanobis - 1.0 - var_ratio.log()).sum(-1)
+
+
+def _positive_std(std, name: str = "std") -> torch.Tensor:
+    """``std`` as a floating tensor, checked finite and > 0 (raises ValueError naming ``name``)."""
+    std = torch.as_tensor(std)
+    if not std.is_floating_point():
+        std = std.to(torch.get_default_dtype())
+    if not bool(torch.isfinite(std).all()) or not bool((std > 0).all()):
+        raise ValueError(f"{name} must be finite and > 0, got {std}")
+    return std
+
+
+class GaussianPolicy(TensorDictModuleBase):
+    r"""Step-based Gaussian policy ``pi(a_t | s_t) = N(a_t; mu_phi(s_t), diag(sigma^2))`` around any mean module.
+
+    Per-step exploration of Peters & Schaal (ICONIP 2007, sec. 2): the log-likelihood of an episode is
+    ``log p(tau) = sum_t log pi(a_t | s_t) + const`` (the dynamics do not depend on the parameters), so
+    its derivative is the sum of the per-step *compatible features*
+    ``psi_t = grad_theta log pi(a_t | s_t)`` with
+    ``log pi = -1/2 sum_d ((a_d - mu_d) / sigma_d)^2 - sum_d log sigma_d - D/2 log 2 pi``.
+
+    The parameters are those of ``mean_module`` (prefix ``mean_module.``) and, with ``learn_std``,
+    ``log_std`` (a scalar or ``[A]``). Every method is a plain function of the module's parameters, so
+    ``torch.func.functional_call`` (per-sample gradients, Fisher-vector products) works through it.
+
+    Args:
+        mean_module: maps the tensors ``in_keys`` (in order) to the action mean ``[*batch, A]``.
+        std: initial exploration standard deviation, a positive scalar or ``[A]``.
+        in_keys: TensorDict keys fed to ``mean_module``.
+        out_key: key the sampled action is written to; its log-probability goes to ``f"{out_key}_log_prob"``.
+        learn_std: learn ``log_std`` (a Parameter) or keep it fixed (a buffer).
+
+    Shapes: observations ``[*batch, ...]``, actions ``[*batch, A]``, log-probabilities ``[*batch]``.
+    """
+
+    def __init__(
+        self,
+        mean_module: nn.Module,
+        std,
+        *,
+        in_keys: Sequence = ("observation",),
+        out_key="action",
+        learn_std: bool = True,
+    ):
+        super().__init__()
+        if not isinstance(mean_module, nn.Module):
+            raise ValueError(f"mean_module must be a torch.nn.Module, got {type(mean_module).__name__}")
+        std = _positive_std(std)
+        if std.ndim > 1:
+            raise ValueError(f"std must be a scalar or [A], got shape {tuple(std.shape)}")
+        self.mean_module = mean_module
+        self.in_keys = list(in_keys)
+        self.out_key = out_key
+        self.log_prob_key = f"{out_key}_log_prob" if isinstance(out_key, str) else "action_log_prob"
+        self.out_keys = [out_key, self.log_prob_key]
+        reference = next(iter(mean_module.parameters()), std)
+        log_std = std.log().to(dtype=reference.dtype, device=reference.device)
+        if learn_std:
+            self.log_std = nn.Parameter(log_std)
+        else:
+            self.register_buffer("log_std", log_std)
+
+    @property
+    def std(self) -> torch.Tensor:
+        """Exploration standard deviation ``sigma``, a scalar or ``[A]``."""
+        return self.log_std.exp()
+
+    def distribution_parameters(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
+        """The Gaussian's parameters ``(mu_phi(s) [*batch, A], sigma [*batch, A])`` for each step."""
+        mean = self.mean_module(*(tensordict.get(key) for key in self.in_keys))
+        return mean, self.std.expand_as(mean)
+
+    @staticmethod
+    def kl_from_parameters(old: tuple, new: tuple) -> torch.Tensor:
+        """``KL(pi_old(.|s) || pi_new(.|s))`` per step from two ``distribution_parameters`` tuples, ``[*batch]``."""
+        return _diag_normal_kl(*old, *new)
+
+    def log_prob(self, tensordict: TensorDictBase) -> torch.Tensor:
+        """``log pi(a_t | s_t)`` of the actions stored under ``out_key``, ``[*batch]``."""
+        mean, std = self.distribution_parameters(tensordict)
+        return _diag_normal_log_prob(tensordict.get(self.out_key), mean, std)
+
+    def entropy(self, action_dim: int | None = None) -> torch.Tensor:
+        """Entropy ``sum_d (1/2 log(2 pi e) + log sigma_d)``; a scalar ``std`` needs ``action_dim``."""
+        log_std = self.log_std
+        if log_std.ndim == 0:
+            if action_dim is None:
+                raise ValueError("action_dim is required for the entropy of a policy with a scalar std")
+            log_std = log_std.expand(action_dim)
+        return (0.5 * (_LOG_2PI + 1.0) + log_std).sum()
+
+    def forward(self, tensordict: TensorDictBase, generator: torch.Generator | None = None) -> TensorDictBase:
+        """Sample ``a ~ N(mu_phi(s), sigma^2)`` into ``out_key`` and its log-probability into ``log_prob_key``."""
+        with torch.no_grad():
+            mean, std = self.distribution_parameters(tensordict)
+            noise = torch.randn(mean.shape, generator=generator, dtype=mean.dtype, device=mean.device)
+            action = mean + std * noise
+            tensordict.set(self.out_key, action)
+            tensordict.set(self.log_prob_key, _diag_normal_log_prob(action, mean, std))
+        return tensordict

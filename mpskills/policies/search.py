@@ -1,0 +1,166 @@
+"""Episodic search distribution ``N(theta; mu, Sigma)`` over a policy's parameter vector."""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from .gaussian import _LOG_2PI, _diag_normal_kl, _diag_normal_log_prob, _positive_std
+
+_COVARIANCES = ("diag", "full")
+
+
+def _full_normal_kl(mean0, tril0, mean1, tril1) -> torch.Tensor:
+    r"""``KL(N(m0, L0 L0^T) || N(m1, L1 L1^T))``, a scalar.
+
+    ``KL = 1/2 (tr(S1^-1 S0) + (m1 - m0)^T S1^-1 (m1 - m0) - P + log det S1 - log det S0)``, evaluated with
+    one triangular solve ``L1^-1 [L0, m1 - m0]``.
+    """
+    whitened = torch.linalg.solve_triangular(tril1, torch.cat([tril0, (mean1 - mean0)[:, None]], 1), upper=False)
+    log_det_ratio = 2.0 * (tril1.diagonal().log().sum() - tril0.diagonal().log().sum())
+    return 0.5 * (whitened.square().sum() - mean0.shape[0] + log_det_ratio)
+
+
+class GaussianSearch(nn.Module):
+    r"""Gaussian search distribution ``p_theta'(theta) = N(theta; mu, Sigma)`` for episodic (parameter) exploration.
+
+    Each episode draws one parameter vector ``theta_i ~ N(mu, Sigma)`` and runs the deterministic policy
+    it defines; the episode's log-likelihood in the reward-weighted bound of Peters & Schaal (ICONIP 2007,
+    eqs. 3-5) is then ``log p(tau_i) = log N(theta_i; mu, Sigma) + const`` with
+    ``log N = -1/2 (theta - mu)^T Sigma^-1 (theta - mu) - 1/2 log det(2 pi Sigma)``.
+
+    Parameterisation: ``mean`` (``mu``, ``[P]``) and ``log_std`` (``[P]``); with ``covariance="full"``
+    ``Sigma = L L^T`` with the Cholesky factor ``L = diag(exp(log_std)) + tril(scale_offdiag, -1)``
+    (``scale_offdiag`` ``[P, P]``, only its strictly lower part is used). With ``learn_std=False`` the
+    scale is a buffer: the learners then move only ``mu`` (EM learners still set it via ``set_parameters``).
+
+    Args:
+        mean: initial ``mu``, ``[P]`` (its dtype/device are the module's).
+        std: initial standard deviation, a positive scalar or ``[P]``.
+        covariance: ``"diag"`` or ``"full"``.
+        learn_std: whether the scale is an ``nn.Parameter``.
+
+    Shapes: ``sample(n) -> [n, P]``, ``log_prob([*batch, P]) -> [*batch]``.
+    """
+
+    def __init__(self, mean, std, covariance: str = "diag", learn_std: bool = True):
+        super().__init__()
+        mean = torch.as_tensor(mean)
+        if not mean.is_floating_point():
+            mean = mean.to(torch.get_default_dtype())
+        if mean.ndim != 1 or mean.numel() == 0:
+            raise ValueError(f"mean must be a non-empty vector [P], got shape {tuple(mean.shape)}")
+        if not bool(torch.isfinite(mean).all()):
+            raise ValueError("mean must be finite")
+        if covariance not in _COVARIANCES:
+            raise ValueError(f"covariance must be one of {_COVARIANCES}, got {covariance!r}")
+        std = _positive_std(std).to(dtype=mean.dtype, device=mean.device)
+        if std.ndim > 1 or (std.ndim == 1 and std.shape[0] != mean.shape[0]):
+            raise ValueError(f"std must be a scalar or [P={mean.shape[0]}], got shape {tuple(std.shape)}")
+        self.covariance = covariance
+        self.mean = nn.Parameter(mean.clone())
+        scale = [("log_std", std.log().expand(mean.shape).clone())]
+        if covariance == "full":
+            scale.append(("scale_offdiag", mean.new_zeros(mean.shape[0], mean.shape[0])))
+        for name, value in scale:
+            if learn_std:
+                self.register_parameter(name, nn.Parameter(value))
+            else:
+                self.register_buffer(name, value)
+
+    @property
+    def n_params(self) -> int:
+        """Dimension ``P`` of the searched parameter vector."""
+        return self.mean.shape[0]
+
+    @property
+    def stddev(self) -> torch.Tensor:
+        """Marginal standard deviations ``sqrt(diag Sigma)``, ``[P]``."""
+        if self.covariance == "diag":
+            return self.log_std.exp()
+        return self.scale_tril.square().sum(-1).sqrt()
+
+    @property
+    def scale_tril(self) -> torch.Tensor:
+        """Cholesky factor ``L`` of ``Sigma = L L^T``, ``[P, P]``."""
+        diagonal = torch.diag_embed(self.log_std.exp())
+        if self.covariance == "diag":
+            return diagonal
+        return diagonal + torch.tril(self.scale_offdiag, -1)
+
+    @property
+    def covariance_matrix(self) -> torch.Tensor:
+        """``Sigma``, ``[P, P]``."""
+        scale_tril = self.scale_tril
+        return scale_tril @ scale_tril.mT
+
+    def distribution_parameters(self, inputs=None) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(mu [P], sigma [P])`` (diag) or ``(mu [P], L [P, P])`` (full); ``inputs`` is ignored (no state)."""
+        if self.covariance == "diag":
+            return self.mean, self.log_std.exp()
+        return self.mean, self.scale_tril
+
+    def kl_from_parameters(self, old: tuple, new: tuple) -> torch.Tensor:
+        """``KL(N_old || N_new)`` from two ``distribution_parameters`` tuples, a scalar."""
+        if self.covariance == "diag":
+            return _diag_normal_kl(*old, *new)
+        return _full_normal_kl(*old, *new)
+
+    def kl(self, other: "GaussianSearch") -> torch.Tensor:
+        """``KL(self || other)``, a scalar (both must have the same ``n_params``)."""
+        if not isinstance(other, GaussianSearch) or other.n_params != self.n_params:
+            raise ValueError(f"other must be a GaussianSearch with n_params={self.n_params}")
+        if self.covariance == other.covariance:
+            return self.kl_from_parameters(self.distribution_parameters(), other.distribution_parameters())
+        return _full_normal_kl(self.mean, self.scale_tril, other.mean, other.scale_tril)
+
+    def sample(self, n: int, generator: torch.Generator | None = None) -> torch.Tensor:
+        """Draw ``theta_i = mu + L eps_i``, ``eps_i ~ N(0, I)``; returns detached ``[n, P]``."""
+        if not isinstance(n, int) or n < 1:
+            raise ValueError(f"n must be a positive int, got {n!r}")
+        with torch.no_grad():
+            eps = torch.randn(n, self.n_params, generator=generator, dtype=self.mean.dtype, device=self.mean.device)
+            if self.covariance == "diag":
+                return self.mean + eps * self.log_std.exp()
+            return self.mean + eps @ self.scale_tril.mT
+
+    def log_prob(self, theta: torch.Tensor) -> torch.Tensor:
+        """``log N(theta; mu, Sigma)``, ``[*batch, P] -> [*batch]``."""
+        if theta.ndim < 1 or theta.shape[-1] != self.n_params:
+            raise ValueError(f"theta must have shape [*batch, P={self.n_params}], got {tuple(theta.shape)}")
+        if self.covariance == "diag":
+            return _diag_normal_log_prob(theta, self.mean, self.log_std.exp())
+        diff = (theta - self.mean).reshape(-1, self.n_params).mT
+        z = torch.linalg.solve_triangular(self.scale_tril, diff, upper=False)
+        log_det = self.log_std.sum()
+        return (-0.5 * z.square().sum(0) - log_det - 0.5 * self.n_params * _LOG_2PI).reshape(theta.shape[:-1])
+
+    def entropy(self) -> torch.Tensor:
+        """``1/2 log det(2 pi e Sigma) = P/2 (1 + log 2 pi) + sum log L_jj``, a scalar."""
+        return 0.5 * self.n_params * (1.0 + _LOG_2PI) + self.log_std.sum()
+
+    @torch.no_grad()
+    def set_parameters(self, mean: torch.Tensor | None = None, covariance: torch.Tensor | None = None) -> None:
+        """Overwrite ``mu`` and/or ``Sigma`` in place (the EM learners' closed-form maximiser).
+
+        ``covariance`` is ``[P]`` (variances) or ``[P, P]``; a diagonal search keeps only its diagonal.
+        """
+        if mean is not None:
+            if mean.shape != self.mean.shape or not bool(torch.isfinite(mean).all()):
+                raise ValueError(f"mean must be finite with shape {tuple(self.mean.shape)}, got {tuple(mean.shape)}")
+            self.mean.copy_(mean)
+        if covariance is None:
+            return
+        if covariance.shape not in (self.mean.shape, (self.n_params, self.n_params)):
+            raise ValueError(f"covariance must be [P] or [P, P] with P={self.n_params}, got {tuple(covariance.shape)}")
+        if covariance.ndim == 1 or self.covariance == "diag":
+            variances = covariance if covariance.ndim == 1 else covariance.diagonal()
+            if not bool((variances > 0).all()):
+                raise ValueError("covariance must have positive variances")
+            self.log_std.copy_(0.5 * variances.log())
+            if self.covariance == "full":
+                self.scale_offdiag.zero_()
+            return
+        scale_tril = torch.linalg.cholesky(covariance)
+        self.log_std.copy_(scale_tril.diagonal().log())
+        self.scale_offdiag.copy_(torch.tril(scale_tril, -1))
