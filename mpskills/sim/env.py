@@ -1,0 +1,325 @@
+"""A batch of MuJoCo simulations of one robot scene as one TorchRL environment."""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+import torch
+from mujoco.batch import Batch, SimulationError
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import Binary, Bounded, Composite, Unbounded
+from torchrl.envs import EnvBase
+
+_VEL = mujoco.mjtStage.mjSTAGE_VEL
+# the warnings that signal a diverging simulation (MuJoCo then auto-resets that MjData)
+_DIVERGENCE_WARNINGS = [
+    int(w)
+    for w in (
+        mujoco.mjtWarning.mjWARN_BADQPOS,
+        mujoco.mjtWarning.mjWARN_BADQVEL,
+        mujoco.mjtWarning.mjWARN_BADQACC,
+        mujoco.mjtWarning.mjWARN_BADCTRL,
+    )
+]
+
+
+class BatchedMujocoEnv(EnvBase):
+    """``num_envs`` MuJoCo simulations of one robot scene, stepped closed loop as one TorchRL env.
+
+    Dynamics: ``M(q) q'' + h(q, q') = u`` integrated by MuJoCo (``M qacc = qfrc_applied + qfrc_passive
+    - qfrc_bias + qfrc_constraint``). The action ``u`` (``"action"``, joint torques ``[N, n_dofs]``) is
+    clipped to the robot's effort limits and applied through ``qfrc_applied`` on the robot's DoFs, so a
+    scene needs no actuators and a URDF-derived model works as is. Each control step holds ``u`` for
+    ``frame_skip`` MuJoCo substeps (zero-order hold), all ``N`` simulations in one
+    ``mujoco.batch.Batch.step`` call; the control period is ``dt = frame_skip * model.opt.timestep``.
+
+    Observations (``dtype``, default float64, on ``device``): ``"q"``, ``"qd"`` ``[N, n_dofs]``,
+    ``"ee_pos"``, ``"ee_vel"`` ``[N, 3]`` (world frame origin of the body ``robot.ee_link`` and its linear
+    velocity ``v = v_c + w x (p - c)`` from MuJoCo's com-based ``cvel``), ``"time"`` ``[N, 1]``,
+    ``"unstable"`` ``[N, 1]`` (bool), plus the task's own. Episodes have a fixed horizon of ``horizon``
+    control steps, after which ``"truncated"`` (and ``"done"``) is set; ``"terminated"`` is the task's
+    terminal condition (none by default).
+
+    Instability: a simulation whose state becomes non-finite, that raises a MuJoCo divergence warning
+    (bad qpos/qvel/qacc/ctrl) or a ``SimulationError`` gets ``"unstable"`` set and reward
+    ``unstable_reward`` at that step; it is then reset to the model's defaults and frozen there (not
+    stepped, zero reward, its clock still advancing) until the horizon, so the batch stays a
+    ``[N, horizon]`` block of fixed-horizon episodes and the other simulations go on.
+
+    Writing a task (subclass this class; ``mpskills.sim.register_task`` makes it available to
+    ``make_env``):
+
+    - scene: override ``_build_model(self) -> mujoco.MjModel`` (default: ``robot.mj_model``). The
+      scene must contain the robot's joints under their names (extra bodies/joints are fine);
+    - set-up: override ``_setup_task(self)`` to compute what needs the compiled scene (targets from
+      ``_ee_position_at(q)``, bound ``batch`` fields); it runs before the specs are made;
+    - reset distribution: override ``_initial_state(self, n, generator) -> (q0, qd0)`` ``[n, n_dofs]``
+      (default: ``self.q0`` plus ``init_noise`` times standard normal noise, zero velocity) and, for
+      state outside the robot, ``_reset_scene(self, ids)`` (after ``Batch.reset`` to the model's
+      defaults, before the forward pass);
+    - reward: implement ``_reward(self, obs, action) -> [N]`` from the observation TensorDict after the
+      step and the applied (clipped) torques; ``self.step_count`` ``[N]`` is the index of the step just
+      taken (1 .. horizon) and ``self.dt`` the control period;
+    - termination: override ``_terminated(self, obs) -> [N]`` bool (default: never);
+    - extra observations: override ``_task_observation_spec(self) -> dict[str, TensorSpec]`` (shapes
+      with the leading ``N``) and ``_task_observations(self) -> dict[str, Tensor]``;
+    - horizon and control period: the ``horizon`` and ``frame_skip`` constructor arguments (a subclass
+      passes its defaults to ``super().__init__``); ``timestep`` overrides the scene's.
+
+    Args:
+        robot: a ``mpskills.robots.Robot`` (or anything with its ``mj_model``, ``joint_names``,
+            ``ee_link``, ``effort_limits``).
+        num_envs: number of parallel simulations ``N``.
+        horizon: control steps per episode.
+        frame_skip: MuJoCo substeps per control step.
+        timestep: MuJoCo integration step in seconds; ``None`` keeps the scene's.
+        q0: initial joint configuration ``[n_dofs]``; ``None`` gives zeros clamped into the joint limits.
+        init_noise: standard deviation of the Gaussian noise added to ``q0`` at every reset.
+        unstable_reward: the reward of the step at which a simulation goes unstable.
+        device: where the TensorDicts live (physics always runs on CPU).
+        dtype: floating dtype of observations and actions.
+        nthread: threads of ``mujoco.batch`` (0: all CPUs).
+        seed: seed of the reset-noise generator.
+    """
+
+    batch_locked = True
+
+    def __init__(
+        self,
+        robot,
+        num_envs: int = 1,
+        *,
+        horizon: int = 100,
+        frame_skip: int = 5,
+        timestep: float | None = None,
+        q0=None,
+        init_noise: float = 0.0,
+        unstable_reward: float = -1e4,
+        device=None,
+        dtype: torch.dtype = torch.float64,
+        nthread: int = 0,
+        seed: int | None = None,
+    ):
+        for name, value in (("num_envs", num_envs), ("horizon", horizon), ("frame_skip", frame_skip)):
+            if not isinstance(value, int) or value < 1:
+                raise ValueError(f"{name} must be a positive int, got {value!r}")
+        if init_noise < 0:
+            raise ValueError(f"init_noise must be >= 0, got {init_noise}")
+        super().__init__(device=torch.device("cpu") if device is None else device, batch_size=[num_envs])
+        self.robot = robot
+        self.num_envs, self.horizon, self.frame_skip = num_envs, horizon, frame_skip
+        self.init_noise, self.unstable_reward, self.dtype = init_noise, unstable_reward, dtype
+        self.model = self._build_model()
+        if timestep is not None:
+            if timestep <= 0:
+                raise ValueError(f"timestep must be > 0 seconds, got {timestep}")
+            self.model.opt.timestep = timestep
+        self.dt = frame_skip * self.model.opt.timestep
+        self._index_robot()
+        self.q0 = self._default_q0(q0)
+        self.batch = Batch(self.model, num_envs, nthread=nthread, persistent=True)
+        self._bind()
+        self._generator = torch.Generator()
+        self._set_seed(seed)
+        self._steps = np.zeros(num_envs, dtype=np.int64)
+        self._unstable = np.zeros(num_envs, dtype=bool)
+        self._setup_task()
+        self._make_specs()
+
+    # ---------------------------------------------------------------- task extension points
+    def _build_model(self) -> mujoco.MjModel:
+        """The MuJoCo scene; default the robot alone."""
+        return self.robot.mj_model
+
+    def _setup_task(self) -> None:
+        """Task set-up once the scene, ``q0``, ``dt`` and ``batch`` exist, before the specs; default none."""
+
+    def _initial_state(self, n: int, generator: torch.Generator):
+        """Initial ``(q, qd)`` ``[n, n_dofs]`` (float64, CPU) of ``n`` resetting simulations."""
+        noise = torch.randn(n, self.n_dofs, generator=generator, dtype=torch.float64)
+        return self.q0 + self.init_noise * noise, torch.zeros(n, self.n_dofs, dtype=torch.float64)
+
+    def _reset_scene(self, ids: np.ndarray) -> None:
+        """Set the state of the scene outside the robot for simulations ``ids``; default none."""
+
+    def _reward(self, obs: TensorDictBase, action: torch.Tensor) -> torch.Tensor:
+        """Reward ``[N]`` of the step just taken."""
+        raise NotImplementedError(f"{type(self).__name__} must implement _reward(obs, action)")
+
+    def _terminated(self, obs: TensorDictBase) -> torch.Tensor:
+        """Task terminal condition ``[N]`` (bool); default never."""
+        return torch.zeros(self.num_envs, dtype=torch.bool, device=self.device)
+
+    def _task_observation_spec(self) -> dict:
+        """Specs of the task's extra observations (shapes lead with ``N``); default none."""
+        return {}
+
+    def _task_observations(self) -> dict:
+        """The task's extra observations, matching ``_task_observation_spec``; default none."""
+        return {}
+
+    # ---------------------------------------------------------------- construction helpers
+    @property
+    def n_dofs(self) -> int:
+        return len(self._dof)
+
+    @property
+    def step_count(self) -> torch.Tensor:
+        """Control steps taken in each simulation's episode ``[N]`` (long)."""
+        return torch.from_numpy(self._steps.copy()).to(self.device)
+
+    def _index_robot(self) -> None:
+        model = self.model
+        qadr, dadr = [], []
+        for name in self.robot.joint_names:
+            try:
+                joint = model.joint(name)
+            except KeyError:
+                raise ValueError(f"robot joint {name!r} is not in the scene model") from None
+            if int(joint.type[0]) not in (int(mujoco.mjtJoint.mjJNT_HINGE), int(mujoco.mjtJoint.mjJNT_SLIDE)):
+                raise ValueError(f"robot joint {name!r} must be a hinge or slide joint")
+            qadr.append(int(joint.qposadr[0]))
+            dadr.append(int(joint.dofadr[0]))
+        self._qadr, self._dof = np.array(qadr), np.array(dadr)
+        try:
+            self._ee_body = model.body(self.robot.ee_link).id
+        except KeyError:
+            raise ValueError(f"ee_link {self.robot.ee_link!r} is not a body of the scene model") from None
+        self._ee_root = int(model.body_rootid[self._ee_body])
+        effort = torch.as_tensor(self.robot.effort_limits, dtype=torch.float64).cpu().numpy()
+        if effort.shape != (len(qadr),) or not (effort > 0).all():
+            raise ValueError(f"robot.effort_limits must be positive with shape [{len(qadr)}], got {effort}")
+        self._effort = effort
+
+    def _default_q0(self, q0) -> torch.Tensor:
+        limits = torch.as_tensor(self.robot.joint_limits, dtype=torch.float64).cpu()
+        if q0 is None:
+            return torch.zeros(self.n_dofs, dtype=torch.float64).clamp(limits[:, 0], limits[:, 1])
+        q0 = torch.as_tensor(q0, dtype=torch.float64).cpu()
+        if q0.shape != (self.n_dofs,) or not torch.isfinite(q0).all():
+            raise ValueError(f"q0 must be a finite [{self.n_dofs}] joint configuration, got shape {tuple(q0.shape)}")
+        return q0
+
+    def _bind(self) -> None:
+        b = self.batch
+        self._qpos, self._qvel, self._time = b.bind("qpos"), b.bind("qvel"), b.bind("time")
+        self._qfrc = b.bind("qfrc_applied")
+        self._xpos, self._cvel, self._subtree_com = b.bind("xpos"), b.bind("cvel"), b.bind("subtree_com")
+        self._warnings_seen = self._divergence_warnings()
+
+    def _make_specs(self) -> None:
+        n, d, shape = self.num_envs, self.n_dofs, self.batch_size
+        f = dict(dtype=self.dtype, device=self.device)
+        self.observation_spec = Composite(
+            q=Unbounded((n, d), **f),
+            qd=Unbounded((n, d), **f),
+            ee_pos=Unbounded((n, 3), **f),
+            ee_vel=Unbounded((n, 3), **f),
+            time=Unbounded((n, 1), **f),
+            unstable=Binary(n=1, shape=(n, 1), dtype=torch.bool, device=self.device),
+            **self._task_observation_spec(),
+            shape=shape,
+        )
+        effort = torch.as_tensor(self._effort, **f)
+        self.action_spec = Bounded(low=-effort.expand(n, d), high=effort.expand(n, d), shape=(n, d), **f)
+        self.reward_spec = Unbounded((n, 1), **f)
+        flag = dict(n=1, shape=(n, 1), dtype=torch.bool, device=self.device)
+        self.done_spec = Composite(done=Binary(**flag), terminated=Binary(**flag), truncated=Binary(**flag), shape=shape)
+
+    def _ee_position_at(self, q) -> torch.Tensor:
+        """End-effector position ``[3]`` (float64) of the scene at one configuration ``q`` ``[n_dofs]``, by MuJoCo."""
+        data = mujoco.MjData(self.model)
+        data.qpos[self._qadr] = torch.as_tensor(q, dtype=torch.float64).cpu().numpy()
+        mujoco.mj_kinematics(self.model, data)
+        return torch.from_numpy(data.xpos[self._ee_body].copy())
+
+    # ---------------------------------------------------------------- observation
+    def _divergence_warnings(self) -> np.ndarray:
+        return self.batch.warning[:, _DIVERGENCE_WARNINGS, 1].sum(axis=1)
+
+    def _tensor(self, array: np.ndarray) -> torch.Tensor:
+        return torch.from_numpy(array).to(device=self.device, dtype=self.dtype)
+
+    def _observe(self) -> TensorDict:
+        p = self._xpos[:, self._ee_body]
+        cvel = self._cvel[:, self._ee_body]  # [rot; lin] about the subtree com of the root body
+        ee_vel = cvel[:, 3:] + np.cross(cvel[:, :3], p - self._subtree_com[:, self._ee_root])
+        obs = {
+            "q": self._tensor(self._qpos[:, self._qadr]),
+            "qd": self._tensor(self._qvel[:, self._dof]),
+            "ee_pos": self._tensor(p.copy()),
+            "ee_vel": self._tensor(ee_vel),
+            "time": self._tensor(self._time[:, None].copy()),
+            "unstable": torch.from_numpy(self._unstable[:, None].copy()).to(self.device),
+        }
+        obs.update(self._task_observations())
+        return TensorDict(obs, batch_size=self.batch_size, device=self.device)
+
+    def _done_flags(self, obs: TensorDictBase) -> dict:
+        truncated = self._as_mask(self._steps >= self.horizon)[:, None]
+        terminated = self._terminated(obs)[:, None]
+        return {"done": terminated | truncated, "terminated": terminated, "truncated": truncated}
+
+    # ---------------------------------------------------------------- EnvBase API
+    def _set_seed(self, seed: int | None) -> None:
+        self._generator.manual_seed(int(torch.seed() if seed is None else seed))
+
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        mask = None if tensordict is None else tensordict.get("_reset", None)
+        if mask is None:
+            ids = np.arange(self.num_envs)
+        else:
+            ids = np.flatnonzero(mask.reshape(self.num_envs).cpu().numpy())
+        if len(ids):
+            self._reset_sims(ids)
+        obs = self._observe()
+        obs.update(self._done_flags(obs))
+        return obs
+
+    def _reset_sims(self, ids: np.ndarray) -> None:
+        self.batch.reset(ids, stage=mujoco.mjtStage.mjSTAGE_NONE)
+        q, qd = self._initial_state(len(ids), self._generator)
+        self._qpos[np.ix_(ids, self._qadr)] = q.numpy()
+        self._qvel[np.ix_(ids, self._dof)] = qd.numpy()
+        self._reset_scene(ids)
+        self.batch.forward(ids, stage=_VEL)
+        self._warnings_seen[ids] = self._divergence_warnings()[ids]
+        self._steps[ids] = 0
+        self._unstable[ids] = False
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        action = tensordict.get("action")
+        u = np.clip(action.detach().to("cpu", torch.float64).numpy(), -self._effort, self._effort)
+        self._qfrc[:, self._dof] = u
+        frozen = self._unstable.copy()
+        ids = np.flatnonzero(~frozen) if frozen.any() else None
+        failed = np.zeros(self.num_envs, dtype=bool)
+        try:
+            self.batch.step(ids, nstep=self.frame_skip, stage=_VEL)
+        except SimulationError as error:
+            failed[error.ids] = True
+        warnings = self._divergence_warnings()
+        state_ok = np.isfinite(self._qpos).all(axis=1) & np.isfinite(self._qvel).all(axis=1)
+        fresh = ~frozen & (failed | (warnings > self._warnings_seen) | ~state_ok)
+        self._warnings_seen = warnings
+        if fresh.any():
+            self._freeze(np.flatnonzero(fresh))
+        self._unstable |= fresh
+        self._steps += 1
+        if self._unstable.any():  # the clock of a frozen simulation goes on
+            self._time[self._unstable] = self._steps[self._unstable] * self.dt
+        obs = self._observe()
+        reward = self._reward(obs, torch.as_tensor(u, device=self.device, dtype=self.dtype))
+        reward = torch.where(self._as_mask(frozen), torch.zeros_like(reward), reward)
+        reward = torch.where(self._as_mask(fresh), torch.full_like(reward, self.unstable_reward), reward)
+        obs.set("reward", reward[:, None])
+        obs.update(self._done_flags(obs))
+        return obs
+
+    def _as_mask(self, flags: np.ndarray) -> torch.Tensor:
+        return torch.from_numpy(flags).to(self.device)
+
+    def _freeze(self, ids: np.ndarray) -> None:
+        """Reset the diverged simulations ``ids`` to the model's defaults, where they stay."""
+        self.batch.reset(ids, stage=_VEL)
+        self._warnings_seen[ids] = self._divergence_warnings()[ids]

@@ -1,0 +1,41 @@
+"""Task registry: ``make_env(task, robot, num_envs)`` builds a registered ``BatchedMujocoEnv`` subclass."""
+
+from __future__ import annotations
+
+import os
+
+from mpskills.sim.env import BatchedMujocoEnv
+
+_TASKS: dict[str, type] = {}
+
+
+def register_task(name: str, cls: type) -> type:
+    """Make the ``BatchedMujocoEnv`` subclass ``cls`` available as ``make_env(name, ...)``; returns ``cls``."""
+    if not isinstance(name, str) or not name:
+        raise ValueError(f"name must be a non-empty str, got {name!r}")
+    if not (isinstance(cls, type) and issubclass(cls, BatchedMujocoEnv)):
+        raise ValueError(f"cls must be a subclass of BatchedMujocoEnv, got {cls!r}")
+    if _TASKS.get(name, cls) is not cls:
+        raise ValueError(f"task {name!r} is already registered to {_TASKS[name].__name__}")
+    _TASKS[name] = cls
+    return cls
+
+
+def available_tasks() -> list[str]:
+    """Names of the registered tasks."""
+    return sorted(_TASKS)
+
+
+def make_env(task: str, robot="planar3", num_envs: int = 1, device=None, **task_kwargs) -> BatchedMujocoEnv:
+    """The registered task ``task`` on ``robot`` (a ``Robot``, a name for ``Robot.load`` or a URDF path).
+
+    ``task_kwargs`` go to the task's constructor (``horizon``, ``frame_skip``, ``init_noise``, ``seed``,
+    the task's own targets and reward weights, ...). The TensorDicts live on ``device``.
+    """
+    if task not in _TASKS:
+        raise ValueError(f"task must be one of {available_tasks()}, got {task!r}")
+    if isinstance(robot, (str, os.PathLike)):
+        from mpskills.robots import Robot
+
+        robot = Robot.load(robot)
+    return _TASKS[task](robot, num_envs=num_envs, device=device, **task_kwargs)
