@@ -83,6 +83,7 @@ class BatchedMujocoEnv(EnvBase):
     """
 
     batch_locked = True
+    _has_frame_skip = True  # substeps run inside mujoco.batch: keep TorchRL from adding a FrameSkipTransform
 
     def __init__(
         self,
