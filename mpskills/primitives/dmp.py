@@ -1,0 +1,370 @@
+"""Discrete dynamic movement primitives (Ijspeert/Schaal) as a batched, differentiable torch module."""
+
+from __future__ import annotations
+
+from collections import OrderedDict
+from typing import NamedTuple
+
+import torch
+from torch import nn
+
+from .basis import gaussian_centres, normalised_gaussians
+from .imitation import check_demonstration, check_derivative, finite_difference, ridge_regression
+
+
+class Trajectory(NamedTuple):
+    """Positions, velocities and accelerations of a rollout, each `[*batch, T, n_dofs]`."""
+
+    pos: torch.Tensor
+    vel: torch.Tensor
+    acc: torch.Tensor
+
+
+def _work_dtype(device: torch.device, dtype: torch.dtype) -> torch.dtype:
+    """Precision for building discretisations and bases: float64 wherever the device has it."""
+    return dtype if device.type == "mps" else torch.float64
+
+
+def transformation_matrix(alpha_z: float, beta_z: float, *, dtype=None, device=None) -> torch.Tensor:
+    """System matrix `A` of the transformation system in the state `s = (y, z)`.
+
+    `tau z' = alpha_z (beta_z (g - y) - z) + u`, `tau y' = z`  <=>  `tau s' = A s + b u'`, with
+    `A = [[0, 1], [-alpha_z beta_z, -alpha_z]]`, `b = (0, 1)` and the input `u' = alpha_z beta_z g + f + C`.
+
+    Returns `[2, 2]`.
+    """
+    return torch.tensor([[0.0, 1.0], [-alpha_z * beta_z, -alpha_z]], dtype=dtype, device=device)
+
+
+def zero_order_hold(A: torch.Tensor, dt_over_tau: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Exact discretisation of `tau s' = A s + b u` for an input `u` held constant over one step.
+
+    `s_{k+1} = Phi s_k + Gamma u_k` with `Phi = exp(A dt / tau)`, `Gamma = int_0^dt exp(A r / tau) dr b / tau`,
+    both read off one matrix exponential of the augmented system `exp([[A, b], [0, 0]] dt / tau)`.
+
+    Shapes: `A [2, 2]`, `dt_over_tau []` -> `(Phi [2, 2], Gamma [2])`.
+    """
+    b = torch.tensor([[0.0], [1.0]], dtype=A.dtype, device=A.device)
+    augmented = torch.cat([torch.cat([A, b], dim=1), torch.zeros(1, 3, dtype=A.dtype, device=A.device)])
+    expm = torch.linalg.matrix_exp(augmented * dt_over_tau)
+    return expm[:2, :2], expm[:2, 2]
+
+
+class DMP(nn.Module):
+    """Discrete dynamic movement primitive for `n_dofs` DoFs and any leading batch shape.
+
+    Per DoF (Ijspeert, Nakanishi & Schaal; Peters & Schaal, ICONIP 2007, Sect. 2.1):
+    `tau z' = alpha_z (beta_z (g - y) - z) + f(x) + C`, `tau y' = z`, `tau x' = -alpha_x x`,
+    `f(x) = sum_i psi_i(x) w_i / sum_i psi_i(x) * x * (g - y0)`, `psi_i(x) = exp(-h_i (x - c_i)^2)`,
+    with `alpha_z = 25`, `beta_z = alpha_z / 4` (critical damping), `alpha_x = alpha_z / 3` by default and the
+    kernels of `gaussian_centres`. `C` is an additive coupling term (feedback, obstacle avoidance, per-step
+    exploration noise).
+
+    Time discretisation (both rollout paths, exactly the same discrete system): samples `t_k = k dt`,
+    `k = 0 .. T-1`, starting from `y(0) = y0`, `y'(0) = yd0`. Over step `[t_k, t_k + dt)` the input
+    `alpha_z beta_z g + f_k + C_k` is held constant, `f_k` being the forcing at the interval midpoint
+    `x(t_k + dt / 2)` (midpoint rule: the discrete rollout is second-order accurate in `dt` for the
+    continuous ODE), and the 2x2 linear system is integrated exactly (`zero_order_hold`). `vel[k] = z_k / tau`
+    and `acc[k] = (alpha_z (beta_z (g - y_k) - z_k) + f_k + C_k) / tau^2` is the acceleration at the start of
+    step k. Without coupling, the rollout is affine in `(w (g - y0), g, y0, yd0)`, so it is one matrix product
+    with a cached trajectory basis; with coupling it steps the same discrete system.
+
+    Amplitude scaling (`amplitude_scaling=True`, the default) multiplies the forcing by `g - y0`; in a DoF where
+    `|g - y0| <= min_amplitude` the forcing is left unscaled (factor 1) instead, both when imitating and when
+    rolling out, so `g == y0` never produces NaN or infinite weights.
+
+    Parameters (`nn.Parameter`): `weights [*batch, n_dofs, n_basis]`, `goal [*batch, n_dofs]`,
+    `y0 [*batch, n_dofs]`; buffers: `yd0 [*batch, n_dofs]` (initial velocity), `tau []` (temporal scale, the
+    movement's duration for an imitated DMP). The batch shapes of the four broadcast together.
+    """
+
+    min_amplitude = 1e-8
+
+    def __init__(
+        self,
+        n_dofs: int,
+        n_basis: int,
+        *,
+        weights=None,
+        goal=None,
+        y0=None,
+        yd0=None,
+        tau=1.0,
+        alpha_z: float = 25.0,
+        beta_z: float | None = None,
+        alpha_x: float | None = None,
+        amplitude_scaling: bool = True,
+        dtype: torch.dtype | None = None,
+        device=None,
+    ):
+        super().__init__()
+        if int(n_dofs) != n_dofs or n_dofs < 1:
+            raise ValueError(f"n_dofs: expected a positive integer, got {n_dofs!r}")
+        self.n_dofs, self.n_basis = int(n_dofs), int(n_basis)
+        given = next((v for v in (weights, goal, y0, yd0) if isinstance(v, torch.Tensor)), None)
+        dtype = dtype or (given.dtype if given is not None and given.is_floating_point() else torch.get_default_dtype())
+        device = torch.device(device) if device is not None else (given.device if given is not None else None)
+        factory = dict(dtype=dtype, device=device)
+        self.alpha_z = float(alpha_z)
+        self.beta_z = float(beta_z) if beta_z is not None else self.alpha_z / 4
+        self.alpha_x = float(alpha_x) if alpha_x is not None else self.alpha_z / 3
+        self.amplitude_scaling = bool(amplitude_scaling)
+        centres, widths = gaussian_centres(self.n_basis, self.alpha_x, **factory)
+        self.register_buffer("centres", centres, persistent=False)
+        self.register_buffer("widths", widths, persistent=False)
+        self.weights = nn.Parameter(self._check_param(weights, "weights", (self.n_dofs, self.n_basis), factory))
+        self.goal = nn.Parameter(self._check_param(goal, "goal", (self.n_dofs,), factory))
+        self.y0 = nn.Parameter(self._check_param(y0, "y0", (self.n_dofs,), factory))
+        self.register_buffer("yd0", self._check_param(yd0, "yd0", (self.n_dofs,), factory))
+        self.register_buffer("_tau", self._check_tau(tau, factory).detach())
+        self._basis_cache: OrderedDict = OrderedDict()
+
+    # ------------------------------------------------------------------ parameters and checks
+    @property
+    def tau(self) -> torch.Tensor:
+        """Temporal scale `tau` (a 0-dim tensor); assign a positive number or 0-dim tensor to change it."""
+        return self._tau
+
+    @tau.setter
+    def tau(self, value) -> None:
+        self._tau = self._check_tau(value, dict(dtype=self._tau.dtype, device=self._tau.device)).detach()
+
+    @property
+    def batch_shape(self) -> torch.Size:
+        """Broadcast batch shape of `weights`, `goal`, `y0` and `yd0`."""
+        return torch.broadcast_shapes(self.weights.shape[:-2], self.goal.shape[:-1], self.y0.shape[:-1], self.yd0.shape[:-1])
+
+    @staticmethod
+    def _check_param(value, name: str, trailing: tuple, factory: dict) -> torch.Tensor:
+        if value is None:
+            return torch.zeros(trailing, **factory)
+        value = torch.as_tensor(value).detach().to(**factory)
+        if value.shape[value.dim() - len(trailing):] != trailing or value.dim() < len(trailing):
+            raise ValueError(f"{name}: expected shape [*batch, {', '.join(map(str, trailing))}], got {tuple(value.shape)}")
+        if not bool(torch.isfinite(value).all()):
+            raise ValueError(f"{name}: expected finite values, got NaN or inf")
+        return value.clone()
+
+    @staticmethod
+    def _check_tau(tau, factory: dict) -> torch.Tensor:
+        tau = torch.as_tensor(tau, **factory)
+        if tau.dim() != 0 or not bool(tau > 0) or not bool(torch.isfinite(tau)):
+            raise ValueError(f"tau: expected a positive finite scalar, got {tau!r}")
+        return tau
+
+    def _check_override(self, value, name: str, trailing: tuple) -> torch.Tensor:
+        value = torch.as_tensor(value, dtype=self.weights.dtype, device=self.weights.device)
+        if value.dim() < len(trailing) or value.shape[value.dim() - len(trailing):] != trailing:
+            raise ValueError(f"{name}: expected shape [*batch, {', '.join(map(str, trailing))}], got {tuple(value.shape)}")
+        return value
+
+    @staticmethod
+    def _check_steps(n_steps, dt) -> tuple[int, float]:
+        if int(n_steps) != n_steps or n_steps < 1:
+            raise ValueError(f"n_steps: expected a positive integer, got {n_steps!r}")
+        if not float(dt) > 0:
+            raise ValueError(f"dt: expected a positive time step, got {dt!r}")
+        return int(n_steps), float(dt)
+
+    # ------------------------------------------------------------------ forcing term
+    def phase(self, t: torch.Tensor, tau=None) -> torch.Tensor:
+        """Canonical system `tau x' = -alpha_x x`, `x(0) = 1`, solved exactly: `x(t) = exp(-alpha_x t / tau)`."""
+        tau = self._tau if tau is None else tau
+        return torch.exp(-self.alpha_x * t / tau)
+
+    def _features_at(self, t: torch.Tensor, tau: torch.Tensor) -> torch.Tensor:
+        """`psi(x(t)) / sum psi(x(t)) * x(t)` at the times `t [T]` -> `[T, n_basis]`."""
+        x = self.phase(t, tau)
+        return normalised_gaussians(x, self.centres.to(x.dtype), self.widths.to(x.dtype)) * x[..., None]
+
+    def forcing_features(self, n_steps: int, dt: float, tau=None) -> torch.Tensor:
+        """Features multiplying the weights in the forcing term of each rollout step (before amplitude scaling).
+
+        `phi_k = psi(x_k) / sum_i psi_i(x_k) * x_k` at the step's midpoint phase `x_k = x(t_k + dt / 2)`, so that
+        the forcing of step k is `f_k = phi_k^T w * (g - y0)`: a rollout with weights `w + dw` equals one with
+        weights `w` and coupling `C_k = phi_k^T dw * (g - y0)`.
+
+        Returns `[T, n_basis]` in the parameters' dtype and device.
+        """
+        n_steps, dt = self._check_steps(n_steps, dt)
+        tau = self._resolve_tau(tau)
+        t = self._sample_times(n_steps, dt, tau.dtype) + dt / 2
+        return self._features_at(t, tau).to(self.weights.dtype)
+
+    def amplitude(self, goal: torch.Tensor, y0: torch.Tensor) -> torch.Tensor:
+        """Amplitude factor of the forcing term: `g - y0`, or 1 where `|g - y0| <= min_amplitude` or scaling is off.
+
+        Shapes: `goal, y0 [*batch, n_dofs]` -> `[*batch, n_dofs]`.
+        """
+        if not self.amplitude_scaling:
+            return torch.ones_like(goal + y0)
+        scale = goal - y0
+        return torch.where(scale.abs() > self.min_amplitude, scale, torch.ones_like(scale))
+
+    # ------------------------------------------------------------------ rollout
+    def _resolve_tau(self, tau) -> torch.Tensor:
+        if tau is None:
+            tau = self._tau
+        elif not isinstance(tau, torch.Tensor) or not tau.requires_grad:
+            tau = self._check_tau(tau, dict(dtype=self._tau.dtype, device=self._tau.device))
+        elif tau.dim() != 0 or not bool(tau.detach() > 0):
+            raise ValueError(f"tau: expected a positive finite scalar, got {tau!r}")
+        return tau.to(_work_dtype(self._tau.device, self._tau.dtype))
+
+    def _sample_times(self, n_steps: int, dt: float, dtype) -> torch.Tensor:
+        return torch.arange(n_steps, dtype=dtype, device=self.weights.device) * dt
+
+    def trajectory_basis(self, n_steps: int, dt: float, tau=None) -> torch.Tensor:
+        """Trajectory basis `Q`: every rollout without coupling is `Q @ (w (g - y0), g, y0, yd0)` per DoF.
+
+        Solves the discrete system of the class docstring in closed form: with `Phi_k = exp(A t_k / tau)` and
+        the impulse response `G_k = Phi_{k-1} Gamma` (`G_0 = 0`), the state is
+        `s_k = Phi_k s_0 + sum_{j<k} G_{k-j} u_j`, a causal convolution evaluated by FFT; the input columns
+        `u_j` are the forcing features of step j and the goal input `alpha_z beta_z`. Cached per
+        `(n_steps, dt, tau, dtype, device)` unless `tau` requires grad, in which case it is rebuilt with autograd.
+
+        Returns `[3, T, n_basis + 3]`: (pos, vel, acc) x time x (forcing features, goal, y0, yd0).
+        """
+        n_steps, dt = self._check_steps(n_steps, dt)
+        tau = self._resolve_tau(tau)
+        differentiable = tau.requires_grad
+        key = (n_steps, dt, float(tau), self.weights.dtype, self.weights.device)
+        if not differentiable and key in self._basis_cache:
+            self._basis_cache.move_to_end(key)
+            return self._basis_cache[key]
+        basis = self._build_basis(n_steps, dt, tau).to(self.weights.dtype)
+        if not differentiable:
+            self._basis_cache[key] = basis
+            if len(self._basis_cache) > 8:
+                self._basis_cache.popitem(last=False)
+        return basis
+
+    def _build_basis(self, n_steps: int, dt: float, tau: torch.Tensor) -> torch.Tensor:
+        A = transformation_matrix(self.alpha_z, self.beta_z, dtype=tau.dtype, device=tau.device)
+        t = self._sample_times(n_steps, dt, tau.dtype)
+        phis = torch.linalg.matrix_exp(A * (t / tau)[:, None, None])  # Phi_k = exp(A t_k / tau): [T, 2, 2]
+        _, gamma = zero_order_hold(A, dt / tau)
+        impulse = torch.cat([torch.zeros(1, 2, dtype=tau.dtype, device=tau.device), phis[:-1] @ gamma])  # G_k
+        goal_input = torch.full((n_steps, 1), self.alpha_z * self.beta_z, dtype=tau.dtype, device=tau.device)
+        inputs = torch.cat([self._features_at(t + dt / 2, tau), goal_input], dim=-1)  # u_j: [T, n_basis + 1]
+        n_fft = 2 * n_steps
+        forced = torch.fft.irfft(
+            torch.fft.rfft(impulse, n_fft, dim=0)[:, :, None] * torch.fft.rfft(inputs, n_fft, dim=0)[:, None, :],
+            n_fft,
+            dim=0,
+        )[:n_steps]  # sum_{j<k} G_{k-j} u_j: [T, 2, n_basis + 1]
+        free = torch.stack([phis[:, :, 0], tau * phis[:, :, 1]], dim=-1)  # s_0 = (y0, tau yd0): [T, 2, 2]
+        states = torch.cat([forced, free], dim=-1)  # [T, 2, P]
+        inputs = torch.cat([inputs, torch.zeros(n_steps, 2, dtype=tau.dtype, device=tau.device)], dim=-1)
+        y, z = states[:, 0], states[:, 1]
+        acc = (A[1, 0] * y + A[1, 1] * z + inputs) / tau**2
+        return torch.stack([y, z / tau, acc])
+
+    def rollout(
+        self,
+        n_steps: int,
+        dt: float,
+        goal=None,
+        y0=None,
+        tau=None,
+        weights=None,
+        coupling=None,
+        yd0=None,
+    ) -> Trajectory:
+        """Roll the DMP out for `n_steps` samples `t_k = k dt`; overrides broadcast against the batch.
+
+        Without `coupling`: one matrix product with `trajectory_basis`. With `coupling C [*batch, T, n_dofs]`
+        (an additive acceleration-level input of the transformation system, held over each step): exact
+        zero-order-hold stepping of the same discrete system. Both are differentiable w.r.t. weights, goal,
+        y0 and a `tau` tensor that requires grad.
+
+        Shapes: `goal, y0, yd0 [*batch, n_dofs]`, `weights [*batch, n_dofs, n_basis]`, `tau []`
+        -> `Trajectory` of `[*batch, T, n_dofs]` tensors.
+        """
+        n_steps, dt = self._check_steps(n_steps, dt)
+        d = self.n_dofs
+        w = self.weights if weights is None else self._check_override(weights, "weights", (d, self.n_basis))
+        g = self.goal if goal is None else self._check_override(goal, "goal", (d,))
+        start = self.y0 if y0 is None else self._check_override(y0, "y0", (d,))
+        v0 = self.yd0 if yd0 is None else self._check_override(yd0, "yd0", (d,))
+        tau = self._resolve_tau(tau)
+        effective = w * self.amplitude(g, start)[..., None]
+        if coupling is None:
+            return self._rollout_basis(n_steps, dt, tau, effective, g, start, v0)
+        coupling = self._check_override(coupling, "coupling", (n_steps, d))
+        return self._rollout_steps(n_steps, dt, tau, effective, g, start, v0, coupling)
+
+    def _rollout_basis(self, n_steps, dt, tau, effective, g, start, v0) -> Trajectory:
+        basis = self.trajectory_basis(n_steps, dt, tau)  # [3, T, P]
+        batch = torch.broadcast_shapes(effective.shape[:-2], g.shape[:-1], start.shape[:-1], v0.shape[:-1])
+        shape = (*batch, self.n_dofs)
+        coefficients = torch.cat(
+            [effective.expand(*shape, self.n_basis), g.expand(shape)[..., None], start.expand(shape)[..., None],
+             v0.expand(shape)[..., None]],
+            dim=-1,
+        )  # [*batch, n_dofs, P]
+        out = basis.reshape(3 * n_steps, -1) @ coefficients.transpose(-1, -2)  # [*batch, 3T, n_dofs]
+        out = out.unflatten(-2, (3, n_steps))
+        return Trajectory(out[..., 0, :, :], out[..., 1, :, :], out[..., 2, :, :])
+
+    def _rollout_steps(self, n_steps, dt, tau, effective, g, start, v0, coupling) -> Trajectory:
+        dtype = self.weights.dtype
+        A = transformation_matrix(self.alpha_z, self.beta_z, dtype=tau.dtype, device=tau.device)
+        phi, gamma = (m.to(dtype) for m in zero_order_hold(A, dt / tau))
+        A, tau = A.to(dtype), tau.to(dtype)
+        forcing = self.forcing_features(n_steps, dt, tau) @ effective.transpose(-1, -2)  # [*batch, T, n_dofs]
+        inputs = self.alpha_z * self.beta_z * g[..., None, :] + forcing + coupling  # held input u_k
+        batch = torch.broadcast_shapes(inputs.shape[:-2], start.shape[:-1], v0.shape[:-1])
+        y = start.expand(*batch, self.n_dofs)
+        z = (tau * v0).expand(*batch, self.n_dofs)
+        pos, vel, acc = [], [], []
+        for k in range(n_steps):
+            u = inputs[..., k, :]
+            pos.append(y)
+            vel.append(z / tau)
+            acc.append((A[1, 0] * y + A[1, 1] * z + u) / tau**2)
+            y, z = phi[0, 0] * y + phi[0, 1] * z + gamma[0] * u, phi[1, 0] * y + phi[1, 1] * z + gamma[1] * u
+        return Trajectory(torch.stack(pos, -2), torch.stack(vel, -2), torch.stack(acc, -2))
+
+    # ------------------------------------------------------------------ imitation
+    @classmethod
+    def from_demonstration(
+        cls,
+        demo,
+        dt: float,
+        n_basis: int,
+        vel=None,
+        acc=None,
+        ridge: float = 1e-8,
+        *,
+        tau=None,
+        **kwargs,
+    ) -> "DMP":
+        """Fit a DMP to one or many demonstrations with one batched ridge least-squares solve.
+
+        The forcing target is the transformation system solved for `f` along the demonstration,
+        `f_target(t_k) = tau^2 y''_k - alpha_z (beta_z (g - y_k) - tau y'_k)` with `g = y_{T-1}`, `y0 = y_0`,
+        `yd0 = y'_0`, `tau = (T - 1) dt` unless given; the weights minimise
+        `sum_k (phi(t_k)^T w (g - y0) - f_target(t_k))^2 + ridge ||w||^2` (Ijspeert et al. 2013, Sect. 2.1.4).
+        Velocities and accelerations default to second-order finite differences of `demo`.
+
+        Shapes: `demo, vel, acc [*batch, T, n_dofs]` (or a sequence of `[T, n_dofs]`) -> a DMP with
+        `weights [*batch, n_dofs, n_basis]`. Extra keyword arguments go to the constructor.
+        """
+        demo = check_demonstration(demo, "demo")
+        n_steps, dt = cls._check_steps(demo.shape[-2], dt)
+        vel = finite_difference(demo, dt) if vel is None else check_derivative(vel, demo, "vel")
+        acc = finite_difference(vel, dt) if acc is None else check_derivative(acc, demo, "acc")
+        tau = (n_steps - 1) * dt if tau is None else tau
+        dmp = cls(demo.shape[-1], n_basis, goal=demo[..., -1, :], y0=demo[..., 0, :], yd0=vel[..., 0, :], tau=tau,
+                  dtype=demo.dtype, device=demo.device, **kwargs)
+        work = _work_dtype(demo.device, demo.dtype)
+        tau_w = dmp.tau.to(work)
+        y, yd, ydd = (v.to(work) for v in (demo, vel, acc))
+        g = dmp.goal.detach().to(work)
+        target = tau_w**2 * ydd - dmp.alpha_z * (dmp.beta_z * (g[..., None, :] - y) - tau_w * yd)
+        target = target / dmp.amplitude(g, dmp.y0.detach().to(work))[..., None, :]
+        features = dmp._features_at(dmp._sample_times(n_steps, dt, work), tau_w)
+        with torch.no_grad():
+            dmp.weights.data = ridge_regression(features, target, ridge).to(demo.dtype)
+        return dmp

@@ -1,0 +1,277 @@
+"""Discrete DMP: rollout against solve_ivp, goal convergence, imitation accuracy, temporal scaling, the two
+rollout paths, gradients and error paths."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from scipy.integrate import solve_ivp
+
+from mpskills.primitives import DMP, Trajectory, finite_difference
+
+F64 = torch.float64
+
+
+def _min_jerk(t: torch.Tensor, start, goal) -> torch.Tensor:
+    """Minimum-jerk profile from start to goal over t in [0, 1]: `[T, n]`."""
+    s = t[:, None]
+    return torch.as_tensor(start, dtype=t.dtype) + (torch.as_tensor(goal, dtype=t.dtype) - torch.as_tensor(start, dtype=t.dtype)) * (10 * s**3 - 15 * s**4 + 6 * s**5)
+
+
+def _random_dmp(n_dofs=3, n_basis=20, batch=(), seed=0, scale=200.0, **kwargs) -> DMP:
+    gen = torch.Generator().manual_seed(seed)
+    return DMP(
+        n_dofs,
+        n_basis,
+        weights=scale * torch.randn(*batch, n_dofs, n_basis, generator=gen, dtype=F64),
+        goal=torch.randn(*batch, n_dofs, generator=gen, dtype=F64),
+        y0=torch.randn(*batch, n_dofs, generator=gen, dtype=F64),
+        yd0=torch.randn(*batch, n_dofs, generator=gen, dtype=F64),
+        **kwargs,
+    )
+
+
+def _solve_ivp_reference(dmp: DMP, t_eval: np.ndarray, tau: float) -> np.ndarray:
+    """Positions of the continuous-time DMP ODE integrated by scipy (float64, tight tolerances): `[T, n_dofs]`."""
+    w = dmp.weights.detach().numpy()
+    g, y0, yd0 = (v.detach().numpy() for v in (dmp.goal, dmp.y0, dmp.yd0))
+    scale = g - y0
+    c, h = dmp.centres.numpy(), dmp.widths.numpy()
+    az, bz, ax = dmp.alpha_z, dmp.beta_z, dmp.alpha_x
+
+    def rhs(t, state):
+        y, z = state[: dmp.n_dofs], state[dmp.n_dofs :]
+        x = math.exp(-ax * t / tau)
+        psi = np.exp(-h * (x - c) ** 2)
+        f = w @ (psi / psi.sum()) * x * scale
+        return np.concatenate([z / tau, (az * (bz * (g - y) - z) + f) / tau])
+
+    sol = solve_ivp(rhs, (0.0, t_eval[-1]), np.concatenate([y0, tau * yd0]), t_eval=t_eval, method="DOP853",
+                    rtol=1e-11, atol=1e-12)
+    return sol.y[: dmp.n_dofs].T
+
+
+@pytest.mark.parametrize("tau", [1.0, 0.7])
+def test_rollout_matches_solve_ivp(tau):
+    dmp = _random_dmp()
+    n_steps, dt = 1500, 0.001
+    traj = dmp.rollout(n_steps, dt, tau=tau)
+    reference = _solve_ivp_reference(dmp, np.arange(n_steps) * dt, tau)
+    assert np.abs(traj.pos.detach().numpy() - reference).max() <= 1e-4
+
+
+def test_rollout_returns_trajectory_with_consistent_derivatives():
+    dmp = _random_dmp(batch=(2,))
+    traj = dmp.rollout(800, 0.001)
+    assert isinstance(traj, Trajectory)
+    assert traj.pos.shape == traj.vel.shape == traj.acc.shape == (2, 800, 3)
+    assert torch.allclose(traj.pos[:, 0], dmp.y0) and torch.allclose(traj.vel[:, 0], dmp.yd0)
+    # velocities and accelerations are the derivatives of the positions (central differences, O(dt^2))
+    assert torch.allclose(finite_difference(traj.pos, 0.001)[:, 1:-1], traj.vel[:, 1:-1], atol=2e-3 * float(traj.vel.detach().abs().max()))
+    assert torch.allclose(finite_difference(traj.vel, 0.001)[:, 1:-1], traj.acc[:, 1:-1], atol=2e-2 * float(traj.acc.detach().abs().max()))
+
+
+def test_converges_to_goal_and_to_a_new_goal():
+    dmp = _random_dmp(batch=(4,))
+    n_steps, dt = 2500, 0.001  # 1.5 tau after the forcing has faded
+    traj = dmp.rollout(n_steps, dt)
+    assert (traj.pos[:, -1] - dmp.goal).abs().max() <= 1e-4
+    assert traj.vel[:, -1].abs().max() <= 1e-3
+    new_goal = dmp.goal.detach() + torch.tensor([0.5, -1.0, 2.0], dtype=F64)
+    traj = dmp.rollout(n_steps, dt, goal=new_goal)
+    assert (traj.pos[:, -1] - new_goal).abs().max() <= 1e-4
+
+
+def _rms_over_range(traj_pos, demo):
+    return (((traj_pos - demo) ** 2).mean(-2).sqrt() / (demo.amax(-2) - demo.amin(-2))).max()
+
+
+@pytest.mark.parametrize("n_basis", [30, 50])
+def test_imitation_of_min_jerk_and_sine(n_basis):
+    t = torch.linspace(0, 1, 501, dtype=F64)
+    demos = torch.stack([
+        _min_jerk(t, [0.0, 1.0, -0.3], [1.0, -0.5, 0.8]),
+        torch.stack([torch.sin(2 * math.pi * t), 0.3 * torch.sin(math.pi * t) + t, torch.cos(3 * t)], dim=-1),
+    ])  # [2, T, 3]; the first sine DoF starts and ends at 0 (unscaled fallback) and starts moving
+    dmp = DMP.from_demonstration(demos, dt=0.002, n_basis=n_basis)
+    traj = dmp.rollout(501, 0.002)
+    assert _rms_over_range(traj.pos.detach(), demos) <= 0.01
+    assert torch.allclose(dmp.goal, demos[:, -1]) and torch.allclose(dmp.y0, demos[:, 0])
+    assert float(dmp.tau) == pytest.approx(1.0)
+
+
+def test_imitation_float32_follows_the_demo_dtype():
+    t = torch.linspace(0, 1, 501)
+    demo = _min_jerk(t, [0.0, 0.2], [1.0, -0.4])
+    dmp = DMP.from_demonstration(demo, dt=0.002, n_basis=40)
+    traj = dmp.rollout(501, 0.002)
+    assert dmp.weights.dtype == traj.pos.dtype == torch.float32
+    assert _rms_over_range(traj.pos.detach(), demo) <= 0.01
+
+
+def test_imitation_with_given_derivatives_matches_the_analytic_ones():
+    t = torch.linspace(0, 1, 401, dtype=F64)
+    pos = torch.sin(2 * t)[:, None] + 0.1 * t[:, None]
+    vel = 2 * torch.cos(2 * t)[:, None] + 0.1
+    acc = -4 * torch.sin(2 * t)[:, None]
+    exact = DMP.from_demonstration(pos, dt=0.0025, n_basis=30, vel=vel, acc=acc)
+    estimated = DMP.from_demonstration(pos, dt=0.0025, n_basis=30)
+    assert torch.allclose(exact.yd0, vel[0]) and torch.allclose(estimated.yd0, vel[0], atol=1e-4)
+    assert torch.allclose(exact.rollout(401, 0.0025).pos, estimated.rollout(401, 0.0025).pos, atol=1e-4)
+
+
+def test_batch_fit_equals_individual_fits():
+    gen = torch.Generator().manual_seed(3)
+    t = torch.linspace(0, 1, 301, dtype=F64)
+    demos = torch.stack([_min_jerk(t, torch.randn(2, generator=gen, dtype=F64), torch.randn(2, generator=gen, dtype=F64)) for _ in range(6)])
+    demos = demos + 0.05 * torch.sin(7 * t)[:, None]
+    demos = demos.reshape(2, 3, 301, 2)
+    batched = DMP.from_demonstration(demos, dt=1 / 300, n_basis=25)
+    assert batched.weights.shape == (2, 3, 2, 25)
+    for i in range(2):
+        for j in range(3):
+            single = DMP.from_demonstration(demos[i, j], dt=1 / 300, n_basis=25)
+            assert torch.allclose(batched.weights[i, j], single.weights, rtol=1e-9, atol=1e-9)
+    listed = DMP.from_demonstration(list(demos[0]), dt=1 / 300, n_basis=25)
+    assert torch.allclose(listed.weights, batched.weights[0])
+
+
+def test_temporal_scaling_equals_stretched_rollout():
+    dmp = _random_dmp()
+    dmp.yd0.zero_()  # yd0 is a physical velocity: only a movement starting at rest stretches exactly
+    dt = 0.001
+    slow = dmp.rollout(3000, dt, tau=2.0)
+    fast = dmp.rollout(1500, dt, tau=1.0)
+    assert (slow.pos[::2] - fast.pos).abs().max() <= 1e-3
+    assert (2 * slow.vel[::2] - fast.vel).abs().max() <= 1e-3 * fast.vel.abs().max()
+
+
+def test_two_rollout_paths_agree_in_float64():
+    dmp = _random_dmp(batch=(3,))
+    basis = dmp.rollout(700, 0.002)
+    stepped = dmp.rollout(700, 0.002, coupling=torch.zeros(700, 3, dtype=F64))
+    for a, b in zip(basis, stepped):
+        assert (a - b).abs().max() <= 1e-6 * max(1.0, float(b.detach().abs().max()))
+
+
+def test_coupling_equals_a_weight_perturbation_through_forcing_features():
+    dmp = _random_dmp(batch=(2,))
+    n_steps, dt = 600, 0.002
+    delta = torch.randn(2, 3, dmp.n_basis, generator=torch.Generator().manual_seed(1), dtype=F64)
+    features = dmp.forcing_features(n_steps, dt)
+    assert features.shape == (n_steps, dmp.n_basis)
+    coupling = (features @ delta.transpose(-1, -2)) * (dmp.goal - dmp.y0)[:, None, :]
+    perturbed = dmp.rollout(n_steps, dt, weights=dmp.weights + delta)
+    coupled = dmp.rollout(n_steps, dt, coupling=coupling)
+    assert (perturbed.pos - coupled.pos).abs().max() <= 1e-9
+    assert (perturbed.acc - coupled.acc).abs().max() <= 1e-7
+
+
+def test_overrides_broadcast_over_the_batch():
+    dmp = _random_dmp(batch=(4,))
+    goals = torch.randn(5, 1, 3, dtype=F64)
+    traj = dmp.rollout(50, 0.01, goal=goals)
+    assert traj.pos.shape == (5, 4, 50, 3)
+    one = dmp.rollout(50, 0.01, goal=goals[2, 0])
+    assert torch.allclose(traj.pos[2], one.pos)
+    coupled = dmp.rollout(50, 0.01, coupling=torch.zeros(5, 1, 50, 3, dtype=F64))
+    assert coupled.pos.shape == (5, 4, 50, 3)
+
+
+def test_amplitude_scaling_fallback_never_gives_nan():
+    dmp = DMP(2, 10, weights=torch.ones(2, 10), goal=torch.tensor([1.0, 0.0]), y0=torch.tensor([0.0, 0.0]))
+    traj = dmp.rollout(300, 0.005)
+    assert torch.isfinite(torch.stack(traj)).all()
+    unscaled = DMP(2, 10, weights=torch.ones(2, 10), goal=torch.tensor([1.0, 0.0]), amplitude_scaling=False)
+    assert torch.allclose(traj.pos[:, 1], unscaled.rollout(300, 0.005).pos[:, 1])
+    assert torch.allclose(dmp.amplitude(dmp.goal, dmp.y0), torch.tensor([1.0, 1.0]))
+
+
+def test_dtype_and_parameters_follow_the_module():
+    dmp = DMP(2, 8, dtype=torch.float32)
+    assert dmp.rollout(20, 0.01).pos.dtype == torch.float32
+    dmp64 = dmp.to(F64)
+    traj = dmp64.rollout(20, 0.01, coupling=torch.zeros(20, 2, dtype=F64))
+    assert traj.pos.dtype == F64
+    names = {n for n, _ in dmp.named_parameters()}
+    assert names == {"weights", "goal", "y0"}
+    dmp.tau = 2.0
+    assert float(dmp.tau) == 2.0 and "_tau" in dmp.state_dict()
+
+
+def test_basis_is_cached_and_rebuilt_for_new_settings():
+    dmp = _random_dmp()
+    first = dmp.trajectory_basis(100, 0.01)
+    assert dmp.trajectory_basis(100, 0.01) is first
+    assert dmp.trajectory_basis(100, 0.01, tau=2.0) is not first
+    assert first.shape == (3, 100, dmp.n_basis + 3)
+
+
+@pytest.mark.parametrize("coupled", [False, True])
+def test_gradcheck_both_paths(coupled):
+    dmp = _random_dmp(n_dofs=2, n_basis=4, scale=5.0)
+    n_steps, dt = 12, 0.05
+    coupling = torch.zeros(n_steps, 2, dtype=F64) if coupled else None
+
+    def rollout(w, g, y0, tau):
+        traj = dmp.rollout(n_steps, dt, goal=g, y0=y0, tau=tau, weights=w, coupling=coupling)
+        return traj.pos, traj.vel, traj.acc
+
+    inputs = tuple(v.detach().clone().requires_grad_() for v in (dmp.weights, dmp.goal, dmp.y0))
+    tau = torch.tensor(0.8, dtype=F64, requires_grad=True)
+    assert torch.autograd.gradcheck(rollout, (*inputs, tau))
+
+
+@pytest.mark.parametrize(
+    "demo, match",
+    [
+        (torch.zeros(2, dtype=F64), "demo: expected shape"),
+        (torch.zeros(2, 3, dtype=F64), "at least 3 samples"),
+        (torch.zeros(2, 2, 10, 3, dtype=F64).index_put_((torch.tensor(1), torch.tensor(0), torch.tensor(4), torch.tensor(2)), torch.tensor(float("nan"), dtype=F64)), r"batch index \(1, 0\)"),
+        (torch.full((10, 2), float("inf"), dtype=F64), r"batch index \(\)"),
+    ],
+)
+def test_bad_demonstrations_raise(demo, match):
+    with pytest.raises(ValueError, match=match):
+        DMP.from_demonstration(demo, dt=0.01, n_basis=5)
+
+
+def test_bad_derivatives_and_sequences_raise():
+    demo = torch.zeros(3, 20, 2, dtype=F64)
+    with pytest.raises(ValueError, match="vel: expected the demonstration's shape"):
+        DMP.from_demonstration(demo, 0.01, 5, vel=torch.zeros(3, 19, 2, dtype=F64))
+    bad_acc = torch.zeros(3, 20, 2, dtype=F64)
+    bad_acc[2, 3, 1] = float("nan")
+    with pytest.raises(ValueError, match=r"acc: NaN or inf .* batch index \(2,\)"):
+        DMP.from_demonstration(demo, 0.01, 5, acc=bad_acc)
+    with pytest.raises(ValueError, match=r"demo\[1\]: expected shape"):
+        DMP.from_demonstration([torch.zeros(20, 2), torch.zeros(21, 2)], 0.01, 5)
+    with pytest.raises(ValueError, match="ridge"):
+        DMP.from_demonstration(demo, 0.01, 5, ridge=-1.0)
+
+
+def test_bad_rollout_arguments_raise():
+    dmp = DMP(3, 6)
+    with pytest.raises(ValueError, match="n_steps"):
+        dmp.rollout(0, 0.01)
+    with pytest.raises(ValueError, match="dt"):
+        dmp.rollout(10, -0.01)
+    with pytest.raises(ValueError, match="tau"):
+        dmp.rollout(10, 0.01, tau=0.0)
+    with pytest.raises(ValueError, match="tau"):
+        dmp.rollout(10, 0.01, tau=torch.ones(2))
+    with pytest.raises(ValueError, match=r"goal: expected shape \[\*batch, 3\]"):
+        dmp.rollout(10, 0.01, goal=torch.zeros(2))
+    with pytest.raises(ValueError, match=r"weights: expected shape \[\*batch, 3, 6\]"):
+        dmp.rollout(10, 0.01, weights=torch.zeros(3, 5))
+    with pytest.raises(ValueError, match=r"coupling: expected shape \[\*batch, 10, 3\]"):
+        dmp.rollout(10, 0.01, coupling=torch.zeros(9, 3))
+    with pytest.raises(ValueError, match="n_basis"):
+        DMP(3, 0)
+    with pytest.raises(ValueError, match="n_dofs"):
+        DMP(0, 3)
+    with pytest.raises(ValueError, match="y0: expected finite"):
+        DMP(1, 3, y0=torch.tensor([float("nan")]))
+    with pytest.raises(ValueError, match="tau"):
+        DMP(1, 3).tau = -1.0
