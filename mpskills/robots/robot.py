@@ -1,0 +1,272 @@
+"""One robot description, three views: yourdfpy (the URDF), MuJoCo (the compiled model), torch (kinematics, dynamics).
+
+Mechanical system (Peters & Schaal 2007, sec. 3): ``M(q) q'' + h(q, q') = u`` with ``h = C(q, q') q' + g(q)``,
+exactly MuJoCo's ``M qacc = qfrc_applied + qfrc_passive - qfrc_bias`` without contacts, limits or passive
+(damping/friction) forces: the torch model returns ``M`` (= ``mj_fullM``) and ``h`` (= ``qfrc_bias``).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import mujoco
+import numpy as np
+import torch
+import yourdfpy
+
+from mpskills.robots.dynamics import (
+    LinkInertials,
+    combine_inertials,
+    composite_rigid_body,
+    motion_subspace,
+    recursive_newton_euler,
+    spatial_inertia,
+)
+from mpskills.robots.kinematics import SerialKinematics
+
+URDF_DIR = Path(__file__).resolve().parents[2] / "urdf"
+"""Directory of the shipped robot descriptions."""
+
+ROBOT_NAMES = ("planar3", "arm7")
+"""Names accepted by :meth:`Robot.load` (files ``URDF_DIR / f"{name}.urdf"``)."""
+
+_MOVABLE = {"revolute": True, "continuous": True, "prismatic": False}  # joint type -> revolute?
+
+
+def _resolve(name_or_path: str | Path) -> Path:
+    """Path of a shipped robot name or of a URDF file; raises ValueError / FileNotFoundError."""
+    if str(name_or_path) in ROBOT_NAMES:
+        return URDF_DIR / f"{name_or_path}.urdf"
+    path = Path(name_or_path)
+    if path.suffix.lower() != ".urdf":
+        raise ValueError(f"name_or_path: expected one of {ROBOT_NAMES} or a path to a .urdf file, got {name_or_path!r}")
+    if not path.is_file():
+        raise FileNotFoundError(f"name_or_path: URDF file {str(path)!r} does not exist")
+    return path
+
+
+def _leaf_link(urdf: yourdfpy.URDF) -> str:
+    """The only link that is no joint's parent (the default end effector)."""
+    parents = {joint.parent for joint in urdf.robot.joints}
+    leaves = [link.name for link in urdf.robot.links if link.name not in parents]
+    if len(leaves) != 1:
+        raise ValueError(f"ee_link: the URDF has several leaf links {leaves}; pass ee_link= to choose one")
+    return leaves[0]
+
+
+class Robot:
+    """A serial-chain robot arm loaded from a URDF with a ``<mujoco>`` extension, fixed to the world at its root link.
+
+    Views of the same file:
+      - ``urdf`` (yourdfpy): ``joint_names``, ``joint_limits``, ``velocity_limits``, ``effort_limits``,
+        ``joint_damping``, inertials;
+      - ``mj_model`` (MuJoCo, compiled by ``mujoco.MjModel.from_xml_path``): the bare arm, no actuators (a
+        URDF creates none), gravity ``-9.81 z``; joint torques enter as ``qfrc_applied`` or through actuators
+        added in a task scene. Body ``ee_link`` is the end effector (kept by ``fusestatic="false"``);
+      - torch: kinematics of the chain root -> ``ee_link`` from pytorch-kinematics, and a batched
+        composite-rigid-body / recursive Newton-Euler model of the links' inertials.
+
+    Every method takes ``q`` (and ``qd``) of shape ``[*batch, n_dofs]``, any leading shape, and returns
+    tensors of q's dtype and device; all are differentiable with respect to ``q`` and ``qd``. Poses and
+    Jacobians are in the base (root link) frame, which MuJoCo puts at the world origin.
+    """
+
+    def __init__(self, urdf_path: str | Path, ee_link: str | None = None):
+        path = Path(urdf_path)
+        if not path.is_file():
+            raise FileNotFoundError(f"urdf_path: URDF file {str(path)!r} does not exist")
+        self.urdf_path = path
+        self.urdf = yourdfpy.URDF.load(str(path), load_meshes=False, build_scene_graph=True)
+        self.ee_link = _leaf_link(self.urdf) if ee_link is None else ee_link
+        if self.ee_link not in self.urdf.link_map:
+            raise ValueError(f"ee_link: expected one of the URDF's links {list(self.urdf.link_map)}, got {self.ee_link!r}")
+        chain = self._chain_joints()
+        self.kinematics = SerialKinematics(self.urdf.base_link, chain)
+        joints = [joint for joint in chain if joint.type != "fixed"]
+        self.joint_names: list[str] = [joint.name for joint in joints]
+        self.n_dofs = len(self.joint_names)
+        self._check_joints(joints)
+        self.moving_links = [joint.child for joint in joints]
+        self.mj_model = self._compile_mujoco()
+
+        limits = [joint.limit for joint in joints]
+        self.joint_limits = self._tensor([[-np.inf, np.inf] if j.type == "continuous" else [lim.lower, lim.upper]
+                                          for j, lim in zip(joints, limits)])
+        self.effort_limits = self._tensor([np.inf if lim is None or lim.effort is None else lim.effort for lim in limits])
+        self.velocity_limits = self._tensor([np.inf if lim is None or lim.velocity is None else lim.velocity
+                                             for lim in limits])
+        self.joint_damping = self._tensor([0.0 if j.dynamics is None or j.dynamics.damping is None
+                                           else j.dynamics.damping for j in joints])
+        self.gravity = torch.as_tensor(self.mj_model.opt.gravity.copy(), dtype=torch.float64)
+        self._inertials = self._link_inertials(joints)
+        self._inertials_cache: dict[tuple[torch.dtype, torch.device], LinkInertials] = {}
+
+    @classmethod
+    def load(cls, name_or_path: str | Path, ee_link: str | None = None) -> "Robot":
+        """Load a shipped robot by name (``"planar3"``, ``"arm7"``) or any URDF by path.
+
+        `ee_link` defaults to the URDF's only leaf link (``"ee_link"`` for the shipped robots).
+        Raises ValueError for an unknown name, a non-serial chain or a moving link without inertial, and
+        FileNotFoundError for a missing file.
+        """
+        return cls(_resolve(name_or_path), ee_link=ee_link)
+
+    def __repr__(self) -> str:
+        return f"Robot({self.urdf_path.name!r}, n_dofs={self.n_dofs}, ee_link={self.ee_link!r})"
+
+    # ---------------------------------------------------------------- construction helpers
+    @staticmethod
+    def _tensor(values) -> torch.Tensor:
+        return torch.as_tensor(np.asarray(values, dtype=np.float64), dtype=torch.get_default_dtype())
+
+    def _chain_joints(self) -> list:
+        """Joints from the root link to ee_link, base to tip (fixed ones included)."""
+        parent_joint = {joint.child: joint for joint in self.urdf.robot.joints}
+        chain, link = [], self.ee_link
+        while link in parent_joint:
+            chain.insert(0, parent_joint[link])
+            link = parent_joint[link].parent
+        return chain
+
+    def _check_joints(self, joints: list) -> None:
+        """Every movable joint lies on the chain to ee_link and is revolute, continuous or prismatic."""
+        for joint in joints:
+            if joint.type not in _MOVABLE:
+                raise ValueError(f"urdf_path: joint {joint.name!r} has type {joint.type!r}; expected one of "
+                                 f"{sorted(_MOVABLE)}")
+        off_chain = sorted(set(self.urdf.actuated_joint_names) - set(self.joint_names))
+        if off_chain:
+            raise ValueError(f"ee_link: movable joints {off_chain} are not on the chain from "
+                             f"{self.urdf.base_link!r} to {self.ee_link!r}; expected a serial chain")
+
+    def _compile_mujoco(self) -> mujoco.MjModel:
+        model = mujoco.MjModel.from_xml_path(str(self.urdf_path))
+        if mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, self.ee_link) < 0:
+            raise ValueError(f"urdf_path: MuJoCo fused the fixed link {self.ee_link!r} away; add "
+                             '<mujoco><compiler fusestatic="false"/></mujoco> to the URDF')
+        mj_joints = [model.joint(i).name for i in range(model.njnt)]
+        if mj_joints != self.joint_names:
+            raise ValueError(f"urdf_path: MuJoCo's joints {mj_joints} differ from the chain's {self.joint_names}")
+        return model
+
+    def _link_inertials(self, joints: list) -> LinkInertials:
+        """Inertials of the moving links in their joint frames, fixed descendants merged in (parallel axes)."""
+        parent_joint = {joint.child: joint for joint in self.urdf.robot.joints}
+        bodies: dict[str, list[tuple[float, np.ndarray, np.ndarray]]] = {name: [] for name in self.moving_links}
+        for link in self.urdf.robot.links:
+            if link.inertial is None:
+                continue
+            owner = link.name
+            while owner in parent_joint and parent_joint[owner].type == "fixed":
+                owner = parent_joint[owner].parent
+            if owner not in bodies:  # rigidly attached to the base: no effect on the dynamics
+                continue
+            pose = self.urdf.get_transform(link.name, owner) @ link.inertial.origin
+            rot = pose[:3, :3]
+            bodies[owner].append((link.inertial.mass, pose[:3, 3], rot @ link.inertial.inertia @ rot.T))
+        merged = []
+        for name in self.moving_links:
+            if not bodies[name] or sum(m for m, _, _ in bodies[name]) <= 0.0:
+                raise ValueError(f"urdf_path: moving link {name!r} has no <inertial> with positive mass; "
+                                 "expected mass and inertia on every link a joint moves")
+            mass, com, inertia = (np.stack(x) for x in zip(*bodies[name]))
+            merged.append(combine_inertials(mass.astype(np.float64), com, inertia))
+        mass, com, inertia = (np.stack(x) for x in zip(*merged))
+        axis = np.stack([np.asarray(j.axis, dtype=np.float64) / np.linalg.norm(j.axis) for j in joints])
+        return LinkInertials(torch.as_tensor(mass), torch.as_tensor(com), torch.as_tensor(inertia),
+                             torch.as_tensor(axis), torch.tensor([_MOVABLE[j.type] for j in joints]))
+
+    # ---------------------------------------------------------------- input handling
+    def _flat(self, x: torch.Tensor, name: str) -> torch.Tensor:
+        """`x` ``[*batch, n_dofs]`` as ``[B, n_dofs]``, checked."""
+        if not isinstance(x, torch.Tensor) or not x.is_floating_point():
+            raise ValueError(f"{name}: expected a floating-point torch.Tensor of shape [*batch, {self.n_dofs}], "
+                             f"got {type(x).__name__}{'' if not isinstance(x, torch.Tensor) else ' ' + str(x.dtype)}")
+        if x.ndim == 0 or x.shape[-1] != self.n_dofs:
+            raise ValueError(f"{name}: expected shape [*batch, {self.n_dofs}] (n_dofs={self.n_dofs} of "
+                             f"{self.urdf_path.name}), got {tuple(x.shape)}")
+        return x.reshape(-1, self.n_dofs)
+
+    def _flat_pair(self, q: torch.Tensor, qd: torch.Tensor, name: str = "qd") -> tuple[torch.Tensor, torch.Tensor]:
+        q_flat, qd_flat = self._flat(q, "q"), self._flat(qd, name)
+        if qd.shape != q.shape or qd.dtype != q.dtype or qd.device != q.device:
+            raise ValueError(f"{name}: expected the shape, dtype and device of q {tuple(q.shape)} {q.dtype} "
+                             f"{q.device}, got {tuple(qd.shape)} {qd.dtype} {qd.device}")
+        return q_flat, qd_flat
+
+    # ---------------------------------------------------------------- kinematics
+    def forward_kinematics(self, q: torch.Tensor, link: str | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """Pose of `link` (default ``ee_link``) in the base frame: position ``[*batch, 3]``, rotation ``[*batch, 3, 3]``."""
+        link = self.ee_link if link is None else link
+        if link not in self.kinematics.link_names:
+            raise ValueError(f"link: expected a link on the chain {self.kinematics.link_names}, got {link!r}")
+        pose = self.kinematics.link_poses(self._flat(q, "q"), [link])[:, 0]
+        batch = q.shape[:-1]
+        return pose[:, :3, 3].reshape(*batch, 3), pose[:, :3, :3].reshape(*batch, 3, 3)
+
+    def jacobian(self, q: torch.Tensor) -> torch.Tensor:
+        """Geometric Jacobian of the ``ee_link`` origin, ``[x'; w] = J q'`` (linear rows first). ``[*batch, 6, n_dofs]``."""
+        return self.kinematics.jacobian(self._flat(q, "q")).reshape(*q.shape[:-1], 6, self.n_dofs)
+
+    def jacobian_and_dot_qdot(self, q: torch.Tensor, qd: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``J(q)`` ``[*batch, 6, n_dofs]`` and ``J'(q, q') q'`` ``[*batch, 6]`` from one forward-mode pass.
+
+        ``[x''; w'] = J q'' + J' q'``; ``J' = sum_k dJ/dq_k q'_k`` by ``torch.func.jvp`` of the Jacobian.
+        """
+        jac, jdqd = self.kinematics.jacobian_and_dot_qdot(*self._flat_pair(q, qd))
+        batch = q.shape[:-1]
+        return jac.reshape(*batch, 6, self.n_dofs), jdqd.reshape(*batch, 6)
+
+    def jacobian_dot_qdot(self, q: torch.Tensor, qd: torch.Tensor) -> torch.Tensor:
+        """``J'(q, q') q'``, the end-effector acceleration at ``q'' = 0`` (linear first). ``[*batch, 6]``."""
+        return self.jacobian_and_dot_qdot(q, qd)[1]
+
+    # ---------------------------------------------------------------- dynamics
+    def inertials(self, dtype: torch.dtype = torch.float64, device: torch.device | str = "cpu") -> LinkInertials:
+        """Inertial parameters of the moving links (fixed links merged) in `dtype` on `device` (cached)."""
+        key = (dtype, torch.device(device))
+        if key not in self._inertials_cache:
+            self._inertials_cache[key] = self._inertials.to(dtype, torch.device(device))
+        return self._inertials_cache[key]
+
+    def _spatial(self, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Motion subspaces ``S [B, n, 6]`` and link spatial inertias ``[B, n, 6, 6]`` in base coordinates."""
+        links = self.inertials(q.dtype, q.device)
+        poses = self.kinematics.link_poses(q, self.moving_links)
+        rot, pos = poses[..., :3, :3], poses[..., :3, 3]
+        return motion_subspace(rot, pos, links), spatial_inertia(rot, pos, links)
+
+    def _base_acceleration(self, like: torch.Tensor) -> torch.Tensor:
+        """``a_0 = [0; -g]``: gravity as an upward acceleration of the base. ``[6]``."""
+        return torch.cat([torch.zeros(3, dtype=like.dtype, device=like.device),
+                          -self.gravity.to(dtype=like.dtype, device=like.device)])
+
+    def mass_matrix(self, q: torch.Tensor) -> torch.Tensor:
+        """Joint-space inertia ``M(q)`` (= MuJoCo ``mj_fullM``) by the composite-rigid-body algorithm. ``[*batch, n, n]``."""
+        return composite_rigid_body(*self._spatial(self._flat(q, "q"))).reshape(*q.shape, self.n_dofs)
+
+    def bias_forces(self, q: torch.Tensor, qd: torch.Tensor) -> torch.Tensor:
+        """``h(q, q') = C(q, q') q' + g(q)`` (= MuJoCo ``qfrc_bias``) by recursive Newton-Euler. ``[*batch, n]``."""
+        q_flat, qd_flat = self._flat_pair(q, qd)
+        h = recursive_newton_euler(*self._spatial(q_flat), qd_flat, None, self._base_acceleration(q))
+        return h.reshape(q.shape)
+
+    def mass_matrix_and_bias_forces(self, q: torch.Tensor, qd: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(M(q) [*batch, n, n], h(q, q') [*batch, n])`` sharing one forward-kinematics pass."""
+        q_flat, qd_flat = self._flat_pair(q, qd)
+        motion, inertia = self._spatial(q_flat)
+        h = recursive_newton_euler(motion, inertia, qd_flat, None, self._base_acceleration(q))
+        return composite_rigid_body(motion, inertia).reshape(*q.shape, self.n_dofs), h.reshape(q.shape)
+
+    def inverse_dynamics(self, q: torch.Tensor, qd: torch.Tensor, qdd: torch.Tensor) -> torch.Tensor:
+        """Joint forces ``u = M(q) q'' + h(q, q')`` by recursive Newton-Euler. ``[*batch, n]``."""
+        q_flat, qd_flat = self._flat_pair(q, qd)
+        qdd_flat = self._flat_pair(q, qdd, "qdd")[1]
+        u = recursive_newton_euler(*self._spatial(q_flat), qd_flat, qdd_flat, self._base_acceleration(q))
+        return u.reshape(q.shape)
+
+    def forward_dynamics(self, q: torch.Tensor, qd: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        """Joint accelerations ``q'' = M(q)^-1 (u - h(q, q'))`` (Cholesky solve). ``[*batch, n]``."""
+        self._flat_pair(q, u, "u")
+        mass, bias = self.mass_matrix_and_bias_forces(q, qd)
+        return torch.cholesky_solve((u - bias).unsqueeze(-1), torch.linalg.cholesky(mass)).squeeze(-1)
