@@ -227,16 +227,15 @@ class DMP(nn.Module):
         """
         n_steps, dt = self._check_steps(n_steps, dt)
         tau = self._resolve_tau(tau)
-        differentiable = tau.requires_grad
+        if tau.requires_grad:
+            return self._build_basis(n_steps, dt, tau).to(self.weights.dtype)
         key = (n_steps, dt, float(tau), self.weights.dtype, self.weights.device)
-        if not differentiable and key in self._basis_cache:
+        if key in self._basis_cache:
             self._basis_cache.move_to_end(key)
             return self._basis_cache[key]
-        basis = self._build_basis(n_steps, dt, tau).to(self.weights.dtype)
-        if not differentiable:
-            self._basis_cache[key] = basis
-            if len(self._basis_cache) > 8:
-                self._basis_cache.popitem(last=False)
+        basis = self._basis_cache[key] = self._build_basis(n_steps, dt, tau).to(self.weights.dtype)
+        if len(self._basis_cache) > 8:
+            self._basis_cache.popitem(last=False)
         return basis
 
     def _build_basis(self, n_steps: int, dt: float, tau: torch.Tensor) -> torch.Tensor:
@@ -279,7 +278,9 @@ class DMP(nn.Module):
         y0 and a `tau` tensor that requires grad.
 
         Shapes: `goal, y0, yd0 [*batch, n_dofs]`, `weights [*batch, n_dofs, n_basis]`, `tau []`
-        -> `Trajectory` of `[*batch, T, n_dofs]` tensors.
+        -> `Trajectory` of `[*batch, T, n_dofs]` tensors. Memory is time-major (`[T, *batch, n_dofs]` strides,
+        so one time step of every episode is contiguous, as a simulator reads it); call `.contiguous()` for
+        episode-major memory.
         """
         n_steps, dt = self._check_steps(n_steps, dt)
         d = self.n_dofs
@@ -303,9 +304,9 @@ class DMP(nn.Module):
              v0.expand(shape)[..., None]],
             dim=-1,
         )  # [*batch, n_dofs, P]
-        out = basis.reshape(3 * n_steps, -1) @ coefficients.transpose(-1, -2)  # [*batch, 3T, n_dofs]
-        out = out.unflatten(-2, (3, n_steps))
-        return Trajectory(out[..., 0, :, :], out[..., 1, :, :], out[..., 2, :, :])
+        out = basis.reshape(3 * n_steps, -1) @ coefficients.reshape(-1, basis.shape[-1]).T  # [3T, batch * n_dofs]
+        out = out.view(3, n_steps, *shape).movedim(1, -2)  # time-major buffer viewed as [3, *batch, T, n_dofs]
+        return Trajectory(*out.unbind(0))
 
     def _rollout_steps(self, n_steps, dt, tau, effective, g, start, v0, coupling) -> Trajectory:
         dtype = self.weights.dtype
@@ -324,7 +325,7 @@ class DMP(nn.Module):
             vel.append(z / tau)
             acc.append((A[1, 0] * y + A[1, 1] * z + u) / tau**2)
             y, z = phi[0, 0] * y + phi[0, 1] * z + gamma[0] * u, phi[1, 0] * y + phi[1, 1] * z + gamma[1] * u
-        return Trajectory(torch.stack(pos, -2), torch.stack(vel, -2), torch.stack(acc, -2))
+        return Trajectory(*(torch.stack(v).movedim(0, -2) for v in (pos, vel, acc)))
 
     # ------------------------------------------------------------------ imitation
     @classmethod
