@@ -58,8 +58,10 @@ class Robot:
     """A serial-chain robot arm loaded from a URDF with a ``<mujoco>`` extension, fixed to the world at its root link.
 
     Views of the same file:
-      - ``urdf`` (yourdfpy): ``joint_names``, ``joint_limits``, ``velocity_limits``, ``effort_limits``,
-        ``joint_damping``, inertials;
+      - ``urdf`` (yourdfpy): ``joint_names``, ``joint_limits [n_dofs, 2]`` (lower, upper; +-inf for a
+        continuous joint), ``velocity_limits``, ``effort_limits``, ``joint_damping`` ``[n_dofs]`` (inf where the
+        URDF gives none), as exact float64 CPU tensors (``.to(q)`` before mixing them with ``q``), and the
+        inertials;
       - ``mj_model`` (MuJoCo, compiled by ``mujoco.MjModel.from_xml_path``): the bare arm, no actuators (a
         URDF creates none), gravity ``-9.81 z``; joint torques enter as ``qfrc_applied`` or through actuators
         added in a task scene. Body ``ee_link`` is the end effector (kept by ``fusestatic="false"``);
@@ -87,6 +89,8 @@ class Robot:
         self.n_dofs = len(self.joint_names)
         self._check_joints(joints)
         self.moving_links = [joint.child for joint in joints]
+        self._inertials = self._link_inertials(joints)
+        self._inertials_cache: dict[tuple[torch.dtype, torch.device], LinkInertials] = {}
         self.mj_model = self._compile_mujoco()
 
         limits = [joint.limit for joint in joints]
@@ -98,8 +102,6 @@ class Robot:
         self.joint_damping = self._tensor([0.0 if j.dynamics is None or j.dynamics.damping is None
                                            else j.dynamics.damping for j in joints])
         self.gravity = torch.as_tensor(self.mj_model.opt.gravity.copy(), dtype=torch.float64)
-        self._inertials = self._link_inertials(joints)
-        self._inertials_cache: dict[tuple[torch.dtype, torch.device], LinkInertials] = {}
 
     @classmethod
     def load(cls, name_or_path: str | Path, ee_link: str | None = None) -> "Robot":
@@ -117,7 +119,7 @@ class Robot:
     # ---------------------------------------------------------------- construction helpers
     @staticmethod
     def _tensor(values) -> torch.Tensor:
-        return torch.as_tensor(np.asarray(values, dtype=np.float64), dtype=torch.get_default_dtype())
+        return torch.as_tensor(np.asarray(values, dtype=np.float64))
 
     def _chain_joints(self) -> list:
         """Joints from the root link to ee_link, base to tip (fixed ones included)."""
