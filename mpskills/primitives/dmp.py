@@ -109,7 +109,7 @@ class DMP(nn.Module):
         self.beta_z = float(beta_z) if beta_z is not None else self.alpha_z / 4
         self.alpha_x = float(alpha_x) if alpha_x is not None else self.alpha_z / 3
         self.amplitude_scaling = bool(amplitude_scaling)
-        centres, widths = gaussian_centres(self.n_basis, self.alpha_x, **factory)
+        centres, widths = self._kernel_parameters(factory)
         self.register_buffer("centres", centres, persistent=False)
         self.register_buffer("widths", widths, persistent=False)
         self.weights = nn.Parameter(self._check_param(weights, "weights", (self.n_dofs, self.n_basis), factory))
@@ -172,6 +172,13 @@ class DMP(nn.Module):
         tau = self._tau if tau is None else tau
         return torch.exp(-self.alpha_x * t / tau)
 
+    def _basis_settings(self) -> tuple:
+        """Constants the trajectory basis depends on besides (n_steps, dt, tau): part of its cache key."""
+        return (self.alpha_z, self.beta_z, self.alpha_x)
+
+    def _kernel_parameters(self, factory: dict) -> tuple[torch.Tensor, torch.Tensor]:
+        return gaussian_centres(self.n_basis, self.alpha_x, **factory)
+
     def _features_at(self, t: torch.Tensor, tau: torch.Tensor) -> torch.Tensor:
         """`psi(x(t)) / sum psi(x(t)) * x(t)` at the times `t [T]` -> `[T, n_basis]`."""
         x = self.phase(t, tau)
@@ -221,7 +228,7 @@ class DMP(nn.Module):
         the impulse response `G_k = Phi_{k-1} Gamma` (`G_0 = 0`), the state is
         `s_k = Phi_k s_0 + sum_{j<k} G_{k-j} u_j`, a causal convolution evaluated by FFT; the input columns
         `u_j` are the forcing features of step j and the goal input `alpha_z beta_z`. Cached per
-        `(n_steps, dt, tau, dtype, device)` unless `tau` requires grad, in which case it is rebuilt with autograd.
+        `(n_steps, dt, tau, dtype, device)` and the system's constants unless `tau` requires grad, in which case it is rebuilt with autograd.
 
         Returns `[3, T, n_basis + 3]`: (pos, vel, acc) x time x (forcing features, goal, y0, yd0).
         """
@@ -229,7 +236,7 @@ class DMP(nn.Module):
         tau = self._resolve_tau(tau)
         if tau.requires_grad:
             return self._build_basis(n_steps, dt, tau).to(self.weights.dtype)
-        key = (n_steps, dt, float(tau), self.weights.dtype, self.weights.device)
+        key = (n_steps, dt, float(tau), self.weights.dtype, self.weights.device, self._basis_settings())
         if key in self._basis_cache:
             self._basis_cache.move_to_end(key)
             return self._basis_cache[key]
@@ -359,13 +366,20 @@ class DMP(nn.Module):
         tau = (n_steps - 1) * dt if tau is None else tau
         dmp = cls(demo.shape[-1], n_basis, goal=demo[..., -1, :], y0=demo[..., 0, :], yd0=vel[..., 0, :], tau=tau,
                   dtype=demo.dtype, device=demo.device, **kwargs)
-        work = _work_dtype(demo.device, demo.dtype)
-        tau_w = dmp.tau.to(work)
-        y, yd, ydd = (v.to(work) for v in (demo, vel, acc))
-        g = dmp.goal.detach().to(work)
-        target = tau_w**2 * ydd - dmp.alpha_z * (dmp.beta_z * (g[..., None, :] - y) - tau_w * yd)
-        target = target / dmp.amplitude(g, dmp.y0.detach().to(work))[..., None, :]
-        features = dmp._features_at(dmp._sample_times(n_steps, dt, work), tau_w)
-        with torch.no_grad():
-            dmp.weights.data = ridge_regression(features, target, ridge).to(demo.dtype)
+        dmp._fit_forcing(demo, vel, acc, dt, ridge)
         return dmp
+
+    def _fit_forcing(self, pos: torch.Tensor, vel: torch.Tensor, acc: torch.Tensor, dt: float, ridge: float) -> None:
+        """Set the weights to the ridge least-squares fit of the forcing target along a demonstration.
+
+        `f_target(t_k) = tau^2 y''_k - alpha_z (beta_z (g - y_k) - tau y'_k)`, divided by the amplitude factor,
+        regressed on the features `phi(t_k)` at the sample times, one Cholesky solve for all demos and DoFs.
+        """
+        work = _work_dtype(pos.device, pos.dtype)
+        tau = self.tau.to(work)
+        y, yd, ydd = (v.to(work) for v in (pos, vel, acc))
+        g = self.goal.detach().to(work)
+        target = tau**2 * ydd - self.alpha_z * (self.beta_z * (g[..., None, :] - y) - tau * yd)
+        target = target / self.amplitude(g, self.y0.detach().to(work))[..., None, :]
+        features = self._features_at(self._sample_times(pos.shape[-2], dt, work), tau)
+        self.weights = nn.Parameter(ridge_regression(features, target, ridge).to(pos.dtype))

@@ -71,3 +71,12 @@ def ridge_regression(features: torch.Tensor, targets: torch.Tensor, ridge: float
     factor = torch.linalg.cholesky(gram)
     rhs = features.T @ targets  # [*batch, n_basis, n_dofs]
     return torch.cholesky_solve(rhs, factor).transpose(-1, -2)
+
+
+def periodic_finite_difference(y: torch.Tensor, dt: float) -> torch.Tensor:
+    """Time derivative of one period of a periodic signal by second-order central differences that wrap around,
+    `y'_k = (y_{k+1} - y_{k-1}) / (2 dt)` with indices modulo T.
+
+    Shapes: `y [*batch, T, n]` -> `[*batch, T, n]`.
+    """
+    return (torch.roll(y, -1, dims=-2) - torch.roll(y, 1, dims=-2)) / (2 * dt)
