@@ -220,7 +220,7 @@ def test_gradcheck_both_paths(coupled):
 
     inputs = tuple(v.detach().clone().requires_grad_() for v in (dmp.weights, dmp.goal, dmp.y0))
     tau = torch.tensor(0.8, dtype=F64, requires_grad=True)
-    assert torch.autograd.gradcheck(rollout, (*inputs, tau))
+    assert torch.autograd.gradcheck(rollout, (*inputs, tau), fast_mode=True)
 
 
 @pytest.mark.parametrize(

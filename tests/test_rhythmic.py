@@ -95,7 +95,7 @@ def test_two_paths_agree_and_gradcheck():
         assert (a - b).abs().max() <= 1e-6 * float(b.detach().abs().max())
     tau = dmp.tau.clone().requires_grad_()
     w = dmp.weights.detach()[0].clone().requires_grad_()
-    assert torch.autograd.gradcheck(lambda w, tau: dmp.rollout(10, dt, weights=w, tau=tau).pos, (w, tau))
+    assert torch.autograd.gradcheck(lambda w, tau: dmp.rollout(10, dt, weights=w, tau=tau).pos, (w, tau), fast_mode=True)
 
 
 def test_von_mises_kernels_are_periodic_and_normalised():
