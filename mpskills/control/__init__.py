@@ -1,1 +1,2 @@
 """mpskills.control."""
+from mpskills.control.osc import OperationalSpaceController, TaskKinematics, rotation_error
