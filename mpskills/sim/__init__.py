@@ -3,16 +3,22 @@
 from mpskills.sim.env import BatchedMujocoEnv
 from mpskills.sim.registry import available_tasks, make_env, register_task
 from mpskills.sim.tasks import HOME_CONFIGURATIONS, Figure8Task, ViaPointTask, home_configuration
+from mpskills.sim.tball import TBallTask, build_tball_model, landing_point, load_swing_demo
 
 register_task("via_point", ViaPointTask)
 register_task("figure8", Figure8Task)
+register_task("tball", TBallTask)
 
 __all__ = [
     "BatchedMujocoEnv",
     "Figure8Task",
     "HOME_CONFIGURATIONS",
+    "TBallTask",
     "ViaPointTask",
     "available_tasks",
+    "build_tball_model",
+    "landing_point",
+    "load_swing_demo",
     "home_configuration",
     "make_env",
     "register_task",

@@ -1,0 +1,210 @@
+"""The T-ball task (Peters & Schaal 2007, Fig. 3): swing a bat mounted on the arm's flange to hit a ball off a tee.
+
+Scene: `urdf/tball.xml` (ground, tee, ball, bat, light, camera) assembled with the robot's URDF by
+`build_tball_model` through `mujoco.MjSpec` (an MJCF `<include>` cannot take a URDF). Contacts exist only
+between ball and bat and between ball and tee.
+
+Landing point. Once the ball has left bat and tee it is in free flight (nothing else collides with it,
+and it falls through the ground), so its landing point on the ground plane is a closed-form function of
+its state `(p, v)`: with `g` the gravity and `r` the ball radius, the descending root of
+`p_z + v_z t - g t^2 / 2 = r` is `t* = (v_z + sqrt(v_z^2 + 2 g (p_z - r))) / g` (negative once the ball
+is below the ground: the crossing already happened), and the landing point is `p_xy + v_xy t*`. The
+task evaluates it at the horizon, so the flight need not be simulated to the ground: the horizon only
+has to cover the swing. A ball still on the tee "lands" where it sits.
+
+Reward of control step `k` (period `dt`, horizon `K`, torque limits `u_max`):
+`r_k = -c_u sum_j (u_kj / u_max_j)^2 dt + [k = K] (d^T (l - s) - c_miss max(0, min_t gap_t))`,
+the ball's flight distance toward the target direction `d` (landing point `l` minus the ball's start
+`s` on the ground plane) minus effort; `gap_t` is the clearance between bat surface and ball surface,
+a small shaping term that only acts while the swing misses the ball. A hit is a success when the ball
+left the tee and the landing point lies inside the target sector: within `sector_deg` degrees of `d`
+and at least `success_distance` from the tee.
+
+Start perturbations: at every reset the tee (and the ball on it) is moved by a uniform offset in
+`[-tee_noise, tee_noise]^3` (the tee is a mocap body, so each simulation of the batch has its own), so
+the success rate of one deterministic swing is a rate over ball positions.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from contextlib import contextmanager
+from pathlib import Path
+
+import mujoco
+import numpy as np
+import torch
+from tensordict import TensorDictBase
+from torchrl.data import Binary, Unbounded
+
+from mpskills.sim.env import BatchedMujocoEnv
+
+__all__ = ["TBALL_SCENE", "TBallTask", "build_tball_model", "landing_point", "load_swing_demo"]
+
+TBALL_SCENE = Path(__file__).resolve().parents[2] / "urdf" / "tball.xml"
+_SWING = Path(__file__).resolve().parent / "data" / "tball_swing.npz"
+
+
+def build_tball_model(robot, scene: str | Path = TBALL_SCENE) -> mujoco.MjModel:
+    """Compile the T-ball scene: `scene` as root, `robot.urdf_path` at the world origin, the bat on `robot.ee_link`.
+
+    The robot's own geoms get `contype = conaffinity = 0` (only bat, ball and tee collide). The bat body
+    of `scene` is re-attached under the flange as `"tool/bat"`.
+    """
+    scene = Path(scene)
+    if not scene.is_file():
+        raise FileNotFoundError(f"scene: T-ball scene file {str(scene)!r} does not exist")
+    root = mujoco.MjSpec.from_file(str(scene))
+    arm = mujoco.MjSpec.from_file(str(robot.urdf_path))
+    for geom in arm.geoms:
+        geom.contype = geom.conaffinity = 0
+    flange = arm.body(robot.ee_link)
+    if flange is None:
+        raise ValueError(f"robot.ee_link: {robot.ee_link!r} is not a body of {robot.urdf_path}")
+    tool = mujoco.MjSpec.from_file(str(scene))
+    if tool.body("bat") is None:
+        raise ValueError(f"scene: {scene} has no body named 'bat'")
+    flange.add_frame().attach_body(tool.body("bat"), "tool/", "")
+    root.delete(root.body("bat"))
+    with _quiet_empty_prefix_warning():  # the robot keeps its joint/body names: an empty prefix is intended
+        root.attach(arm, frame=root.worldbody.add_frame(), prefix="")
+        return root.compile()
+
+
+@contextmanager
+def _quiet_empty_prefix_warning():
+    """Drop MuJoCo's "Attaching a spec with an empty prefix" warning (C handler and Python warning) only."""
+    previous = mujoco.get_mju_user_warning()
+
+    def forward(message: str) -> None:
+        if "empty prefix" not in message:
+            previous(message) if previous is not None else warnings.warn(message, RuntimeWarning)
+
+    mujoco.set_mju_user_warning(forward)
+    try:
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", message="Attaching a spec with an empty prefix")
+            yield
+    finally:
+        mujoco.set_mju_user_warning(previous)
+
+
+def landing_point(pos: torch.Tensor, vel: torch.Tensor, gravity: float, radius: float) -> torch.Tensor:
+    """Where a ball in free flight at `pos`, `vel` `[*batch, 3]` meets the ground plane -> `[*batch, 2]`.
+
+    `t* = (v_z + sqrt(v_z^2 + 2 g (p_z - r))) / g`, landing `p_xy + v_xy t*` (see the module docstring).
+    """
+    vz = vel[..., 2]
+    t_land = (vz + (vz.square() + 2 * gravity * (pos[..., 2] - radius)).clamp_min(0).sqrt()) / gravity
+    return pos[..., :2] + vel[..., :2] * t_land[..., None]
+
+
+def load_swing_demo(path: str | Path = _SWING) -> dict[str, torch.Tensor]:
+    """The shipped swing demonstration: `"q"` `[T, 7]` joint positions (float64) and `"dt"` (s) of arm7."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"path: swing demonstration {str(path)!r} does not exist")
+    with np.load(path) as data:
+        return {"q": torch.from_numpy(data["q"]), "dt": float(data["dt"])}
+
+
+class TBallTask(BatchedMujocoEnv):
+    """Hit a ball off a tee with a bat on the arm's flange, far toward a target direction (see module docstring).
+
+    Args (beyond `BatchedMujocoEnv`'s): `target_angle_deg` (direction `d` in the ground plane, degrees
+    from +x; default 90, i.e. +y, the direction the swing of the demonstration moves the bat through the
+    ball), `sector_deg`, `success_distance` (m), `tee_noise` (m, half-width of the uniform start
+    perturbation), `c_u`, `c_miss`, `scene` (MJCF path). `q0` defaults to the first sample of the
+    shipped swing demonstration; `horizon` 120 control steps of 10 ms.
+
+    Extra observations: `"ball_pos"`, `"ball_vel"` `[N, 3]`, `"landing"` `[N, 2]` (ballistic landing
+    point of the current ball state), `"distance"` `[N, 1]` (`d^T (l - s)`), `"success"` `[N, 1]` (bool).
+    """
+
+    def __init__(self, robot, num_envs: int = 1, *, target_angle_deg: float = 90.0, sector_deg: float = 20.0,
+                 success_distance: float = 3.0, tee_noise: float = 0.01, c_u: float = 0.01, c_miss: float = 1.0,
+                 scene: str | Path = TBALL_SCENE, horizon: int = 120, frame_skip: int = 5, q0=None, **kwargs):
+        if not 0 < sector_deg <= 180:
+            raise ValueError(f"sector_deg must lie in (0, 180], got {sector_deg}")
+        if success_distance <= 0 or tee_noise < 0:
+            raise ValueError(f"success_distance must be > 0 and tee_noise >= 0, got {success_distance}, {tee_noise}")
+        self.scene = Path(scene)
+        self.sector_deg, self.success_distance, self.tee_noise = sector_deg, success_distance, tee_noise
+        self.c_u, self.c_miss = c_u, c_miss
+        angle = math.radians(target_angle_deg)
+        self.target_direction = torch.tensor([math.cos(angle), math.sin(angle)], dtype=torch.float64)
+        if q0 is None:
+            q0 = load_swing_demo()["q"][0]
+        super().__init__(robot, num_envs, horizon=horizon, frame_skip=frame_skip, q0=q0, **kwargs)
+
+    def _build_model(self) -> mujoco.MjModel:
+        return build_tball_model(self.robot, self.scene)
+
+    def _setup_task(self) -> None:
+        model = self.model
+        ball = model.joint("ball")
+        self._ball_q, self._ball_v = int(ball.qposadr[0]), int(ball.dofadr[0])
+        self._ball_geom, self._bat_geom = model.geom("ball").id, model.geom("tool/bat").id
+        self.ball_radius = float(model.geom_size[self._ball_geom, 0])
+        self._bat_radius, self._bat_half = (float(v) for v in model.geom_size[self._bat_geom, :2])
+        self.gravity = float(-model.opt.gravity[2])
+        self._tee_mocap = int(model.body("tee").mocapid[0])
+        self._ball_home = model.qpos0[self._ball_q:self._ball_q + 3].copy()
+        self._tee_home = model.body("tee").pos.copy()
+        self._mocap_pos, self._geom_xpos, self._geom_xmat = (self.batch.bind(name) for name in
+                                                            ("mocap_pos", "geom_xpos", "geom_xmat"))
+        self._ball_start = np.repeat(self._ball_home[None], self.num_envs, axis=0)
+        self._closest_gap = np.full(self.num_envs, np.inf)
+
+    # ---------------------------------------------------------------- reset distribution
+    def _reset_scene(self, ids: np.ndarray) -> None:
+        offset = (2 * torch.rand(len(ids), 3, generator=self._generator, dtype=torch.float64) - 1) * self.tee_noise
+        offset = offset.numpy()
+        self._mocap_pos[ids, self._tee_mocap] = self._tee_home + offset
+        start = self._ball_home + offset
+        self._qpos[ids, self._ball_q:self._ball_q + 7] = np.concatenate(
+            [start, np.tile([1.0, 0.0, 0.0, 0.0], (len(ids), 1))], axis=1)
+        self._qvel[ids, self._ball_v:self._ball_v + 6] = 0.0
+        self._ball_start[ids] = start
+        self._closest_gap[ids] = np.inf
+
+    # ---------------------------------------------------------------- observations and reward
+    def _ball_state(self) -> tuple[np.ndarray, np.ndarray]:
+        return (self._qpos[:, self._ball_q:self._ball_q + 3].copy(),
+                self._qvel[:, self._ball_v:self._ball_v + 3].copy())
+
+    def _bat_gap(self, ball_pos: np.ndarray) -> np.ndarray:
+        """Clearance `[N]` between the bat's capsule surface and the ball's surface (negative: overlapping)."""
+        centre = self._geom_xpos[:, self._bat_geom]
+        axis = self._geom_xmat[:, self._bat_geom].reshape(-1, 3, 3)[:, :, 2]
+        along = np.clip(((ball_pos - centre) * axis).sum(-1), -self._bat_half, self._bat_half)
+        nearest = centre + along[:, None] * axis
+        return np.linalg.norm(ball_pos - nearest, axis=-1) - self._bat_radius - self.ball_radius
+
+    def _task_observation_spec(self) -> dict:
+        n, f = self.num_envs, dict(dtype=self.dtype, device=self.device)
+        return {"ball_pos": Unbounded((n, 3), **f), "ball_vel": Unbounded((n, 3), **f),
+                "landing": Unbounded((n, 2), **f), "distance": Unbounded((n, 1), **f),
+                "success": Binary(n=1, shape=(n, 1), dtype=torch.bool, device=self.device)}
+
+    def _task_observations(self) -> dict:
+        pos, vel = self._ball_state()
+        pos_t, vel_t = torch.from_numpy(pos), torch.from_numpy(vel)
+        landing = landing_point(pos_t, vel_t, self.gravity, self.ball_radius)
+        flight = landing - torch.from_numpy(self._ball_start[:, :2])
+        distance = flight @ self.target_direction
+        cos_angle = distance / flight.norm(dim=-1).clamp_min(1e-12)
+        left_tee = torch.from_numpy(np.linalg.norm(pos - self._ball_start, axis=-1) > self.ball_radius)
+        success = (left_tee & (cos_angle >= math.cos(math.radians(self.sector_deg)))
+                   & (flight.norm(dim=-1) >= self.success_distance))
+        return {"ball_pos": self._tensor(pos), "ball_vel": self._tensor(vel), "landing": landing.to(self.device, self.dtype),
+                "distance": distance[:, None].to(self.device, self.dtype), "success": success[:, None].to(self.device)}
+
+    def _reward(self, obs: TensorDictBase, action: torch.Tensor) -> torch.Tensor:
+        self._closest_gap = np.minimum(self._closest_gap, self._bat_gap(self._ball_state()[0]))
+        effort = self._tensor(self._effort)
+        reward = -self.c_u * (action / effort).square().sum(-1) * self.dt
+        final = self.step_count == self.horizon
+        miss = self._tensor(np.maximum(self._closest_gap, 0.0))
+        return reward + final * (obs["distance"][:, 0] - self.c_miss * miss)
