@@ -2,3 +2,4 @@
 
 from .gaussian import GaussianPolicy
 from .search import GaussianSearch
+from .dmp_policy import DMPPolicy

@@ -1,0 +1,78 @@
+"""Joint-space tracking controllers: PD plus gravity compensation and computed torque, on a ``Robot``'s torch dynamics."""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+
+def _gain(value, n_dofs: int, name: str) -> torch.Tensor:
+    gain = torch.as_tensor(value, dtype=torch.float64)
+    if gain.ndim > 1 or (gain.ndim == 1 and gain.shape[0] != n_dofs):
+        raise ValueError(f"{name} must be a scalar or [{n_dofs}], got shape {tuple(gain.shape)}")
+    if not torch.isfinite(gain).all() or (gain < 0).any():
+        raise ValueError(f"{name} must be finite and >= 0, got {gain}")
+    return gain.expand(n_dofs).clone()
+
+
+class _JointController(nn.Module):
+    """Shared gains ``K_p, K_d`` ``[n_dofs]`` (buffers: they follow ``.to(dtype/device)``) and the robot."""
+
+    def __init__(self, robot, kp, kd):
+        super().__init__()
+        self.robot = robot
+        self.register_buffer("kp", _gain(kp, robot.n_dofs, "kp"))
+        self.register_buffer("kd", _gain(kd, robot.n_dofs, "kd"))
+
+    def _errors(self, q, qd, q_ref, qd_ref):
+        for name, x in (("qd", qd), ("q_ref", q_ref), ("qd_ref", qd_ref)):
+            if x.shape[-1] != self.robot.n_dofs:
+                raise ValueError(f"{name} must have shape [*batch, {self.robot.n_dofs}], got {tuple(x.shape)}")
+        kp, kd = self.kp.to(q), self.kd.to(q)
+        return kp * (q_ref - q) + kd * (qd_ref - qd)
+
+
+class PDGravityController(_JointController):
+    """PD control plus gravity compensation around a joint-space reference.
+
+    ``u = K_p (q_d - q) + K_d (q'_d - q') + g(q)``, ``g(q) = h(q, 0)`` the gravity torques of the robot's
+    rigid-body model (``Robot.bias_forces`` at zero velocity); asymptotically stable for a constant
+    ``q_d`` with any positive gains (Takegaki & Arimoto 1981).
+
+    Shapes: ``q, qd, q_ref, qd_ref [*batch, n_dofs]`` -> ``u [*batch, n_dofs]`` (q's dtype and device).
+    """
+
+    @classmethod
+    def from_bandwidth(cls, robot, q, omega: float = 10.0, zeta: float = 1.0) -> "PDGravityController":
+        """Gains that give each joint, with the others still, natural frequency ``omega`` and damping ``zeta``.
+
+        ``K_p = omega^2 diag M(q)``, ``K_d = 2 zeta omega diag M(q)`` at the configuration ``q`` ``[n_dofs]``.
+        """
+        if omega <= 0 or zeta < 0:
+            raise ValueError(f"omega must be > 0 and zeta >= 0, got {omega} and {zeta}")
+        inertia = robot.mass_matrix(torch.as_tensor(q, dtype=torch.float64)).diagonal(dim1=-2, dim2=-1)
+        return cls(robot, omega**2 * inertia, 2 * zeta * omega * inertia)
+
+    def forward(self, q, qd, q_ref, qd_ref, qdd_ref=None):
+        gravity = self.robot.bias_forces(q, torch.zeros_like(q))
+        return self._errors(q, qd, q_ref, qd_ref) + gravity
+
+
+class ComputedTorqueController(_JointController):
+    """Computed-torque (inverse-dynamics) control around a joint-space reference.
+
+    ``u = M(q) (q''_d + K_p (q_d - q) + K_d (q'_d - q')) + h(q, q') + D q'`` with ``M, h`` of the robot's
+    rigid-body model and ``D`` its joint damping, so the tracking error obeys
+    ``e'' + K_d e' + K_p e = 0`` on the model (critically damped for ``K_d = 2 sqrt(K_p)``).
+
+    Shapes: ``q, qd, q_ref, qd_ref, qdd_ref [*batch, n_dofs]`` -> ``u [*batch, n_dofs]``.
+    """
+
+    def __init__(self, robot, kp=100.0, kd=20.0):
+        super().__init__(robot, kp, kd)
+
+    def forward(self, q, qd, q_ref, qd_ref, qdd_ref):
+        mass, bias = self.robot.mass_matrix_and_bias_forces(q, qd)
+        qdd = qdd_ref + self._errors(q, qd, q_ref, qd_ref)
+        damping = self.robot.joint_damping.to(q) * qd
+        return (mass @ qdd.unsqueeze(-1)).squeeze(-1) + bias + damping

@@ -1,0 +1,219 @@
+"""BatchedMujocoEnv and the tasks: specs, physics against hand-stepped MuJoCo, instability, resets, seeding."""
+
+import math
+
+import mujoco
+import numpy as np
+import pytest
+import torch
+from torchrl.envs.utils import check_env_specs
+
+from mpskills.robots import Robot
+from mpskills.sim import BatchedMujocoEnv, Figure8Task, ViaPointTask, available_tasks, make_env, register_task
+
+
+@pytest.fixture(scope="module")
+def robots():
+    return {name: Robot.load(name) for name in ("planar3", "arm7")}
+
+
+def _zeros(env):
+    return lambda td: td.set("action", torch.zeros(env.num_envs, env.n_dofs, dtype=env.dtype))
+
+
+@pytest.mark.parametrize("task", ["via_point", "figure8"])
+@pytest.mark.parametrize("robot", ["planar3", "arm7"])
+def test_check_env_specs(robots, task, robot):
+    env = make_env(task, robot=robots[robot], num_envs=3, horizon=6, seed=0)
+    check_env_specs(env)
+    td = env.rollout(env.horizon, break_when_any_done=False)
+    assert td.shape == (3, 6)
+    assert td["next", "truncated"][:, -1].all() and not td["next", "done"][:, :-1].any()
+
+
+def test_registry(robots):
+    assert {"via_point", "figure8"} <= set(available_tasks())
+    with pytest.raises(ValueError, match="task must be one of"):
+        make_env("juggling", robot=robots["planar3"])
+    with pytest.raises(ValueError, match="subclass of BatchedMujocoEnv"):
+        register_task("bad", dict)
+    with pytest.raises(ValueError, match="already registered"):
+        register_task("via_point", Figure8Task)
+    with pytest.raises(ValueError, match="num_envs must be a positive int"):
+        make_env("via_point", robot=robots["planar3"], num_envs=0)
+
+
+def test_zero_torque_rollout_matches_hand_stepped_mujoco(robots):
+    """Every observation equals a plain MjData stepped with mj_step from the same initial state, to 1e-9."""
+    robot = robots["arm7"]
+    env = ViaPointTask(robot, num_envs=2, horizon=40, frame_skip=3, init_noise=0.2, seed=1)
+    start = env.reset()
+    out = env.rollout(40, _zeros(env), break_when_any_done=False, auto_reset=False, tensordict=start)
+    model, ee = robot.mj_model, robot.mj_model.body(robot.ee_link).id
+    for i in range(env.num_envs):  # the reference: one MjData per simulation
+        data = mujoco.MjData(model)
+        data.qpos[:] = start["q"][i].numpy()
+        for k in range(40):
+            for _ in range(3):
+                mujoco.mj_step(model, data)
+            mujoco.mj_forward(model, data)
+            velocity = np.zeros(6)
+            mujoco.mj_objectVelocity(model, data, mujoco.mjtObj.mjOBJ_XBODY, ee, velocity, 0)
+            step = out[i, k]["next"]
+            np.testing.assert_allclose(step["q"].numpy(), data.qpos, rtol=0, atol=1e-9)
+            np.testing.assert_allclose(step["qd"].numpy(), data.qvel, rtol=0, atol=1e-9)
+            np.testing.assert_allclose(step["ee_pos"].numpy(), data.xpos[ee], rtol=0, atol=1e-9)
+            np.testing.assert_allclose(step["ee_vel"].numpy(), velocity[3:], rtol=0, atol=1e-9)
+            assert step["time"].item() == pytest.approx(data.time, abs=1e-12)
+
+
+def test_observations_agree_with_robot_model(robots):
+    """ee_pos/ee_vel are the torch model's FK and J q' (pytorch-kinematics vs MuJoCo)."""
+    robot = robots["planar3"]
+    env = ViaPointTask(robot, num_envs=4, init_noise=0.3, seed=0)
+    td = env.rollout(5, break_when_any_done=False)["next"][:, -1]
+    pos, _ = robot.forward_kinematics(td["q"])
+    ee_vel = (robot.jacobian(td["q"])[:, :3] @ td["qd"].unsqueeze(-1)).squeeze(-1)
+    torch.testing.assert_close(td["ee_pos"], pos, atol=1e-9, rtol=0)
+    torch.testing.assert_close(td["ee_vel"], ee_vel, atol=1e-9, rtol=0)
+
+
+def test_actions_are_clipped_to_effort_limits(robots):
+    env = ViaPointTask(robots["planar3"], num_envs=2, seed=0)
+    td = env.reset()
+    td["action"] = torch.tensor([[1e3, -1e3, 5.0], [0.0, 0.0, 0.0]], dtype=torch.float64)
+    env.step(td)
+    applied = env.batch.bind("qfrc_applied")[0]
+    np.testing.assert_allclose(applied, [40.0, -25.0, 5.0])
+
+
+def test_unstable_simulation_is_flagged_and_the_batch_goes_on():
+    """A huge torque on simulation 1 ends its episode (flag, penalty, frozen); 0 and 2 run on unchanged."""
+    robot = Robot.load("planar3")
+    robot.effort_limits = torch.full((3,), 1e30, dtype=torch.float64)  # motors strong enough to blow up
+    env = ViaPointTask(robot, num_envs=3, horizon=8, seed=0, unstable_reward=-5e3)
+    reference = ViaPointTask(Robot.load("planar3"), num_envs=3, horizon=8, seed=0)
+
+    def policy(td):
+        action = torch.zeros(3, 3, dtype=torch.float64)
+        action[1] = 1e30 * (torch.round(td["time"][1] / env.dt) == 2)
+        return td.set("action", action)
+
+    out = env.rollout(8, policy, break_when_any_done=False)
+    expected = reference.rollout(8, _zeros(reference), break_when_any_done=False)
+    unstable = out["next", "unstable"].squeeze(-1)
+    assert unstable[1].tolist() == [False, False, True, True, True, True, True, True]
+    assert not unstable[[0, 2]].any()
+    reward = out["next", "reward"].squeeze(-1)
+    assert reward[1, 2] == -5e3 and (reward[1, 3:] == 0).all()
+    assert torch.isfinite(out["next", "q"]).all()
+    torch.testing.assert_close(out["next", "time"][1], expected["next", "time"][1])  # its clock goes on
+    torch.testing.assert_close(out["next", "q"][[0, 2]], expected["next", "q"][[0, 2]], rtol=0, atol=0)
+    assert out["next", "truncated"][:, -1].all()
+    env.reset()
+    assert not env.reset()["unstable"].any()
+
+
+def test_non_finite_action_is_unstable(robots):
+    env = ViaPointTask(robots["planar3"], num_envs=2, seed=0)
+    td = env.reset()
+    td["action"] = torch.tensor([[0.0, math.nan, 0.0], [0.0, 0.0, 0.0]], dtype=torch.float64)
+    step = env.step(td)["next"]
+    assert step["unstable"].squeeze(-1).tolist() == [True, False]
+    assert step["reward"][0].item() == env.unstable_reward
+
+
+def test_partial_reset(robots):
+    env = ViaPointTask(robots["planar3"], num_envs=3, init_noise=0.1, seed=0)
+    td = env.rollout(4, break_when_any_done=False)[:, -1]["next"]
+    mask = torch.tensor([[False], [True], [False]])
+    reset = env.reset(td.clone().set("_reset", mask))
+    assert reset["time"].squeeze(-1).tolist() == pytest.approx([4 * env.dt, 0.0, 4 * env.dt])
+    torch.testing.assert_close(reset["q"][[0, 2]], td["q"][[0, 2]])
+    assert env.step_count.tolist() == [4, 0, 4]
+
+
+def test_seeded_resets_are_reproducible(robots):
+    make = lambda seed: ViaPointTask(robots["arm7"], num_envs=4, init_noise=0.1, seed=seed)  # noqa: E731
+    a, b, c = make(3).reset()["q"], make(3).reset()["q"], make(4).reset()["q"]
+    torch.testing.assert_close(a, b, rtol=0, atol=0)
+    assert not torch.allclose(a, c)
+    env = make(3)
+    env.set_seed(7)
+    first = env.reset()["q"]
+    env.set_seed(7)
+    torch.testing.assert_close(env.reset()["q"], first, rtol=0, atol=0)
+
+
+def test_via_point_reward(robots):
+    """r_k = -c_u |u|^2 dt, minus c_p |x - p|^2 at the via step and c_g (|x - g|^2 + c_v |x'|^2) at the last."""
+    env = ViaPointTask(robots["planar3"], num_envs=2, horizon=10, via_time=0.05, seed=0)
+    assert env.via_step == 5
+    u = torch.tensor([[1.0, 2.0, 3.0], [0.0, -1.0, 0.5]], dtype=torch.float64)
+    out = env.rollout(10, lambda td: td.set("action", u), break_when_any_done=False)["next"]
+    effort = -env.c_u * u.square().sum(-1) * env.dt
+    reward = out["reward"].squeeze(-1)
+    torch.testing.assert_close(reward[:, 0], effort)
+    via = (out["ee_pos"][:, 4] - env.via_point).square().sum(-1)
+    torch.testing.assert_close(reward[:, 4], effort - env.c_p * via)
+    goal = (out["ee_pos"][:, 9] - env.goal).square().sum(-1) + env.c_v * out["ee_vel"][:, 9].square().sum(-1)
+    torch.testing.assert_close(reward[:, 9], effort - env.c_g * goal)
+    with pytest.raises(ValueError, match="via_time"):
+        ViaPointTask(robots["planar3"], horizon=10, via_time=1.0)
+    with pytest.raises(ValueError, match="effort"):
+        ViaPointTask(robots["planar3"], effort="jerk")
+
+
+def test_via_point_acceleration_effort(robots):
+    """effort="acceleration": -c_u |q''|^2 dt with q'' MuJoCo's acceleration in the step's last substep."""
+    robot = robots["planar3"]
+    env = ViaPointTask(robot, num_envs=1, horizon=3, effort="acceleration", c_p=0, c_g=0, seed=0)
+    out = env.rollout(2, _zeros(env), break_when_any_done=False)["next"]
+    data = mujoco.MjData(robot.mj_model)
+    data.qpos[:] = env.q0.numpy()
+    for k in range(2):
+        for _ in range(env.frame_skip):
+            mujoco.mj_step(robot.mj_model, data)
+        expected = -env.c_u * np.square(data.qacc).sum() * env.dt
+        assert out["reward"][0, k].item() == pytest.approx(expected, rel=1e-9)
+
+
+def test_figure8_reference_and_reward(robots):
+    env = Figure8Task(robots["arm7"], num_envs=2, amplitude=0.08, period=1.0, plane=("y", "z"), seed=0)
+    assert env.horizon == round(1.0 / env.dt)
+    t = torch.linspace(0, 1, 101, dtype=torch.float64)
+    x, xd, xdd = env.reference(t)
+    torch.testing.assert_close(x[0], env.center)
+    torch.testing.assert_close(x[50], env.center)  # the crossing of the 8
+    assert (x[:, 0] == env.center[0]).all()  # stays in the y-z plane
+    jac = torch.func.vmap(torch.func.jacrev(lambda s: env.reference(s)[0]))(t)
+    torch.testing.assert_close(jac, xd, atol=1e-10, rtol=0)
+    hess = torch.func.vmap(torch.func.jacrev(lambda s: env.reference(s)[1]))(t)
+    torch.testing.assert_close(hess, xdd, atol=1e-9, rtol=0)
+    out = env.rollout(3, _zeros(env), break_when_any_done=False)["next"]
+    ref, _, _ = env.reference(out["time"].squeeze(-1))
+    torch.testing.assert_close(out["x_ref"], ref)
+    expected = -env.c_x * (out["ee_pos"] - ref).square().sum(-1) * env.dt
+    torch.testing.assert_close(out["reward"].squeeze(-1), expected)
+    with pytest.raises(ValueError, match="plane"):
+        Figure8Task(robots["arm7"], plane=("x", "x"))
+
+
+def test_subclass_extension_points(robots):
+    """A task written only through the documented hooks: a custom reset distribution and reward."""
+
+    class Hold(BatchedMujocoEnv):
+        def _initial_state(self, n, generator):
+            q = torch.full((n, self.n_dofs), 0.25, dtype=torch.float64)
+            return q, torch.zeros_like(q)
+
+        def _reward(self, obs, action):
+            return -(obs["q"] - 0.25).square().sum(-1)
+
+    env = Hold(robots["planar3"], num_envs=2, horizon=3)
+    check_env_specs(env)
+    assert (env.reset()["q"] == 0.25).all()
+    with pytest.raises(NotImplementedError, match="_reward"):
+        BatchedMujocoEnv(robots["planar3"], num_envs=1).rollout(1)
+    with pytest.raises(ValueError, match="q0"):
+        Hold(robots["planar3"], q0=[0.0, 1.0])
