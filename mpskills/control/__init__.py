@@ -1,2 +1,3 @@
 """mpskills.control."""
 from mpskills.control.osc import OperationalSpaceController, TaskKinematics, rotation_error
+from mpskills.control.joint import ComputedTorqueController, PDGravityController
