@@ -80,6 +80,19 @@ def test_jacobian_dot_qdot_matches_mj_jacDot_and_central_difference(case):
     assert torch.allclose(jac, robot.jacobian(q), atol=1e-14, rtol=0)
 
 
+def test_kinematics_match_pytorch_kinematics(case):
+    """Same chain through pytorch-kinematics: its FK, its Jacobian, and J' q' by forward-mode autodiff of it."""
+    robot, q, qd, _ = case
+    chain = robot.pk_chain(DT)
+    pose = chain.forward_kinematics(q).get_matrix()
+    pos, rot = robot.forward_kinematics(q)
+    assert (pos - pose[:, :3, 3]).abs().max() <= 1e-12 and (rot - pose[:, :3, :3]).abs().max() <= 1e-12
+    jac, jac_dot = torch.func.jvp(chain.jacobian, (q,), (qd,))
+    ours, ours_dot = robot.jacobian_and_dot_qdot(q, qd)
+    assert (ours - jac).abs().max() <= 1e-12
+    assert _relative(ours_dot, (jac_dot @ qd.unsqueeze(-1)).squeeze(-1)) <= 1e-10
+
+
 def test_mass_matrix_and_bias_forces_match_mujoco(case):
     robot, q, qd, ref = case
     mass, bias = robot.mass_matrix_and_bias_forces(q, qd)
@@ -159,7 +172,7 @@ def test_mujoco_model_keeps_the_urdf_frames_and_inertials(name):
 def test_shipped_robot_properties():
     planar, arm = _robot("planar3"), _robot("arm7")
     assert (planar.n_dofs, arm.n_dofs) == (3, 7) and planar.ee_link == arm.ee_link == "ee_link"
-    assert 15 <= float(arm.inertials().mass.sum()) <= 25
+    assert 15 <= float(arm.constants()[1].mass.sum()) <= 25
     # planar3 moves in the x-z plane: y of the end effector stays 0, and q = 0 stretches it along +x
     q = torch.randn(32, 3, dtype=DT)
     assert planar.forward_kinematics(q)[0][:, 1].abs().max() < 1e-12

@@ -1,6 +1,7 @@
-"""mpskills.robots: robot models from urdf/ (MuJoCo model, pytorch-kinematics kinematics, torch CRBA/RNEA dynamics)."""
+"""mpskills.robots: robot models from urdf/ (MuJoCo model, batched torch kinematics and CRBA/RNEA dynamics)."""
 
-from mpskills.robots.dynamics import LinkInertials
+from mpskills.robots.dynamics import LinkInertials, SpatialInertia
+from mpskills.robots.kinematics import ChainConstants
 from mpskills.robots.robot import ROBOT_NAMES, URDF_DIR, Robot
 
-__all__ = ["Robot", "LinkInertials", "ROBOT_NAMES", "URDF_DIR"]
+__all__ = ["Robot", "ROBOT_NAMES", "URDF_DIR", "ChainConstants", "LinkInertials", "SpatialInertia"]

@@ -1,13 +1,20 @@
-"""Batched serial-chain kinematics from pytorch-kinematics: link poses, the geometric Jacobian and J'(q, q') q'.
+"""Batched serial-chain kinematics: link frames, joint motion subspaces, the geometric Jacobian and J'(q, q') q'.
 
-The pytorch-kinematics chain is assembled from the yourdfpy parse of the URDF (its own URDF builder
-rounds every joint origin through float32, which costs ~1e-7 in float64, and its MJCF parser does not
-handle MuJoCo 4). It is built once in float64 and one copy is kept per (dtype, device).
+Everything is expressed in the base (root link) frame, spatial vectors in Plücker coordinates with the
+angular part first (Featherstone, "Rigid Body Dynamics Algorithms" (RBDA), 2008, ch. 2). Internally the
+link dimension comes FIRST (``[n_dofs, B, ...]``) so that a recursion over the links is a cumulative sum
+over contiguous slabs of the whole batch.
+
+The same chain is also available as a pytorch-kinematics ``SerialChain`` (:func:`build_pk_chain`), assembled
+from the same yourdfpy parse in float64 (pytorch-kinematics' own URDF builder rounds every joint origin
+through float32, ~1e-7, and its MJCF parser does not handle MuJoCo 4). It is the reference the tests check
+this module against; the hand-written chain below is what :class:`~mpskills.robots.Robot` uses because it is
+about ten times faster on batched CPU queries (see ``benchmarks/robots.py``).
 """
 
 from __future__ import annotations
 
-import copy
+from typing import NamedTuple
 
 import numpy as np
 import pytorch_kinematics as pk
@@ -17,65 +24,145 @@ import yourdfpy
 _PK_JOINT_TYPE = {"revolute": "revolute", "continuous": "revolute", "prismatic": "prismatic", "fixed": "fixed"}
 
 
-def _frame(link: str, joint: yourdfpy.Joint | None) -> pk.Frame:
-    """pytorch-kinematics frame of `link`, attached by `joint` (None: the root), constants in float64."""
-    frame = pk.Frame(link, link=pk.Link(link))
-    if joint is not None:
-        origin = np.eye(4) if joint.origin is None else joint.origin
-        axis = (1.0, 0.0, 0.0) if joint.axis is None else joint.axis
-        frame.joint = pk.Joint(joint.name, offset=pk.Transform3d(matrix=torch.as_tensor(origin, dtype=torch.float64),
-                                                                  dtype=torch.float64),
-                               joint_type=_PK_JOINT_TYPE[joint.type], axis=np.asarray(axis, dtype=np.float64),
-                               dtype=torch.float64)
-    return frame
+def skew(v: torch.Tensor) -> torch.Tensor:
+    """Cross-product matrix ``[v]x`` with ``[v]x w = v x w``. Shapes: ``v [*, 3]`` -> ``[*, 3, 3]``."""
+    zero = torch.zeros_like(v[..., 0])
+    x, y, z = v.unbind(-1)
+    return torch.stack([zero, -z, y, z, zero, -x, -y, x, zero], -1).unflatten(-1, (3, 3))
 
 
-class SerialKinematics:
-    """Kinematics of the serial chain `joints` (base to tip, fixed ones included) from `base_link`, batched.
+def cross(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """``a x b`` over the last dimension (3). Shapes broadcast: ``[*, 3]``."""
+    return torch.linalg.cross(*torch.broadcast_tensors(a, b))
 
-    The end effector is the child link of the last joint. Jacobians are geometric, in the base (root link) frame, linear rows first:
-    ``[x'; w] = J(q) q'`` for the origin of the end-effector frame.
+
+def cross_motion(v: torch.Tensor, m: torch.Tensor) -> torch.Tensor:
+    """Spatial cross product of motion vectors, ``v x m`` (RBDA eq. 2.31).
+
+    ``v = [w; u]``: ``v x m = [w x m_w;  w x m_u + u x m_w]``. Shapes: ``[*, 6]`` and ``[*, 6]`` -> ``[*, 6]``.
+    """
+    w, u = v[..., :3], v[..., 3:]
+    mw, mu = m[..., :3], m[..., 3:]
+    return torch.cat([cross(w, mw), cross(w, mu) + cross(u, mw)], -1)
+
+
+class ChainConstants(NamedTuple):
+    """Constant geometry of a serial chain of ``n`` movable joints, link-first.
+
+    ``rot0 [n, 3, 3]``, ``trans0 [n, 3]``: pose of joint frame i at ``q_i = 0`` in the frame of moving link
+    i-1 (the base for i = 0), fixed joints in between folded in; ``axis [n, 3]``: unit joint axis in joint
+    frame i; ``revolute [n]`` (bool; False: prismatic); ``k1 = rot0 [a]x``, ``k2 = rot0 [a]x^2 [n, 3, 3]``
+    (Rodrigues: ``rot0 R(a, q) = rot0 + sin q k1 + (1 - cos q) k2``).
     """
 
-    def __init__(self, base_link: str, joints: list[yourdfpy.Joint]):
-        frames = [_frame(base_link, None)] + [_frame(joint.child, joint) for joint in joints]
-        for parent, child in zip(frames, frames[1:]):
-            parent.children = [child]
-        self._chain = pk.SerialChain(pk.Chain(frames[0], dtype=torch.float64), frames[-1].name, dtype=torch.float64)
-        self._frame_index = {name: int(self._chain.get_frame_indices(name)[0])
-                             for name in self._chain.get_frame_names(exclude_fixed=False)}
-        self._chains: dict[tuple[torch.dtype, torch.device], pk.SerialChain] = {}
-        self.joint_names: list[str] = self._chain.get_joint_parameter_names()
+    rot0: torch.Tensor
+    trans0: torch.Tensor
+    axis: torch.Tensor
+    revolute: torch.Tensor
+    k1: torch.Tensor
+    k2: torch.Tensor
 
-    @property
-    def link_names(self) -> list[str]:
-        """Names of the links on the chain, base to tip."""
-        return list(self._frame_index)
+    @classmethod
+    def from_joints(cls, joints: list[yourdfpy.Joint]) -> "ChainConstants":
+        """From the URDF joints base to tip (fixed ones included; those after the last movable one ignored)."""
+        rot0, trans0, axis, revolute = [], [], [], []
+        pending = np.eye(4)  # fixed transforms since the last movable joint
+        for joint in joints:
+            pending = pending @ (np.eye(4) if joint.origin is None else joint.origin)
+            if joint.type == "fixed":
+                continue
+            rot0.append(pending[:3, :3])
+            trans0.append(pending[:3, 3])
+            a = np.asarray((1.0, 0.0, 0.0) if joint.axis is None else joint.axis, dtype=np.float64)
+            axis.append(a / np.linalg.norm(a))
+            revolute.append(joint.type != "prismatic")
+            pending = np.eye(4)
+        rot0, axis = torch.as_tensor(np.stack(rot0)), torch.as_tensor(np.stack(axis))
+        cross_axis = skew(axis)
+        return cls(rot0, torch.as_tensor(np.stack(trans0)), axis, torch.tensor(revolute),
+                   rot0 @ cross_axis, rot0 @ cross_axis @ cross_axis)
 
-    def chain(self, dtype: torch.dtype, device: torch.device) -> pk.SerialChain:
-        """The pytorch-kinematics chain with its constants in `dtype` on `device` (cached)."""
-        key = (dtype, torch.device(device))
-        if key not in self._chains:
-            self._chains[key] = copy.deepcopy(self._chain).to(dtype=dtype, device=device)
-        return self._chains[key]
+    def to(self, dtype: torch.dtype, device: torch.device) -> "ChainConstants":
+        """Copy with the floating-point constants in `dtype` on `device` (the flags only move)."""
+        return type(self)(*(t.to(device=device) if t.dtype == torch.bool else t.to(dtype=dtype, device=device)
+                            for t in self))
 
-    def link_poses(self, q: torch.Tensor, links: list[str]) -> torch.Tensor:
-        """Homogeneous poses ``T_base_link`` of `links`. Shapes: ``q [B, n_dofs]`` -> ``[B, len(links), 4, 4]``."""
-        chain = self.chain(q.dtype, q.device)
-        # analytical_grad=False: plain autograd, so double backward and torch.func transforms compose.
-        poses = chain.forward_kinematics_tensor(q, analytical_grad=False)
-        index = torch.tensor([self._frame_index[name] for name in links], device=q.device)
-        return poses[index].transpose(0, 1)
 
-    def jacobian(self, q: torch.Tensor) -> torch.Tensor:
-        """Geometric Jacobian of the end-effector frame origin. Shapes: ``q [B, n_dofs]`` -> ``[B, 6, n_dofs]``."""
-        chain = self.chain(q.dtype, q.device)
-        return chain.jacobian_tensor(q, all_transforms=chain.forward_kinematics_tensor(q, analytical_grad=False))
+def link_frames(chain: ChainConstants, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Poses of the moving links (joint frames) in the base frame by forward recursion over the links.
 
-    def jacobian_and_dot_qdot(self, q: torch.Tensor, qd: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """``J(q)`` and ``J'(q, q') q'`` with ``J' = dJ/dq [q']`` from one forward-mode pass (``torch.func.jvp``).
+    ``R_i = R_{i-1} rot0_i R(a_i, q_i)``, ``p_i = p_{i-1} + R_{i-1} (trans0_i + d_i rot0_i a_i)`` (revolute:
+    angle ``q_i``; prismatic: displacement ``d_i = q_i``). Shapes: ``q [B, n]`` -> ``rot [n, B, 3, 3]``,
+    ``pos [n, B, 3]``.
+    """
+    qt = q.T.unsqueeze(-1)  # [n, B, 1]
+    revolute = chain.revolute[:, None, None]
+    angle = torch.where(revolute, qt, torch.zeros_like(qt)).unsqueeze(-1)
+    local_rot = chain.rot0[:, None] + angle.sin() * chain.k1[:, None] + (1 - angle.cos()) * chain.k2[:, None]
+    slide = torch.where(revolute, torch.zeros_like(qt), qt)
+    local_pos = chain.trans0[:, None] + slide * (chain.rot0 @ chain.axis.unsqueeze(-1)).squeeze(-1)[:, None]
+    rot, pos = [local_rot[0]], [local_pos[0]]
+    for i in range(1, len(chain.axis)):
+        pos.append(pos[-1] + (rot[-1] @ local_pos[i].unsqueeze(-1)).squeeze(-1))
+        rot.append(rot[-1] @ local_rot[i])
+    return torch.stack(rot), torch.stack(pos)
 
-        Shapes: ``q``, ``qd [B, n_dofs]`` -> ``([B, 6, n_dofs], [B, 6])``.
-        """
-        jac, jac_dot = torch.func.jvp(self.jacobian, (q,), (qd,))
-        return jac, (jac_dot @ qd.unsqueeze(-1)).squeeze(-1)
+
+def motion_subspace(chain: ChainConstants, rot: torch.Tensor, pos: torch.Tensor) -> torch.Tensor:
+    """Joint motion subspaces ``S_i`` in base coordinates.
+
+    Revolute joint with base-frame axis ``z_i = R_i a_i`` through ``p_i``: ``S_i = [z_i; p_i x z_i]``;
+    prismatic: ``S_i = [0; z_i]``. Shapes: ``rot [n, B, 3, 3]``, ``pos [n, B, 3]`` -> ``[n, B, 6]``.
+    """
+    z = (rot @ chain.axis[:, None, :, None]).squeeze(-1)
+    revolute = chain.revolute[:, None, None]
+    angular = torch.where(revolute, z, torch.zeros_like(z))
+    linear = torch.where(revolute, cross(pos, z), z)
+    return torch.cat([angular, linear], -1)
+
+
+def velocity_product_acceleration(motion: torch.Tensor, qd: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Link spatial velocities and the accelerations they cause at ``q'' = 0`` (RBDA Table 5.1, forward pass).
+
+    ``v_i = sum_{k<=i} S_k q'_k``, ``c_i = sum_{k<=i} v_k x S_k q'_k`` (``S_k' = v_k x S_k``).
+    Shapes: ``motion [n, B, 6]``, ``qd [B, n]`` -> ``(v [n, B, 6], c [n, B, 6])``.
+    """
+    joint_vel = motion * qd.T.unsqueeze(-1)
+    vel = joint_vel.cumsum(0)
+    return vel, cross_motion(vel, joint_vel).cumsum(0)
+
+
+def point_jacobian(motion: torch.Tensor, point: torch.Tensor) -> torch.Tensor:
+    """Geometric Jacobian ``[x'; w] = J q'`` of a point fixed to the last link, linear rows first.
+
+    Column i: ``[u_i + w_i x p; w_i]`` for ``S_i = [w_i; u_i]`` (revolute: ``z_i x (p - p_i)``).
+    Shapes: ``motion [n, B, 6]``, ``point [B, 3]`` -> ``[B, 6, n]``.
+    """
+    w, u = motion[..., :3], motion[..., 3:]
+    return torch.cat([u + cross(w, point), w], -1).permute(1, 2, 0)
+
+
+def point_acceleration(vel: torch.Tensor, acc: torch.Tensor, point: torch.Tensor) -> torch.Tensor:
+    """Classical acceleration ``[x''; w']`` of a point fixed to a body with spatial velocity/acceleration.
+
+    ``v = [w; u]``, ``a = [w'; u']``: ``x' = u + w x p``, ``x'' = u' + w' x p + w x x'`` (RBDA sec. 2.11).
+    With ``a`` the velocity-product acceleration this is ``J'(q, q') q'``. Shapes: ``[B, 6]``, ``[B, 6]``,
+    ``[B, 3]`` -> ``[B, 6]``.
+    """
+    w, u = vel[..., :3], vel[..., 3:]
+    dw, du = acc[..., :3], acc[..., 3:]
+    return torch.cat([du + cross(dw, point) + cross(w, u + cross(w, point)), dw], -1)
+
+
+def build_pk_chain(base_link: str, joints: list[yourdfpy.Joint]) -> pk.SerialChain:
+    """pytorch-kinematics chain of `joints` (base to tip, fixed ones included) from `base_link`, in float64."""
+    frames = [pk.Frame(base_link, link=pk.Link(base_link))]
+    for joint in joints:
+        frame = pk.Frame(joint.child, link=pk.Link(joint.child))
+        origin = np.eye(4) if joint.origin is None else joint.origin
+        frame.joint = pk.Joint(joint.name, offset=pk.Transform3d(matrix=torch.as_tensor(origin), dtype=torch.float64),
+                               joint_type=_PK_JOINT_TYPE[joint.type], dtype=torch.float64,
+                               axis=np.asarray((1.0, 0.0, 0.0) if joint.axis is None else joint.axis, dtype=np.float64))
+        frames[-1].children = [frame]
+        frames.append(frame)
+    return pk.SerialChain(pk.Chain(frames[0], dtype=torch.float64), frames[-1].name, dtype=torch.float64)

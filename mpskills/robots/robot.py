@@ -14,15 +14,24 @@ import numpy as np
 import torch
 import yourdfpy
 
+import pytorch_kinematics as pk
+
 from mpskills.robots.dynamics import (
     LinkInertials,
     combine_inertials,
     composite_rigid_body,
-    motion_subspace,
     recursive_newton_euler,
     spatial_inertia,
 )
-from mpskills.robots.kinematics import SerialKinematics
+from mpskills.robots.kinematics import (
+    ChainConstants,
+    build_pk_chain,
+    link_frames,
+    motion_subspace,
+    point_acceleration,
+    point_jacobian,
+    velocity_product_acceleration,
+)
 
 URDF_DIR = Path(__file__).resolve().parents[2] / "urdf"
 """Directory of the shipped robot descriptions."""
@@ -30,7 +39,7 @@ URDF_DIR = Path(__file__).resolve().parents[2] / "urdf"
 ROBOT_NAMES = ("planar3", "arm7")
 """Names accepted by :meth:`Robot.load` (files ``URDF_DIR / f"{name}.urdf"``)."""
 
-_MOVABLE = {"revolute": True, "continuous": True, "prismatic": False}  # joint type -> revolute?
+_MOVABLE = ("revolute", "continuous", "prismatic")
 
 
 def _resolve(name_or_path: str | Path) -> Path:
@@ -65,8 +74,9 @@ class Robot:
       - ``mj_model`` (MuJoCo, compiled by ``mujoco.MjModel.from_xml_path``): the bare arm, no actuators (a
         URDF creates none), gravity ``-9.81 z``; joint torques enter as ``qfrc_applied`` or through actuators
         added in a task scene. Body ``ee_link`` is the end effector (kept by ``fusestatic="false"``);
-      - torch: kinematics of the chain root -> ``ee_link`` from pytorch-kinematics, and a batched
-        composite-rigid-body / recursive Newton-Euler model of the links' inertials.
+      - torch: batched forward kinematics, Jacobians and a composite-rigid-body / recursive Newton-Euler
+        model of the chain root -> ``ee_link`` (:mod:`mpskills.robots.kinematics`, :mod:`~.dynamics`), and the
+        same chain as a pytorch-kinematics ``SerialChain`` (:meth:`pk_chain`, the tests' reference).
 
     Every method takes ``q`` (and ``qd``) of shape ``[*batch, n_dofs]``, any leading shape, and returns
     tensors of q's dtype and device; all are differentiable with respect to ``q`` and ``qd``. Poses and
@@ -83,14 +93,16 @@ class Robot:
         if self.ee_link not in self.urdf.link_map:
             raise ValueError(f"ee_link: expected one of the URDF's links {list(self.urdf.link_map)}, got {self.ee_link!r}")
         chain = self._chain_joints()
-        self.kinematics = SerialKinematics(self.urdf.base_link, chain)
         joints = [joint for joint in chain if joint.type != "fixed"]
         self.joint_names: list[str] = [joint.name for joint in joints]
         self.n_dofs = len(self.joint_names)
         self._check_joints(joints)
         self.moving_links = [joint.child for joint in joints]
-        self._inertials = self._link_inertials(joints)
-        self._inertials_cache: dict[tuple[torch.dtype, torch.device], LinkInertials] = {}
+        self._chain_joints_all = chain
+        self._constants = (ChainConstants.from_joints(chain), self._link_inertials(joints))
+        self._constants_cache: dict[tuple[torch.dtype, torch.device], tuple[ChainConstants, LinkInertials]] = {}
+        self._pk_chains: dict[tuple[torch.dtype, torch.device], pk.SerialChain] = {}
+        self.link_offsets = self._link_offsets(chain)
         self.mj_model = self._compile_mujoco()
 
         limits = [joint.limit for joint in joints]
@@ -129,6 +141,18 @@ class Robot:
             chain.insert(0, parent_joint[link])
             link = parent_joint[link].parent
         return chain
+
+    def _link_offsets(self, chain: list) -> dict[str, tuple[int, np.ndarray]]:
+        """For each link on the chain: (index of the moving link it is fixed to, -1 for the base; 4x4 offset)."""
+        offsets, moving = {self.urdf.base_link: (-1, np.eye(4))}, -1
+        for joint in chain:
+            if joint.type == "fixed":
+                owner, offset = offsets[joint.parent]
+                offsets[joint.child] = (owner, offset @ (np.eye(4) if joint.origin is None else joint.origin))
+            else:
+                moving += 1
+                offsets[joint.child] = (moving, np.eye(4))
+        return offsets
 
     def _check_joints(self, joints: list) -> None:
         """Every movable joint lies on the chain to ee_link and is revolute, continuous or prismatic."""
@@ -173,10 +197,7 @@ class Robot:
                                  "expected mass and inertia on every link a joint moves")
             mass, com, inertia = (np.stack(x) for x in zip(*bodies[name]))
             merged.append(combine_inertials(mass.astype(np.float64), com, inertia))
-        mass, com, inertia = (np.stack(x) for x in zip(*merged))
-        axis = np.stack([np.asarray(j.axis, dtype=np.float64) / np.linalg.norm(j.axis) for j in joints])
-        return LinkInertials(torch.as_tensor(mass), torch.as_tensor(com), torch.as_tensor(inertia),
-                             torch.as_tensor(axis), torch.tensor([_MOVABLE[j.type] for j in joints]))
+        return LinkInertials(*(torch.as_tensor(np.stack(x), dtype=torch.float64) for x in zip(*merged)))
 
     # ---------------------------------------------------------------- input handling
     def _flat(self, x: torch.Tensor, name: str) -> torch.Tensor:
@@ -197,46 +218,74 @@ class Robot:
         return q_flat, qd_flat
 
     # ---------------------------------------------------------------- kinematics
+    def constants(self, dtype: torch.dtype = torch.float64,
+                  device: torch.device | str = "cpu") -> tuple[ChainConstants, LinkInertials]:
+        """Chain geometry and link inertials (fixed links merged) in `dtype` on `device` (cached)."""
+        key = (dtype, torch.device(device))
+        if key not in self._constants_cache:
+            self._constants_cache[key] = tuple(c.to(dtype, torch.device(device)) for c in self._constants)
+        return self._constants_cache[key]
+
+    def pk_chain(self, dtype: torch.dtype = torch.float64, device: torch.device | str = "cpu") -> pk.SerialChain:
+        """The same chain as a pytorch-kinematics ``SerialChain`` (built from the yourdfpy parse; cached)."""
+        key = (dtype, torch.device(device))
+        if key not in self._pk_chains:
+            self._pk_chains[key] = build_pk_chain(self.urdf.base_link, self._chain_joints_all).to(
+                dtype=dtype, device=device)
+        return self._pk_chains[key]
+
+    def _frames(self, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Moving-link rotations ``[n, B, 3, 3]``, positions ``[n, B, 3]`` and motion subspaces ``[n, B, 6]``."""
+        chain = self.constants(q.dtype, q.device)[0]
+        rot, pos = link_frames(chain, q)
+        return rot, pos, motion_subspace(chain, rot, pos)
+
+    def _pose(self, rot: torch.Tensor, pos: torch.Tensor, link: str) -> tuple[torch.Tensor, torch.Tensor]:
+        """Pose ``([B, 3, 3], [B, 3])`` of a link on the chain from the moving-link frames."""
+        owner, offset = self.link_offsets[link]
+        offset = torch.as_tensor(offset, dtype=pos.dtype, device=pos.device)
+        if owner < 0:
+            return offset[:3, :3].expand(pos.shape[1], 3, 3), offset[:3, 3].expand(pos.shape[1], 3)
+        return rot[owner] @ offset[:3, :3], pos[owner] + rot[owner] @ offset[:3, 3]
+
     def forward_kinematics(self, q: torch.Tensor, link: str | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """Pose of `link` (default ``ee_link``) in the base frame: position ``[*batch, 3]``, rotation ``[*batch, 3, 3]``."""
         link = self.ee_link if link is None else link
-        if link not in self.kinematics.link_names:
-            raise ValueError(f"link: expected a link on the chain {self.kinematics.link_names}, got {link!r}")
-        pose = self.kinematics.link_poses(self._flat(q, "q"), [link])[:, 0]
+        if link not in self.link_offsets:
+            raise ValueError(f"link: expected a link on the chain {list(self.link_offsets)}, got {link!r}")
+        rot, pos, _ = self._frames(self._flat(q, "q"))
+        rot, pos = self._pose(rot, pos, link)
         batch = q.shape[:-1]
-        return pose[:, :3, 3].reshape(*batch, 3), pose[:, :3, :3].reshape(*batch, 3, 3)
+        return pos.reshape(*batch, 3), rot.reshape(*batch, 3, 3)
 
     def jacobian(self, q: torch.Tensor) -> torch.Tensor:
         """Geometric Jacobian of the ``ee_link`` origin, ``[x'; w] = J q'`` (linear rows first). ``[*batch, 6, n_dofs]``."""
-        return self.kinematics.jacobian(self._flat(q, "q")).reshape(*q.shape[:-1], 6, self.n_dofs)
+        rot, pos, motion = self._frames(self._flat(q, "q"))
+        jac = point_jacobian(motion, self._pose(rot, pos, self.ee_link)[1])
+        return jac.reshape(*q.shape[:-1], 6, self.n_dofs)
 
     def jacobian_and_dot_qdot(self, q: torch.Tensor, qd: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """``J(q)`` ``[*batch, 6, n_dofs]`` and ``J'(q, q') q'`` ``[*batch, 6]`` from one forward-mode pass.
+        """``J(q)`` ``[*batch, 6, n_dofs]`` and ``J'(q, q') q'`` ``[*batch, 6]`` sharing one kinematics pass.
 
-        ``[x''; w'] = J q'' + J' q'``; ``J' = sum_k dJ/dq_k q'_k`` by ``torch.func.jvp`` of the Jacobian.
+        ``[x''; w'] = J q'' + J' q'``: ``J' q'`` is the end-effector acceleration at ``q'' = 0`` (no gravity).
         """
-        jac, jdqd = self.kinematics.jacobian_and_dot_qdot(*self._flat_pair(q, qd))
+        q_flat, qd_flat = self._flat_pair(q, qd)
+        rot, pos, motion = self._frames(q_flat)
+        point = self._pose(rot, pos, self.ee_link)[1]
+        vel, acc = velocity_product_acceleration(motion, qd_flat)
         batch = q.shape[:-1]
-        return jac.reshape(*batch, 6, self.n_dofs), jdqd.reshape(*batch, 6)
+        return (point_jacobian(motion, point).reshape(*batch, 6, self.n_dofs),
+                point_acceleration(vel[-1], acc[-1], point).reshape(*batch, 6))
 
     def jacobian_dot_qdot(self, q: torch.Tensor, qd: torch.Tensor) -> torch.Tensor:
         """``J'(q, q') q'``, the end-effector acceleration at ``q'' = 0`` (linear first). ``[*batch, 6]``."""
         return self.jacobian_and_dot_qdot(q, qd)[1]
 
     # ---------------------------------------------------------------- dynamics
-    def inertials(self, dtype: torch.dtype = torch.float64, device: torch.device | str = "cpu") -> LinkInertials:
-        """Inertial parameters of the moving links (fixed links merged) in `dtype` on `device` (cached)."""
-        key = (dtype, torch.device(device))
-        if key not in self._inertials_cache:
-            self._inertials_cache[key] = self._inertials.to(dtype, torch.device(device))
-        return self._inertials_cache[key]
-
-    def _spatial(self, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Motion subspaces ``S [B, n, 6]`` and link spatial inertias ``[B, n, 6, 6]`` in base coordinates."""
-        links = self.inertials(q.dtype, q.device)
-        poses = self.kinematics.link_poses(q, self.moving_links)
-        rot, pos = poses[..., :3, :3], poses[..., :3, 3]
-        return motion_subspace(rot, pos, links), spatial_inertia(rot, pos, links)
+    def _spatial(self, q: torch.Tensor):
+        """Motion subspaces ``S [n, B, 6]`` and link spatial inertias about the base origin."""
+        rot, pos, motion = self._frames(q)
+        return motion, spatial_inertia(self.constants(q.dtype, q.device)[1], rot, pos)
 
     def _base_acceleration(self, like: torch.Tensor) -> torch.Tensor:
         """``a_0 = [0; -g]``: gravity as an upward acceleration of the base. ``[6]``."""
@@ -254,7 +303,7 @@ class Robot:
         return h.reshape(q.shape)
 
     def mass_matrix_and_bias_forces(self, q: torch.Tensor, qd: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """``(M(q) [*batch, n, n], h(q, q') [*batch, n])`` sharing one forward-kinematics pass."""
+        """``(M(q) [*batch, n, n], h(q, q') [*batch, n])`` sharing one kinematics pass."""
         q_flat, qd_flat = self._flat_pair(q, qd)
         motion, inertia = self._spatial(q_flat)
         h = recursive_newton_euler(motion, inertia, qd_flat, None, self._base_acceleration(q))
