@@ -50,6 +50,27 @@ def zero_order_hold(A: torch.Tensor, dt_over_tau: torch.Tensor) -> tuple[torch.T
     return expm[:2, :2], expm[:2, 2]
 
 
+_BLOCK = 16  # steps unrolled per matrix product when stepping with a coupling term
+
+
+def _block_stepping(A: torch.Tensor, dt_over_tau: torch.Tensor, n: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Unrolled zero-order-hold steps: `n` steps of `s_{k+1} = Phi s_k + Gamma u_k` as one linear map.
+
+    `s_{k+j} = Phi^j s_k + sum_{i<j} R[j, i] u_{k+i}`, `R[j, i] = Phi^{j-1-i} Gamma`, for `j = 0 .. n`.
+
+    Returns `(Phi^j [n + 1, 2, 2], R [n + 1, n, 2])`.
+    """
+    phi, gamma = zero_order_hold(A, dt_over_tau)
+    powers = [torch.eye(2, dtype=A.dtype, device=A.device)]
+    for _ in range(n):
+        powers.append(phi @ powers[-1])
+    powers = torch.stack(powers)
+    impulse = powers[:-1] @ gamma  # Phi^m Gamma, m = 0 .. n-1
+    lag = torch.arange(n + 1, device=A.device)[:, None] - torch.arange(n, device=A.device)  # j - i
+    response = torch.where((lag >= 1)[..., None], impulse[(lag - 1).clamp(0, n - 1)], torch.zeros_like(gamma))
+    return powers, response
+
+
 class DMP(nn.Module):
     """Discrete dynamic movement primitive for `n_dofs` DoFs and any leading batch shape.
 
@@ -318,21 +339,26 @@ class DMP(nn.Module):
     def _rollout_steps(self, n_steps, dt, tau, effective, g, start, v0, coupling) -> Trajectory:
         dtype = self.weights.dtype
         A = transformation_matrix(self.alpha_z, self.beta_z, dtype=tau.dtype, device=tau.device)
-        phi, gamma = (m.to(dtype) for m in zero_order_hold(A, dt / tau))
+        powers, response = (m.to(dtype) for m in _block_stepping(A, dt / tau, min(n_steps, _BLOCK)))
         A, tau = A.to(dtype), tau.to(dtype)
         forcing = self.forcing_features(n_steps, dt, tau) @ effective.transpose(-1, -2)  # [*batch, T, n_dofs]
         inputs = self.alpha_z * self.beta_z * g[..., None, :] + forcing + coupling  # held input u_k
         batch = torch.broadcast_shapes(inputs.shape[:-2], start.shape[:-1], v0.shape[:-1])
-        y = start.expand(*batch, self.n_dofs)
-        z = (tau * v0).expand(*batch, self.n_dofs)
-        pos, vel, acc = [], [], []
-        for k in range(n_steps):
-            u = inputs[..., k, :]
-            pos.append(y)
-            vel.append(z / tau)
-            acc.append((A[1, 0] * y + A[1, 1] * z + u) / tau**2)
-            y, z = phi[0, 0] * y + phi[0, 1] * z + gamma[0] * u, phi[1, 0] * y + phi[1, 1] * z + gamma[1] * u
-        return Trajectory(*(torch.stack(v).movedim(0, -2) for v in (pos, vel, acc)))
+        shape = (*batch, self.n_dofs)
+        inputs = inputs.expand(*batch, n_steps, self.n_dofs).movedim(-2, 0).reshape(n_steps, -1)  # [T, batch*dofs]
+        y, z = start.expand(shape).reshape(-1), (tau * v0).expand(shape).reshape(-1)  # s_0 = (y0, tau yd0)
+        ys, zs = [], []
+        for k in range(0, n_steps, _BLOCK):  # s_{k+j} = Phi^j s_k + sum_{i<j} Phi^{j-1-i} Gamma u_{k+i}
+            u = inputs[k : k + _BLOCK]
+            n = u.shape[0]
+            p, r = powers[: n + 1], response[: n + 1, :n]
+            y_block = p[:, 0, 0, None] * y + p[:, 0, 1, None] * z + r[..., 0] @ u  # [n + 1, batch * dofs]
+            z_block = p[:, 1, 0, None] * y + p[:, 1, 1, None] * z + r[..., 1] @ u
+            ys.append(y_block[:-1])
+            zs.append(z_block[:-1])
+            y, z = y_block[-1], z_block[-1]
+        y, z, inputs = (torch.cat(v).view(n_steps, *shape).movedim(0, -2) for v in (ys, zs, [inputs]))
+        return Trajectory(y, z / tau, (A[1, 0] * y + A[1, 1] * z + inputs) / tau**2)
 
     # ------------------------------------------------------------------ imitation
     @classmethod
