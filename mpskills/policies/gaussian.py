@@ -31,6 +31,16 @@ def _diag_normal_kl(
     return 0.5 * (var_ratio + mahalanobis - 1.0 - var_ratio.log()).sum(-1)
 
 
+def _diag_normal_metric(std: torch.Tensor, tangent: tuple) -> tuple[torch.Tensor, torch.Tensor]:
+    r"""Fisher metric of ``N(mean, diag std^2)`` in ``(mean, std)`` applied to a tangent: ``(dm / s^2, 2 ds / s^2)``.
+
+    The Hessian of ``KL(N(m, s) || N(m + dm, s + ds))`` at zero (Gauss-Newton factor of the policy's Fisher).
+    """
+    d_mean, d_std = tangent
+    precision = std.square().reciprocal()
+    return d_mean * precision, 2.0 * d_std * precision
+
+
 def _positive_std(std, name: str = "std") -> torch.Tensor:
     """``std`` as a floating tensor, checked finite and > 0 (raises ValueError naming ``name``)."""
     std = torch.as_tensor(std)
@@ -105,6 +115,11 @@ class GaussianPolicy(TensorDictModuleBase):
     def kl_from_parameters(old: tuple, new: tuple) -> torch.Tensor:
         """``KL(pi_old(.|s) || pi_new(.|s))`` per step from two ``distribution_parameters`` tuples, ``[*batch]``."""
         return _diag_normal_kl(*old, *new)
+
+    @staticmethod
+    def fisher_metric(parameters: tuple, tangent: tuple) -> tuple[torch.Tensor, torch.Tensor]:
+        """The Fisher metric in ``distribution_parameters`` coordinates applied to ``tangent`` (per step)."""
+        return _diag_normal_metric(parameters[1], tangent)
 
     def log_prob(self, tensordict: TensorDictBase) -> torch.Tensor:
         """``log pi(a_t | s_t)`` of the actions stored under ``out_key``, ``[*batch]``."""

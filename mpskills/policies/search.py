@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from .gaussian import _LOG_2PI, _diag_normal_kl, _diag_normal_log_prob, _positive_std
+from .gaussian import _LOG_2PI, _diag_normal_kl, _diag_normal_log_prob, _diag_normal_metric, _positive_std
 
 _COVARIANCES = ("diag", "full")
 
@@ -105,6 +105,20 @@ class GaussianSearch(nn.Module):
         if self.covariance == "diag":
             return _diag_normal_kl(*old, *new)
         return _full_normal_kl(*old, *new)
+
+    def fisher_metric(self, parameters: tuple, tangent: tuple) -> tuple[torch.Tensor, torch.Tensor]:
+        r"""The Fisher metric in ``distribution_parameters`` coordinates applied to ``tangent``.
+
+        Diag: ``(dm / s^2, 2 ds / s^2)``. Full: ``(Sigma^-1 dm, Sigma^-1 dSigma Sigma^-1 L)`` with
+        ``dSigma = dL L^T + L dL^T``, the gradient of the KL's second-order term ``1/4 tr((Sigma^-1 dSigma)^2)``.
+        """
+        if self.covariance == "diag":
+            return _diag_normal_metric(parameters[1], tangent)
+        tril, (d_mean, d_tril) = parameters[1], tangent
+        d_sigma = d_tril @ tril.mT + tril @ d_tril.mT
+        inverse_transpose = torch.linalg.solve_triangular(tril.mT, torch.eye(tril.shape[0], dtype=tril.dtype, device=tril.device), upper=True)
+        precision = inverse_transpose @ inverse_transpose.mT
+        return precision @ d_mean, precision @ d_sigma @ inverse_transpose
 
     def kl(self, other: "GaussianSearch") -> torch.Tensor:
         """``KL(self || other)``, a scalar (both must have the same ``n_params``)."""

@@ -1,0 +1,42 @@
+r"""Episodic Natural Actor-Critic: the natural gradient by regression on the compatible features."""
+
+from __future__ import annotations
+
+from ._base import Learner, _Batch, _regression_with_offset
+
+
+class ENAC(Learner):
+    r"""Episodic Natural Actor-Critic (Peters & Schaal, ICONIP 2007, sec. 3.2; Neural Networks 2008, Table 4).
+
+    Term 2 of the reward-weighted bound estimated without ``F``: regress the returns on the summed
+    compatible features plus a constant,
+    ``R_i = (sum_t grad log pi(a_t|s_t))^T w + J``, solved by least squares;
+    ``w`` is the natural gradient ``F^-1 g`` and ``J`` the value of the start state (the baseline).
+    The step is ``theta += alpha w``, ``alpha = lr`` or ``sqrt(2 eps / w^T F w)`` (one Fisher-vector product).
+
+    The regression needs ``B >= P + 1`` episodes: with ``ridge = 0`` fewer raise a ValueError naming
+    the minimum; with ``ridge > 0`` the ridge-regularised solution (constant not shrunk) is used at any ``B``.
+
+    Args:
+        policy: a ``GaussianSearch`` or a step-based policy (see ``Learner``).
+        lr, kl_bound: the step (see ``Learner``).
+        ridge: ridge penalty on ``w``.
+    """
+
+    def __init__(self, policy, *, lr: float | None = None, kl_bound: float | None = 0.01, ridge: float = 0.0):
+        super().__init__(policy, lr=lr, kl_bound=kl_bound)
+        if ridge < 0:
+            raise ValueError(f"ridge must be >= 0, got {ridge}")
+        self.ridge = ridge
+
+    def natural_gradient(self, episodes):
+        """The regression's ``(w [P], J [])`` for a batch of episodes, without a step."""
+        return self._regress(self._read(episodes))
+
+    def _regress(self, batch: _Batch):
+        psi = self.compatible_features(batch.inputs)
+        return _regression_with_offset(psi, batch.returns, self.ridge, "ENAC")
+
+    def _update(self, batch: _Batch) -> dict[str, float]:
+        w, value = self._regress(batch)
+        return {"natural_grad_norm": w.norm().item(), "baseline": value.item(), **self._step(batch, w)}

@@ -1,0 +1,64 @@
+r"""Natural policy gradient ``F^-1 g`` by autograd Fisher-vector products and conjugate gradient."""
+
+from __future__ import annotations
+
+import torch
+
+from ._base import Learner, _Batch
+from .bound import advantage_weights, reward_to_go
+from .fisher import conjugate_gradient, fisher_operator
+
+
+class NaturalPG(Learner):
+    r"""Natural policy gradient: ``theta += alpha F^-1 g`` with ``alpha = sqrt(2 eps / g^T F^-1 g)``.
+
+    Terms 1 and 2 of the reward-weighted bound (Peters & Schaal, ICONIP 2007, sec. 3.1; Kakade 2002;
+    Peters & Schaal, Neural Networks 2008, sec. 3): ``g = grad L`` at ``theta' = theta`` with weights
+    ``w_i = R_i - mean R`` (episodic) or ``w_{i,t} = Q_{i,t} - mean_i Q_{i,t}`` (step-based, ``Q`` the reward
+    to go), in one backward pass; ``F v`` by ``torch.func`` in Gauss-Newton form
+    (``mpskills.learning.fisher``), ``(F + damping I) x = g`` by conjugate gradient; the step size
+    makes the second-order KL of the step equal ``kl_bound``. Works for any policy module with
+    thousands of parameters: memory and time are a few forward/backward passes per CG iteration.
+
+    Args:
+        policy: a ``GaussianSearch`` or a step-based policy (see ``Learner``).
+        kl_bound: ``eps``; or ``lr`` for a fixed step ``theta += lr F^-1 g``.
+        damping: Tikhonov damping added to ``F``.
+        cg_iterations: conjugate-gradient iterations.
+    """
+
+    def __init__(
+        self,
+        policy,
+        *,
+        lr: float | None = None,
+        kl_bound: float | None = 0.01,
+        damping: float = 1e-4,
+        cg_iterations: int = 10,
+    ):
+        super().__init__(policy, lr=lr, kl_bound=kl_bound)
+        if damping < 0 or cg_iterations < 1:
+            raise ValueError(f"damping must be >= 0 and cg_iterations >= 1, got {damping} and {cg_iterations}")
+        self.damping, self.cg_iterations = damping, cg_iterations
+
+    def _weights(self, batch: _Batch) -> torch.Tensor:
+        if self.episodic or batch.rewards is None:
+            return advantage_weights(batch.returns, batch.returns.mean())
+        to_go = reward_to_go(batch.rewards)
+        return advantage_weights(to_go, to_go.mean(0))
+
+    def natural_gradient(self, episodes) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(x ~= (F + damping I)^-1 g, g)``, both ``[P]``, for a batch of episodes, without a step."""
+        x, g, _ = self._solve(self._read(episodes))
+        return x, g
+
+    def _solve(self, batch: _Batch):
+        g = self.bound_gradient(batch.inputs, self._weights(batch))
+        operator = fisher_operator(self, batch.inputs, self.damping)
+        natural, cg_stats = conjugate_gradient(operator, g, iterations=self.cg_iterations)
+        return natural, g, cg_stats
+
+    def _update(self, batch: _Batch) -> dict[str, float]:
+        natural, g, cg_stats = self._solve(batch)
+        step = self._step(batch, natural, natural_norm=g @ natural)
+        return {"grad_norm": g.norm().item(), "natural_grad_norm": natural.norm().item(), **cg_stats, **step}
