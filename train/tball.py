@@ -1,0 +1,151 @@
+"""T-ball on arm7 (Peters & Schaal, ICONIP 2007, Fig. 3): imitate the shipped swing, then improve it with eNAC.
+
+1. Imitation: `DMP.from_demonstration` fits one discrete DMP per joint to the swing demonstration
+   (`mpskills/sim/data/tball_swing.npz`); a computed-torque controller executes its reference.
+2. Evaluation of the deterministic policy: the success rate is the fraction of hits that land in the
+   target sector over `--eval-episodes` start perturbations (the tee and the ball on it moved uniformly
+   by up to `tee_noise` = 1 cm per axis), so one deterministic swing has a rate, not a 0/1 outcome.
+3. Episodic exploration over the DMP weights: `theta ~ N(mu, Sigma)` (`GaussianSearch`, diagonal,
+   fixed scale) with the per-joint standard deviation `sigma_q alpha_z beta_z / |g - y0|`, i.e. about
+   `sigma_q` radians of joint displacement per basis function whatever the joint's amplitude; each
+   iteration runs `--batch` episodes in ONE batched environment and hands `(theta_i, R_i)` to the
+   learner (`tell`). `--algo` picks eNAC (default) or any other episodic learner.
+
+The episode budget `--episodes` counts learning episodes; evaluation rollouts are reported apart.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+if __package__ in (None, ""):
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import torch
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+from mpskills.control.joint import ComputedTorqueController
+from mpskills.learning import ENAC, RWR, FiniteDifference, NaturalPG, PoWER, Reinforce
+from mpskills.logging import render_frames
+from mpskills.policies import GaussianSearch
+from mpskills.policies.dmp_policy import DMPPolicy
+from mpskills.primitives import DMP
+from mpskills.sim import load_swing_demo, make_env
+from train.common import Run, make_parser, seed_everything
+
+LEARNERS = {
+    "enac": lambda search, args: ENAC(search, kl_bound=args.kl_bound, ridge=1e-6),
+    "natural_pg": lambda search, args: NaturalPG(search, kl_bound=args.kl_bound),
+    "reinforce": lambda search, args: Reinforce(search, kl_bound=args.kl_bound),
+    "rwr": lambda search, args: RWR(search),
+    "power": lambda search, args: PoWER(search),
+    "fd": lambda search, args: FiniteDifference(search, kl_bound=args.kl_bound),
+}
+
+
+def build_parser():
+    parser = make_parser("tball", __doc__, episodes=500)
+    parser.add_argument("--algo", choices=sorted(LEARNERS), default="enac", help="learner (default enac)")
+    parser.add_argument("--batch", type=int, default=50, help="episodes per iteration, one batched env (default 50)")
+    parser.add_argument("--eval-episodes", type=int, default=50,
+                        help="start perturbations the deterministic policy is evaluated on (default 50)")
+    parser.add_argument("--eval-every", type=int, default=2, help="evaluate every N iterations and at the end")
+    parser.add_argument("--n-basis", type=int, default=8, help="basis functions per joint (default 8)")
+    parser.add_argument("--sigma-q", type=float, default=0.03,
+                        help="exploration scale in joint radians per basis function (default 0.03)")
+    parser.add_argument("--kl-bound", type=float, default=0.2, help="KL bound of the gradient steps (default 0.2)")
+    return parser
+
+
+def exploration_std(dmp: DMP, sigma_q: float) -> torch.Tensor:
+    """`[n_dofs * n_basis]` std of the weights: `sigma_q alpha_z beta_z / |a_d|` with `a_d` the forcing amplitude."""
+    per_dof = sigma_q * dmp.alpha_z * dmp.beta_z / dmp.amplitude(dmp.goal, dmp.y0).detach().abs()
+    return per_dof[:, None].expand(dmp.n_dofs, dmp.n_basis).reshape(-1)
+
+
+def evaluate(env, policy) -> dict:
+    """Success rate and mean flight distance of the deterministic policy over `env.num_envs` perturbed starts."""
+    with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
+        episodes = env.rollout(env.horizon, policy, break_when_any_done=False)
+    last = episodes["next"][:, -1]
+    return {"success_rate": last["success"].float().mean().item(), "distance": last["distance"].mean().item(),
+            "episodes": episodes}
+
+
+def main(argv=None) -> dict:
+    args = build_parser().parse_args(argv)
+    seed_everything(args.seed)
+    device = args.device
+    demo = load_swing_demo()
+    env = make_env("tball", robot="arm7", num_envs=args.batch, device=device, seed=args.seed)
+    eval_env = make_env("tball", robot="arm7", num_envs=args.eval_episodes, device=device, seed=args.seed + 1)
+    dmp = DMP.from_demonstration(demo["q"].to(device), demo["dt"], n_basis=args.n_basis)
+    controller = ComputedTorqueController(env.robot, kp=400.0, kd=40.0).to(device)
+    generator = torch.Generator(device=device).manual_seed(args.seed)
+    imitation = DMPPolicy(dmp, controller, env.dt, env.horizon)
+    search = GaussianSearch(imitation.mean_theta(), exploration_std(dmp, args.sigma_q), learn_std=False)
+    policy = DMPPolicy(dmp, controller, env.dt, env.horizon, search=search, generator=generator)
+    learner = LEARNERS[args.algo](search, args)
+    iterations = max(1, args.episodes // args.batch)
+    stateful = {"search": search}
+    if hasattr(learner, "state_dict"):
+        stateful["learner"] = learner
+    run = Run(args, "tball", stateful=stateful, generators={"exploration": generator, "starts": env._generator},
+              config={"algo": args.algo, "batch": args.batch, "n_basis": args.n_basis, "sigma_q": args.sigma_q,
+                      "kl_bound": args.kl_bound, "eval_episodes": args.eval_episodes})
+
+    before = evaluate(eval_env, imitation)
+    eval_env.set_seed(args.seed + 1)  # every evaluation sees the same start perturbations
+    latest = before
+    for iteration in run.iterations(iterations):
+        with torch.no_grad():
+            episodes = env.rollout(env.horizon, policy, break_when_any_done=False)
+        returns = episodes["next", "reward"].sum((1, 2))
+        stats = learner.tell(episodes["theta"][:, 0], returns)
+        scalars = {"return/mean": returns.mean(), "return/std": returns.std(),
+                   "exploration/success_rate": episodes["next", "success"][:, -1].float().mean(),
+                   "exploration/distance": episodes["next", "distance"][:, -1].mean(),
+                   "exploration/scale": search.stddev.mean(), "episodes": (iteration + 1) * args.batch,
+                   **{f"learner/{k}": v for k, v in stats.items() if k not in ("return_mean", "return_std")}}
+        if (iteration + 1) % args.eval_every == 0 or iteration + 1 == iterations:
+            latest = evaluate(eval_env, policy)
+            eval_env.set_seed(args.seed + 1)
+            scalars.update({"eval/success_rate": latest["success_rate"], "eval/distance": latest["distance"]})
+        run.record(iteration, scalars)
+        if run.wants_video(iteration, iterations):
+            _log_swing(run, eval_env, latest["episodes"], iteration)
+        run.logger.log_histograms({"mean": search.mean}, iteration, prefix="search")
+    return run.finish({"success_rate": latest["success_rate"], "imitation_success_rate": before["success_rate"],
+                       "distance": latest["distance"], "imitation_distance": before["distance"],
+                       "episodes": iterations * args.batch, "eval_episodes": args.eval_episodes, "algo": args.algo})
+
+
+def _log_swing(run: Run, env, episodes, iteration: int) -> None:
+    """Joint-trajectory figure and a video of the first evaluation episode of the deterministic policy."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    q, q_ref = episodes["q"][0].cpu(), episodes["q_ref"][0].cpu()
+    t = torch.arange(q.shape[0]) * env.dt
+    figure, axes = plt.subplots(figsize=(6, 3.5))
+    for j in range(q.shape[1]):
+        axes.plot(t, q[:, j], color=f"C{j}", label=env.robot.joint_names[j])
+        axes.plot(t, q_ref[:, j], color=f"C{j}", linestyle=":")
+    axes.set(xlabel="t [s]", ylabel="q [rad]", title=f"swing after iteration {iteration} (dotted: DMP reference)")
+    axes.legend(fontsize=6, ncol=2)
+    run.logger.log_figure("swing/joints", figure, iteration)
+    qpos = torch.zeros(q.shape[0], env.model.nq, dtype=torch.float64)
+    qpos[:, env._qadr] = q.to(torch.float64)
+    ball = env._ball_q
+    qpos[:, ball:ball + 3] = episodes["ball_pos"][0].cpu().to(torch.float64)
+    qpos[:, ball + 3] = 1.0
+    frames = render_frames(env.model, qpos, width=320, height=240, camera="side", every=2)
+    if frames is not None:
+        run.logger.log_video("swing/video", frames, iteration, fps=50)
+
+
+if __name__ == "__main__":
+    main()
