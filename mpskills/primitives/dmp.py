@@ -50,6 +50,19 @@ def zero_order_hold(A: torch.Tensor, dt_over_tau: torch.Tensor) -> tuple[torch.T
     return expm[:2, :2], expm[:2, 2]
 
 
+def _kinematics(A: torch.Tensor, tau: torch.Tensor, y: torch.Tensor, z: torch.Tensor, u: torch.Tensor) -> tuple:
+    """Position, velocity and acceleration of the transformation system in the state `(y, z)` with input `u`:
+    `(y, z / tau, (alpha_z (beta_z (g - y) - z) + f + C) / tau^2)`, the last written `(A[1] . (y, z) + u) / tau^2`."""
+    return y, z / tau, (A[1, 0] * y + A[1, 1] * z + u) / tau**2
+
+
+def _check_shape(value: torch.Tensor, name: str, trailing: tuple) -> torch.Tensor:
+    """Raise a ValueError naming `name` unless `value` is `[*batch, *trailing]`."""
+    if value.dim() < len(trailing) or tuple(value.shape[value.dim() - len(trailing):]) != trailing:
+        raise ValueError(f"{name}: expected shape [*batch, {', '.join(map(str, trailing))}], got {tuple(value.shape)}")
+    return value
+
+
 _BLOCK = 16  # steps unrolled per matrix product when stepping with a coupling term
 
 
@@ -88,7 +101,8 @@ class DMP(nn.Module):
     continuous ODE), and the 2x2 linear system is integrated exactly (`zero_order_hold`). `vel[k] = z_k / tau`
     and `acc[k] = (alpha_z (beta_z (g - y_k) - z_k) + f_k + C_k) / tau^2` is the acceleration at the start of
     step k. Without coupling, the rollout is affine in `(w (g - y0), g, y0, yd0)`, so it is one matrix product
-    with a cached trajectory basis; with coupling it steps the same discrete system.
+    with a cached trajectory basis; with coupling it steps the same discrete system (16 steps unrolled into one
+    matrix product at a time, the state carried from block to block).
 
     Amplitude scaling (`amplitude_scaling=True`, the default) multiplies the forcing by `g - y0`; in a DoF where
     `|g - y0| <= min_amplitude` the forcing is left unscaled (factor 1) instead, both when imitating and when
@@ -159,9 +173,7 @@ class DMP(nn.Module):
     def _check_param(value, name: str, trailing: tuple, factory: dict) -> torch.Tensor:
         if value is None:
             return torch.zeros(trailing, **factory)
-        value = torch.as_tensor(value).detach().to(**factory)
-        if value.shape[value.dim() - len(trailing):] != trailing or value.dim() < len(trailing):
-            raise ValueError(f"{name}: expected shape [*batch, {', '.join(map(str, trailing))}], got {tuple(value.shape)}")
+        value = _check_shape(torch.as_tensor(value).detach().to(**factory), name, trailing)
         if not bool(torch.isfinite(value).all()):
             raise ValueError(f"{name}: expected finite values, got NaN or inf")
         return value.clone()
@@ -174,10 +186,7 @@ class DMP(nn.Module):
         return tau
 
     def _check_override(self, value, name: str, trailing: tuple) -> torch.Tensor:
-        value = torch.as_tensor(value, dtype=self.weights.dtype, device=self.weights.device)
-        if value.dim() < len(trailing) or value.shape[value.dim() - len(trailing):] != trailing:
-            raise ValueError(f"{name}: expected shape [*batch, {', '.join(map(str, trailing))}], got {tuple(value.shape)}")
-        return value
+        return _check_shape(torch.as_tensor(value, dtype=self.weights.dtype, device=self.weights.device), name, trailing)
 
     @staticmethod
     def _check_steps(n_steps, dt) -> tuple[int, float]:
@@ -283,9 +292,7 @@ class DMP(nn.Module):
         free = torch.stack([phis[:, :, 0], tau * phis[:, :, 1]], dim=-1)  # s_0 = (y0, tau yd0): [T, 2, 2]
         states = torch.cat([forced, free], dim=-1)  # [T, 2, P]
         inputs = torch.cat([inputs, torch.zeros(n_steps, 2, dtype=tau.dtype, device=tau.device)], dim=-1)
-        y, z = states[:, 0], states[:, 1]
-        acc = (A[1, 0] * y + A[1, 1] * z + inputs) / tau**2
-        return torch.stack([y, z / tau, acc])
+        return torch.stack(_kinematics(A, tau, states[:, 0], states[:, 1], inputs))
 
     def rollout(
         self,
@@ -358,7 +365,7 @@ class DMP(nn.Module):
             zs.append(z_block[:-1])
             y, z = y_block[-1], z_block[-1]
         y, z, inputs = (torch.cat(v).view(n_steps, *shape).movedim(0, -2) for v in (ys, zs, [inputs]))
-        return Trajectory(y, z / tau, (A[1, 0] * y + A[1, 1] * z + inputs) / tau**2)
+        return Trajectory(*_kinematics(A, tau, y, z, inputs))
 
     # ------------------------------------------------------------------ imitation
     @classmethod
