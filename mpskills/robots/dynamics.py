@@ -22,19 +22,34 @@ from typing import NamedTuple
 import numpy as np
 import torch
 
-from mpskills.robots.kinematics import cross, velocity_product_acceleration
+from mpskills.robots.kinematics import (
+    SpatialVector,
+    cross,
+    prefix_sum,
+    rotate,
+    skew,
+    suffix_sum,
+    velocity_product_acceleration,
+)
 
 
 class LinkInertials(NamedTuple):
     """Constant inertial parameters of the moving links, each in its own link (joint) frame.
 
     Shapes: ``mass [n]``, ``com [n, 3]`` (centre of mass), ``inertia [n, 3, 3]`` (rotational inertia about
-    the COM).
+    the COM), ``inertia_factor [n, 3, 3]`` (``L`` with ``L L^T = inertia``).
     """
 
     mass: torch.Tensor
     com: torch.Tensor
     inertia: torch.Tensor
+    inertia_factor: torch.Tensor
+
+    @classmethod
+    def from_parameters(cls, mass: torch.Tensor, com: torch.Tensor, inertia: torch.Tensor) -> "LinkInertials":
+        """From masses, COMs and (positive semi-definite) inertias; the factor by eigendecomposition."""
+        eigenvalues, eigenvectors = torch.linalg.eigh(inertia)
+        return cls(mass, com, inertia, eigenvectors * eigenvalues.clamp_min(0).sqrt().unsqueeze(-2))
 
     def to(self, dtype: torch.dtype, device: torch.device) -> "LinkInertials":
         """Copy in `dtype` on `device`."""
@@ -48,22 +63,15 @@ class SpatialInertia(NamedTuple):
     moment: torch.Tensor
     rotational: torch.Tensor
 
-    def apply(self, v: torch.Tensor) -> torch.Tensor:
-        """Momentum ``I v = [I_o w + h x u;  m u - h x w]`` of motion vectors ``v = [w; u]`` ``[n, *, 6]``."""
-        w, u = v[..., :3], v[..., 3:]
+    def apply(self, v: SpatialVector) -> SpatialVector:
+        """Momentum ``I v = [I_o w + h x u;  m u - h x w]`` of motion vectors ``v = [w; u]`` ``[n, *, 3]``."""
+        w, u = v
         angular = (self.rotational @ w.unsqueeze(-1)).squeeze(-1) + cross(self.moment, u)
-        return torch.cat([angular, self.mass.unsqueeze(-1) * u - cross(self.moment, w)], -1)
+        return SpatialVector(angular, self.mass.unsqueeze(-1) * u - cross(self.moment, w))
 
     def composite(self) -> "SpatialInertia":
         """Composite inertias ``I^c_i = sum_{j >= i} I_j`` of the subtrees of a chain."""
-        return SpatialInertia(*(_suffix_sum(x) for x in self))
-
-
-def _suffix_sum(x: torch.Tensor) -> torch.Tensor:
-    """``y_i = sum_{j >= i} x_j`` over the leading (link) dimension, as one product with a triangular matrix."""
-    n = x.shape[0]
-    upper = torch.ones(n, n, dtype=x.dtype, device=x.device).triu()
-    return (upper @ x.reshape(n, -1)).reshape(x.shape)
+        return SpatialInertia(*(suffix_sum(x) for x in self))
 
 
 def combine_inertials(mass: np.ndarray, com: np.ndarray, inertia: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
@@ -82,28 +90,30 @@ def combine_inertials(mass: np.ndarray, com: np.ndarray, inertia: np.ndarray) ->
 def spatial_inertia(links: LinkInertials, rot: torch.Tensor, pos: torch.Tensor) -> SpatialInertia:
     """Spatial inertias of the links about the base origin, from their poses.
 
-    ``c = p + R c_local``, ``I_c = R I_local R^T``, ``h = m c``, ``I_o = I_c + m (|c|^2 1 - c c^T)``.
+    ``c = p + R c_local``, ``h = m c``, ``I_o = R I_local R^T + m (|c|^2 1 - c c^T) = A A^T`` with
+    ``A = [R L,  sqrt(m) [c]x]`` (``L L^T = I_local``; ``[c]x [c]x^T = |c|^2 1 - c c^T``): one 3x6 product.
     Shapes: ``rot [n, B, 3, 3]``, ``pos [n, B, 3]`` -> parameters ``[n, B]``, ``[n, B, 3]``, ``[n, B, 3, 3]``.
     """
-    c = pos + (rot @ links.com[:, None, :, None]).squeeze(-1)
+    c = pos + rotate(rot, links.com.unsqueeze(-1)).squeeze(-1)
     m = links.mass[:, None]
-    shift = (c * c).sum(-1)[..., None, None] * torch.eye(3, dtype=c.dtype, device=c.device) - c.unsqueeze(-1) * c.unsqueeze(-2)
-    rotational = rot @ links.inertia[:, None] @ rot.transpose(-1, -2) + m[..., None, None] * shift
-    return SpatialInertia(m.expand(c.shape[:-1]), m.unsqueeze(-1) * c, rotational)
+    factor = torch.cat([rotate(rot, links.inertia_factor), m.sqrt()[..., None, None] * skew(c)], -1)
+    return SpatialInertia(m.expand(c.shape[:-1]), m.unsqueeze(-1) * c, factor @ factor.transpose(-1, -2))
 
 
-def composite_rigid_body(motion: torch.Tensor, inertia: SpatialInertia) -> torch.Tensor:
+def composite_rigid_body(motion: SpatialVector, inertia: SpatialInertia) -> torch.Tensor:
     """Joint-space inertia matrix ``M(q)`` by the composite-rigid-body algorithm (RBDA Table 6.2).
 
     ``F_j = I^c_j S_j``; ``M_ij = S_i^T F_j`` for ``i <= j``, ``M_ji = M_ij``.
-    Shapes: ``motion [n, B, 6]`` (S) -> ``[B, n, n]``.
+    Shapes: ``motion [n, B, 3]`` each (S) -> ``[B, n, n]``.
     """
-    force = inertia.composite().apply(motion)
-    upper = torch.triu(motion.transpose(0, 1) @ force.permute(1, 2, 0))  # (b, i, j) = S_i . F_j, for j >= i
-    return upper + torch.triu(upper, 1).transpose(-1, -2)
+    force = inertia.composite().apply(motion).cat()
+    products = motion.cat().transpose(0, 1) @ force.permute(1, 2, 0)  # (b, i, j) = S_i . F_j
+    n = products.shape[-1]
+    upper = torch.ones(n, n, dtype=torch.bool, device=products.device).triu()
+    return torch.where(upper, products, products.transpose(-1, -2))
 
 
-def recursive_newton_euler(motion: torch.Tensor, inertia: SpatialInertia, qd: torch.Tensor,
+def recursive_newton_euler(motion: SpatialVector, inertia: SpatialInertia, qd: torch.Tensor,
                            qdd: torch.Tensor | None, base_acc: torch.Tensor) -> torch.Tensor:
     """Joint forces ``tau = M(q) q'' + C(q, q') q' + g(q)`` by recursive Newton-Euler (RBDA Table 5.1).
 
@@ -111,15 +121,14 @@ def recursive_newton_euler(motion: torch.Tensor, inertia: SpatialInertia, qd: to
     ``a_i = a_0 + sum_{k<=i} (S_k q''_k + v_k x S_k q'_k)`` with ``a_0 = [0; -g]`` (gravity as a fictitious
     base acceleration); body forces ``f_i = I_i a_i + v_i x* I_i v_i``; backward pass (suffix sums):
     ``tau_i = S_i^T sum_{j>=i} f_j``. ``qdd=None`` gives the bias forces ``h(q, q')`` (MuJoCo's qfrc_bias).
-    Shapes: ``motion [n, B, 6]``, ``qd``/``qdd [B, n]``, ``base_acc [6]`` -> ``[B, n]``.
+    Shapes: ``motion [n, B, 3]`` each, ``qd``/``qdd [B, n]``, ``base_acc`` pair of ``[3]`` -> ``[B, n]``.
     """
     vel, acc = velocity_product_acceleration(motion, qd)
-    acc = acc + base_acc
+    acc = SpatialVector(acc.angular + base_acc.angular, acc.linear + base_acc.linear)
     if qdd is not None:
-        acc = acc + (motion * qdd.T.unsqueeze(-1)).cumsum(0)
-    momentum = inertia.apply(vel)
-    w, u = vel[..., :3], vel[..., 3:]
-    n, p = momentum[..., :3], momentum[..., 3:]
+        qdd = qdd.T.unsqueeze(-1)
+        acc = acc.plus(motion.map(lambda x: prefix_sum(x * qdd)))
+    (w, u), (n, p) = vel, inertia.apply(vel)
     # v x* (I v) = [w x n + u x p;  w x p]  (RBDA eq. 2.32)
-    force = inertia.apply(acc) + torch.cat([cross(w, n) + cross(u, p), cross(w, p)], -1)
-    return (motion * _suffix_sum(force)).sum(-1).T
+    force = inertia.apply(acc).plus(SpatialVector(cross(w, n) + cross(u, p), cross(w, p)))
+    return motion.dot(force.map(suffix_sum)).T

@@ -1,9 +1,9 @@
 """Batched serial-chain kinematics: link frames, joint motion subspaces, the geometric Jacobian and J'(q, q') q'.
 
-Everything is expressed in the base (root link) frame, spatial vectors in Plücker coordinates with the
-angular part first (Featherstone, "Rigid Body Dynamics Algorithms" (RBDA), 2008, ch. 2). Internally the
-link dimension comes FIRST (``[n_dofs, B, ...]``) so that a recursion over the links is a cumulative sum
-over contiguous slabs of the whole batch.
+Everything is expressed in the base (root link) frame, spatial vectors in Plücker coordinates, angular
+part first (Featherstone, "Rigid Body Dynamics Algorithms" (RBDA), 2008, ch. 2), kept as a pair of
+contiguous 3-vectors (:class:`SpatialVector`). Internally the link dimension comes FIRST (``[n, B, ...]``)
+so that a recursion over the links is one product with a triangular matrix for the whole batch.
 
 The same chain is also available as a pytorch-kinematics ``SerialChain`` (:func:`build_pk_chain`), assembled
 from the same yourdfpy parse in float64 (pytorch-kinematics' own URDF builder rounds every joint origin
@@ -31,19 +31,59 @@ def skew(v: torch.Tensor) -> torch.Tensor:
     return torch.stack([zero, -z, y, z, zero, -x, -y, x, zero], -1).unflatten(-1, (3, 3))
 
 
+def rotate(rot: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    """``R_i x_i`` for per-link constants `x`, as one matrix product per link over the whole batch.
+
+    Shapes: ``rot [n, B, 3, 3]``, ``x [n, 3, k]`` -> ``[n, B, 3, k]``.
+    """
+    n, batch = rot.shape[:2]
+    return (rot.reshape(n, batch * 3, 3) @ x).reshape(n, batch, 3, x.shape[-1])
+
+
 def cross(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """``a x b`` over the last dimension (3). Shapes broadcast: ``[*, 3]``."""
     return torch.linalg.cross(*torch.broadcast_tensors(a, b))
 
 
-def cross_motion(v: torch.Tensor, m: torch.Tensor) -> torch.Tensor:
-    """Spatial cross product of motion vectors, ``v x m`` (RBDA eq. 2.31).
+class SpatialVector(NamedTuple):
+    """A spatial (motion or force) vector ``[angular; linear]`` as two tensors ``[*, 3]``."""
 
-    ``v = [w; u]``: ``v x m = [w x m_w;  w x m_u + u x m_w]``. Shapes: ``[*, 6]`` and ``[*, 6]`` -> ``[*, 6]``.
-    """
-    w, u = v[..., :3], v[..., 3:]
-    mw, mu = m[..., :3], m[..., 3:]
-    return torch.cat([cross(w, mw), cross(w, mu) + cross(u, mw)], -1)
+    angular: torch.Tensor
+    linear: torch.Tensor
+
+    def map(self, fn) -> "SpatialVector":
+        """``fn`` applied to both parts."""
+        return SpatialVector(fn(self.angular), fn(self.linear))
+
+    def plus(self, other: "SpatialVector") -> "SpatialVector":
+        return SpatialVector(self.angular + other.angular, self.linear + other.linear)
+
+    def dot(self, other: "SpatialVector") -> torch.Tensor:
+        """Scalar product ``[*]`` (motion . force = power)."""
+        return (self.angular * other.angular).sum(-1) + (self.linear * other.linear).sum(-1)
+
+    def cat(self) -> torch.Tensor:
+        """The 6-vectors ``[*, 6]``."""
+        return torch.cat([self.angular, self.linear], -1)
+
+
+def cross_motion(v: SpatialVector, m: SpatialVector) -> SpatialVector:
+    """Spatial cross product of motion vectors, ``v x m = [w x m_w;  w x m_u + u x m_w]`` for ``v = [w; u]`` (RBDA eq. 2.31)."""
+    return SpatialVector(cross(v.angular, m.angular), cross(v.angular, m.linear) + cross(v.linear, m.angular))
+
+
+def prefix_sum(x: torch.Tensor) -> torch.Tensor:
+    """``y_i = sum_{k <= i} x_k`` over the leading (link) dimension: one product with a triangular matrix."""
+    n = x.shape[0]
+    lower = torch.ones(n, n, dtype=x.dtype, device=x.device).tril()
+    return (lower @ x.reshape(n, -1)).reshape(x.shape)
+
+
+def suffix_sum(x: torch.Tensor) -> torch.Tensor:
+    """``y_i = sum_{k >= i} x_k`` over the leading (link) dimension: one product with a triangular matrix."""
+    n = x.shape[0]
+    upper = torch.ones(n, n, dtype=x.dtype, device=x.device).triu()
+    return (upper @ x.reshape(n, -1)).reshape(x.shape)
 
 
 class ChainConstants(NamedTuple):
@@ -96,11 +136,15 @@ def link_frames(chain: ChainConstants, q: torch.Tensor) -> tuple[torch.Tensor, t
     ``pos [n, B, 3]``.
     """
     qt = q.T.unsqueeze(-1)  # [n, B, 1]
-    revolute = chain.revolute[:, None, None]
-    angle = torch.where(revolute, qt, torch.zeros_like(qt)).unsqueeze(-1)
-    local_rot = chain.rot0[:, None] + angle.sin() * chain.k1[:, None] + (1 - angle.cos()) * chain.k2[:, None]
-    slide = torch.where(revolute, torch.zeros_like(qt), qt)
-    local_pos = chain.trans0[:, None] + slide * (chain.rot0 @ chain.axis.unsqueeze(-1)).squeeze(-1)[:, None]
+    if bool(chain.revolute.all()):
+        angle, local_pos = qt.unsqueeze(-1), chain.trans0[:, None].expand(-1, q.shape[0], -1)
+    else:
+        revolute = chain.revolute[:, None, None]
+        angle = torch.where(revolute, qt, torch.zeros_like(qt)).unsqueeze(-1)
+        slide = torch.where(revolute, torch.zeros_like(qt), qt)
+        local_pos = chain.trans0[:, None] + slide * (chain.rot0 @ chain.axis.unsqueeze(-1)).squeeze(-1)[:, None]
+    local_rot = torch.addcmul(torch.addcmul(chain.rot0[:, None], angle.sin(), chain.k1[:, None]),
+                              1 - angle.cos(), chain.k2[:, None])
     rot, pos = [local_rot[0]], [local_pos[0]]
     for i in range(1, len(chain.axis)):
         pos.append(pos[-1] + (rot[-1] @ local_pos[i].unsqueeze(-1)).squeeze(-1))
@@ -108,49 +152,48 @@ def link_frames(chain: ChainConstants, q: torch.Tensor) -> tuple[torch.Tensor, t
     return torch.stack(rot), torch.stack(pos)
 
 
-def motion_subspace(chain: ChainConstants, rot: torch.Tensor, pos: torch.Tensor) -> torch.Tensor:
+def motion_subspace(chain: ChainConstants, rot: torch.Tensor, pos: torch.Tensor) -> SpatialVector:
     """Joint motion subspaces ``S_i`` in base coordinates.
 
     Revolute joint with base-frame axis ``z_i = R_i a_i`` through ``p_i``: ``S_i = [z_i; p_i x z_i]``;
-    prismatic: ``S_i = [0; z_i]``. Shapes: ``rot [n, B, 3, 3]``, ``pos [n, B, 3]`` -> ``[n, B, 6]``.
+    prismatic: ``S_i = [0; z_i]``. Shapes: ``rot [n, B, 3, 3]``, ``pos [n, B, 3]`` -> ``[n, B, 3]`` each.
     """
-    z = (rot @ chain.axis[:, None, :, None]).squeeze(-1)
+    z = rotate(rot, chain.axis.unsqueeze(-1)).squeeze(-1)
+    if bool(chain.revolute.all()):
+        return SpatialVector(z, cross(pos, z))
     revolute = chain.revolute[:, None, None]
-    angular = torch.where(revolute, z, torch.zeros_like(z))
-    linear = torch.where(revolute, cross(pos, z), z)
-    return torch.cat([angular, linear], -1)
+    return SpatialVector(torch.where(revolute, z, torch.zeros_like(z)), torch.where(revolute, cross(pos, z), z))
 
 
-def velocity_product_acceleration(motion: torch.Tensor, qd: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+def velocity_product_acceleration(motion: SpatialVector, qd: torch.Tensor) -> tuple[SpatialVector, SpatialVector]:
     """Link spatial velocities and the accelerations they cause at ``q'' = 0`` (RBDA Table 5.1, forward pass).
 
     ``v_i = sum_{k<=i} S_k q'_k``, ``c_i = sum_{k<=i} v_k x S_k q'_k`` (``S_k' = v_k x S_k``).
-    Shapes: ``motion [n, B, 6]``, ``qd [B, n]`` -> ``(v [n, B, 6], c [n, B, 6])``.
+    Shapes: ``motion [n, B, 3]`` each, ``qd [B, n]`` -> ``(v, c)``, ``[n, B, 3]`` each.
     """
-    joint_vel = motion * qd.T.unsqueeze(-1)
-    vel = joint_vel.cumsum(0)
-    return vel, cross_motion(vel, joint_vel).cumsum(0)
+    qd = qd.T.unsqueeze(-1)
+    joint_vel = motion.map(lambda x: x * qd)
+    vel = joint_vel.map(prefix_sum)
+    return vel, cross_motion(vel, joint_vel).map(prefix_sum)
 
 
-def point_jacobian(motion: torch.Tensor, point: torch.Tensor) -> torch.Tensor:
+def point_jacobian(motion: SpatialVector, point: torch.Tensor) -> torch.Tensor:
     """Geometric Jacobian ``[x'; w] = J q'`` of a point fixed to the last link, linear rows first.
 
     Column i: ``[u_i + w_i x p; w_i]`` for ``S_i = [w_i; u_i]`` (revolute: ``z_i x (p - p_i)``).
-    Shapes: ``motion [n, B, 6]``, ``point [B, 3]`` -> ``[B, 6, n]``.
+    Shapes: ``motion [n, B, 3]`` each, ``point [B, 3]`` -> ``[B, 6, n]``.
     """
-    w, u = motion[..., :3], motion[..., 3:]
+    w, u = motion
     return torch.cat([u + cross(w, point), w], -1).permute(1, 2, 0)
 
 
-def point_acceleration(vel: torch.Tensor, acc: torch.Tensor, point: torch.Tensor) -> torch.Tensor:
+def point_acceleration(vel: SpatialVector, acc: SpatialVector, point: torch.Tensor) -> torch.Tensor:
     """Classical acceleration ``[x''; w']`` of a point fixed to a body with spatial velocity/acceleration.
 
     ``v = [w; u]``, ``a = [w'; u']``: ``x' = u + w x p``, ``x'' = u' + w' x p + w x x'`` (RBDA sec. 2.11).
-    With ``a`` the velocity-product acceleration this is ``J'(q, q') q'``. Shapes: ``[B, 6]``, ``[B, 6]``,
-    ``[B, 3]`` -> ``[B, 6]``.
+    With ``a`` the velocity-product acceleration this is ``J'(q, q') q'``. Shapes: ``[B, 3]`` each -> ``[B, 6]``.
     """
-    w, u = vel[..., :3], vel[..., 3:]
-    dw, du = acc[..., :3], acc[..., 3:]
+    (w, u), (dw, du) = vel, acc
     return torch.cat([du + cross(dw, point) + cross(w, u + cross(w, point)), dw], -1)
 
 

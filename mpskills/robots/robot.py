@@ -25,6 +25,7 @@ from mpskills.robots.dynamics import (
 )
 from mpskills.robots.kinematics import (
     ChainConstants,
+    SpatialVector,
     build_pk_chain,
     link_frames,
     motion_subspace,
@@ -197,7 +198,7 @@ class Robot:
                                  "expected mass and inertia on every link a joint moves")
             mass, com, inertia = (np.stack(x) for x in zip(*bodies[name]))
             merged.append(combine_inertials(mass.astype(np.float64), com, inertia))
-        return LinkInertials(*(torch.as_tensor(np.stack(x), dtype=torch.float64) for x in zip(*merged)))
+        return LinkInertials.from_parameters(*(torch.as_tensor(np.stack(x), dtype=torch.float64) for x in zip(*merged)))
 
     # ---------------------------------------------------------------- input handling
     def _flat(self, x: torch.Tensor, name: str) -> torch.Tensor:
@@ -234,8 +235,8 @@ class Robot:
                 dtype=dtype, device=device)
         return self._pk_chains[key]
 
-    def _frames(self, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Moving-link rotations ``[n, B, 3, 3]``, positions ``[n, B, 3]`` and motion subspaces ``[n, B, 6]``."""
+    def _frames(self, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, SpatialVector]:
+        """Moving-link rotations ``[n, B, 3, 3]``, positions ``[n, B, 3]`` and motion subspaces ``[n, B, 3]`` x 2."""
         chain = self.constants(q.dtype, q.device)[0]
         rot, pos = link_frames(chain, q)
         return rot, pos, motion_subspace(chain, rot, pos)
@@ -275,7 +276,7 @@ class Robot:
         vel, acc = velocity_product_acceleration(motion, qd_flat)
         batch = q.shape[:-1]
         return (point_jacobian(motion, point).reshape(*batch, 6, self.n_dofs),
-                point_acceleration(vel[-1], acc[-1], point).reshape(*batch, 6))
+                point_acceleration(vel.map(lambda x: x[-1]), acc.map(lambda x: x[-1]), point).reshape(*batch, 6))
 
     def jacobian_dot_qdot(self, q: torch.Tensor, qd: torch.Tensor) -> torch.Tensor:
         """``J'(q, q') q'``, the end-effector acceleration at ``q'' = 0`` (linear first). ``[*batch, 6]``."""
@@ -283,14 +284,14 @@ class Robot:
 
     # ---------------------------------------------------------------- dynamics
     def _spatial(self, q: torch.Tensor):
-        """Motion subspaces ``S [n, B, 6]`` and link spatial inertias about the base origin."""
+        """Motion subspaces ``S`` and link spatial inertias about the base origin, link-first."""
         rot, pos, motion = self._frames(q)
         return motion, spatial_inertia(self.constants(q.dtype, q.device)[1], rot, pos)
 
     def _base_acceleration(self, like: torch.Tensor) -> torch.Tensor:
-        """``a_0 = [0; -g]``: gravity as an upward acceleration of the base. ``[6]``."""
-        return torch.cat([torch.zeros(3, dtype=like.dtype, device=like.device),
-                          -self.gravity.to(dtype=like.dtype, device=like.device)])
+        """``a_0 = [0; -g]``: gravity as an upward acceleration of the base, a pair of ``[3]``."""
+        return SpatialVector(torch.zeros(3, dtype=like.dtype, device=like.device),
+                             -self.gravity.to(dtype=like.dtype, device=like.device))
 
     def mass_matrix(self, q: torch.Tensor) -> torch.Tensor:
         """Joint-space inertia ``M(q)`` (= MuJoCo ``mj_fullM``) by the composite-rigid-body algorithm. ``[*batch, n, n]``."""
