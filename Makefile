@@ -20,7 +20,11 @@ test: venv
 	$(BIN)/python -m pytest -q
 
 train: venv
-	@echo "make train: not yet available (the training issue has not landed)"
+	@logdir=runs/tball/$$(date +%Y%m%d-%H%M%S); \
+	echo "== T-ball on arm7: imitation of the shipped swing, then eNAC (train/tball.py, default budget)"; \
+	echo "   TensorBoard logs and checkpoints: $$logdir"; \
+	echo "   watch them with:  $(BIN)/tensorboard --logdir runs"; \
+	$(BIN)/python train/tball.py --logdir $$logdir
 
 bench: venv
 	$(BIN)/pip install -q -e '.[bench]'

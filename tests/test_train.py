@@ -104,3 +104,20 @@ def test_cli_validation_and_json_line(tmp_path, capsys):
     last = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert set(last) == {"loss", "wall_s", "logdir"} and last["logdir"] == str(tmp_path)
     assert json.loads((tmp_path / "summary.json").read_text())["loss"] == last["loss"]
+
+
+def test_tball_script_end_to_end_and_resume(tmp_path):
+    """train/tball.py on a tiny budget; a run cut after one iteration and resumed equals the uninterrupted one."""
+    from train import tball
+
+    tiny = ["--batch", "3", "--eval-episodes", "2", "--eval-every", "1", "--n-basis", "4", "--no-progress",
+            "--checkpoint-every", "1", "--video-every", "-1", "--horizon", "8"]
+    full = tball.main(tiny + ["--episodes", "6", "--logdir", str(tmp_path / "full"), "--json"])
+    assert set(full) >= {"success_rate", "imitation_success_rate", "episodes", "wall_s", "distance"}
+    assert full["episodes"] == 6 and 0 <= full["success_rate"] <= 1
+    tball.main(tiny + ["--episodes", "3", "--logdir", str(tmp_path / "cut")])
+    resumed = tball.main(tiny + ["--episodes", "6", "--resume", str(tmp_path / "cut")])
+    assert resumed["success_rate"] == full["success_rate"] and resumed["distance"] == full["distance"]
+    for tag in ("return/mean", "eval/success_rate", "eval/distance"):
+        assert _scalars(tmp_path / "cut", tag) == _scalars(tmp_path / "full", tag)
+    assert sorted(_scalars(tmp_path / "full", "return/mean")) == [0, 1]

@@ -31,6 +31,7 @@ from mpskills.logging import render_frames
 from mpskills.policies import GaussianSearch
 from mpskills.policies.dmp_policy import DMPPolicy
 from mpskills.primitives import DMP
+from mpskills.robots import Robot
 from mpskills.sim import load_swing_demo, make_env
 from train.common import Run, make_parser, seed_everything
 
@@ -52,9 +53,11 @@ def build_parser():
                         help="start perturbations the deterministic policy is evaluated on (default 50)")
     parser.add_argument("--eval-every", type=int, default=2, help="evaluate every N iterations and at the end")
     parser.add_argument("--n-basis", type=int, default=8, help="basis functions per joint (default 8)")
-    parser.add_argument("--sigma-q", type=float, default=0.03,
-                        help="exploration scale in joint radians per basis function (default 0.03)")
-    parser.add_argument("--kl-bound", type=float, default=0.2, help="KL bound of the gradient steps (default 0.2)")
+    parser.add_argument("--sigma-q", type=float, default=0.05,
+                        help="exploration scale in joint radians per basis function (default 0.05)")
+    parser.add_argument("--horizon", type=int, default=120,
+                        help="control steps of 10 ms per episode (default 120: the swing and the hit)")
+    parser.add_argument("--kl-bound", type=float, default=2.0, help="KL bound of the gradient steps (default 2.0)")
     return parser
 
 
@@ -78,8 +81,10 @@ def main(argv=None) -> dict:
     seed_everything(args.seed)
     device = args.device
     demo = load_swing_demo()
-    env = make_env("tball", robot="arm7", num_envs=args.batch, device=device, seed=args.seed)
-    eval_env = make_env("tball", robot="arm7", num_envs=args.eval_episodes, device=device, seed=args.seed + 1)
+    robot = Robot.load("arm7")
+    env = make_env("tball", robot=robot, num_envs=args.batch, device=device, seed=args.seed, horizon=args.horizon)
+    eval_env = make_env("tball", robot=robot, num_envs=args.eval_episodes, device=device, seed=args.seed + 1,
+                        horizon=args.horizon)
     dmp = DMP.from_demonstration(demo["q"].to(device), demo["dt"], n_basis=args.n_basis)
     controller = ComputedTorqueController(env.robot, kp=400.0, kd=40.0).to(device)
     generator = torch.Generator(device=device).manual_seed(args.seed)
@@ -93,7 +98,8 @@ def main(argv=None) -> dict:
         stateful["learner"] = learner
     run = Run(args, "tball", stateful=stateful, generators={"exploration": generator, "starts": env._generator},
               config={"algo": args.algo, "batch": args.batch, "n_basis": args.n_basis, "sigma_q": args.sigma_q,
-                      "kl_bound": args.kl_bound, "eval_episodes": args.eval_episodes})
+                      "kl_bound": args.kl_bound, "eval_episodes": args.eval_episodes,
+                      "horizon": args.horizon})
 
     before = evaluate(eval_env, imitation)
     eval_env.set_seed(args.seed + 1)  # every evaluation sees the same start perturbations
@@ -116,9 +122,15 @@ def main(argv=None) -> dict:
         if run.wants_video(iteration, iterations):
             _log_swing(run, eval_env, latest["episodes"], iteration)
         run.logger.log_histograms({"mean": search.mean}, iteration, prefix="search")
-    return run.finish({"success_rate": latest["success_rate"], "imitation_success_rate": before["success_rate"],
-                       "distance": latest["distance"], "imitation_distance": before["distance"],
-                       "episodes": iterations * args.batch, "eval_episodes": args.eval_episodes, "algo": args.algo})
+    result = run.finish({"success_rate": latest["success_rate"], "imitation_success_rate": before["success_rate"],
+                         "distance": latest["distance"], "imitation_distance": before["distance"],
+                         "episodes": iterations * args.batch, "eval_episodes": args.eval_episodes,
+                         "algo": args.algo})
+    if not args.json:
+        print(f"T-ball success rate of the deterministic policy over {args.eval_episodes} tee positions: "
+              f"imitation {before['success_rate']:.0%} -> after {result['episodes']} {args.algo} episodes "
+              f"{latest['success_rate']:.0%} (mean flight {before['distance']:.2f} m -> {latest['distance']:.2f} m)")
+    return result
 
 
 def _log_swing(run: Run, env, episodes, iteration: int) -> None:
