@@ -111,7 +111,7 @@ def test_tball_script_end_to_end_and_resume(tmp_path):
     from train import tball
 
     tiny = ["--batch", "3", "--eval-episodes", "2", "--eval-every", "1", "--n-basis", "4", "--no-progress",
-            "--checkpoint-every", "1", "--video-every", "-1", "--horizon", "8"]
+            "--checkpoint-every", "1", "--horizon", "8"]
     full = tball.main(tiny + ["--episodes", "6", "--logdir", str(tmp_path / "full"), "--json"])
     assert set(full) >= {"success_rate", "imitation_success_rate", "episodes", "wall_s", "distance"}
     assert full["episodes"] == 6 and 0 <= full["success_rate"] <= 1
@@ -121,3 +121,8 @@ def test_tball_script_end_to_end_and_resume(tmp_path):
     for tag in ("return/mean", "eval/success_rate", "eval/distance"):
         assert _scalars(tmp_path / "cut", tag) == _scalars(tmp_path / "full", tag)
     assert sorted(_scalars(tmp_path / "full", "return/mean")) == [0, 1]
+    events = EventAccumulator(str(tmp_path / "full"), size_guidance={"images": 0})
+    events.Reload()
+    assert "swing/joints" in events.Tags()["images"]  # the trajectory figure; the video needs offscreen GL
+    if "swing/video" in events.Tags()["images"]:
+        assert events.Images("swing/video")[-1].encoded_image_string[:6] == b"GIF89a"
