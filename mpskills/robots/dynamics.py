@@ -4,7 +4,7 @@ All spatial quantities are in the base frame (Plücker coordinates, angular part
 "Rigid Body Dynamics Algorithms" (RBDA), 2008). In one common frame the recursions of the
 composite-rigid-body algorithm (RBDA Table 6.2) and of recursive Newton-Euler (RBDA Table 5.1) are
 prefix/suffix sums over the links, so nothing loops over the batch and only forward kinematics loops
-over the links. Link-first layout ``[n, B, ...]`` as in :mod:`mpskills.robots.kinematics`.
+over the links. Layout as in :mod:`mpskills.robots.kinematics`: links first, batch last (``[n, 3, B]``).
 
 A spatial inertia about the base origin is kept in its three parameters ``(m, h, I_o)`` with ``h = m c``
 the first mass moment and ``I_o = I_c + m (|c|^2 1 - c c^T)`` the rotational inertia about the origin:
@@ -25,10 +25,11 @@ import torch
 from mpskills.robots.kinematics import (
     SpatialVector,
     cross,
+    matmul_transposed,
+    matvec,
     prefix_sum,
-    rotate,
-    skew,
     suffix_sum,
+    times_constant,
     velocity_product_acceleration,
 )
 
@@ -37,19 +38,12 @@ class LinkInertials(NamedTuple):
     """Constant inertial parameters of the moving links, each in its own link (joint) frame.
 
     Shapes: ``mass [n]``, ``com [n, 3]`` (centre of mass), ``inertia [n, 3, 3]`` (rotational inertia about
-    the COM), ``inertia_factor [n, 3, 3]`` (``L`` with ``L L^T = inertia``).
+    the COM).
     """
 
     mass: torch.Tensor
     com: torch.Tensor
     inertia: torch.Tensor
-    inertia_factor: torch.Tensor
-
-    @classmethod
-    def from_parameters(cls, mass: torch.Tensor, com: torch.Tensor, inertia: torch.Tensor) -> "LinkInertials":
-        """From masses, COMs and (positive semi-definite) inertias; the factor by eigendecomposition."""
-        eigenvalues, eigenvectors = torch.linalg.eigh(inertia)
-        return cls(mass, com, inertia, eigenvectors * eigenvalues.clamp_min(0).sqrt().unsqueeze(-2))
 
     def to(self, dtype: torch.dtype, device: torch.device) -> "LinkInertials":
         """Copy in `dtype` on `device`."""
@@ -57,17 +51,16 @@ class LinkInertials(NamedTuple):
 
 
 class SpatialInertia(NamedTuple):
-    """Spatial inertias about the base origin as ``(m [n, *], h [n, *, 3], I_o [n, *, 3, 3])`` (see module doc)."""
+    """Spatial inertias about the base origin as ``(m [n, 1, 1], h [n, 3, B], I_o [n, 3, 3, B])`` (see module doc)."""
 
     mass: torch.Tensor
     moment: torch.Tensor
     rotational: torch.Tensor
 
     def apply(self, v: SpatialVector) -> SpatialVector:
-        """Momentum ``I v = [I_o w + h x u;  m u - h x w]`` of motion vectors ``v = [w; u]`` ``[n, *, 3]``."""
+        """Momentum ``I v = [I_o w + h x u;  m u - h x w]`` of motion vectors ``v = [w; u]`` ``[n, 3, B]``."""
         w, u = v
-        angular = (self.rotational @ w.unsqueeze(-1)).squeeze(-1) + cross(self.moment, u)
-        return SpatialVector(angular, self.mass.unsqueeze(-1) * u - cross(self.moment, w))
+        return SpatialVector(matvec(self.rotational, w) + cross(self.moment, u), self.mass * u - cross(self.moment, w))
 
     def composite(self) -> "SpatialInertia":
         """Composite inertias ``I^c_i = sum_{j >= i} I_j`` of the subtrees of a chain."""
@@ -90,27 +83,28 @@ def combine_inertials(mass: np.ndarray, com: np.ndarray, inertia: np.ndarray) ->
 def spatial_inertia(links: LinkInertials, rot: torch.Tensor, pos: torch.Tensor) -> SpatialInertia:
     """Spatial inertias of the links about the base origin, from their poses.
 
-    ``c = p + R c_local``, ``h = m c``, ``I_o = R I_local R^T + m (|c|^2 1 - c c^T) = A A^T`` with
-    ``A = [R L,  sqrt(m) [c]x]`` (``L L^T = I_local``; ``[c]x [c]x^T = |c|^2 1 - c c^T``): one 3x6 product.
-    Shapes: ``rot [n, B, 3, 3]``, ``pos [n, B, 3]`` -> parameters ``[n, B]``, ``[n, B, 3]``, ``[n, B, 3, 3]``.
+    ``c = p + R c_local``, ``h = m c``, ``I_o = R I_local R^T + m (|c|^2 1 - c c^T)`` (parallel axes).
+    Shapes: ``rot [n, 3, 3, B]``, ``pos [n, 3, B]`` -> ``m [n, 1, 1]``, ``h [n, 3, B]``, ``I_o [n, 3, 3, B]``.
     """
-    c = pos + rotate(rot, links.com.unsqueeze(-1)).squeeze(-1)
-    m = links.mass[:, None]
-    factor = torch.cat([rotate(rot, links.inertia_factor), m.sqrt()[..., None, None] * skew(c)], -1)
-    return SpatialInertia(m.expand(c.shape[:-1]), m.unsqueeze(-1) * c, factor @ factor.transpose(-1, -2))
+    c = pos + times_constant(rot, links.com.unsqueeze(-1)).squeeze(-2)
+    m = links.mass[:, None, None]
+    eye = torch.eye(3, dtype=c.dtype, device=c.device).unsqueeze(-1)
+    shift = (c * c).sum(-2, keepdim=True).unsqueeze(-2) * eye - c.unsqueeze(-2) * c.unsqueeze(-3)
+    rotational = matmul_transposed(times_constant(rot, links.inertia), rot) + m.unsqueeze(-1) * shift
+    return SpatialInertia(m, m * c, rotational)
 
 
 def composite_rigid_body(motion: SpatialVector, inertia: SpatialInertia) -> torch.Tensor:
     """Joint-space inertia matrix ``M(q)`` by the composite-rigid-body algorithm (RBDA Table 6.2).
 
     ``F_j = I^c_j S_j``; ``M_ij = S_i^T F_j`` for ``i <= j``, ``M_ji = M_ij``.
-    Shapes: ``motion [n, B, 3]`` each (S) -> ``[B, n, n]``.
+    Shapes: ``motion [n, 3, B]`` each (S) -> ``[B, n, n]`` (batch-first).
     """
     force = inertia.composite().apply(motion).cat()
-    products = motion.cat().transpose(0, 1) @ force.permute(1, 2, 0)  # (b, i, j) = S_i . F_j
-    n = products.shape[-1]
-    upper = torch.ones(n, n, dtype=torch.bool, device=products.device).triu()
-    return torch.where(upper, products, products.transpose(-1, -2))
+    products = (motion.cat().unsqueeze(1) * force.unsqueeze(0)).sum(2)  # (i, j, b) = S_i . F_j
+    n = products.shape[0]
+    upper = torch.ones(n, n, dtype=torch.bool, device=products.device).triu().unsqueeze(-1)
+    return torch.where(upper, products, products.transpose(0, 1)).permute(2, 0, 1)
 
 
 def recursive_newton_euler(motion: SpatialVector, inertia: SpatialInertia, qd: torch.Tensor,
@@ -121,12 +115,12 @@ def recursive_newton_euler(motion: SpatialVector, inertia: SpatialInertia, qd: t
     ``a_i = a_0 + sum_{k<=i} (S_k q''_k + v_k x S_k q'_k)`` with ``a_0 = [0; -g]`` (gravity as a fictitious
     base acceleration); body forces ``f_i = I_i a_i + v_i x* I_i v_i``; backward pass (suffix sums):
     ``tau_i = S_i^T sum_{j>=i} f_j``. ``qdd=None`` gives the bias forces ``h(q, q')`` (MuJoCo's qfrc_bias).
-    Shapes: ``motion [n, B, 3]`` each, ``qd``/``qdd [B, n]``, ``base_acc`` pair of ``[3]`` -> ``[B, n]``.
+    Shapes: ``motion [n, 3, B]`` each, ``qd``/``qdd [B, n]``, ``base_acc`` pair of ``[3, 1]`` -> ``[B, n]``.
     """
     vel, acc = velocity_product_acceleration(motion, qd)
     acc = SpatialVector(acc.angular + base_acc.angular, acc.linear + base_acc.linear)
     if qdd is not None:
-        qdd = qdd.T.unsqueeze(-1)
+        qdd = qdd.T.unsqueeze(1)
         acc = acc.plus(motion.map(lambda x: prefix_sum(x * qdd)))
     (w, u), (n, p) = vel, inertia.apply(vel)
     # v x* (I v) = [w x n + u x p;  w x p]  (RBDA eq. 2.32)

@@ -2,14 +2,18 @@
 
 Everything is expressed in the base (root link) frame, spatial vectors in Plücker coordinates, angular
 part first (Featherstone, "Rigid Body Dynamics Algorithms" (RBDA), 2008, ch. 2), kept as a pair of
-contiguous 3-vectors (:class:`SpatialVector`). Internally the link dimension comes FIRST (``[n, B, ...]``)
-so that a recursion over the links is one product with a triangular matrix for the whole batch.
+3-vectors (:class:`SpatialVector`).
+
+Internal layout, chosen for speed on batched CPU queries: the link dimension first and the batch LAST,
+vectors ``[n, 3, B]`` and matrices ``[n, 3, 3, B]``. Every small-matrix operation is then a few
+elementwise operations over contiguous slabs of the whole batch (:func:`cross`, :func:`matvec`,
+:func:`matmul`), and a recursion over the links a product with a triangular matrix (:func:`prefix_sum`).
 
 The same chain is also available as a pytorch-kinematics ``SerialChain`` (:func:`build_pk_chain`), assembled
 from the same yourdfpy parse in float64 (pytorch-kinematics' own URDF builder rounds every joint origin
 through float32, ~1e-7, and its MJCF parser does not handle MuJoCo 4). It is the reference the tests check
-this module against; the hand-written chain below is what :class:`~mpskills.robots.Robot` uses because it is
-about ten times faster on batched CPU queries (see ``benchmarks/robots.py``).
+this module against; :class:`~mpskills.robots.Robot` uses this module because it is several times faster
+(see ``benchmarks/robots.py``).
 """
 
 from __future__ import annotations
@@ -25,28 +29,44 @@ _PK_JOINT_TYPE = {"revolute": "revolute", "continuous": "revolute", "prismatic":
 
 
 def skew(v: torch.Tensor) -> torch.Tensor:
-    """Cross-product matrix ``[v]x`` with ``[v]x w = v x w``. Shapes: ``v [*, 3]`` -> ``[*, 3, 3]``."""
+    """Cross-product matrix ``[v]x`` with ``[v]x w = v x w``, batch-first. Shapes: ``v [*, 3]`` -> ``[*, 3, 3]``."""
     zero = torch.zeros_like(v[..., 0])
     x, y, z = v.unbind(-1)
     return torch.stack([zero, -z, y, z, zero, -x, -y, x, zero], -1).unflatten(-1, (3, 3))
 
 
-def rotate(rot: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
-    """``R_i x_i`` for per-link constants `x`, as one matrix product per link over the whole batch.
-
-    Shapes: ``rot [n, B, 3, 3]``, ``x [n, 3, k]`` -> ``[n, B, 3, k]``.
-    """
-    n, batch = rot.shape[:2]
-    return (rot.reshape(n, batch * 3, 3) @ x).reshape(n, batch, 3, x.shape[-1])
-
-
 def cross(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """``a x b`` over the last dimension (3). Shapes broadcast: ``[*, 3]``."""
-    return torch.linalg.cross(*torch.broadcast_tensors(a, b))
+    """``a x b`` of batch-last vectors. Shapes broadcast: ``[*, 3, B]``."""
+    a0, a1, a2 = a.unbind(-2)
+    b0, b1, b2 = b.unbind(-2)
+    return torch.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], -2)
+
+
+def matvec(m: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    """``M v`` of batch-last matrices and vectors. Shapes broadcast: ``[*, r, c, B]``, ``[*, c, B]`` -> ``[*, r, B]``."""
+    return (m * v.unsqueeze(-3)).sum(-2)
+
+
+def matmul(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """``A B`` of batch-last matrices. Shapes broadcast: ``[*, r, k, B]``, ``[*, k, c, B]`` -> ``[*, r, c, B]``."""
+    return (a.unsqueeze(-2) * b.unsqueeze(-4)).sum(-3)
+
+
+def matmul_transposed(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """``A B^T`` of batch-last matrices. Shapes broadcast: ``[*, r, k, B]``, ``[*, c, k, B]`` -> ``[*, r, c, B]``."""
+    return (a.unsqueeze(-3) * b.unsqueeze(-4)).sum(-2)
+
+
+def times_constant(m: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
+    """``M_i C_i`` of batch-last matrices and per-link constants, as one small GEMM per link and row.
+
+    Shapes: ``m [n, r, k, B]``, ``c [n, k, j]`` -> ``[n, r, j, B]``.
+    """
+    return c.transpose(-1, -2).unsqueeze(1) @ m
 
 
 class SpatialVector(NamedTuple):
-    """A spatial (motion or force) vector ``[angular; linear]`` as two tensors ``[*, 3]``."""
+    """A spatial (motion or force) vector ``[angular; linear]`` as two batch-last tensors ``[*, 3, B]``."""
 
     angular: torch.Tensor
     linear: torch.Tensor
@@ -59,12 +79,12 @@ class SpatialVector(NamedTuple):
         return SpatialVector(self.angular + other.angular, self.linear + other.linear)
 
     def dot(self, other: "SpatialVector") -> torch.Tensor:
-        """Scalar product ``[*]`` (motion . force = power)."""
-        return (self.angular * other.angular).sum(-1) + (self.linear * other.linear).sum(-1)
+        """Scalar product ``[*, B]`` (motion . force = power)."""
+        return (self.angular * other.angular).sum(-2) + (self.linear * other.linear).sum(-2)
 
     def cat(self) -> torch.Tensor:
-        """The 6-vectors ``[*, 6]``."""
-        return torch.cat([self.angular, self.linear], -1)
+        """The 6-vectors ``[*, 6, B]``."""
+        return torch.cat([self.angular, self.linear], -2)
 
 
 def cross_motion(v: SpatialVector, m: SpatialVector) -> SpatialVector:
@@ -87,7 +107,7 @@ def suffix_sum(x: torch.Tensor) -> torch.Tensor:
 
 
 class ChainConstants(NamedTuple):
-    """Constant geometry of a serial chain of ``n`` movable joints, link-first.
+    """Constant geometry of a serial chain of ``n`` movable joints (batch-first ``[n, ...]`` constants).
 
     ``rot0 [n, 3, 3]``, ``trans0 [n, 3]``: pose of joint frame i at ``q_i = 0`` in the frame of moving link
     i-1 (the base for i = 0), fixed joints in between folded in; ``axis [n, 3]``: unit joint axis in joint
@@ -132,23 +152,24 @@ def link_frames(chain: ChainConstants, q: torch.Tensor) -> tuple[torch.Tensor, t
     """Poses of the moving links (joint frames) in the base frame by forward recursion over the links.
 
     ``R_i = R_{i-1} rot0_i R(a_i, q_i)``, ``p_i = p_{i-1} + R_{i-1} (trans0_i + d_i rot0_i a_i)`` (revolute:
-    angle ``q_i``; prismatic: displacement ``d_i = q_i``). Shapes: ``q [B, n]`` -> ``rot [n, B, 3, 3]``,
-    ``pos [n, B, 3]``.
+    angle ``q_i``; prismatic: displacement ``d_i = q_i``). Shapes: ``q [B, n]`` -> ``rot [n, 3, 3, B]``,
+    ``pos [n, 3, B]``.
     """
-    qt = q.T.unsqueeze(-1)  # [n, B, 1]
+    qt = q.T.unsqueeze(1)  # [n, 1, B]
     if bool(chain.revolute.all()):
-        angle, local_pos = qt.unsqueeze(-1), chain.trans0[:, None].expand(-1, q.shape[0], -1)
+        angle, local_pos = qt, chain.trans0.unsqueeze(-1).expand(-1, -1, q.shape[0])
     else:
         revolute = chain.revolute[:, None, None]
-        angle = torch.where(revolute, qt, torch.zeros_like(qt)).unsqueeze(-1)
+        angle = torch.where(revolute, qt, torch.zeros_like(qt))
         slide = torch.where(revolute, torch.zeros_like(qt), qt)
-        local_pos = chain.trans0[:, None] + slide * (chain.rot0 @ chain.axis.unsqueeze(-1)).squeeze(-1)[:, None]
-    local_rot = torch.addcmul(torch.addcmul(chain.rot0[:, None], angle.sin(), chain.k1[:, None]),
-                              1 - angle.cos(), chain.k2[:, None])
+        local_pos = chain.trans0.unsqueeze(-1) + slide * (chain.rot0 @ chain.axis.unsqueeze(-1))
+    angle = angle.unsqueeze(1)  # [n, 1, 1, B]
+    local_rot = torch.addcmul(torch.addcmul(chain.rot0.unsqueeze(-1), angle.sin(), chain.k1.unsqueeze(-1)),
+                              1 - angle.cos(), chain.k2.unsqueeze(-1))
     rot, pos = [local_rot[0]], [local_pos[0]]
     for i in range(1, len(chain.axis)):
-        pos.append(pos[-1] + (rot[-1] @ local_pos[i].unsqueeze(-1)).squeeze(-1))
-        rot.append(rot[-1] @ local_rot[i])
+        pos.append(pos[-1] + matvec(rot[-1], local_pos[i]))
+        rot.append(matmul(rot[-1], local_rot[i]))
     return torch.stack(rot), torch.stack(pos)
 
 
@@ -156,9 +177,9 @@ def motion_subspace(chain: ChainConstants, rot: torch.Tensor, pos: torch.Tensor)
     """Joint motion subspaces ``S_i`` in base coordinates.
 
     Revolute joint with base-frame axis ``z_i = R_i a_i`` through ``p_i``: ``S_i = [z_i; p_i x z_i]``;
-    prismatic: ``S_i = [0; z_i]``. Shapes: ``rot [n, B, 3, 3]``, ``pos [n, B, 3]`` -> ``[n, B, 3]`` each.
+    prismatic: ``S_i = [0; z_i]``. Shapes: ``rot [n, 3, 3, B]``, ``pos [n, 3, B]`` -> ``[n, 3, B]`` each.
     """
-    z = rotate(rot, chain.axis.unsqueeze(-1)).squeeze(-1)
+    z = times_constant(rot, chain.axis.unsqueeze(-1)).squeeze(-2)
     if bool(chain.revolute.all()):
         return SpatialVector(z, cross(pos, z))
     revolute = chain.revolute[:, None, None]
@@ -169,9 +190,9 @@ def velocity_product_acceleration(motion: SpatialVector, qd: torch.Tensor) -> tu
     """Link spatial velocities and the accelerations they cause at ``q'' = 0`` (RBDA Table 5.1, forward pass).
 
     ``v_i = sum_{k<=i} S_k q'_k``, ``c_i = sum_{k<=i} v_k x S_k q'_k`` (``S_k' = v_k x S_k``).
-    Shapes: ``motion [n, B, 3]`` each, ``qd [B, n]`` -> ``(v, c)``, ``[n, B, 3]`` each.
+    Shapes: ``motion [n, 3, B]`` each, ``qd [B, n]`` -> ``(v, c)``, ``[n, 3, B]`` each.
     """
-    qd = qd.T.unsqueeze(-1)
+    qd = qd.T.unsqueeze(1)
     joint_vel = motion.map(lambda x: x * qd)
     vel = joint_vel.map(prefix_sum)
     return vel, cross_motion(vel, joint_vel).map(prefix_sum)
@@ -181,20 +202,20 @@ def point_jacobian(motion: SpatialVector, point: torch.Tensor) -> torch.Tensor:
     """Geometric Jacobian ``[x'; w] = J q'`` of a point fixed to the last link, linear rows first.
 
     Column i: ``[u_i + w_i x p; w_i]`` for ``S_i = [w_i; u_i]`` (revolute: ``z_i x (p - p_i)``).
-    Shapes: ``motion [n, B, 3]`` each, ``point [B, 3]`` -> ``[B, 6, n]``.
+    Shapes: ``motion [n, 3, B]`` each, ``point [3, B]`` -> ``[B, 6, n]`` (batch-first).
     """
     w, u = motion
-    return torch.cat([u + cross(w, point), w], -1).permute(1, 2, 0)
+    return torch.cat([u + cross(w, point), w], -2).permute(2, 1, 0)
 
 
 def point_acceleration(vel: SpatialVector, acc: SpatialVector, point: torch.Tensor) -> torch.Tensor:
     """Classical acceleration ``[x''; w']`` of a point fixed to a body with spatial velocity/acceleration.
 
     ``v = [w; u]``, ``a = [w'; u']``: ``x' = u + w x p``, ``x'' = u' + w' x p + w x x'`` (RBDA sec. 2.11).
-    With ``a`` the velocity-product acceleration this is ``J'(q, q') q'``. Shapes: ``[B, 3]`` each -> ``[B, 6]``.
+    With ``a`` the velocity-product acceleration this is ``J'(q, q') q'``. Shapes: ``[3, B]`` each -> ``[B, 6]``.
     """
     (w, u), (dw, du) = vel, acc
-    return torch.cat([du + cross(dw, point) + cross(w, u + cross(w, point)), dw], -1)
+    return torch.cat([du + cross(dw, point) + cross(w, u + cross(w, point)), dw], -2).T
 
 
 def build_pk_chain(base_link: str, joints: list[yourdfpy.Joint]) -> pk.SerialChain:

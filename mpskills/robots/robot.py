@@ -28,6 +28,8 @@ from mpskills.robots.kinematics import (
     SpatialVector,
     build_pk_chain,
     link_frames,
+    matmul,
+    matvec,
     motion_subspace,
     point_acceleration,
     point_jacobian,
@@ -198,7 +200,7 @@ class Robot:
                                  "expected mass and inertia on every link a joint moves")
             mass, com, inertia = (np.stack(x) for x in zip(*bodies[name]))
             merged.append(combine_inertials(mass.astype(np.float64), com, inertia))
-        return LinkInertials.from_parameters(*(torch.as_tensor(np.stack(x), dtype=torch.float64) for x in zip(*merged)))
+        return LinkInertials(*(torch.as_tensor(np.stack(x), dtype=torch.float64) for x in zip(*merged)))
 
     # ---------------------------------------------------------------- input handling
     def _flat(self, x: torch.Tensor, name: str) -> torch.Tensor:
@@ -236,18 +238,18 @@ class Robot:
         return self._pk_chains[key]
 
     def _frames(self, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, SpatialVector]:
-        """Moving-link rotations ``[n, B, 3, 3]``, positions ``[n, B, 3]`` and motion subspaces ``[n, B, 3]`` x 2."""
+        """Moving-link rotations ``[n, 3, 3, B]``, positions ``[n, 3, B]`` and motion subspaces ``[n, 3, B]`` x 2."""
         chain = self.constants(q.dtype, q.device)[0]
         rot, pos = link_frames(chain, q)
         return rot, pos, motion_subspace(chain, rot, pos)
 
     def _pose(self, rot: torch.Tensor, pos: torch.Tensor, link: str) -> tuple[torch.Tensor, torch.Tensor]:
-        """Pose ``([B, 3, 3], [B, 3])`` of a link on the chain from the moving-link frames."""
+        """Pose ``([3, 3, B], [3, B])`` of a link on the chain from the moving-link frames (batch last)."""
         owner, offset = self.link_offsets[link]
-        offset = torch.as_tensor(offset, dtype=pos.dtype, device=pos.device)
+        offset = torch.as_tensor(offset, dtype=pos.dtype, device=pos.device).unsqueeze(-1)
         if owner < 0:
-            return offset[:3, :3].expand(pos.shape[1], 3, 3), offset[:3, 3].expand(pos.shape[1], 3)
-        return rot[owner] @ offset[:3, :3], pos[owner] + rot[owner] @ offset[:3, 3]
+            return offset[:3, :3].expand(3, 3, pos.shape[-1]), offset[:3, 3].expand(3, pos.shape[-1])
+        return matmul(rot[owner], offset[:3, :3]), pos[owner] + matvec(rot[owner], offset[:3, 3])
 
     def forward_kinematics(self, q: torch.Tensor, link: str | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """Pose of `link` (default ``ee_link``) in the base frame: position ``[*batch, 3]``, rotation ``[*batch, 3, 3]``."""
@@ -257,7 +259,7 @@ class Robot:
         rot, pos, _ = self._frames(self._flat(q, "q"))
         rot, pos = self._pose(rot, pos, link)
         batch = q.shape[:-1]
-        return pos.reshape(*batch, 3), rot.reshape(*batch, 3, 3)
+        return pos.T.reshape(*batch, 3), rot.permute(2, 0, 1).reshape(*batch, 3, 3)
 
     def jacobian(self, q: torch.Tensor) -> torch.Tensor:
         """Geometric Jacobian of the ``ee_link`` origin, ``[x'; w] = J q'`` (linear rows first). ``[*batch, 6, n_dofs]``."""
@@ -289,9 +291,9 @@ class Robot:
         return motion, spatial_inertia(self.constants(q.dtype, q.device)[1], rot, pos)
 
     def _base_acceleration(self, like: torch.Tensor) -> torch.Tensor:
-        """``a_0 = [0; -g]``: gravity as an upward acceleration of the base, a pair of ``[3]``."""
-        return SpatialVector(torch.zeros(3, dtype=like.dtype, device=like.device),
-                             -self.gravity.to(dtype=like.dtype, device=like.device))
+        """``a_0 = [0; -g]``: gravity as an upward acceleration of the base, a pair of ``[3, 1]``."""
+        return SpatialVector(torch.zeros(3, 1, dtype=like.dtype, device=like.device),
+                             -self.gravity.to(dtype=like.dtype, device=like.device).unsqueeze(-1))
 
     def mass_matrix(self, q: torch.Tensor) -> torch.Tensor:
         """Joint-space inertia ``M(q)`` (= MuJoCo ``mj_fullM``) by the composite-rigid-body algorithm. ``[*batch, n, n]``."""
