@@ -321,3 +321,24 @@ def test_episode_validation_and_ask_on_step_policies():
         RWR(policy)
     with pytest.raises(ValueError, match="kl_bound"):
         Reinforce(search, kl_bound=-1.0)
+
+
+def test_collapsed_weighted_fit_keeps_a_proper_distribution():
+    search = GaussianSearch(torch.zeros(3, dtype=D64), 1.0, covariance="full")
+    thetas = search.sample(32, torch.Generator().manual_seed(0))
+    returns = _quadratic().returns(thetas)
+    stats = RWR(search, temperature=1e-12).tell(thetas, returns)  # all weight on the best episode
+    assert stats["refused"] == 0.0 and stats["ess"] == pytest.approx(1.0)
+    torch.testing.assert_close(search.mean.detach(), thetas[returns.argmax()])
+    assert bool((search.stddev > 0).all()) and bool(torch.isfinite(search.log_prob(thetas)).all())
+
+
+def test_natural_pg_fisher_subsampling():
+    problem = _problem()
+    policy = problem.policy(torch.tensor([0.7, 1.3], dtype=D64))
+    episodes = problem.episodes(policy, 4000, torch.Generator().manual_seed(0))
+    target = torch.linalg.solve(problem.fisher(policy), problem.gradient(policy))
+    natural, _ = NaturalPG(policy, cg_iterations=20, fisher_fraction=0.25).natural_gradient(episodes)
+    assert _cosine(natural, target) >= 0.99
+    with pytest.raises(ValueError, match="fisher_fraction"):
+        NaturalPG(policy, fisher_fraction=0.0)

@@ -272,7 +272,8 @@ class _SearchEM(Learner):
 
     Term 3 of the reward-weighted bound: ``u_i = exp((R_i - max R) / T)`` with a fixed temperature ``T``
     or the one giving an effective sample size ``ess_fraction * N``; the new search distribution is set
-    in closed form, its standard deviations kept within ``[min_std, max_std]``.
+    in closed form, its standard deviations kept within ``[min_std, max_std]`` (and above the dtype's
+    machine epsilon, so that a collapsed weighted fit never yields a singular distribution).
     """
 
     def __init__(self, search, *, temperature, ess_fraction, min_std, max_std):
@@ -305,8 +306,10 @@ class _SearchEM(Learner):
                 raise _RefusedUpdate(f"the new {name} is not finite")
         if covariance is not None:
             std = covariance.diagonal().clamp_min(0.0).sqrt()
-            rescale = std.clamp(self.min_std, self.max_std) / std.clamp_min(torch.finfo(std.dtype).tiny)
-            covariance = covariance * rescale[:, None] * rescale[None, :]
+            bounded = std.clamp(max(self.min_std, torch.finfo(std.dtype).eps), self.max_std)
+            rescale = torch.where(std > 0, bounded / std, torch.zeros_like(std))
+            # D Sigma D rescales the marginals; a collapsed (zero-variance) direction restarts at the bound
+            covariance = covariance * rescale[:, None] * rescale[None, :] + torch.diag(torch.where(std > 0, 0.0, bounded.square()))
             if search.covariance == "diag":
                 covariance = covariance.diagonal()
         search.set_parameters(mean=mean, covariance=covariance)

@@ -5,9 +5,10 @@ curvature of the reward-weighted bound, ``F = E[sum_t grad log pi grad log pi^T]
 distribution parameters ``eta(theta)`` (e.g. the Gaussian's mean and scale at every visited state) it
 factorises exactly as ``F = 1/B sum_{i,t} J_eta^T G(eta) J_eta`` with ``G`` the Fisher of the
 distribution in its own parameters, i.e. the Hessian of ``KL(p_eta0 || p_eta)`` at ``eta = eta0``.
-So ``F v`` is a jvp (``J_eta v``), ``G`` applied in the small ``eta`` space (the policy's closed-form
-``fisher_metric``, or else a Hessian-vector product of its KL), and a vjp (``J_eta^T .``), all by
-``torch.func``; ``F`` is never formed.
+So ``F v`` is a Jacobian-vector product (``J_eta v``), ``G`` applied in the small ``eta`` space (the
+policy's closed-form ``fisher_metric``, or else a Hessian-vector product of its KL), and a vjp
+(``J_eta^T .``), all by ``torch.func``; ``F`` is never formed. The vjp is linearised once per operator and
+``J_eta v`` is the vjp of that (linear) vjp, so a product re-runs no forward pass of the policy.
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ def fisher_operator(learner, inputs, damping: float = 0.0) -> Callable[[torch.Te
     r"""``v -> (F + damping I) v`` at the learner's current parameters for the episodes' ``inputs``.
 
     ``learner`` is any ``mpskills.learning`` learner (it knows how to call its policy functionally).
-    The vjp is linearised once; each product costs one jvp, one KL Hessian-vector product and one vjp.
+    The vjp is linearised once; each product costs two backward passes and one application of ``G``.
 
     Shapes: ``v`` ``[P]`` -> ``[P]``.
     """
@@ -31,15 +32,16 @@ def fisher_operator(learner, inputs, damping: float = 0.0) -> Callable[[torch.Te
     def distribution(p):
         return learner.distribution_parameters(p, inputs)
 
-    eta0, pullback = vjp(distribution, params)
+    eta0, pullback = vjp(distribution, params)  # u -> J^T u
     eta0 = tuple(e.detach().clone() for e in eta0)
+    # J v as the vjp of the (linear) pullback: one trace of the backward pass, reused by every product
+    _, push_forward = vjp(pullback, tuple(torch.zeros_like(e) for e in eta0))
     metric = _metric(learner.policy, eta0)
     normaliser = learner._n_trajectories(inputs)
 
     def product(v: torch.Tensor) -> torch.Tensor:
-        _, tangent = jvp(distribution, (params,), (learner._unflatten(v),))
-        metric_tangent = metric(tangent)
-        (pulled,) = pullback(metric_tangent)
+        (tangent,) = push_forward((learner._unflatten(v),))
+        (pulled,) = pullback(metric(tangent))
         return learner._flatten(pulled) / normaliser + damping * v
 
     return product

@@ -25,6 +25,8 @@ class NaturalPG(Learner):
         kl_bound: ``eps``; or ``lr`` for a fixed step ``theta += lr F^-1 g``.
         damping: Tikhonov damping added to ``F``.
         cg_iterations: conjugate-gradient iterations.
+        fisher_fraction: fraction of the (step-based) episodes, every ``1/fraction``-th one, on which the
+            Fisher-vector products are evaluated (Schulman et al. 2015 use 0.1); the gradient uses all.
     """
 
     def __init__(
@@ -35,11 +37,14 @@ class NaturalPG(Learner):
         kl_bound: float | None = 0.01,
         damping: float = 1e-4,
         cg_iterations: int = 10,
+        fisher_fraction: float = 1.0,
     ):
         super().__init__(policy, lr=lr, kl_bound=kl_bound)
         if damping < 0 or cg_iterations < 1:
             raise ValueError(f"damping must be >= 0 and cg_iterations >= 1, got {damping} and {cg_iterations}")
-        self.damping, self.cg_iterations = damping, cg_iterations
+        if not 0.0 < fisher_fraction <= 1.0:
+            raise ValueError(f"fisher_fraction must be in (0, 1], got {fisher_fraction}")
+        self.damping, self.cg_iterations, self.fisher_fraction = damping, cg_iterations, fisher_fraction
 
     def _weights(self, batch: _Batch) -> torch.Tensor:
         if self.episodic or batch.rewards is None:
@@ -54,7 +59,10 @@ class NaturalPG(Learner):
 
     def _solve(self, batch: _Batch):
         g = self.bound_gradient(batch.inputs, self._weights(batch))
-        operator = fisher_operator(self, batch.inputs, self.damping)
+        fisher_inputs = batch.inputs
+        if not self.episodic and self.fisher_fraction < 1.0:
+            fisher_inputs = batch.inputs[:: max(1, round(1.0 / self.fisher_fraction))]
+        operator = fisher_operator(self, fisher_inputs, self.damping)
         natural, cg_stats = conjugate_gradient(operator, g, iterations=self.cg_iterations)
         return natural, g, cg_stats
 

@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import math
 
-import torch
-
 from ._base import _Batch, _SearchEM
 from .bound import weighted_gaussian_fit
 

@@ -171,7 +171,8 @@ class DMPTask:
     with ``policy(std)`` (``GaussianPolicy(ForcingMean(dmp))`` reading ``"features"``).
 
     Args:
-        dmp: the primitive (its ``goal`` and ``y0`` are frozen here).
+        dmp: the primitive (its ``goal`` and ``y0`` are frozen here; its forcing features ``[T, n_basis]``
+            are computed once, as ``features``).
         n_steps, dt: the rollout's sampling.
         acc_weight, goal_weight: ``c_acc``, ``c_goal``.
         via_point: ``v`` ``[n_dofs]`` or None; via_time: ``t_v`` in seconds; via_weight: ``c_via``.
@@ -199,6 +200,7 @@ class DMPTask:
         self.acc_weight, self.goal_weight, self.via_weight = acc_weight, goal_weight, via_weight
         self.via_point = via_point
         self.via_index = None if via_time is None else round(via_time / dt)
+        self.features = dmp.forcing_features(n_steps, dt)
 
     @property
     def n_params(self) -> int:
@@ -236,7 +238,7 @@ class DMPTask:
         actions, as the likelihood-ratio estimators assume. Keys: ``"features"`` ``[n, T, n_basis]``,
         ``"action"`` ``[n, T, n_dofs]``, ``("next", "reward")`` ``[n, T, 1]``.
         """
-        features = self.dmp.forcing_features(self.n_steps, self.dt)
+        features = self.features
         td = TensorDict({"features": features.expand(n, *features.shape).contiguous()}, batch_size=[n, self.n_steps])
         td = policy(td, generator=generator)
         with torch.no_grad():
