@@ -348,11 +348,13 @@ class DMP(nn.Module):
         A = transformation_matrix(self.alpha_z, self.beta_z, dtype=tau.dtype, device=tau.device)
         powers, response = (m.to(dtype) for m in _block_stepping(A, dt / tau, min(n_steps, _BLOCK)))
         A, tau = A.to(dtype), tau.to(dtype)
-        forcing = self.forcing_features(n_steps, dt, tau) @ effective.transpose(-1, -2)  # [*batch, T, n_dofs]
-        inputs = self.alpha_z * self.beta_z * g[..., None, :] + forcing + coupling  # held input u_k
-        batch = torch.broadcast_shapes(inputs.shape[:-2], start.shape[:-1], v0.shape[:-1])
+        batch = torch.broadcast_shapes(effective.shape[:-2], g.shape[:-1], start.shape[:-1], v0.shape[:-1],
+                                       coupling.shape[:-2])
         shape = (*batch, self.n_dofs)
-        inputs = inputs.expand(*batch, n_steps, self.n_dofs).movedim(-2, 0).reshape(n_steps, -1)  # [T, batch*dofs]
+        # held inputs u_k = alpha_z beta_z g + f_k + C_k, time-major: [T, batch * n_dofs]
+        forcing = self.forcing_features(n_steps, dt, tau) @ effective.expand(*shape, self.n_basis).reshape(-1, self.n_basis).T
+        coupling = coupling.expand(*batch, n_steps, self.n_dofs).movedim(-2, 0).reshape(n_steps, -1)
+        inputs = self.alpha_z * self.beta_z * g.expand(shape).reshape(-1) + forcing + coupling
         y, z = start.expand(shape).reshape(-1), (tau * v0).expand(shape).reshape(-1)  # s_0 = (y0, tau yd0)
         ys, zs = [], []
         for k in range(0, n_steps, _BLOCK):  # s_{k+j} = Phi^j s_k + sum_{i<j} Phi^{j-1-i} Gamma u_{k+i}

@@ -1,0 +1,215 @@
+"""DMP rollout and imitation speed: mpskills side by side with mp_pytorch, movement_primitives, pydmps and the
+memory-bandwidth floor, in one process.
+
+Workload: 7-DoF, 50-basis, 1000-step DMPs (dt = 1 ms) at batch 1, 64, 1024 and 4096, float32 on CPU.
+- mpskills rollout: `DMP.rollout` without coupling (one GEMM with the cached trajectory basis; the basis is
+  built once per (n_steps, dt, tau), its build time is reported separately), returning pos, vel and acc.
+  The ZOH stepping path (rollout with a coupling term) is timed as well.
+- mp_pytorch: its batched torch DMP (`MPFactory.init_mp("dmp")`, Euler loop over time), pos and vel.
+- movement_primitives (`DMP.open_loop`, Cython RK4) and pydmps (`DMPs_discrete.rollout`, Python loop) roll out
+  one trajectory at a time: a few trajectories are timed and the time per trajectory is multiplied by the batch.
+- floor: the bytes of pos/vel/acc the rollout writes divided by this machine's copy bandwidth (a large
+  tensor copy, timed in the same process and interleaved with the rollouts).
+- imitation: `DMP.from_demonstration` on the whole batch (one ridge solve) vs movement_primitives `imitate`
+  and pydmps `imitate_path` per demonstration (scaled per demonstration); mp_pytorch's DMP has no imitation.
+All torch contestants run under `torch.no_grad()`. Every repetition times each contestant once, in turn, so
+load from other processes hits all of them alike; the tables report medians. glibc is asked to keep freed
+large blocks (mallopt) so that no contestant pays page faults for fresh output buffers, as with a caching
+allocator on GPU.
+
+`python benchmarks/dmp.py --json` ends with one JSON line (speedups and floor ratio at batch 1024).
+"""
+
+from __future__ import annotations
+
+import argparse
+import ctypes
+import json
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from mpskills.primitives import DMP  # noqa: E402
+
+N_DOFS, N_BASIS, N_STEPS, DT = 7, 50, 1000, 0.001
+
+
+def _keep_freed_memory() -> None:
+    """Ask glibc to serve large blocks from the heap and keep them when freed (no mmap/munmap per tensor)."""
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+    except OSError:
+        return
+    m_trim_threshold, m_mmap_threshold = -1, -3
+    libc.mallopt(m_mmap_threshold, 1 << 30)
+    libc.mallopt(m_trim_threshold, 1 << 30)
+
+
+def _timed(fn) -> float:
+    start = time.perf_counter()
+    fn()
+    return time.perf_counter() - start
+
+
+def _interleaved_medians(contestants: dict, repeats: int) -> dict:
+    """Median wall time of each callable, timing each once per repetition in turn (after one warm-up call)."""
+    for fn in contestants.values():
+        fn()
+    times = {name: [] for name in contestants}
+    for _ in range(repeats):
+        for name, fn in contestants.items():
+            times[name].append(_timed(fn))
+    return {name: statistics.median(ts) for name, ts in times.items()}
+
+
+def _demonstrations(batch: int, generator: torch.Generator) -> torch.Tensor:
+    """Minimum-jerk reaches between random start and goal plus a smooth random wiggle: `[batch, T, n_dofs]`."""
+    s = torch.linspace(0, 1, N_STEPS)[:, None]
+    start, goal = torch.randn(2, batch, 1, N_DOFS, generator=generator)
+    wiggle = 0.2 * torch.randn(batch, 1, N_DOFS, generator=generator) * torch.sin(2 * torch.pi * s) ** 2
+    return start + (goal - start) * (10 * s**3 - 15 * s**4 + 6 * s**5) + wiggle
+
+
+def _mp_pytorch_rollout(batch: int, generator: torch.Generator):
+    from mp_pytorch.mp import MPFactory
+
+    mp = MPFactory.init_mp(
+        mp_type="dmp", num_dof=N_DOFS, tau=(N_STEPS - 1) * DT, learn_tau=False, learn_delay=False,
+        mp_args=dict(num_basis=N_BASIS, basis_bandwidth_factor=2, num_basis_outside=0, alpha=25.0,
+                     alpha_phase=25.0 / 3, dt=DT, weights_scale=torch.ones(N_BASIS), goal_scale=1.0,
+                     relative_goal=False),
+    )
+    times = (torch.arange(N_STEPS) * DT).expand(batch, N_STEPS)
+    params = 100 * torch.randn(batch, N_DOFS * (N_BASIS + 1), generator=generator)
+    zeros = torch.zeros(batch, N_DOFS)
+
+    def run():
+        mp.update_inputs(times=times, params=params, init_time=times[:, 0], init_pos=zeros, init_vel=zeros)
+        return mp.get_trajs(get_pos=True, get_vel=True)
+
+    return run
+
+
+def _per_trajectory_peers(n_traj: int, demos: np.ndarray, repeats: int) -> dict:
+    """Seconds per trajectory of movement_primitives and pydmps, rollout and imitation (medians)."""
+    import pydmps
+    from movement_primitives.dmp import DMP as MPDMP
+
+    t = np.arange(N_STEPS) * DT
+    mp_dmps = []
+    for i in range(n_traj):
+        dmp = MPDMP(n_dims=N_DOFS, execution_time=t[-1], dt=DT, n_weights_per_dim=N_BASIS, int_dt=DT)
+        dmp.imitate(t, demos[i])
+        mp_dmps.append(dmp)
+    py_dmps = [pydmps.DMPs_discrete(n_dmps=N_DOFS, n_bfs=N_BASIS, dt=DT) for _ in range(n_traj)]
+    for dmp, demo in zip(py_dmps, demos):
+        dmp.imitate_path(demo.T)
+    contestants = {
+        "movement_primitives rollout": lambda: [dmp.open_loop() for dmp in mp_dmps],
+        "pydmps rollout": lambda: [dmp.rollout() for dmp in py_dmps],
+        "movement_primitives imitation": lambda: [dmp.imitate(t, demo) for dmp, demo in zip(mp_dmps, demos)],
+        "pydmps imitation": lambda: [dmp.imitate_path(demo.T) for dmp, demo in zip(py_dmps, demos)],
+    }
+    return {name: seconds / n_traj for name, seconds in _interleaved_medians(contestants, repeats).items()}
+
+
+def run(batches: list[int], repeats: int, peer_trajectories: int, seed: int) -> dict:
+    _keep_freed_memory()
+    generator = torch.Generator().manual_seed(seed)
+    source = torch.rand(64 * 2**20)  # 256 MiB, far beyond the caches
+    target = torch.empty_like(source)
+    copy_bytes = source.numel() * source.element_size()
+    demos = _demonstrations(max(batches), generator)
+    per_traj = _per_trajectory_peers(peer_trajectories, demos[:peer_trajectories].double().numpy(), max(3, repeats // 5))
+    results = {"per_trajectory_s": per_traj, "batches": {}}
+    for batch in batches:
+        dmp = DMP(N_DOFS, N_BASIS, weights=100 * torch.randn(batch, N_DOFS, N_BASIS, generator=generator),
+                  goal=torch.randn(batch, N_DOFS, generator=generator), y0=torch.randn(batch, N_DOFS, generator=generator),
+                  tau=(N_STEPS - 1) * DT)
+        coupling = torch.zeros(batch, N_STEPS, N_DOFS)
+        build_s = _timed(lambda: dmp.trajectory_basis(N_STEPS, DT))
+        mp_pytorch = _mp_pytorch_rollout(batch, generator)
+        contestants = {
+            "mpskills rollout": lambda: dmp.rollout(N_STEPS, DT),
+            "copy (bandwidth)": lambda: target.copy_(source),
+            "mpskills imitation": lambda: DMP.from_demonstration(demos[:batch], DT, N_BASIS),
+        }
+        slow = {"mp_pytorch rollout": mp_pytorch, "mpskills coupled rollout (ZOH stepping)":
+                lambda: dmp.rollout(N_STEPS, DT, coupling=coupling)}
+        with torch.no_grad():
+            medians = _interleaved_medians(contestants, repeats)
+            medians.update(_interleaved_medians(slow, max(3, repeats // 3)))
+        bandwidth = copy_bytes / medians.pop("copy (bandwidth)")
+        floor_s = 3 * batch * N_STEPS * N_DOFS * 4 / bandwidth
+        ours = medians["mpskills rollout"]
+        results["batches"][batch] = {
+            **{f"{name}_s": s for name, s in medians.items()},
+            "basis_build_s": build_s,
+            "copy_bandwidth_GBps": bandwidth / 1e9,
+            "floor_s": floor_s,
+            "rollout_time_over_floor": ours / floor_s,
+            "rollout_speedup_vs_mp_pytorch": medians["mp_pytorch rollout"] / ours,
+            "rollout_speedup_vs_movement_primitives": per_traj["movement_primitives rollout"] * batch / ours,
+            "rollout_speedup_vs_pydmps": per_traj["pydmps rollout"] * batch / ours,
+            "imitation_speedup_vs_movement_primitives":
+                per_traj["movement_primitives imitation"] * batch / medians["mpskills imitation"],
+            "imitation_speedup_vs_pydmps": per_traj["pydmps imitation"] * batch / medians["mpskills imitation"],
+        }
+    return results
+
+
+def _ms(seconds: float) -> str:
+    return f"{seconds * 1e3:.3g}"
+
+
+def print_tables(results: dict, peer_trajectories: int) -> None:
+    per_traj = results["per_trajectory_s"]
+    print(f"7 DoF, 50 basis, 1000 steps, float32, torch threads = {torch.get_num_threads()}; times in ms (medians).")
+    print(f"movement_primitives and pydmps: {peer_trajectories} trajectories timed one by one, "
+          "time per trajectory x batch.\n")
+    print("| batch | mpskills | coupled (ZOH) | mp_pytorch | movement_primitives* | pydmps* | floor | mpskills / floor |")
+    print("|---:|---:|---:|---:|---:|---:|---:|---:|")
+    for batch, r in results["batches"].items():
+        ours = r["mpskills rollout_s"]
+        print(f"| {batch} | {_ms(ours)} | {_ms(r['mpskills coupled rollout (ZOH stepping)_s'])} | "
+              f"{_ms(r['mp_pytorch rollout_s'])} ({r['rollout_speedup_vs_mp_pytorch']:.3g}x) | "
+              f"{_ms(per_traj['movement_primitives rollout'] * batch)} ({r['rollout_speedup_vs_movement_primitives']:.3g}x) | "
+              f"{_ms(per_traj['pydmps rollout'] * batch)} ({r['rollout_speedup_vs_pydmps']:.3g}x) | "
+              f"{_ms(r['floor_s'])} | {r['rollout_time_over_floor']:.2f} |")
+    print("\nImitation (fit weights, goal, start from demonstrations; mp_pytorch's DMP has none):\n")
+    print("| batch | mpskills | movement_primitives* | pydmps* |")
+    print("|---:|---:|---:|---:|")
+    for batch, r in results["batches"].items():
+        print(f"| {batch} | {_ms(r['mpskills imitation_s'])} | "
+              f"{_ms(per_traj['movement_primitives imitation'] * batch)} ({r['imitation_speedup_vs_movement_primitives']:.3g}x) | "
+              f"{_ms(per_traj['pydmps imitation'] * batch)} ({r['imitation_speedup_vs_pydmps']:.3g}x) |")
+    bw = [r["copy_bandwidth_GBps"] for r in results["batches"].values()]
+    first = next(iter(results["batches"].values()))
+    print(f"\ncopy bandwidth {min(bw):.1f}-{max(bw):.1f} GB/s; trajectory basis built once in {_ms(first['basis_build_s'])} ms.")
+
+
+def main(argv=None) -> dict:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--batches", type=int, nargs="+", default=[1, 64, 1024, 4096])
+    parser.add_argument("--repeats", type=int, default=15, help="repetitions of the fast contestants")
+    parser.add_argument("--peer-trajectories", type=int, default=3,
+                        help="trajectories timed one by one for movement_primitives and pydmps")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--json", action="store_true", help="end with one JSON line of the figures at batch 1024")
+    args = parser.parse_args(argv)
+    results = run(args.batches, args.repeats, args.peer_trajectories, args.seed)
+    print_tables(results, args.peer_trajectories)
+    if args.json:
+        key = 1024 if 1024 in results["batches"] else max(results["batches"])
+        headline = {k: v for k, v in results["batches"][key].items() if "speedup" in k or "floor" in k}
+        print(json.dumps({"benchmark": "dmp", "batch": key, **headline, "results": results}))
+    return results
+
+
+if __name__ == "__main__":
+    main()
