@@ -411,10 +411,9 @@ class DMP(nn.Module):
         regressed on the features `phi(t_k)` at the sample times, one Cholesky solve for all demos and DoFs.
         """
         work = _work_dtype(pos.device, pos.dtype)
-        tau = self.tau.to(work)
-        y, yd, ydd = (v.to(work) for v in (pos, vel, acc))
-        g = self.goal.detach().to(work)
-        target = tau**2 * ydd - self.alpha_z * (self.beta_z * (g[..., None, :] - y) - tau * yd)
-        target = target / self.amplitude(g, self.y0.detach().to(work))[..., None, :]
-        features = self._features_at(self._sample_times(pos.shape[-2], dt, work), tau)
-        self.weights = nn.Parameter(ridge_regression(features, target, ridge).to(pos.dtype))
+        tau = self.tau
+        g = self.goal.detach()
+        target = tau**2 * acc - self.alpha_z * (self.beta_z * (g[..., None, :] - pos) - tau * vel)
+        target = target / self.amplitude(g, self.y0.detach())[..., None, :]
+        features = self._features_at(self._sample_times(pos.shape[-2], dt, work), tau.to(work))
+        self.weights = nn.Parameter(ridge_regression(features, target, ridge))

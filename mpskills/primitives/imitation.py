@@ -60,17 +60,23 @@ def finite_difference(y: torch.Tensor, dt: float) -> torch.Tensor:
 
 def ridge_regression(features: torch.Tensor, targets: torch.Tensor, ridge: float) -> torch.Tensor:
     """Weights minimising `||X w - f||^2 + lambda ||w||^2` for a design matrix shared by all demonstrations
-    and DoFs, in one solve: `w = (X^T X + lambda I)^-1 X^T f` (Cholesky).
+    and DoFs, in one solve: `w = (X^T X + lambda I)^-1 X^T f` (Cholesky of the Gram matrix, in the precision
+    of `features`; `X^T f` as one matrix product over all demonstrations and DoFs in the targets' precision).
 
-    Shapes: `features X [T, n_basis]`, `targets f [*batch, T, n_dofs]` -> weights `[*batch, n_dofs, n_basis]`.
+    Shapes: `features X [T, n_basis]`, `targets f [*batch, T, n_dofs]` -> weights `[*batch, n_dofs, n_basis]`,
+    in the targets' dtype.
     """
     if not ridge >= 0:
         raise ValueError(f"ridge: expected a non-negative number, got {ridge!r}")
     gram = features.T @ features
     gram = gram + ridge * torch.eye(gram.shape[-1], dtype=gram.dtype, device=gram.device)
-    factor = torch.linalg.cholesky(gram)
-    rhs = features.T @ targets  # [*batch, n_basis, n_dofs]
-    return torch.cholesky_solve(rhs, factor).transpose(-1, -2)
+    factor, info = torch.linalg.cholesky_ex(gram)
+    if int(info) != 0:
+        raise ValueError(f"ridge: the normal equations X^T X + ridge I are singular for ridge={ridge!r}; use ridge > 0")
+    batch, (n_steps, n_dofs) = targets.shape[:-2], targets.shape[-2:]
+    rhs = features.T.to(targets.dtype) @ targets.movedim(-2, 0).reshape(n_steps, -1)  # X^T f: [n_basis, batch * dofs]
+    weights = torch.cholesky_solve(rhs.to(gram.dtype), factor).to(targets.dtype)
+    return weights.view(-1, *batch, n_dofs).movedim(0, -1)
 
 
 def periodic_finite_difference(y: torch.Tensor, dt: float) -> torch.Tensor:
