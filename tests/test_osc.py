@@ -34,7 +34,7 @@ def _random_states(robot, n, seed):
 
 
 def _mujoco(robot, q, qd, u=None):
-    """MuJoCo's dense M, F = qfrc_passive - qfrc_bias, (with torques u) qacc, and qfrc_bias of the states, batched.
+    """MuJoCo's dense M, F = qfrc_passive - qfrc_bias and (with torques u) qacc of the states, batched.
 
     Constraints (contacts between links at random states, joint limits) are switched off: the law is
     checked against the unconstrained rigid-body dynamics it is derived for.
@@ -53,8 +53,7 @@ def _mujoco(robot, q, qd, u=None):
     M[:, rows, model.M_colind] = sparse
     M[:, model.M_colind, rows] = sparse
     F = batch.bind("qfrc_passive") - batch.bind("qfrc_bias")
-    return (torch.from_numpy(M), torch.from_numpy(F.copy()), torch.from_numpy(batch.bind("qacc").copy()),
-            torch.from_numpy(batch.bind("qfrc_bias").copy()))
+    return torch.from_numpy(M), torch.from_numpy(F.copy()), torch.from_numpy(batch.bind("qacc").copy())
 
 
 def _references(osc, q, g):
@@ -82,13 +81,13 @@ def test_commanded_task_acceleration_matches_mujoco(name, task, axes, null_space
     """J qacc + J' qd from MuJoCo's forward dynamics of the command equals b = x''_cmd - J' qd to 1e-8."""
     robot = _robot(name)
     q, qd, g = _random_states(robot, N_STATES, seed=1)
-    M, F, _, _ = _mujoco(robot, q, qd)
+    M, F, _ = _mujoco(robot, q, qd)
     for metric in ("inertia", "inertia_sq", "identity"):
         osc = OperationalSpaceController(robot, metric, task, axes=axes, null_space=null_space, clip_torques=False,
                                          singular_threshold=0.0)
         x_ref, xd_ref, xdd_ref, rot_ref = _references(osc, q, g)
         u = osc(q, qd, x_ref, xd_ref, xdd_ref, rot_ref=rot_ref, M=M, F=F)
-        _, _, qacc, _ = _mujoco(robot, q, qd, u)
+        _, _, qacc = _mujoco(robot, q, qd, u)
         kin = osc.kinematics(q, qd)
         b = osc.desired_acceleration(kin, x_ref, xd_ref, xdd_ref, rot_ref) - kin.dJqd
         achieved = (kin.J @ qacc.unsqueeze(-1)).squeeze(-1)
@@ -105,7 +104,7 @@ def test_inertia_metric_is_khatibs_controller(name, task, axes):
     robot = _robot(name)
     osc = OperationalSpaceController(robot, "inertia", task, axes=axes, clip_torques=False)
     q, qd, g = _random_states(robot, N_STATES, seed=2)
-    M, F, _, _ = _mujoco(robot, q, qd)
+    M, F, _ = _mujoco(robot, q, qd)
     x_ref, xd_ref, xdd_ref, rot_ref = _references(osc, q, g)
     u = osc(q, qd, x_ref, xd_ref, xdd_ref, rot_ref=rot_ref, M=M, F=F)
     kin = osc.kinematics(q, qd)
@@ -131,7 +130,7 @@ def test_command_minimises_metric_among_task_solutions(name, task, axes, metric,
     robot = _robot(name)
     osc = OperationalSpaceController(robot, metric, task, axes=axes, null_space=null_space, clip_torques=False)
     q, qd, g = _random_states(robot, N_STATES, seed=3)
-    M, F, _, _ = _mujoco(robot, q, qd)
+    M, F, _ = _mujoco(robot, q, qd)
     x_ref, xd_ref, xdd_ref, rot_ref = _references(osc, q, g)
     u = osc(q, qd, x_ref, xd_ref, xdd_ref, M=M, F=F)
     u0 = osc.null_space_torque(q, qd, M, F)
@@ -154,14 +153,14 @@ def test_command_minimises_metric_among_task_solutions(name, task, axes, metric,
 
 
 def test_torch_dynamics_path_matches_mujoco_and_is_differentiable():
-    """Without M, F the robot's torch dynamics (F = -h, no passive forces) give MuJoCo's command; gradients flow."""
+    """Without M, F the robot's torch dynamics (with joint damping) give MuJoCo's command; gradients flow."""
     robot = _robot("planar3")
     osc = OperationalSpaceController(robot, "inertia", axes=(0, 2), null_space="posture", clip_torques=False)
     q, qd, g = _random_states(robot, 8, seed=4)
-    M, _, _, bias = _mujoco(robot, q, qd)
+    M, F, _ = _mujoco(robot, q, qd)
     x_ref, xd_ref, xdd_ref, _ = _references(osc, q, g)
     torch.testing.assert_close(osc(q, qd, x_ref, xd_ref, xdd_ref),
-                               osc(q, qd, x_ref, xd_ref, xdd_ref, M=M, F=-bias), atol=1e-6, rtol=1e-6)
+                               osc(q, qd, x_ref, xd_ref, xdd_ref, M=M, F=F), atol=1e-6, rtol=1e-6)
     # du/dx_ref = N^-1/2 (J M^-1 N^-1/2)^+ Kp S (S the row selection) on the task rows
     jac = torch.autograd.functional.jacobian(lambda x: osc(q, qd, x, xd_ref, xdd_ref), x_ref)  # [B, n, B, 3]
     jac = torch.einsum("bibj->bij", jac)

@@ -68,7 +68,7 @@ def rotation_error(rot_ref: Tensor, rot: Tensor) -> Tensor:
 class OperationalSpaceController(nn.Module):
     """Point-wise optimal operational-space controller of Peters & Schaal (ICONIP 2007, Auton. Robots 2008).
 
-    For the rigid-body system ``M(q) q'' = u + F(q, q')`` (``F = -h``; in MuJoCo ``F = qfrc_passive - qfrc_bias``)
+    For the rigid-body system ``M(q) q'' = u + F(q, q')`` (``F = -h - D q'``; MuJoCo's ``qfrc_passive - qfrc_bias``)
     and the task constraint ``J q'' = b`` with the commanded task acceleration
     ``b = x''_ref + Kd (x'_ref - x') + Kp (x_ref - x) - J' q'``, the command minimising ``(u - u0)^T N (u - u0)``
     among all commands that meet the task is
@@ -222,10 +222,16 @@ class OperationalSpaceController(nn.Module):
         return torch.linalg.solve_triangular(L, u.unsqueeze(-1), upper=False).squeeze(-1).square().sum(-1)
 
     def dynamics(self, q: Tensor, qd: Tensor, M: Tensor | None = None, F: Tensor | None = None) -> tuple[Tensor, Tensor]:
-        """``M(q)`` and ``F(q, q') = -h(q, q')``, from the arguments where given, else the robot's torch dynamics."""
+        """``M(q)`` and ``F(q, q') = -h(q, q') - D q'``, from the arguments where given, else the robot's torch dynamics.
+
+        ``D = diag(robot.joint_damping)`` is the URDF's viscous joint damping, which MuJoCo applies as
+        ``qfrc_passive``; so the torch ``F`` equals MuJoCo's ``qfrc_passive - qfrc_bias`` of the bare arm.
+        """
         n = self.robot.n_dofs
-        M = self.robot.mass_matrix(q) if M is None else M
-        F = -self.robot.bias_forces(q, qd) if F is None else F
+        if M is None or F is None:
+            M_model, h = self.robot.mass_matrix_and_bias_forces(q, qd)
+            M = M_model if M is None else M
+            F = -h - self.robot.joint_damping.to(qd) * qd if F is None else F
         if M.shape != q.shape + (n,) or F.shape != q.shape:
             raise ValueError(f"M, F: expected shapes {tuple(q.shape) + (n,)} and {tuple(q.shape)}, "
                              f"got {tuple(M.shape)}, {tuple(F.shape)}")

@@ -1,0 +1,262 @@
+"""Operational-space control learned by immediate-reward reward-weighted regression (Peters & Schaal 2007/2008)."""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import mujoco
+import numpy as np
+import torch
+from mujoco.batch import Batch
+from torch import Tensor, nn
+
+from mpskills.control.osc import OperationalSpaceController
+from mpskills.learning import effective_sample_size, reward_weights, temperature_for_ess, weighted_least_squares
+
+# numerical ridge of the global fit (weights sum to one): it only keeps the normal equations solvable
+_GLOBAL_RIDGE = 1e-9
+
+
+class MujocoForwardDynamics:
+    """One-step forward dynamics ``q'' = M^-1 (u + qfrc_passive - qfrc_bias + qfrc_constraint)`` of many states.
+
+    All states go through one ``mujoco.batch`` forward pass (``qpos, qvel, qfrc_applied`` written, ``qacc`` read);
+    the robot's DoFs are addressed by joint name, so the scene may hold more. Shapes: ``q, qd, u`` ``[S, n_dofs]``
+    -> ``qacc`` ``[S, n_dofs]`` in ``q``'s dtype and device.
+    """
+
+    def __init__(self, robot, model: mujoco.MjModel | None = None, nthread: int = 0):
+        self.model = robot.mj_model if model is None else model
+        joints = [self.model.joint(name) for name in robot.joint_names]
+        self._qadr = np.array([int(j.qposadr[0]) for j in joints])
+        self._dof = np.array([int(j.dofadr[0]) for j in joints])
+        self.nthread = nthread
+        self._batches: dict[int, Batch] = {}
+
+    def __call__(self, q: Tensor, qd: Tensor, u: Tensor) -> Tensor:
+        if q.ndim != 2 or q.shape != qd.shape or q.shape != u.shape or q.shape[-1] != len(self._dof):
+            raise ValueError(f"q, qd, u: expected matching [S, {len(self._dof)}], got "
+                             f"{tuple(q.shape)}, {tuple(qd.shape)}, {tuple(u.shape)}")
+        n = q.shape[0]
+        if n not in self._batches:
+            self._batches[n] = Batch(self.model, n, nthread=self.nthread)
+        batch = self._batches[n]
+        qpos, qvel, qfrc = batch.bind("qpos"), batch.bind("qvel"), batch.bind("qfrc_applied")
+        qpos[:, self._qadr] = q.detach().cpu().double().numpy()
+        qvel[:, self._dof] = qd.detach().cpu().double().numpy()
+        qfrc[:, self._dof] = u.detach().cpu().double().numpy()
+        batch.forward()
+        return torch.from_numpy(batch.bind("qacc")[:, self._dof].copy()).to(q)
+
+
+class Samples(NamedTuple):
+    """One RWR batch: ``S`` states, ``A`` sampled commands each, relabelled with the task accelerations they achieved.
+
+    Shapes: ``q, qd`` ``[S, n]``; ``u`` ``[S, A, n]``; ``xdd`` ``[S, A, k]`` (achieved ``J q'' + J' q'``); ``cost``
+    ``[S, A]``.
+    """
+
+    q: Tensor
+    qd: Tensor
+    u: Tensor
+    xdd: Tensor
+    cost: Tensor
+
+
+def kmeans(points: Tensor, k: int, iterations: int = 25, generator: torch.Generator | None = None) -> Tensor:
+    """Lloyd's k-means, batched over points: ``k`` centres ``[k, d]`` of ``points`` ``[N, d]`` (random init)."""
+    if points.ndim != 2 or not 1 <= k <= points.shape[0]:
+        raise ValueError(f"points, k: expected [N, d] points and 1 <= k <= N, got {tuple(points.shape)} and {k}")
+    centres = points[torch.randperm(points.shape[0], generator=generator)[:k].to(points.device)]
+    for _ in range(iterations):
+        assign = torch.cdist(points, centres).argmin(-1)
+        one_hot = nn.functional.one_hot(assign, k).to(points)
+        count = one_hot.sum(0)
+        moved = one_hot.mT @ points / count.clamp_min(1).unsqueeze(-1)
+        centres = torch.where(count.unsqueeze(-1) > 0, moved, centres)
+    return centres
+
+
+class LearnedOSC(nn.Module):
+    """Operational-space controller learned by immediate-reward RWR (Peters & Schaal, ICML 2007; IJRR 2008).
+
+    Policy: ``u ~ N(mu(s), Sigma(q))`` with ``s = (q, q', x''_cmd)``, a blend of local linear models
+    ``mu(s) = sum_k a_k(q) theta_k^T phi(s) / sum_k a_k(q)`` over Gaussian receptive fields in joint space,
+    ``a_k(q) = exp(-||q - c_k||^2 / (2 h^2))``. The features ``phi(s) = [1, dq, q', vech(q' q'^T), x'', x'' (x) dq]``
+    (``dq = q - q_c``, ``q_c`` the mean centre) make each local model linear in its parameters and able to hold the
+    exact law ``u = K(q) (x'' - J' q') + k(q, q')`` to first order in ``dq`` (``J' q'`` and the Coriolis forces are
+    quadratic in ``q'``, gravity and ``K(q)`` vary with ``q``).
+
+    Learning as immediate-reward RL: at ``S`` states, ``A`` commands are sampled from the policy around the desired
+    ``x''_cmd``, and MuJoCo's one-step forward dynamics gives each one's ``q''``. Each sample is relabelled with the
+    task acceleration it achieved, ``x'' = J q'' + J' q'`` (direct inverse modelling), so it solves its own task
+    exactly and the immediate reward ``r = exp(-cost / T)`` ranks the commands by the cost
+    ``(u - u0)^T N (u - u0)`` of the analytical controller's metric ``N`` and null-space torque ``u0`` (the task
+    term of the cost vanishes on relabelled samples). The fixed point of the reward-weighted regression is then the
+    point-wise optimal law ``u = u0 + N^-1/2 (J M^-1 N^-1/2)^+ (b - J M^-1 (u0 + F))``. The temperature ``T``
+    adapts per state so that its ``A`` commands keep an effective sample size of ``ess_fraction * A``
+    (``mpskills.learning.temperature_for_ess``). ``Sigma_k`` is the reward- and field-weighted covariance of the
+    residuals (plus ``min_std^2 I``): the achieved task acceleration explains the task-space part of a command, so
+    the residuals, and with them the exploration, concentrate in the task's null space, where the reward
+    discriminates.
+
+    Consistency of the local models: the set of commands that achieve a task acceleration is affine (convex) at a
+    state, but inverse solutions of different states do not average into a solution, so the global problem is not
+    convex. Here the local problems are made unique and kept consistent by (1) the metric term of the reward, which
+    selects one command per state, the same that neighbouring models see; (2) soft, overlapping receptive-field
+    weights (``overlap`` sets ``h`` relative to the spacing of the centres), so neighbours fit largely the same
+    samples; (3) one shared feature map and a ridge prior ``ridge ||theta_k - theta_g||^2`` toward the global
+    reward-weighted fit ``theta_g`` of all samples, which every local model also starts from.
+
+    Only the inverse dynamics is learned: the task kinematics (``x``, ``x'``, and ``J``, ``J' q'`` to relabel
+    samples) and the feedback ``x''_cmd = x''_ref + Kd (x'_ref - x') + Kp (x_ref - x)`` come from ``task``, and the
+    reward uses the metric and null-space torque the analytical controller would use (computed from the robot's
+    torch dynamics: the learner's critic, never its actor).
+
+    Shapes: ``centres`` ``[K, n_dofs]``; ``theta`` ``[K, P, n_dofs]``; ``covariance`` ``[K, n_dofs, n_dofs]``; states
+    ``[*batch, n_dofs]``, task accelerations ``[*batch, k]``.
+    """
+
+    def __init__(
+        self,
+        task: OperationalSpaceController,
+        centres: Tensor,
+        *,
+        overlap: float = 1.0,
+        init_std: Tensor | float | None = None,
+        min_std: float = 1e-4,
+        ridge: float = 1e-4,
+        ess_fraction: float = 0.3,
+    ):
+        super().__init__()
+        n = task.robot.n_dofs
+        centres = torch.as_tensor(centres, dtype=torch.float64)
+        if centres.ndim != 2 or centres.shape[-1] != n or not torch.isfinite(centres).all():
+            raise ValueError(f"centres: expected finite [K, {n}] joint configurations, got {tuple(centres.shape)}")
+        if overlap <= 0 or min_std <= 0 or ridge < 0 or not 0 < ess_fraction < 1:
+            raise ValueError(f"overlap, min_std > 0, ridge >= 0, 0 < ess_fraction < 1 expected, got "
+                             f"{overlap}, {min_std}, {ridge}, {ess_fraction}")
+        self.task = task
+        self.ridge, self.ess_fraction, self.min_std = ridge, ess_fraction, min_std
+        self.register_buffer("centres", centres)
+        self.register_buffer("q_centre", centres.mean(0))
+        if centres.shape[0] > 1:
+            spacing = torch.cdist(centres, centres).fill_diagonal_(float("inf")).amin(-1).median()
+        else:
+            spacing = torch.tensor(1.0, dtype=torch.float64)
+        self.register_buffer("bandwidth", overlap * spacing)
+        effort = torch.as_tensor(task.robot.effort_limits, dtype=torch.float64)
+        std = 0.25 * effort if init_std is None else torch.as_tensor(init_std, dtype=torch.float64).expand(n)
+        self.register_buffer("theta", torch.zeros(centres.shape[0], self.n_features, n, dtype=torch.float64))
+        self.register_buffer("covariance", torch.diag_embed(std.square()).expand(centres.shape[0], n, n).clone())
+
+    @classmethod
+    def from_states(cls, task: OperationalSpaceController, q: Tensor, n_models: int,
+                    generator: torch.Generator | None = None, **kwargs) -> "LearnedOSC":
+        """Receptive fields at the k-means centres of joint configurations ``q`` ``[N, n_dofs]`` (e.g. a task's path)."""
+        return cls(task, kmeans(q.detach().to(torch.float64), n_models, generator=generator), **kwargs)
+
+    @property
+    def n_features(self) -> int:
+        """``P = 1 + 2 n + n (n + 1) / 2 + k (1 + n)``."""
+        n, k = self.task.robot.n_dofs, self.task.n_task
+        return 1 + 2 * n + n * (n + 1) // 2 + k * (1 + n)
+
+    def features(self, q: Tensor, qd: Tensor, xdd: Tensor) -> Tensor:
+        """``phi(s) = [1, dq, q', vech(q' q'^T), x'', vec(x'' dq^T)]``. Shapes: -> ``[*batch, P]``."""
+        n = q.shape[-1]
+        rows, cols = torch.triu_indices(n, n, device=q.device)
+        dq = q - self.q_centre.to(q)
+        outer = (xdd.unsqueeze(-1) * dq.unsqueeze(-2)).flatten(-2)
+        return torch.cat([torch.ones_like(q[..., :1]), dq, qd, qd[..., rows] * qd[..., cols], xdd, outer], dim=-1)
+
+    def activations(self, q: Tensor) -> Tensor:
+        """Receptive-field activations ``a_k(q) = exp(-||q - c_k||^2 / (2 h^2))``. Shapes: -> ``[*batch, K]``."""
+        distance_sq = (q.unsqueeze(-2) - self.centres.to(q)).square().sum(-1)
+        return (-0.5 * distance_sq / self.bandwidth.to(q).square()).exp()
+
+    def _blend(self, q: Tensor) -> Tensor:
+        """Normalised activations ``a_k / sum_j a_j`` ``[*batch, K]`` (log-sum-exp safe far from every centre)."""
+        distance_sq = (q.unsqueeze(-2) - self.centres.to(q)).square().sum(-1)
+        return torch.softmax(-0.5 * distance_sq / self.bandwidth.to(q).square(), dim=-1)
+
+    def mean(self, q: Tensor, qd: Tensor, xdd: Tensor) -> Tensor:
+        """Mean command ``mu(s) = sum_k a_k theta_k^T phi(s) / sum_k a_k``. Shapes: -> ``[*batch, n_dofs]``."""
+        theta = torch.einsum("...k,kpn->...pn", self._blend(q), self.theta.to(q))
+        return (self.features(q, qd, xdd).unsqueeze(-2) @ theta).squeeze(-2)
+
+    def local_means(self, q: Tensor, qd: Tensor, xdd: Tensor) -> Tensor:
+        """Every local model's command ``theta_k^T phi(s)``. Shapes: -> ``[*batch, K, n_dofs]``."""
+        return torch.einsum("...p,kpn->...kn", self.features(q, qd, xdd), self.theta.to(q))
+
+    def exploration(self, q: Tensor) -> Tensor:
+        """Exploration covariance ``Sigma(q) = sum_k a_k Sigma_k / sum_k a_k``. Shapes: -> ``[*batch, n_dofs, n_dofs]``."""
+        return torch.einsum("...k,kij->...ij", self._blend(q), self.covariance.to(q))
+
+    def forward(self, q: Tensor, qd: Tensor, x_ref: Tensor, xd_ref: Tensor, xdd_ref: Tensor,
+                rot_ref: Tensor | None = None) -> Tensor:
+        """Mean command tracking the reference, clipped as the analytical controller clips. -> ``[*batch, n_dofs]``."""
+        kin = self.task.kinematics(q, qd)
+        return self.task.clip(self.mean(q, qd, self.task.desired_acceleration(kin, x_ref, xd_ref, xdd_ref, rot_ref)))
+
+    def cost(self, q: Tensor, qd: Tensor, u: Tensor) -> Tensor:
+        """Effort cost ``(u - u0)^T N (u - u0)`` of the analytical controller's metric and null-space torque.
+
+        Shapes: ``q, qd`` ``[*batch, n]``, ``u`` ``[*batch, A, n]`` -> ``[*batch, A]``.
+        """
+        M, F = self.task.dynamics(q, qd)
+        u0 = self.task.null_space_torque(q, qd, M, F)
+        deviation = u if u0 is None else u - u0.unsqueeze(-2)
+        expand = (*u.shape[:-1], q.shape[-1])
+        return self.task.metric_norm(q.unsqueeze(-2).expand(expand), M.unsqueeze(-3).expand(*expand, q.shape[-1]),
+                                     deviation)
+
+    def collect(self, q: Tensor, qd: Tensor, xdd_cmd: Tensor, dynamics: MujocoForwardDynamics, n_actions: int,
+                generator: torch.Generator | None = None) -> Samples:
+        """Sample ``A`` commands per state around ``mu(q, q', x''_cmd)``, simulate one step, relabel and cost them.
+
+        Shapes: ``q, qd`` ``[S, n]``, ``xdd_cmd`` ``[S, k]`` -> :class:`Samples`.
+        """
+        S, n = q.shape
+        noise = torch.randn(S, n_actions, n, generator=generator, dtype=q.dtype, device=q.device)
+        noise = (torch.linalg.cholesky(self.exploration(q)).unsqueeze(1) @ noise.unsqueeze(-1)).squeeze(-1)
+        u = self.mean(q, qd, xdd_cmd).unsqueeze(1) + noise
+        q_all, qd_all = q.repeat_interleave(n_actions, 0), qd.repeat_interleave(n_actions, 0)
+        qdd = dynamics(q_all, qd_all, u.reshape(-1, n)).reshape(S, n_actions, n)
+        kin = self.task.kinematics(q, qd)
+        xdd = (kin.J.unsqueeze(1) @ qdd.unsqueeze(-1)).squeeze(-1) + kin.dJqd.unsqueeze(1)
+        return Samples(q, qd, u, xdd, self.cost(q, qd, u))
+
+    @torch.no_grad()
+    def fit(self, samples: Samples) -> dict[str, float]:
+        """One reward-weighted regression of every local model on relabelled samples (the M-step of RWR).
+
+        ``w_i = exp(-(c_i - min_A c) / T)`` per state; global fit ``theta_g = argmin sum_i w_i ||u_i - theta^T phi_i||^2``;
+        local fits ``theta_k = theta_g + argmin_D sum_i w_i a_k(q_i) ||u_i - (theta_g + D)^T phi_i||^2 / Z_k
+        + ridge ||D||^2`` (``Z_k`` the field's total weight); ``Sigma_k`` the field-weighted residual covariance.
+        """
+        q, qd, u, xdd, cost = samples
+        S, A, n = u.shape
+        temperature = temperature_for_ess(-cost, self.ess_fraction)  # [S, 1]
+        weights = (reward_weights(-cost, temperature) / A).reshape(-1)  # [S A]
+        phi = self.features(q.repeat_interleave(A, 0), qd.repeat_interleave(A, 0), xdd.reshape(S * A, -1))
+        u = u.reshape(S * A, n)
+        theta_g = weighted_least_squares(phi, u, weights / weights.sum(), _GLOBAL_RIDGE)
+        field = self.activations(q).repeat_interleave(A, 0).mT * weights  # [K, S A]
+        field = field / field.sum(-1, keepdim=True).clamp_min(torch.finfo(field.dtype).tiny)
+        residual = u - phi @ theta_g
+        delta = weighted_least_squares(phi.expand(field.shape[0], -1, -1), residual.expand(field.shape[0], -1, -1),
+                                       field, self.ridge)
+        self.theta.copy_(theta_g + delta)
+        local_residual = residual - phi @ delta  # [K, S A, n]
+        covariance = (local_residual * field.unsqueeze(-1)).mT @ local_residual
+        self.covariance.copy_(covariance + self.min_std**2 * torch.eye(n, dtype=u.dtype, device=u.device))
+        return {"temperature": float(temperature.mean()), "cost": float(cost.mean()),
+                "std": float(self.covariance.diagonal(dim1=-2, dim2=-1).mean().sqrt()), "ess_fraction": float(effective_sample_size(weights.reshape(S, A)).mean() / A)}
+
+    def task_error(self, q: Tensor, qd: Tensor, xdd_cmd: Tensor, dynamics: MujocoForwardDynamics) -> Tensor:
+        """``||J q''(mu) + J' q' - x''_cmd||`` of the mean command at each state, from MuJoCo. Shapes: -> ``[S]``."""
+        qdd = dynamics(q, qd, self.mean(q, qd, xdd_cmd))
+        kin = self.task.kinematics(q, qd)
+        return ((kin.J @ qdd.unsqueeze(-1)).squeeze(-1) + kin.dJqd - xdd_cmd).norm(dim=-1)
+
