@@ -8,8 +8,12 @@ At ``num_envs`` simulations and ``horizon`` control steps (frame_skip MuJoCo sub
 (c) collector: ``make_collector(..., backend="local")`` with that policy, one batch of ``num_envs`` episodes;
 (d) multiprocess: ``make_collector(..., backend="multiprocess")`` with 2 workers of ``num_envs / 2`` envs.
 
+The controller compensates the simulator's own ``h(q, q')`` (``dynamics="sim"``, read from the env's
+``"bias_forces"``); ``*_torchdyn`` repeats (b) and (c) with the gravity torques of the ``Robot``'s torch
+rigid-body model (``dynamics="robot"``), which adds its cost per step.
+
 Env-steps = simulations x control steps. Each figure is the median of ``--repeats`` timed runs after one
-warm-up. The last line printed is one JSON object; ``collector_over_raw_arm7`` = (c) / (a) on arm7.
+warm-up, (a)-(c) interleaved round by round so that they share the machine's load. The last line printed is one JSON object; ``collector_over_raw_arm7`` = (c) / (a) on arm7.
 """
 
 from __future__ import annotations
@@ -32,22 +36,28 @@ from mpskills.primitives import DMP
 from mpskills.sim import make_env
 
 
-def _median_rate(run, n_steps: int, repeats: int) -> float:
-    run()  # warm-up: thread pools, caches, trajectory basis
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        run()
-        times.append(time.perf_counter() - start)
-    return n_steps / statistics.median(times)
+def _median_rates(runs: dict, n_steps: int, repeats: int) -> dict:
+    """Env-steps/s of each callable in ``runs``, median over ``repeats`` rounds that run them in turn.
+
+    Interleaving exposes every variant to the same machine load, so their ratios stay meaningful on a
+    shared machine. One untimed warm-up round first (thread pools, caches, trajectory bases).
+    """
+    times = {name: [] for name in runs}
+    for round_ in range(repeats + 1):
+        for name, run in runs.items():
+            start = time.perf_counter()
+            run()
+            if round_:
+                times[name].append(time.perf_counter() - start)
+    return {name: n_steps / statistics.median(t) for name, t in times.items()}
 
 
-def _policy(env) -> DMPPolicy:
+def _policy(env, dynamics: str) -> DMPPolicy:
     """A DMP from the home configuration to 0.3 rad away in every joint, executed by PD plus gravity."""
     robot, q0 = env.robot, env.q0
     dmp = DMP(robot.n_dofs, 10, goal=q0 + 0.3, y0=q0, tau=env.horizon * env.dt, dtype=torch.float64)
     controller = PDGravityController.from_bandwidth(robot, q0)
-    return DMPPolicy(dmp, controller, env.dt, env.horizon)
+    return DMPPolicy(dmp, controller, env.dt, env.horizon, dynamics=dynamics)
 
 
 def raw_loop(env) -> None:
@@ -61,22 +71,28 @@ def raw_loop(env) -> None:
         batch.step(nstep=env.frame_skip, stage=mujoco.mjtStage.mjSTAGE_VEL)
 
 
-def bench_robot(robot: str, num_envs: int, horizon: int, repeats: int, workers: int) -> dict:
-    env_fn = functools.partial(make_env, "via_point", robot=robot, num_envs=num_envs, horizon=horizon)
-    env = env_fn()
-    policy = _policy(env)
-    steps = num_envs * horizon
-    out = {"raw": _median_rate(lambda: raw_loop(env), steps, repeats)}
-    out["rollout"] = _median_rate(lambda: env.rollout(horizon, policy, break_when_any_done=False), steps, repeats)
-    local = make_collector(env_fn, policy, num_envs, backend="local")
-    batches = iter(local)
-    out["collector"] = _median_rate(lambda: next(batches), steps, repeats)
-    local.shutdown()
+def bench_robot(robot: str, num_envs: int, horizon: int, repeats: int, workers: int, torch_dynamics: bool) -> dict:
+    """Rates (a)-(d) with the simulator's h in the controller; (b), (c) again with the Robot's torch model."""
+    runs, collectors = {}, []
+    for dynamics in ("sim", "robot") if torch_dynamics else ("sim",):
+        suffix = "" if dynamics == "sim" else "_torchdyn"
+        env_fn = functools.partial(make_env, "via_point", robot=robot, num_envs=num_envs, horizon=horizon,
+                                   dynamics_observations=dynamics == "sim")
+        env = env_fn()
+        policy = _policy(env, dynamics)
+        if dynamics == "sim":
+            runs["raw"] = functools.partial(raw_loop, env)
+            sim_fn, sim_policy = env_fn, policy
+        runs["rollout" + suffix] = functools.partial(env.rollout, horizon, policy, break_when_any_done=False)
+        collectors.append(make_collector(env_fn, policy, num_envs, backend="local"))
+        runs["collector" + suffix] = functools.partial(next, iter(collectors[-1]))
+    out = _median_rates(runs, num_envs * horizon, repeats)
+    for collector in collectors:
+        collector.shutdown()
     if workers:
-        worker_fn = functools.partial(env_fn, num_envs=num_envs // workers)
-        multi = make_collector(worker_fn, policy, num_envs, backend="multiprocess", num_workers=workers)
-        batches = iter(multi)
-        out["multiprocess"] = _median_rate(lambda: next(batches), steps, repeats)
+        worker_fn = functools.partial(sim_fn, num_envs=num_envs // workers)
+        multi = make_collector(worker_fn, sim_policy, num_envs, backend="multiprocess", num_workers=workers)
+        out.update(_median_rates({"multiprocess": functools.partial(next, iter(multi))}, num_envs * horizon, repeats))
         multi.shutdown()
     return out
 
@@ -88,18 +104,23 @@ def main(argv=None) -> dict:
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--workers", type=int, default=2, help="multiprocess workers (0 skips (d))")
     parser.add_argument("--robots", nargs="+", default=["planar3", "arm7"])
+    parser.add_argument("--no-torch-dynamics", action="store_true",
+                        help="skip (b), (c) with the Robot's torch dynamics in the controller")
     parser.add_argument("--json", action="store_true", help="print only the JSON line")
     args = parser.parse_args(argv)
     results = {}
     for robot in args.robots:
-        rates = bench_robot(robot, args.num_envs, args.horizon, args.repeats, args.workers)
+        rates = bench_robot(robot, args.num_envs, args.horizon, args.repeats, args.workers, not args.no_torch_dynamics)
         for name, rate in rates.items():
             results[f"{name}_{robot}"] = rate
         if not args.json:
             print(f"{robot}: " + ", ".join(f"{k} {v:,.0f} env-steps/s" for k, v in rates.items()), flush=True)
     summary = {f"{k}_steps_per_s": round(v) for k, v in results.items()}
     for robot in args.robots:
-        summary[f"collector_over_raw_{robot}"] = round(results[f"collector_{robot}"] / results[f"raw_{robot}"], 3)
+        for variant in ("", "_torchdyn"):
+            if f"collector{variant}_{robot}" in results:
+                ratio = results[f"collector{variant}_{robot}"] / results[f"raw_{robot}"]
+                summary[f"collector_over_raw{variant}_{robot}"] = round(ratio, 3)
     summary.update(num_envs=args.num_envs, horizon=args.horizon, repeats=args.repeats,
                    torch_threads=torch.get_num_threads())
     print(json.dumps(summary))

@@ -16,7 +16,14 @@ def _gain(value, n_dofs: int, name: str) -> torch.Tensor:
 
 
 class _JointController(nn.Module):
-    """Shared gains ``K_p, K_d`` ``[n_dofs]`` (buffers: they follow ``.to(dtype/device)``) and the robot."""
+    """Shared gains ``K_p, K_d`` ``[n_dofs]`` (buffers: they follow ``.to(dtype/device)``) and the robot.
+
+    ``model_inputs`` names the model quantities a caller may pass instead of the robot's torch model
+    (``mass`` ``M(q)`` ``[*batch, n, n]``, ``bias`` ``h(q, q')`` ``[*batch, n]``), e.g. the simulator's
+    own (``BatchedMujocoEnv(dynamics_observations=True)``), which costs nothing per step.
+    """
+
+    model_inputs: tuple = ()
 
     def __init__(self, robot, kp, kd):
         super().__init__()
@@ -37,10 +44,13 @@ class PDGravityController(_JointController):
 
     ``u = K_p (q_d - q) + K_d (q'_d - q') + g(q)``, ``g(q) = h(q, 0)`` the gravity torques of the robot's
     rigid-body model (``Robot.bias_forces`` at zero velocity); asymptotically stable for a constant
-    ``q_d`` with any positive gains (Takegaki & Arimoto 1981).
+    ``q_d`` with any positive gains (Takegaki & Arimoto 1981). Given ``bias`` (a model's ``h(q, q')``,
+    e.g. MuJoCo's ``qfrc_bias``), it compensates that instead: gravity plus the velocity terms.
 
     Shapes: ``q, qd, q_ref, qd_ref [*batch, n_dofs]`` -> ``u [*batch, n_dofs]`` (q's dtype and device).
     """
+
+    model_inputs = ("bias",)
 
     @classmethod
     def from_bandwidth(cls, robot, q, omega: float = 10.0, zeta: float = 1.0) -> "PDGravityController":
@@ -53,9 +63,10 @@ class PDGravityController(_JointController):
         inertia = robot.mass_matrix(torch.as_tensor(q, dtype=torch.float64)).diagonal(dim1=-2, dim2=-1)
         return cls(robot, omega**2 * inertia, 2 * zeta * omega * inertia)
 
-    def forward(self, q, qd, q_ref, qd_ref, qdd_ref=None):
-        gravity = self.robot.bias_forces(q, torch.zeros_like(q))
-        return self._errors(q, qd, q_ref, qd_ref) + gravity
+    def forward(self, q, qd, q_ref, qd_ref, qdd_ref=None, bias=None):
+        if bias is None:
+            bias = self.robot.bias_forces(q, torch.zeros_like(q))
+        return self._errors(q, qd, q_ref, qd_ref) + bias
 
 
 class ComputedTorqueController(_JointController):
@@ -63,16 +74,20 @@ class ComputedTorqueController(_JointController):
 
     ``u = M(q) (q''_d + K_p (q_d - q) + K_d (q'_d - q')) + h(q, q') + D q'`` with ``M, h`` of the robot's
     rigid-body model and ``D`` its joint damping, so the tracking error obeys
-    ``e'' + K_d e' + K_p e = 0`` on the model (critically damped for ``K_d = 2 sqrt(K_p)``).
+    ``e'' + K_d e' + K_p e = 0`` on the model (critically damped for ``K_d = 2 sqrt(K_p)``). Given
+    ``mass`` and ``bias`` (e.g. MuJoCo's ``M`` and ``qfrc_bias``) it uses them instead of the torch model.
 
     Shapes: ``q, qd, q_ref, qd_ref, qdd_ref [*batch, n_dofs]`` -> ``u [*batch, n_dofs]``.
     """
 
+    model_inputs = ("mass", "bias")
+
     def __init__(self, robot, kp=100.0, kd=20.0):
         super().__init__(robot, kp, kd)
 
-    def forward(self, q, qd, q_ref, qd_ref, qdd_ref):
-        mass, bias = self.robot.mass_matrix_and_bias_forces(q, qd)
+    def forward(self, q, qd, q_ref, qd_ref, qdd_ref, mass=None, bias=None):
+        if mass is None or bias is None:
+            mass, bias = self.robot.mass_matrix_and_bias_forces(q, qd)
         qdd = qdd_ref + self._errors(q, qd, q_ref, qd_ref)
         damping = self.robot.joint_damping.to(q) * qd
         return (mass @ qdd.unsqueeze(-1)).squeeze(-1) + bias + damping

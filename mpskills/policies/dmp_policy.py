@@ -11,13 +11,17 @@ from torchrl.envs.utils import ExplorationType, exploration_type
 
 _DETERMINISTIC = (ExplorationType.DETERMINISTIC, ExplorationType.MODE, ExplorationType.MEAN)
 _DMP_PARAMETERS = ("weights", "goal")
+# controller model inputs -> the BatchedMujocoEnv observations (dynamics_observations=True) that carry them
+_MODEL_KEYS = {"mass": "mass_matrix", "bias": "bias_forces"}
 
 
 class _DMPExecution(nn.Module):
     """``(q, qd, time) -> torques`` (+ exploration outputs) for one time step of a batch of episodes."""
 
-    def __init__(self, dmp, controller, dt, horizon, search, coupling_std, parameters, start_from_state, generator):
+    def __init__(self, dmp, controller, dt, horizon, search, coupling_std, parameters, start_from_state, generator,
+                 model_inputs):
         super().__init__()
+        self.model_inputs = tuple(model_inputs)
         self.dmp, self.controller, self.search = dmp, controller, search
         self.dt, self.horizon = float(dt), int(horizon)
         self.parameters_explored = tuple(parameters)
@@ -89,7 +93,10 @@ class _DMPExecution(nn.Module):
             self._coupling[ids] = coupling
 
     # ------------------------------------------------------------------ one step
-    def forward(self, q: torch.Tensor, qd: torch.Tensor, time: torch.Tensor):
+    def forward(self, q: torch.Tensor, qd: torch.Tensor, time: torch.Tensor, *model: torch.Tensor):
+        if q.ndim != 2 or time.shape[0] != q.shape[0]:
+            raise ValueError(f"expected one step of N episodes: q [N, n_dofs], time [N, 1]; got q {tuple(q.shape)}, "
+                             f"time {tuple(time.shape)}")
         k = torch.round(time.reshape(-1) / self.dt).long().clamp(0, self.horizon - 1)
         new = k == 0
         if self._reference is None or self._reference[0].shape[0] != q.shape[0]:
@@ -99,7 +106,7 @@ class _DMPExecution(nn.Module):
         rows = torch.arange(q.shape[0], device=q.device)
         q_ref, qd_ref, qdd_ref = (r[rows, k].to(q) for r in self._reference)
         with torch.no_grad():
-            action = self.controller(q, qd, q_ref, qd_ref, qdd_ref)
+            action = self.controller(q, qd, q_ref, qd_ref, qdd_ref, **dict(zip(self.model_inputs, model)))
         out = [action, self._theta.clone(), q_ref]
         if self.coupling_std is not None:
             coupling = self._coupling[rows, k]
@@ -133,7 +140,9 @@ class DMPPolicy(TensorDictModule):
       ``log N(C_k; 0, sigma^2 I)`` ``[N]``. The noise is open loop, so the reference with coupling is
       still rolled out once per episode.
 
-    ``"q_ref"`` ``[N, n_dofs]`` (the reference position) is written too. Randomness comes from
+    ``"q_ref"`` ``[N, n_dofs]`` (the reference position) is written too. ``dynamics="sim"`` feeds the
+    controller the simulator's ``M``/``h`` (observations ``"mass_matrix"``/``"bias_forces"`` of an env
+    made with ``dynamics_observations=True``) instead of the ``Robot``'s torch model (``"robot"``). Randomness comes from
     ``generator``, or from torch's global generator when it is ``None`` (as in collector worker
     processes, which TorchRL seeds per worker).
 
@@ -143,6 +152,7 @@ class DMPPolicy(TensorDictModule):
         dt, horizon: the environment's control period and episode length (``env.dt``, ``env.horizon``).
         search, coupling_std: the exploration (see above); at most one of them.
         parameters: the DMP parameters ``theta`` stands for, from ``("weights", "goal")``.
+        dynamics: ``"robot"`` (torch rigid-body model) or ``"sim"`` (the env's MuJoCo model).
     """
 
     def __init__(
@@ -157,6 +167,7 @@ class DMPPolicy(TensorDictModule):
         parameters=("weights",),
         start_from_state: bool = True,
         generator: torch.Generator | None = None,
+        dynamics: str = "robot",
     ):
         if dt <= 0 or int(horizon) != horizon or horizon < 1:
             raise ValueError(f"dt must be > 0 and horizon a positive int, got {dt} and {horizon}")
@@ -168,13 +179,18 @@ class DMPPolicy(TensorDictModule):
             raise ValueError(f"dmp must have no batch shape (one primitive for all episodes), got {tuple(dmp.batch_shape)}")
         if coupling_std is not None and (torch.as_tensor(coupling_std) <= 0).any():
             raise ValueError(f"coupling_std must be > 0, got {coupling_std}")
-        module = _DMPExecution(dmp, controller, dt, horizon, search, coupling_std, parameters, start_from_state, generator)
+        if dynamics not in ("robot", "sim"):
+            raise ValueError(f"dynamics must be 'robot' or 'sim', got {dynamics!r}")
+        model_inputs = getattr(controller, "model_inputs", ()) if dynamics == "sim" else ()
+        module = _DMPExecution(dmp, controller, dt, horizon, search, coupling_std, parameters, start_from_state,
+                               generator, model_inputs)
         if search is not None and search.mean.shape[-1] != module.mean_theta().shape[-1]:
             raise ValueError(f"search must be over P = {module.mean_theta().shape[-1]} parameters, got {search.mean.shape[-1]}")
         out_keys = ["action", "theta", "q_ref"]
         if coupling_std is not None:
             out_keys += ["coupling", "coupling_log_prob"]
-        super().__init__(module, in_keys=["q", "qd", "time"], out_keys=out_keys)
+        in_keys = ["q", "qd", "time"] + [_MODEL_KEYS[name] for name in model_inputs]
+        super().__init__(module, in_keys=in_keys, out_keys=out_keys)
 
     @property
     def dmp(self):

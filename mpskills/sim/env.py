@@ -36,7 +36,10 @@ class BatchedMujocoEnv(EnvBase):
     Observations (``dtype``, default float64, on ``device``): ``"q"``, ``"qd"`` ``[N, n_dofs]``,
     ``"ee_pos"``, ``"ee_vel"`` ``[N, 3]`` (world frame origin of the body ``robot.ee_link`` and its linear
     velocity ``v = v_c + w x (p - c)`` from MuJoCo's com-based ``cvel``), ``"time"`` ``[N, 1]``,
-    ``"unstable"`` ``[N, 1]`` (bool), plus the task's own. Episodes have a fixed horizon of ``horizon``
+    ``"unstable"`` ``[N, 1]`` (bool), plus the task's own. With ``dynamics_observations`` also MuJoCo's
+    own rigid-body model at the observed state, for controllers that use the simulator's model:
+    ``"mass_matrix"`` ``M(q)`` ``[N, n_dofs, n_dofs]`` and ``"bias_forces"`` ``h(q, q') = qfrc_bias``
+    ``[N, n_dofs]`` (the robot's block; current because every call ends at ``mjSTAGE_VEL``). Episodes have a fixed horizon of ``horizon``
     control steps, after which ``"truncated"`` (and ``"done"``) is set; ``"terminated"`` is the task's
     terminal condition (none by default).
 
@@ -75,6 +78,7 @@ class BatchedMujocoEnv(EnvBase):
         timestep: MuJoCo integration step in seconds; ``None`` keeps the scene's.
         q0: initial joint configuration ``[n_dofs]``; ``None`` gives zeros clamped into the joint limits.
         init_noise: standard deviation of the Gaussian noise added to ``q0`` at every reset.
+        dynamics_observations: add ``"mass_matrix"`` and ``"bias_forces"`` to the observations.
         unstable_reward: the reward of the step at which a simulation goes unstable.
         device: where the TensorDicts live (physics always runs on CPU).
         dtype: floating dtype of observations and actions.
@@ -95,6 +99,7 @@ class BatchedMujocoEnv(EnvBase):
         timestep: float | None = None,
         q0=None,
         init_noise: float = 0.0,
+        dynamics_observations: bool = False,
         unstable_reward: float = -1e4,
         device=None,
         dtype: torch.dtype = torch.float64,
@@ -110,6 +115,7 @@ class BatchedMujocoEnv(EnvBase):
         self.robot = robot
         self.num_envs, self.horizon, self.frame_skip = num_envs, horizon, frame_skip
         self.init_noise, self.unstable_reward, self.dtype = init_noise, unstable_reward, dtype
+        self.dynamics_observations = dynamics_observations
         self.model = self._build_model()
         if timestep is not None:
             if timestep <= 0:
@@ -207,6 +213,11 @@ class BatchedMujocoEnv(EnvBase):
         self._qfrc = b.bind("qfrc_applied")
         self._xpos, self._cvel, self._subtree_com = b.bind("xpos"), b.bind("cvel"), b.bind("subtree_com")
         self._warnings_seen = self._divergence_warnings()
+        if self.dynamics_observations:
+            self._mass, self._bias = b.bind("M"), b.bind("qfrc_bias")
+            # M is stored as the lower triangle in CSR order: entry j of row i is (i, M_colind[j])
+            rows = np.repeat(np.arange(self.model.nv), self.model.M_rownnz)
+            self._mass_rows, self._mass_cols = rows, self.model.M_colind.copy()
 
     def _make_specs(self) -> None:
         n, d, shape = self.num_envs, self.n_dofs, self.batch_size
@@ -218,6 +229,7 @@ class BatchedMujocoEnv(EnvBase):
             ee_vel=Unbounded((n, 3), **f),
             time=Unbounded((n, 1), **f),
             unstable=Binary(n=1, shape=(n, 1), dtype=torch.bool, device=self.device),
+            **self._dynamics_spec(),
             **self._task_observation_spec(),
             shape=shape,
         )
@@ -234,7 +246,22 @@ class BatchedMujocoEnv(EnvBase):
         mujoco.mj_kinematics(self.model, data)
         return torch.from_numpy(data.xpos[self._ee_body].copy())
 
+    def _dynamics_spec(self) -> dict:
+        if not self.dynamics_observations:
+            return {}
+        n, d = self.num_envs, self.n_dofs
+        f = dict(dtype=self.dtype, device=self.device)
+        return {"mass_matrix": Unbounded((n, d, d), **f), "bias_forces": Unbounded((n, d), **f)}
+
     # ---------------------------------------------------------------- observation
+    def _dynamics(self) -> dict:
+        """The robot's block of MuJoCo's ``M`` (densified from its sparse lower triangle) and ``qfrc_bias``."""
+        full = np.zeros((self.num_envs, self.model.nv, self.model.nv))
+        full[:, self._mass_rows, self._mass_cols] = self._mass
+        full[:, self._mass_cols, self._mass_rows] = self._mass
+        block = full[:, self._dof[:, None], self._dof]
+        return {"mass_matrix": self._tensor(block), "bias_forces": self._tensor(self._bias[:, self._dof])}
+
     def _divergence_warnings(self) -> np.ndarray:
         return self.batch.warning[:, _DIVERGENCE_WARNINGS, 1].sum(axis=1)
 
@@ -253,6 +280,8 @@ class BatchedMujocoEnv(EnvBase):
             "time": self._tensor(self._time[:, None].copy()),
             "unstable": torch.from_numpy(self._unstable[:, None].copy()).to(self.device),
         }
+        if self.dynamics_observations:
+            obs.update(self._dynamics())
         obs.update(self._task_observations())
         return TensorDict(obs, batch_size=self.batch_size, device=self.device)
 
