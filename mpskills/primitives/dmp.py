@@ -63,25 +63,27 @@ def _check_shape(value: torch.Tensor, name: str, trailing: tuple) -> torch.Tenso
     return value
 
 
-_BLOCK = 16  # steps unrolled per matrix product when stepping with a coupling term
+_BLOCK = 64  # steps unrolled per matrix product when stepping with a coupling term
 
 
-def _block_stepping(A: torch.Tensor, dt_over_tau: torch.Tensor, n: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """Unrolled zero-order-hold steps: `n` steps of `s_{k+1} = Phi s_k + Gamma u_k` as one linear map.
+def _block_transition(A: torch.Tensor, dt_over_tau: torch.Tensor, n: int) -> torch.Tensor:
+    """`n` zero-order-hold steps `s_{k+1} = Phi s_k + Gamma u_k` unrolled into one linear map.
 
-    `s_{k+j} = Phi^j s_k + sum_{i<j} R[j, i] u_{k+i}`, `R[j, i] = Phi^{j-1-i} Gamma`, for `j = 0 .. n`.
+    `s_{k+j} = Phi^j s_k + sum_{i<j} Phi^{j-1-i} Gamma u_{k+i}` for `j = 0 .. n`, written
+    `[s_{k+j}]_c = M[c, j] . (y_k, z_k, u_k, .., u_{k+n-1})`. Row `j` uses only the first `j` inputs, so
+    `M[:, :m + 1, :m + 2]` is the map of a block of `m < n` steps.
 
-    Returns `(Phi^j [n + 1, 2, 2], R [n + 1, n, 2])`.
+    Returns `M [2, n + 1, n + 2]`.
     """
     phi, gamma = zero_order_hold(A, dt_over_tau)
     powers = [torch.eye(2, dtype=A.dtype, device=A.device)]
     for _ in range(n):
         powers.append(phi @ powers[-1])
-    powers = torch.stack(powers)
+    powers = torch.stack(powers)  # Phi^j: [n + 1, 2, 2]
     impulse = powers[:-1] @ gamma  # Phi^m Gamma, m = 0 .. n-1
     lag = torch.arange(n + 1, device=A.device)[:, None] - torch.arange(n, device=A.device)  # j - i
     response = torch.where((lag >= 1)[..., None], impulse[(lag - 1).clamp(0, n - 1)], torch.zeros_like(gamma))
-    return powers, response
+    return torch.cat([powers.permute(1, 0, 2), response.permute(2, 0, 1)], dim=-1)
 
 
 class DMP(nn.Module):
@@ -101,8 +103,8 @@ class DMP(nn.Module):
     continuous ODE), and the 2x2 linear system is integrated exactly (`zero_order_hold`). `vel[k] = z_k / tau`
     and `acc[k] = (alpha_z (beta_z (g - y_k) - z_k) + f_k + C_k) / tau^2` is the acceleration at the start of
     step k. Without coupling, the rollout is affine in `(w (g - y0), g, y0, yd0)`, so it is one matrix product
-    with a cached trajectory basis; with coupling it steps the same discrete system (16 steps unrolled into one
-    matrix product at a time, the state carried from block to block).
+    with a cached trajectory basis; with coupling it steps the same discrete system (`_block_transition`: 64 steps
+    unrolled into one matrix product at a time, the state carried from block to block).
 
     Amplitude scaling (`amplitude_scaling=True`, the default) multiplies the forcing by `g - y0`; in a DoF where
     `|g - y0| <= min_amplitude` the forcing is left unscaled (factor 1) instead, both when imitating and when
@@ -346,7 +348,8 @@ class DMP(nn.Module):
     def _rollout_steps(self, n_steps, dt, tau, effective, g, start, v0, coupling) -> Trajectory:
         dtype = self.weights.dtype
         A = transformation_matrix(self.alpha_z, self.beta_z, dtype=tau.dtype, device=tau.device)
-        powers, response = (m.to(dtype) for m in _block_stepping(A, dt / tau, min(n_steps, _BLOCK)))
+        block = min(n_steps, _BLOCK)
+        transition = _block_transition(A, dt / tau, block).to(dtype)  # [2, block + 1, block + 2]
         A, tau = A.to(dtype), tau.to(dtype)
         batch = torch.broadcast_shapes(effective.shape[:-2], g.shape[:-1], start.shape[:-1], v0.shape[:-1],
                                        coupling.shape[:-2])
@@ -355,19 +358,17 @@ class DMP(nn.Module):
         forcing = self.forcing_features(n_steps, dt, tau) @ effective.expand(*shape, self.n_basis).reshape(-1, self.n_basis).T
         coupling = coupling.expand(*batch, n_steps, self.n_dofs).movedim(-2, 0).reshape(n_steps, -1)
         inputs = self.alpha_z * self.beta_z * g.expand(shape).reshape(-1) + forcing + coupling
-        y, z = start.expand(shape).reshape(-1), (tau * v0).expand(shape).reshape(-1)  # s_0 = (y0, tau yd0)
-        ys, zs = [], []
-        for k in range(0, n_steps, _BLOCK):  # s_{k+j} = Phi^j s_k + sum_{i<j} Phi^{j-1-i} Gamma u_{k+i}
-            u = inputs[k : k + _BLOCK]
+        state = torch.stack([start.expand(shape).reshape(-1), (tau * v0).expand(shape).reshape(-1)])  # s_0
+        maps = {n: transition[:, : n + 1, : n + 2].reshape(2 * (n + 1), n + 2) for n in {block, (n_steps - 1) % block + 1}}
+        states = []
+        for k in range(0, n_steps, block):  # s_{k+j}, j = 0 .. n, from s_k and u_k .. u_{k+n-1}
+            u = inputs[k : k + block]
             n = u.shape[0]
-            p, r = powers[: n + 1], response[: n + 1, :n]
-            y_block = p[:, 0, 0, None] * y + p[:, 0, 1, None] * z + r[..., 0] @ u  # [n + 1, batch * dofs]
-            z_block = p[:, 1, 0, None] * y + p[:, 1, 1, None] * z + r[..., 1] @ u
-            ys.append(y_block[:-1])
-            zs.append(z_block[:-1])
-            y, z = y_block[-1], z_block[-1]
-        y, z, inputs = (torch.cat(v).view(n_steps, *shape).movedim(0, -2) for v in (ys, zs, [inputs]))
-        return Trajectory(*_kinematics(A, tau, y, z, inputs))
+            out = (maps[n] @ torch.cat([state, u])).view(2, n + 1, -1)
+            states.append(out[:, :n])
+            state = out[:, n]
+        y, z = torch.cat(states, dim=1).view(2, n_steps, *shape).movedim(1, -2)  # time-major [*batch, T, n_dofs]
+        return Trajectory(*_kinematics(A, tau, y, z, inputs.view(n_steps, *shape).movedim(0, -2)))
 
     # ------------------------------------------------------------------ imitation
     @classmethod
