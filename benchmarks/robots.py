@@ -12,8 +12,10 @@ MuJoCo, the fastest ways found for a batch of states:
     reading the bound sparse ``M`` (scattered to dense with numpy) and ``qfrc_bias``; and a loop over one MjData
     of mj_kinematics, mj_comPos, mj_crb, mj_fullM, mj_comVel, mj_rne (for reference).
 Every MuJoCo timing includes writing the states in and reading dense outputs out, as torch's does.
-Medians over ``--repeats`` calls after a warm-up; speedup = MuJoCo time / torch time (> 1: torch faster).
-The last line printed is JSON.
+Medians over ``--repeats`` calls after a warm-up, of wall-clock time and of this process's CPU time (the
+robust figure on a shared machine, where wall time also counts the time other processes hold the cores);
+speedup = MuJoCo time / torch time (> 1: torch faster), wall-clock in the headline keys, CPU time in the
+``*_cpu`` keys. The last line printed is JSON.
 """
 
 from __future__ import annotations
@@ -31,16 +33,18 @@ from mujoco.batch import Batch
 from mpskills.robots import Robot
 
 
-def _median_seconds(fn, repeats: int, sync=lambda: None) -> float:
+def _median_seconds(fn, repeats: int, sync=lambda: None) -> tuple[float, float]:
+    """Median wall-clock and median process CPU seconds of ``fn()`` over `repeats` calls after one warm-up."""
     fn()
     sync()
-    times = []
+    wall, cpu = [], []
     for _ in range(repeats):
-        start = time.perf_counter()
+        start, start_cpu = time.perf_counter(), time.process_time()
         fn()
         sync()
-        times.append(time.perf_counter() - start)
-    return statistics.median(times)
+        wall.append(time.perf_counter() - start)
+        cpu.append(time.process_time() - start_cpu)
+    return statistics.median(wall), statistics.median(cpu)
 
 
 class _MujocoLoop:
@@ -140,12 +144,15 @@ def run(batch_sizes: list[int], repeats: int, dtype: torch.dtype, device: str, t
             "mujoco_loop_dynamics": _median_seconds(lambda: loop.dynamics(qn, qdn), repeats),
             "mujoco_batch_dynamics": _median_seconds(lambda: batch.dynamics(qn, qdn), repeats),
         }
-        mujoco_kinematics = times["mujoco_loop_kinematics"]
-        mujoco_dynamics = min(times["mujoco_loop_dynamics"], times["mujoco_batch_dynamics"])
-        rows.append({"batch": n, **{k: v * 1e3 for k, v in times.items()},
-                     "kinematics_speedup": mujoco_kinematics / times["torch_kinematics"],
-                     "pk_kinematics_speedup": mujoco_kinematics / times["pk_kinematics"],
-                     "dynamics_speedup": mujoco_dynamics / times["torch_dynamics"]})
+        row = {"batch": n}
+        for clock, index in (("", 0), ("_cpu", 1)):
+            t = {key: value[index] for key, value in times.items()}
+            row.update({f"{key}{clock}": value * 1e3 for key, value in t.items()})
+            mujoco_dynamics = min(t["mujoco_loop_dynamics"], t["mujoco_batch_dynamics"])
+            row[f"kinematics_speedup{clock}"] = t["mujoco_loop_kinematics"] / t["torch_kinematics"]
+            row[f"pk_kinematics_speedup{clock}"] = t["mujoco_loop_kinematics"] / t["pk_kinematics"]
+            row[f"dynamics_speedup{clock}"] = mujoco_dynamics / t["torch_dynamics"]
+        rows.append(row)
     return {"robot": "arm7", "dtype": str(dtype).removeprefix("torch."), "device": device,
             "threads": threads, "repeats": repeats, "rows_ms": rows}
 
@@ -164,17 +171,21 @@ def main(argv=None) -> dict:
     result["dynamics_speedup_vs_mujoco"] = last["dynamics_speedup"]
     result["kinematics_speedup_vs_mujoco"] = last["kinematics_speedup"]
     result["pk_kinematics_speedup_vs_mujoco"] = last["pk_kinematics_speedup"]
+    for key in ("dynamics", "kinematics", "pk_kinematics"):
+        result[f"{key}_speedup_vs_mujoco_cpu"] = last[f"{key}_speedup_cpu"]
     result["at_batch"] = last["batch"]
     if not args.json:
-        print(f"arm7, {result['dtype']} on {args.device}, {args.threads} thread(s); medians in ms")
-        print("| batch | torch J+J'qd | pytorch-kinematics J+J'qd | MuJoCo loop J+J'qd | speedup (pk) "
-              "| torch M+h | MuJoCo loop M+h | mujoco.batch M+h | speedup |")
-        print("|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
-        for r in result["rows_ms"]:
-            print(f"| {r['batch']} | {r['torch_kinematics']:.3f} | {r['pk_kinematics']:.3f} "
-                  f"| {r['mujoco_loop_kinematics']:.3f} | {r['kinematics_speedup']:.2f} ({r['pk_kinematics_speedup']:.2f}) "
-                  f"| {r['torch_dynamics']:.3f} | {r['mujoco_loop_dynamics']:.3f} | {r['mujoco_batch_dynamics']:.3f} "
-                  f"| {r['dynamics_speedup']:.2f} |")
+        for clock, name in (("", "wall-clock"), ("_cpu", "process CPU")):
+            print(f"arm7, {result['dtype']} on {args.device}, {args.threads} thread(s); median {name} ms")
+            print("| batch | torch J+J'qd | pytorch-kinematics J+J'qd | MuJoCo loop J+J'qd | speedup (pk) "
+                  "| torch M+h | MuJoCo loop M+h | mujoco.batch M+h | speedup |")
+            print("|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+            for r in result["rows_ms"]:
+                print(f"| {r['batch']} | {r['torch_kinematics' + clock]:.3f} | {r['pk_kinematics' + clock]:.3f} "
+                      f"| {r['mujoco_loop_kinematics' + clock]:.3f} | {r['kinematics_speedup' + clock]:.2f} "
+                      f"({r['pk_kinematics_speedup' + clock]:.2f}) | {r['torch_dynamics' + clock]:.3f} "
+                      f"| {r['mujoco_loop_dynamics' + clock]:.3f} | {r['mujoco_batch_dynamics' + clock]:.3f} "
+                      f"| {r['dynamics_speedup' + clock]:.2f} |")
     print(json.dumps(result))
     return result
 

@@ -108,17 +108,17 @@ def composite_rigid_body(motion: SpatialVector, inertia: SpatialInertia) -> torc
 
 
 def recursive_newton_euler(motion: SpatialVector, inertia: SpatialInertia, qd: torch.Tensor,
-                           qdd: torch.Tensor | None, base_acc: torch.Tensor) -> torch.Tensor:
+                           qdd: torch.Tensor | None, gravity: torch.Tensor) -> torch.Tensor:
     """Joint forces ``tau = M(q) q'' + C(q, q') q' + g(q)`` by recursive Newton-Euler (RBDA Table 5.1).
 
     Forward pass (prefix sums): ``v_i = sum_{k<=i} S_k q'_k``,
     ``a_i = a_0 + sum_{k<=i} (S_k q''_k + v_k x S_k q'_k)`` with ``a_0 = [0; -g]`` (gravity as a fictitious
     base acceleration); body forces ``f_i = I_i a_i + v_i x* I_i v_i``; backward pass (suffix sums):
     ``tau_i = S_i^T sum_{j>=i} f_j``. ``qdd=None`` gives the bias forces ``h(q, q')`` (MuJoCo's qfrc_bias).
-    Shapes: ``motion [n, 3, B]`` each, ``qd``/``qdd [B, n]``, ``base_acc`` pair of ``[3, 1]`` -> ``[B, n]``.
+    Shapes: ``motion [n, 3, B]`` each, ``qd``/``qdd [B, n]``, ``gravity`` ``g [3, 1]`` -> ``[B, n]``.
     """
     vel, acc = velocity_product_acceleration(motion, qd)
-    acc = SpatialVector(acc.angular + base_acc.angular, acc.linear + base_acc.linear)
+    acc = SpatialVector(acc.angular, acc.linear - gravity)
     if qdd is not None:
         qdd = qdd.T.unsqueeze(1)
         acc = acc.plus(motion.map(lambda x: prefix_sum(x * qdd)))

@@ -39,7 +39,8 @@ def cross(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """``a x b`` of batch-last vectors. Shapes broadcast: ``[*, 3, B]``."""
     a0, a1, a2 = a.unbind(-2)
     b0, b1, b2 = b.unbind(-2)
-    return torch.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], -2)
+    return torch.stack([torch.addcmul(a1 * b2, a2, b1, value=-1), torch.addcmul(a2 * b0, a0, b2, value=-1),
+                        torch.addcmul(a0 * b1, a1, b0, value=-1)], -2)
 
 
 def matvec(m: torch.Tensor, v: torch.Tensor) -> torch.Tensor:

@@ -70,16 +70,20 @@ class Robot:
     """A serial-chain robot arm loaded from a URDF with a ``<mujoco>`` extension, fixed to the world at its root link.
 
     Views of the same file:
-      - ``urdf`` (yourdfpy): ``joint_names``, ``joint_limits [n_dofs, 2]`` (lower, upper; +-inf for a
-        continuous joint), ``velocity_limits``, ``effort_limits``, ``joint_damping`` ``[n_dofs]`` (inf where the
-        URDF gives none), as exact float64 CPU tensors (``.to(q)`` before mixing them with ``q``), and the
-        inertials;
+      - ``urdf`` (yourdfpy): ``joint_names`` (the movable joints, base to tip), ``joint_limits [n_dofs, 2]``
+        (lower, upper; +-inf for a continuous joint), ``velocity_limits``, ``effort_limits`` ``[n_dofs]`` (inf
+        where the URDF gives none), ``joint_damping`` ``[n_dofs]`` (0 where none), all exact float64 CPU
+        tensors (``.to(q)`` before mixing them with ``q``); ``moving_links`` (child link of each movable
+        joint), ``link_offsets`` (each chain link's moving link and fixed 4x4 offset);
       - ``mj_model`` (MuJoCo, compiled by ``mujoco.MjModel.from_xml_path``): the bare arm, no actuators (a
         URDF creates none), gravity ``-9.81 z``; joint torques enter as ``qfrc_applied`` or through actuators
         added in a task scene. Body ``ee_link`` is the end effector (kept by ``fusestatic="false"``);
       - torch: batched forward kinematics, Jacobians and a composite-rigid-body / recursive Newton-Euler
         model of the chain root -> ``ee_link`` (:mod:`mpskills.robots.kinematics`, :mod:`~.dynamics`), and the
         same chain as a pytorch-kinematics ``SerialChain`` (:meth:`pk_chain`, the tests' reference).
+
+    ``gravity`` (float64 ``[3]``, from ``mj_model.opt.gravity``) enters :meth:`bias_forces`; the inertial
+    parameters are ``constants()[1]``.
 
     Every method takes ``q`` (and ``qd``) of shape ``[*batch, n_dofs]``, any leading shape, and returns
     tensors of q's dtype and device; all are differentiable with respect to ``q`` and ``qd``. Poses and
@@ -290,10 +294,9 @@ class Robot:
         rot, pos, motion = self._frames(q)
         return motion, spatial_inertia(self.constants(q.dtype, q.device)[1], rot, pos)
 
-    def _base_acceleration(self, like: torch.Tensor) -> torch.Tensor:
-        """``a_0 = [0; -g]``: gravity as an upward acceleration of the base, a pair of ``[3, 1]``."""
-        return SpatialVector(torch.zeros(3, 1, dtype=like.dtype, device=like.device),
-                             -self.gravity.to(dtype=like.dtype, device=like.device).unsqueeze(-1))
+    def _gravity(self, like: torch.Tensor) -> torch.Tensor:
+        """Gravity ``g [3, 1]`` in the dtype/device of `like` (RNEA's base acceleration is ``[0; -g]``)."""
+        return self.gravity.to(dtype=like.dtype, device=like.device).unsqueeze(-1)
 
     def mass_matrix(self, q: torch.Tensor) -> torch.Tensor:
         """Joint-space inertia ``M(q)`` (= MuJoCo ``mj_fullM``) by the composite-rigid-body algorithm. ``[*batch, n, n]``."""
@@ -302,21 +305,21 @@ class Robot:
     def bias_forces(self, q: torch.Tensor, qd: torch.Tensor) -> torch.Tensor:
         """``h(q, q') = C(q, q') q' + g(q)`` (= MuJoCo ``qfrc_bias``) by recursive Newton-Euler. ``[*batch, n]``."""
         q_flat, qd_flat = self._flat_pair(q, qd)
-        h = recursive_newton_euler(*self._spatial(q_flat), qd_flat, None, self._base_acceleration(q))
+        h = recursive_newton_euler(*self._spatial(q_flat), qd_flat, None, self._gravity(q))
         return h.reshape(q.shape)
 
     def mass_matrix_and_bias_forces(self, q: torch.Tensor, qd: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """``(M(q) [*batch, n, n], h(q, q') [*batch, n])`` sharing one kinematics pass."""
         q_flat, qd_flat = self._flat_pair(q, qd)
         motion, inertia = self._spatial(q_flat)
-        h = recursive_newton_euler(motion, inertia, qd_flat, None, self._base_acceleration(q))
+        h = recursive_newton_euler(motion, inertia, qd_flat, None, self._gravity(q))
         return composite_rigid_body(motion, inertia).reshape(*q.shape, self.n_dofs), h.reshape(q.shape)
 
     def inverse_dynamics(self, q: torch.Tensor, qd: torch.Tensor, qdd: torch.Tensor) -> torch.Tensor:
         """Joint forces ``u = M(q) q'' + h(q, q')`` by recursive Newton-Euler. ``[*batch, n]``."""
         q_flat, qd_flat = self._flat_pair(q, qd)
         qdd_flat = self._flat_pair(q, qdd, "qdd")[1]
-        u = recursive_newton_euler(*self._spatial(q_flat), qd_flat, qdd_flat, self._base_acceleration(q))
+        u = recursive_newton_euler(*self._spatial(q_flat), qd_flat, qdd_flat, self._gravity(q))
         return u.reshape(q.shape)
 
     def forward_dynamics(self, q: torch.Tensor, qd: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
