@@ -8,8 +8,9 @@ Workload: 7-DoF, 50-basis, 1000-step DMPs (dt = 1 ms) at batch 1, 64, 1024 and 4
 - mp_pytorch: its batched torch DMP (`MPFactory.init_mp("dmp")`, Euler loop over time), pos and vel.
 - movement_primitives (`DMP.open_loop`, Cython RK4) and pydmps (`DMPs_discrete.rollout`, Python loop) roll out
   one trajectory at a time: a few trajectories are timed and the time per trajectory is multiplied by the batch.
-- floor: the bytes of pos/vel/acc the rollout writes divided by this machine's copy bandwidth (a large
-  tensor copy, timed in the same process and interleaved with the rollouts).
+- floor: the bytes of pos/vel/acc the rollout writes divided by this machine's copy bandwidth, i.e. the time
+  of a tensor copy of that many bytes into a preallocated buffer, timed in the same process and interleaved
+  with the rollouts.
 - imitation: `DMP.from_demonstration` on the whole batch (one ridge solve) vs movement_primitives `imitate`
   and pydmps `imitate_path` per demonstration (scaled per demonstration); mp_pytorch's DMP has no imitation.
 All torch contestants run under `torch.no_grad()`. Every repetition times each contestant once, in turn, so
@@ -25,6 +26,7 @@ from __future__ import annotations
 import argparse
 import ctypes
 import json
+import os
 import statistics
 import sys
 import time
@@ -121,9 +123,6 @@ def _per_trajectory_peers(n_traj: int, demos: np.ndarray, repeats: int) -> dict:
 def run(batches: list[int], repeats: int, peer_trajectories: int, seed: int) -> dict:
     _keep_freed_memory()
     generator = torch.Generator().manual_seed(seed)
-    source = torch.rand(64 * 2**20)  # 256 MiB, far beyond the caches
-    target = torch.empty_like(source)
-    copy_bytes = source.numel() * source.element_size()
     demos = _demonstrations(max(batches), generator)
     per_traj = _per_trajectory_peers(peer_trajectories, demos[:peer_trajectories].double().numpy(), max(3, repeats // 5))
     results = {"per_trajectory_s": per_traj, "batches": {}}
@@ -132,6 +131,8 @@ def run(batches: list[int], repeats: int, peer_trajectories: int, seed: int) -> 
                   goal=torch.randn(batch, N_DOFS, generator=generator), y0=torch.randn(batch, N_DOFS, generator=generator),
                   tau=(N_STEPS - 1) * DT)
         coupling = torch.zeros(batch, N_STEPS, N_DOFS)
+        source = torch.rand(3 * batch * N_STEPS * N_DOFS)  # as many bytes as pos, vel and acc
+        target = torch.empty_like(source)
         build_s = _timed(lambda: dmp.trajectory_basis(N_STEPS, DT))
         mp_pytorch = _mp_pytorch_rollout(batch, generator)
         contestants = {
@@ -144,8 +145,8 @@ def run(batches: list[int], repeats: int, peer_trajectories: int, seed: int) -> 
         with torch.no_grad():
             medians = _interleaved_medians(contestants, repeats)
             medians.update(_interleaved_medians(slow, max(3, repeats // 3)))
-        bandwidth = copy_bytes / medians.pop("copy (bandwidth)")
-        floor_s = 3 * batch * N_STEPS * N_DOFS * 4 / bandwidth
+        floor_s = medians.pop("copy (bandwidth)")  # bytes written / copy bandwidth for that many bytes
+        bandwidth = source.numel() * source.element_size() / floor_s
         ours = medians["mpskills rollout"]
         results["batches"][batch] = {
             **{f"{name}_s": s for name, s in medians.items()},
@@ -169,7 +170,9 @@ def _ms(seconds: float) -> str:
 
 def print_tables(results: dict, peer_trajectories: int) -> None:
     per_traj = results["per_trajectory_s"]
-    print(f"7 DoF, 50 basis, 1000 steps, float32, torch threads = {torch.get_num_threads()}; times in ms (medians).")
+    load = ", ".join(f"{v:.1f}" for v in os.getloadavg())
+    print(f"7 DoF, 50 basis, 1000 steps, float32, torch threads = {torch.get_num_threads()}, "
+          f"{os.cpu_count()} CPUs, load average {load}; times in ms (medians).")
     print(f"movement_primitives and pydmps: {peer_trajectories} trajectories timed one by one, "
           "time per trajectory x batch.\n")
     print("| batch | mpskills | coupled (ZOH) | mp_pytorch | movement_primitives* | pydmps* | floor | mpskills / floor |")
@@ -199,9 +202,12 @@ def main(argv=None) -> dict:
     parser.add_argument("--repeats", type=int, default=15, help="repetitions of the fast contestants")
     parser.add_argument("--peer-trajectories", type=int, default=3,
                         help="trajectories timed one by one for movement_primitives and pydmps")
+    parser.add_argument("--threads", type=int, default=None, help="torch intra-op threads (default: torch's)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--json", action="store_true", help="end with one JSON line of the figures at batch 1024")
     args = parser.parse_args(argv)
+    if args.threads is not None:
+        torch.set_num_threads(args.threads)
     results = run(args.batches, args.repeats, args.peer_trajectories, args.seed)
     print_tables(results, args.peer_trajectories)
     if args.json:
