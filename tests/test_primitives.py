@@ -204,7 +204,10 @@ def test_dtype_and_parameters_follow_the_module():
 
 def test_basis_is_cached_and_rebuilt_for_new_settings():
     dmp = _random_dmp()
-    first = dmp.trajectory_basis(100, 0.01)
+    with torch.inference_mode():
+        first = dmp.trajectory_basis(100, 0.01)
+    dmp.rollout(100, 0.01).pos.sum().backward()  # a basis cached under inference mode still serves autograd
+    assert dmp.weights.grad is not None
     assert dmp.trajectory_basis(100, 0.01) is first
     assert dmp.trajectory_basis(100, 0.01, tau=2.0) is not first
     assert first.shape == (3, 100, dmp.n_basis + 3)

@@ -272,7 +272,8 @@ class DMP(nn.Module):
         if key in self._basis_cache:
             self._basis_cache.move_to_end(key)
             return self._basis_cache[key]
-        basis = self._basis_cache[key] = self._build_basis(n_steps, dt, tau).to(self.weights.dtype)
+        with torch.inference_mode(False), torch.no_grad():  # a cached basis must serve autograd later on too
+            basis = self._basis_cache[key] = self._build_basis(n_steps, dt, tau).to(self.weights.dtype)
         if len(self._basis_cache) > 8:
             self._basis_cache.popitem(last=False)
         return basis
