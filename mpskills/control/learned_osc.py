@@ -40,6 +40,7 @@ class MujocoForwardDynamics:
         n = q.shape[0]
         if n not in self._batches:
             self._batches[n] = Batch(self.model, n, nthread=self.nthread)
+            self._batches[n].bind("qacc")  # an output is copied out only after calls made once it is bound
         batch = self._batches[n]
         qpos, qvel, qfrc = batch.bind("qpos"), batch.bind("qvel"), batch.bind("qfrc_applied")
         qpos[:, self._qadr] = q.detach().cpu().double().numpy()

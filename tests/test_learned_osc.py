@@ -1,0 +1,132 @@
+"""LearnedOSC: RWR reduces the cost, approaches the analytical law on figure-8 states, local models agree."""
+
+import mujoco
+import pytest
+import torch
+
+from mpskills.control import LearnedOSC, MujocoForwardDynamics, OperationalSpaceController, kmeans
+from mpskills.robots import Robot
+from mpskills.sim import make_env
+
+DT = torch.float64
+
+
+@pytest.fixture(scope="module")
+def setup():
+    """planar3 on the figure 8: the analytical controller's closed-loop states over one cycle, and a trained learner."""
+    robot = Robot.load("planar3")
+    robot.mj_model.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_CONTACT
+    env = make_env("figure8", robot=robot, num_envs=1)
+    osc = OperationalSpaceController(robot, axes=(0, 2), null_space="posture", q_rest=env.q0)
+    td, path = env.reset(), {"q": [], "qd": [], "xdd": []}
+    with torch.no_grad():
+        for _ in range(env.horizon):
+            kin = osc.kinematics(td["q"], td["qd"])
+            path["xdd"].append(osc.desired_acceleration(kin, td["x_ref"], td["xd_ref"], td["xdd_ref"])[0])
+            path["q"].append(td["q"][0])
+            path["qd"].append(td["qd"][0])
+            td["action"] = osc(td["q"], td["qd"], td["x_ref"], td["xd_ref"], td["xdd_ref"])
+            td = env.step(td)["next"]
+    path = {key: torch.stack(value) for key, value in path.items()}
+    g = torch.Generator().manual_seed(0)
+    learner = LearnedOSC.from_states(osc, path["q"], 10, generator=g)
+    dynamics = MujocoForwardDynamics(robot)
+
+    def states(n):
+        rows = torch.randint(0, path["q"].shape[0], (n,), generator=g)
+        noise = lambda x, s: x[rows] + s * torch.randn(x[rows].shape, generator=g, dtype=DT)  # noqa: E731
+        return noise(path["q"], 0.05), noise(path["qd"], 0.2), noise(path["xdd"], 1.0)
+
+    held_out = states(256)
+    initial_error = learner.task_error(*held_out, dynamics).mean()
+    history = [learner.fit(learner.collect(*states(384), dynamics, 8, generator=g)) for _ in range(8)]
+    return dict(robot=robot, osc=osc, learner=learner, dynamics=dynamics, path=path, held_out=held_out,
+                initial_error=initial_error, history=history)
+
+
+def _analytic(osc, q, qd, xdd):
+    M, F = osc.dynamics(q, qd)
+    kin = osc.kinematics(q, qd)
+    return osc.optimal_command(q, kin.J, xdd - kin.dJqd, M, F, osc.null_space_torque(q, qd, M, F))
+
+
+def test_rwr_reduces_task_error_and_effort_cost(setup):
+    learner, dynamics = setup["learner"], setup["dynamics"]
+    final_error = learner.task_error(*setup["held_out"], dynamics).mean()
+    assert final_error < 0.05 * setup["initial_error"]
+    costs = [h["cost"] for h in setup["history"]]
+    assert max(costs[-3:]) < 0.1 * costs[0]
+    assert all(0.2 < h["ess_fraction"] < 0.4 for h in setup["history"])  # the temperature keeps ESS = 0.3 A
+
+
+def test_commands_approach_the_analytical_law_on_figure8_states(setup):
+    osc, learner, path = setup["osc"], setup["learner"], setup["path"]
+    analytic = _analytic(osc, path["q"], path["qd"], path["xdd"])
+    learned = learner.mean(path["q"], path["qd"], path["xdd"])
+    assert (learned - analytic).norm() / analytic.norm() < 0.1
+
+
+def test_neighbouring_local_models_agree(setup):
+    """At the midpoint of two neighbouring centres both local models give nearly the same command."""
+    learner, path = setup["learner"], setup["path"]
+    centres = learner.centres
+    distance = torch.cdist(centres, centres).fill_diagonal_(float("inf"))
+    k = torch.arange(len(centres))
+    neighbour = distance.argmin(-1)
+    midpoint = 0.5 * (centres[k] + centres[neighbour])  # [K, n]
+    qd, xdd = path["qd"][:: len(path["qd"]) // 8], path["xdd"][:: len(path["xdd"]) // 8]  # a few velocities/commands
+    q = midpoint.unsqueeze(1).expand(-1, qd.shape[0], -1)
+    local = learner.local_means(q, qd.expand_as(q), xdd.expand(q.shape[0], -1, -1))  # [K, V, K, n]
+    own, other = local[k, :, k], local[k, :, neighbour]
+    blended = learner.mean(q, qd.expand_as(q), xdd.expand(q.shape[0], -1, -1))
+    assert ((own - other).norm(dim=-1) / blended.norm(dim=-1)).median() < 0.05
+
+
+def test_exploration_concentrates_in_the_null_space(setup):
+    """Residual covariance: the task directions J M^-1 u are explained by x'', so little variance is left there."""
+    osc, learner, path = setup["osc"], setup["learner"], setup["path"]
+    q = path["q"][::20]
+    Sigma = learner.exploration(q)
+    D = osc.kinematics(q, torch.zeros_like(q)).J @ torch.linalg.inv(osc.dynamics(q, torch.zeros_like(q))[0])
+    task_variance = (D @ Sigma @ D.mT).diagonal(dim1=-2, dim2=-1).sum(-1)
+    isotropic = (D @ D.mT).diagonal(dim1=-2, dim2=-1).sum(-1) * Sigma.diagonal(dim1=-2, dim2=-1).mean(-1)
+    assert (task_variance < 0.2 * isotropic).all()
+
+
+def test_forward_tracks_and_clips(setup):
+    osc, learner, path = setup["osc"], setup["learner"], setup["path"]
+    q, qd = path["q"][:5], path["qd"][:5]
+    x = osc.kinematics(q, qd).pos
+    u = learner(q, qd, x + 5.0, torch.zeros_like(x), torch.zeros_like(x))
+    limit = torch.as_tensor(setup["robot"].effort_limits, dtype=DT)
+    assert u.shape == q.shape and (u.abs() <= limit).all()
+
+
+def test_forward_dynamics_matches_robot_model(setup):
+    robot, dynamics = setup["robot"], setup["dynamics"]
+    g = torch.Generator().manual_seed(1)
+    q = 4.0 * torch.rand(16, 3, generator=g, dtype=DT) - 2.0  # inside the joint limits (+-2.6)
+    qd, u = torch.randn(16, 3, generator=g, dtype=DT), torch.randn(16, 3, generator=g, dtype=DT)
+    M, h = robot.mass_matrix_and_bias_forces(q, qd)
+    expected = torch.linalg.solve(M, u - h - robot.joint_damping * qd)
+    torch.testing.assert_close(dynamics(q, qd, u), expected, atol=1e-8, rtol=1e-8)
+
+
+def test_kmeans_recovers_separated_clusters():
+    g = torch.Generator().manual_seed(2)
+    true = torch.tensor([[0.0, 0.0], [5.0, 0.0], [0.0, 5.0]], dtype=DT)
+    points = (true.unsqueeze(1) + 0.1 * torch.randn(3, 50, 2, generator=g, dtype=DT)).reshape(-1, 2)
+    centres = kmeans(points, 3, generator=g)
+    assert torch.cdist(true, centres).amin(-1).max() < 0.1
+
+
+def test_bad_arguments_raise(setup):
+    osc = setup["osc"]
+    with pytest.raises(ValueError, match="centres"):
+        LearnedOSC(osc, torch.zeros(4, 2))
+    with pytest.raises(ValueError, match="ess_fraction"):
+        LearnedOSC(osc, torch.zeros(4, 3), ess_fraction=1.5)
+    with pytest.raises(ValueError, match="points, k"):
+        kmeans(torch.zeros(3, 2), 5)
+    with pytest.raises(ValueError, match="q, qd, u"):
+        setup["dynamics"](torch.zeros(2, 3), torch.zeros(2, 3), torch.zeros(2, 2))
