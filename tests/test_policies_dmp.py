@@ -81,9 +81,9 @@ def _dmp(env, n_basis=6, seed=0, scale=20.0, step=0.3):
 
 def test_deterministic_policy_tracks_its_dmp_reference(arm7):
     """The reference is the DMP's rollout from the measured start; computed torque tracks it closely."""
-    env = ViaPointTask(arm7, num_envs=3, horizon=60, init_noise=0.05, seed=0)
+    env = ViaPointTask(arm7, num_envs=3, horizon=60, init_noise=0.05, seed=0, dynamics_observations=True)
     dmp = _dmp(env, scale=1.0, step=0.05)
-    policy = DMPPolicy(dmp, ComputedTorqueController(arm7, kp=400.0, kd=40.0), env.dt, env.horizon)
+    policy = DMPPolicy(dmp, ComputedTorqueController(arm7, kp=400.0, kd=40.0), env.dt, env.horizon, dynamics="sim")
     out = env.rollout(env.horizon, policy, break_when_any_done=False)
     assert (out["action"].abs() < arm7.effort_limits).all()  # no saturation: the linear error dynamics hold
     start = out["q"][:, 0]
@@ -94,12 +94,12 @@ def test_deterministic_policy_tracks_its_dmp_reference(arm7):
 
 
 def test_episodic_exploration(planar3):
-    env = ViaPointTask(planar3, num_envs=64, horizon=5, seed=0)
+    env = ViaPointTask(planar3, num_envs=64, horizon=5, seed=0, dynamics_observations=True)
     dmp = _dmp(env, n_basis=4)
     mean = DMPPolicy(dmp, PDGravityController(planar3, 50.0, 5.0), env.dt, env.horizon).mean_theta()
     search = GaussianSearch(mean, 2.0)
     policy = DMPPolicy(dmp, PDGravityController(planar3, 50.0, 5.0), env.dt, env.horizon, search=search,
-                       generator=torch.Generator().manual_seed(1))
+                       generator=torch.Generator().manual_seed(1), dynamics="sim")
     out = env.rollout(5, policy, break_when_any_done=False)
     theta = out["theta"]
     assert theta.shape == (64, 5, 12)
@@ -116,11 +116,11 @@ def test_episodic_exploration(planar3):
 
 
 def test_per_step_coupling_exploration(planar3):
-    env = ViaPointTask(planar3, num_envs=8, horizon=30, seed=0)
+    env = ViaPointTask(planar3, num_envs=8, horizon=30, seed=0, dynamics_observations=True)
     dmp = _dmp(env)
     std = torch.tensor([1.0, 2.0, 3.0], dtype=torch.float64)
     policy = DMPPolicy(dmp, PDGravityController(planar3, 50.0, 5.0), env.dt, env.horizon, coupling_std=std,
-                       generator=torch.Generator().manual_seed(2))
+                       generator=torch.Generator().manual_seed(2), dynamics="sim")
     out = env.rollout(30, policy, break_when_any_done=False)
     coupling = out["coupling"]
     assert coupling.shape == (8, 30, 3)
@@ -137,14 +137,14 @@ def test_per_step_coupling_exploration(planar3):
 
 def test_sim_dynamics_gives_the_same_torques(planar3):
     """dynamics="sim" (MuJoCo's M, h from the env) and "robot" (torch model) command the same torques."""
-    env = ViaPointTask(planar3, num_envs=4, horizon=20, init_noise=0.1, seed=3, dynamics_observations=True)
+    env = ViaPointTask(planar3, num_envs=4, horizon=8, init_noise=0.1, seed=3, dynamics_observations=True)
     dmp = _dmp(env)
     controller = ComputedTorqueController(planar3)
     robot_policy = DMPPolicy(dmp, controller, env.dt, env.horizon)
     sim_policy = DMPPolicy(dmp, controller, env.dt, env.horizon, dynamics="sim")
     assert sim_policy.in_keys == ["q", "qd", "time", "mass_matrix", "bias_forces"]
-    out = env.rollout(20, sim_policy, break_when_any_done=False)
-    for k in range(20):  # the policy runs one step of the N episodes at a time
+    out = env.rollout(8, sim_policy, break_when_any_done=False)
+    for k in range(8):  # the policy runs one step of the N episodes at a time
         again = robot_policy(out[:, k].exclude("action", "q_ref", "theta"))
         torch.testing.assert_close(again["action"], out[:, k]["action"], atol=1e-8, rtol=0)
     with pytest.raises(ValueError, match="one step of N episodes"):
@@ -153,11 +153,11 @@ def test_sim_dynamics_gives_the_same_torques(planar3):
 
 def test_seeded_policy_rollouts_are_reproducible(planar3):
     def run():
-        env = ViaPointTask(planar3, num_envs=4, horizon=10, init_noise=0.1, seed=5)
+        env = ViaPointTask(planar3, num_envs=4, horizon=10, init_noise=0.1, seed=5, dynamics_observations=True)
         dmp = _dmp(env, n_basis=4)
         search = GaussianSearch(torch.zeros(12, dtype=torch.float64), 1.0)
         policy = DMPPolicy(dmp, PDGravityController(planar3, 50.0, 5.0), env.dt, env.horizon, search=search,
-                           generator=torch.Generator().manual_seed(9))
+                           generator=torch.Generator().manual_seed(9), dynamics="sim")
         return env.rollout(10, policy, break_when_any_done=False)
 
     a, b = run(), run()

@@ -292,7 +292,10 @@ class BatchedMujocoEnv(EnvBase):
 
     # ---------------------------------------------------------------- EnvBase API
     def _set_seed(self, seed: int | None) -> None:
-        self._generator.manual_seed(int(torch.seed() if seed is None else seed))
+        if seed is None:
+            self._generator.seed()  # a non-deterministic seed, leaving torch's global generator alone
+        else:
+            self._generator.manual_seed(int(seed))
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
         mask = None if tensordict is None else tensordict.get("_reset", None)
