@@ -244,6 +244,21 @@ def test_gradcheck_mass_matrix_and_bias_forces(name):
     assert torch.autograd.gradcheck(robot.bias_forces, (q, qd), eps=1e-6, atol=1e-7)
 
 
+def test_jacobian_is_the_derivative_of_forward_kinematics_and_functorch_composes():
+    robot = _robot("arm7")
+    q, qd = _states(robot, n=4, seed=4)
+    jac = robot.jacobian(q)
+    dpos = torch.func.vmap(torch.func.jacfwd(lambda x: robot.forward_kinematics(x)[0]))(q)
+    assert (dpos - jac[:, :3]).abs().max() <= 1e-12
+    # angular rows: R' = [w]x R, so w = vee(dR/dq_k R^T) per column k
+    drot = torch.func.vmap(torch.func.jacfwd(lambda x: robot.forward_kinematics(x)[1]))(q)  # [B, 3, 3, n]
+    omega = torch.einsum("bijk,blj->bilk", drot, robot.forward_kinematics(q)[1])
+    torch.testing.assert_close(torch.stack([omega[:, 2, 1], omega[:, 0, 2], omega[:, 1, 0]], 1), jac[:, 3:],
+                               atol=1e-12, rtol=0)
+    hessian = torch.func.hessian(lambda x: robot.bias_forces(x, qd[0]).sum())(q[0])
+    torch.testing.assert_close(hessian, hessian.T, atol=1e-10, rtol=0)
+
+
 def test_any_batch_shape_and_dtype():
     robot = _robot("arm7")
     q, qd = _states(robot, n=6)
