@@ -35,6 +35,7 @@ import warnings
 from datetime import datetime
 from pathlib import Path
 
+import numpy as np
 import torch
 from tensordict import TensorDict
 
@@ -60,6 +61,7 @@ EPISODIC = {
                                               min_std=MIN_STD),
 }
 METHODS = ["FD", "Reinforce", "GPOMDP", "eNAC", "NaturalPG", "RWR", "PoWER", "CMA-ES"]
+FRACTIONS = (0.5, 0.8, 0.95)
 
 
 def _grid(method: str) -> list[float | None]:
@@ -96,7 +98,7 @@ def learning_curve(task_name: str, method: str, step: float | None, seed: int, i
         )
         for i in range(iterations):
             thetas = es.ask()
-            returns = task.returns(torch.tensor(thetas, dtype=torch.float64))
+            returns = task.returns(torch.as_tensor(np.asarray(thetas), dtype=torch.float64))
             es.tell(thetas, (-returns).tolist())  # cma minimises
             curve[i] = task.returns(torch.tensor(es.mean, dtype=torch.float64)[None])[0]
     return curve
@@ -199,13 +201,18 @@ def main(argv=None) -> dict:
     warnings.simplefilter("ignore", RuntimeWarning)  # refused updates are counted in the curves, not printed
     torch.set_num_threads(args.threads)
     start = time.perf_counter()
-    all_results, batches, counts, initial = {}, {}, {}, {}
+    all_results, batches, fractions, initial = {}, {}, {}, {}
     for task_name, make in TASKS.items():
         task = make()
         batches[task_name] = 2 * task.n_params
         initial[task_name] = task.expected_return_of_mean().item()
         all_results[task_name] = compare(task_name, args.seeds, args.grid_seeds, args.iterations)
-        counts[task_name] = episodes_to_fraction(all_results[task_name], initial[task_name], batches[task_name])
+        fractions[task_name] = {f: episodes_to_fraction(all_results[task_name], initial[task_name], batches[task_name], f)
+                                for f in FRACTIONS}
+    counts = {t: fractions[t][0.95] for t in TASKS}
+    args.figure.parent.mkdir(parents=True, exist_ok=True)
+    torch.save({t: {m: r["curves"] for m, r in res.items()} for t, res in all_results.items()},
+               args.figure.with_suffix(".curves.pt"))
     timing = time_natural_pg()
     figure = plot(all_results, batches, args.figure)
 
@@ -218,10 +225,13 @@ def main(argv=None) -> dict:
                 logger.log_scalars({f"{task_name}/{m}": r["curves"][:, i].mean() for m, r in results.items()}, episodes)
         logger.log_figure("learning_curves", figure, 0)
 
-    print(f"\nepisodes to 95% of the way from the initial to the best return (budget {args.iterations} updates)")
-    print(f"{'method':10s}" + "".join(f"{t:>12s}" for t in TASKS))
+    print(f"\nepisodes until the seed-mean return is X of the way from the initial to the best return "
+          f"(budget {args.iterations} updates = {', '.join(f'{t} {args.iterations * batches[t]}' for t in TASKS)})")
+    print(f"{'method':10s}" + "".join(f"{t + ' ' + format(f, '.0%'):>16s}" for t in TASKS for f in FRACTIONS)
+          + "".join(f"{'final ' + t:>18s}" for t in TASKS))
     for method in METHODS:
-        print(f"{method:10s}" + "".join(f"{str(counts[t][method]):>12s}" for t in TASKS))
+        print(f"{method:10s}" + "".join(f"{str(fractions[t][f][method]):>16s}" for t in TASKS for f in FRACTIONS)
+              + "".join(f"{all_results[t][method]['curves'][:, -1].mean().item():>18.4f}" for t in TASKS))
     print(f"NaturalPG update, {timing['n_params']} parameters, {timing['n_episodes']} episodes x {timing['horizon']} "
           f"steps, {args.threads} thread(s): {timing['update_ms_median_full']:.1f} ms median with the Fisher on all "
           f"episodes, {timing['update_ms_median_fisher_fraction_0.2']:.1f} ms on every 5th (target < 50 ms)")
@@ -235,6 +245,7 @@ def main(argv=None) -> dict:
     summary = {
         "benchmark": "learning",
         "episodes_to_95pct": counts,
+        "episodes_to_fraction": {t: {str(f): c for f, c in fr.items()} for t, fr in fractions.items()},
         "ratio_to_enac": ratios,
         "enac_target_met": targets,
         "initial_return": initial,

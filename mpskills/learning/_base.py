@@ -50,7 +50,8 @@ class Learner:
     and ``"return"`` ``[B]`` or ``("next", "reward")`` ``[B, T, 1]``), or a step-based policy such as
     ``GaussianPolicy`` (episodes ``[B, T]`` with the policy's observation keys, ``"action"`` and
     ``("next", "reward")``). A policy provides ``log_prob(inputs)``, ``distribution_parameters(inputs)``
-    and ``kl_from_parameters(old, new)``, all plain functions of its parameters; its trainable
+    and ``kl_from_parameters(old, new)`` (optionally ``fisher_metric(parameters, tangent)``, the closed-form
+    Fisher in its distribution parameters), all plain functions of its parameters; its trainable
     parameters (``requires_grad``) are the ``theta`` of Peters & Schaal (ICONIP 2007), flattened in
     ``named_parameters`` order into a vector ``[P]``.
 
