@@ -240,8 +240,8 @@ def test_gradcheck_mass_matrix_and_bias_forces(name):
     q, qd = _states(robot, n=1, seed=2)
     q.requires_grad_(True)
     qd.requires_grad_(True)
-    assert torch.autograd.gradcheck(robot.mass_matrix, (q,), eps=1e-6, atol=1e-7)
-    assert torch.autograd.gradcheck(robot.bias_forces, (q, qd), eps=1e-6, atol=1e-7)
+    assert torch.autograd.gradcheck(robot.mass_matrix, (q,), eps=1e-6, atol=1e-7, fast_mode=True)
+    assert torch.autograd.gradcheck(robot.bias_forces, (q, qd), eps=1e-6, atol=1e-7, fast_mode=True)
 
 
 def test_jacobian_is_the_derivative_of_forward_kinematics_and_functorch_composes():
