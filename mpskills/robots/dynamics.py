@@ -101,10 +101,10 @@ def composite_rigid_body(motion: SpatialVector, inertia: SpatialInertia) -> torc
     Shapes: ``motion [n, 3, B]`` each (S) -> ``[B, n, n]`` (batch-first).
     """
     force = inertia.composite().apply(motion).cat()
-    products = (motion.cat().unsqueeze(1) * force.unsqueeze(0)).sum(2)  # (i, j, b) = S_i . F_j
-    n = products.shape[0]
-    upper = torch.ones(n, n, dtype=torch.bool, device=products.device).triu().unsqueeze(-1)
-    return torch.where(upper, products, products.transpose(0, 1)).permute(2, 0, 1)
+    products = torch.einsum("ikb,jkb->bij", motion.cat(), force)  # (b, i, j) = S_i . F_j
+    n = products.shape[-1]
+    upper = torch.ones(n, n, dtype=torch.bool, device=products.device).triu()
+    return torch.where(upper, products, products.transpose(-1, -2))
 
 
 def recursive_newton_euler(motion: SpatialVector, inertia: SpatialInertia, qd: torch.Tensor,
