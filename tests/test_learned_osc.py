@@ -1,5 +1,7 @@
 """LearnedOSC: RWR reduces the cost, approaches the analytical law on figure-8 states, local models agree."""
 
+import json
+
 import mujoco
 import pytest
 import torch
@@ -7,6 +9,7 @@ import torch
 from mpskills.control import LearnedOSC, MujocoForwardDynamics, OperationalSpaceController, kmeans
 from mpskills.robots import Robot
 from mpskills.sim import make_env
+from train.osc import main, perturbed_states, track
 
 DT = torch.float64
 
@@ -18,24 +21,14 @@ def setup():
     robot.mj_model.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_CONTACT
     env = make_env("figure8", robot=robot, num_envs=1)
     osc = OperationalSpaceController(robot, axes=(0, 2), null_space="posture", q_rest=env.q0)
-    td, path = env.reset(), {"q": [], "qd": [], "xdd": []}
-    with torch.no_grad():
-        for _ in range(env.horizon):
-            kin = osc.kinematics(td["q"], td["qd"])
-            path["xdd"].append(osc.desired_acceleration(kin, td["x_ref"], td["xd_ref"], td["xdd_ref"])[0])
-            path["q"].append(td["q"][0])
-            path["qd"].append(td["qd"][0])
-            td["action"] = osc(td["q"], td["qd"], td["x_ref"], td["xd_ref"], td["xdd_ref"])
-            td = env.step(td)["next"]
-    path = {key: torch.stack(value) for key, value in path.items()}
+    record = track(env, osc, osc)
+    path = {"q": record["q"], "qd": record["qd"], "xdd": record["xdd_cmd"]}
     g = torch.Generator().manual_seed(0)
     learner = LearnedOSC.from_states(osc, path["q"], 10, generator=g)
     dynamics = MujocoForwardDynamics(robot)
 
     def states(n):
-        rows = torch.randint(0, path["q"].shape[0], (n,), generator=g)
-        noise = lambda x, s: x[rows] + s * torch.randn(x[rows].shape, generator=g, dtype=DT)  # noqa: E731
-        return noise(path["q"], 0.05), noise(path["qd"], 0.2), noise(path["xdd"], 1.0)
+        return perturbed_states(record, n, g)
 
     held_out = states(256)
     initial_error = learner.task_error(*held_out, dynamics).mean()
@@ -130,3 +123,13 @@ def test_bad_arguments_raise(setup):
         kmeans(torch.zeros(3, 2), 5)
     with pytest.raises(ValueError, match="q, qd, u"):
         setup["dynamics"](torch.zeros(2, 3), torch.zeros(2, 3), torch.zeros(2, 2))
+
+
+def test_train_script_writes_figures_and_json(tmp_path, capsys):
+    summary = main(["--iterations", "1", "--states", "64", "--models", "3", "--logdir", str(tmp_path), "--json",
+                    "--no-progress", "--figures", str(tmp_path / "docs")])
+    line = capsys.readouterr().out.strip().splitlines()[-1]
+    assert set(json.loads(line)) >= {"analytic_rms_m", "learned_rms_m", "command_rel_err", "wall_s"}
+    assert summary["analytic_rms_m"] < 1e-3
+    for name in ("fig2b_figure8.png", "fig2d_torques.png"):
+        assert (tmp_path / name).stat().st_size > 0 and (tmp_path / "docs" / name).exists()
