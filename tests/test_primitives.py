@@ -202,6 +202,13 @@ def test_dtype_and_parameters_follow_the_module():
     assert float(dmp.tau) == 2.0 and "_tau" in dmp.state_dict()
 
 
+def test_repr_and_tau_override_of_imitation():
+    t = torch.linspace(0, 1, 201, dtype=F64)
+    dmp = DMP.from_demonstration(_min_jerk(t, [0.0], [1.0]), dt=0.005, n_basis=10, tau=1.5)
+    assert float(dmp.tau) == 1.5
+    assert repr(dmp).startswith("DMP(n_dofs=1, n_basis=10, batch_shape=(), tau=1.5")
+
+
 def test_basis_is_cached_and_rebuilt_for_new_settings():
     dmp = _random_dmp()
     with torch.inference_mode():

@@ -156,6 +156,11 @@ class DMP(nn.Module):
         self.register_buffer("_tau", self._check_tau(tau, factory).detach())
         self._basis_cache: OrderedDict = OrderedDict()
 
+    def extra_repr(self) -> str:
+        return (f"n_dofs={self.n_dofs}, n_basis={self.n_basis}, batch_shape={tuple(self.batch_shape)}, "
+                f"tau={float(self._tau):.4g}, alpha_z={self.alpha_z:g}, beta_z={self.beta_z:g}, "
+                f"alpha_x={self.alpha_x:g}, amplitude_scaling={self.amplitude_scaling}")
+
     # ------------------------------------------------------------------ parameters and checks
     @property
     def tau(self) -> torch.Tensor:
