@@ -342,3 +342,13 @@ def test_natural_pg_fisher_subsampling():
     assert _cosine(natural, target) >= 0.99
     with pytest.raises(ValueError, match="fisher_fraction"):
         NaturalPG(policy, fisher_fraction=0.0)
+
+
+def test_gpomdp_on_a_search_distribution_reduces_to_reinforce_without_baseline():
+    search = GaussianSearch(torch.zeros(3, dtype=D64), 0.5)
+    thetas = search.sample(16, torch.Generator().manual_seed(0))
+    rewards = torch.randn(16, 5, 1, generator=torch.Generator().manual_seed(1), dtype=D64)
+    per_step = TensorDict({"theta": thetas, ("next", "reward"): rewards}, batch_size=[16])
+    episodic = TensorDict({"theta": thetas, "return": rewards.sum((1, 2))}, batch_size=[16])
+    torch.testing.assert_close(GPOMDP(search, baseline="none").gradient(per_step),
+                               Reinforce(search, baseline="none").gradient(episodic))
