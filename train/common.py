@@ -50,7 +50,7 @@ from mpskills.logging import TensorBoardLogger
 
 __all__ = [
     "CHECKPOINT_NAME", "Run", "capture_rng", "load_checkpoint", "make_parser", "restore_rng",
-    "save_checkpoint", "seed_everything",
+    "print_summary", "save_checkpoint", "seed_everything",
 ]
 
 CHECKPOINT_NAME = "checkpoint.pt"
@@ -222,14 +222,18 @@ class Run:
             self.logdir = Path(args.logdir) if args.logdir is not None else _run_directory(args.resume)
             self._restore(checkpoint)
         else:
-            self.logdir = Path(args.logdir) if args.logdir is not None else (
-                Path("runs") / experiment / datetime.now().strftime("%Y%m%d-%H%M%S"))
+            self.logdir = Path(args.logdir) if args.logdir is not None else self.default_logdir(experiment)
         self.logdir.mkdir(parents=True, exist_ok=True)
         self.checkpoint_path = self.logdir / CHECKPOINT_NAME
         self.logger = TensorBoardLogger(self.logdir, purge_step=self.start if args.resume is not None else None)
         self._clock = time.perf_counter()
         if args.resume is None:
             self.save()
+
+    @staticmethod
+    def default_logdir(experiment: str) -> Path:
+        """`runs/<experiment>/<timestamp>`."""
+        return Path("runs") / experiment / datetime.now().strftime("%Y%m%d-%H%M%S")
 
     def _restore(self, checkpoint: Mapping) -> None:
         saved = checkpoint["config"]
@@ -298,17 +302,24 @@ class Run:
             return False
         return iteration == total - 1 or (every > 0 and (iteration + 1) % every == 0)
 
-    def finish(self, summary: Mapping[str, object]) -> dict:
-        """Close the logger, write `summary.json` in the log directory and print it (one JSON line with --json)."""
+    def finish(self, summary: Mapping[str, object], *, echo: bool = True) -> dict:
+        """Close the logger, write `summary.json` in the log directory and, if `echo`, print it (one JSON
+        line with --json, else one `key: value` line each)."""
         result = {**summary, "wall_s": round(self.elapsed(), 3), "logdir": str(self.logdir)}
         self.logger.close()
         (self.logdir / "summary.json").write_text(json.dumps(result, indent=2) + "\n")
-        if self.args.json:
-            print(json.dumps(result))
-        else:
-            for key, value in result.items():
-                print(f"{key}: {value}")
+        if echo:
+            print_summary(result, self.args.json)
         return result
+
+
+def print_summary(result: Mapping[str, object], as_json: bool) -> None:
+    """One JSON line (`--json`), else one `key: value` line per entry."""
+    if as_json:
+        print(json.dumps(result))
+    else:
+        for key, value in result.items():
+            print(f"{key}: {value}")
 
 
 def _run_directory(resume: Path) -> Path:

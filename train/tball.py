@@ -57,7 +57,7 @@ def build_parser():
                         help="exploration scale in joint radians per basis function (default 0.05)")
     parser.add_argument("--horizon", type=int, default=120,
                         help="control steps of 10 ms per episode (default 120: the swing and the hit)")
-    parser.add_argument("--kl-bound", type=float, default=2.0, help="KL bound of the gradient steps (default 2.0)")
+    parser.add_argument("--kl-bound", type=float, default=4.0, help="KL bound of the gradient steps (default 4.0)")
     return parser
 
 
