@@ -217,3 +217,14 @@ def test_subclass_extension_points(robots):
         BatchedMujocoEnv(robots["planar3"], num_envs=1).rollout(1)
     with pytest.raises(ValueError, match="q0"):
         Hold(robots["planar3"], q0=[0.0, 1.0])
+
+
+def test_timestep_and_frame_skip(robots):
+    """dt = frame_skip * timestep; the env's scene is a copy, so the robot's own model keeps its timestep."""
+    robot = robots["planar3"]
+    env = ViaPointTask(robot, num_envs=1, horizon=4, frame_skip=2, timestep=0.004)
+    assert env.dt == pytest.approx(0.008) and robot.mj_model.opt.timestep == pytest.approx(0.002)
+    out = env.rollout(4, _zeros(env), break_when_any_done=False)
+    assert out["next", "time"][0, :, 0].tolist() == pytest.approx([0.008, 0.016, 0.024, 0.032])
+    with pytest.raises(ValueError, match="timestep must be > 0"):
+        ViaPointTask(robot, timestep=0.0)

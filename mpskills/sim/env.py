@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import copy
+
 import mujoco
 import numpy as np
 import torch
@@ -135,8 +137,8 @@ class BatchedMujocoEnv(EnvBase):
 
     # ---------------------------------------------------------------- task extension points
     def _build_model(self) -> mujoco.MjModel:
-        """The MuJoCo scene; default the robot alone."""
-        return self.robot.mj_model
+        """The MuJoCo scene; default a copy of the robot alone (so ``timestep`` leaves the robot's model as is)."""
+        return copy.copy(self.robot.mj_model)
 
     def _setup_task(self) -> None:
         """Task set-up once the scene, ``q0``, ``dt`` and ``batch`` exist, before the specs; default none."""
