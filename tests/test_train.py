@@ -126,3 +126,17 @@ def test_tball_script_end_to_end_and_resume(tmp_path):
     assert "swing/joints" in events.Tags()["images"]  # the trajectory figure; the video needs offscreen GL
     if "swing/video" in events.Tags()["images"]:
         assert events.Images("swing/video")[-1].encoded_image_string[:6] == b"GIF89a"
+
+
+def test_primitives_script_compares_every_method(tmp_path):
+    """train/primitives.py on a tiny budget: one TensorBoard run per method, the combined PNG, the JSON line."""
+    from train import primitives
+
+    result = primitives.main(["--episodes", "8", "--batch", "4", "--horizon", "10", "--no-progress",
+                              "--logdir", str(tmp_path), "--json"])
+    methods = sorted(primitives.METHODS)
+    assert sorted(result["returns"]) == methods and result["episodes"] == 8
+    assert 0 <= result["success_rate"] <= 1 and (tmp_path / "learning_curves.png").stat().st_size > 1000
+    for method in methods:
+        assert sorted(_scalars(tmp_path / method, "eval/return")) == [0, 1]
+        assert load_checkpoint(tmp_path / method)["iteration"] == 2

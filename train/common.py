@@ -284,7 +284,8 @@ class Run:
         """Log `scalars` for `iteration` to TensorBoard and the history; checkpoint on schedule."""
         if iteration != self.completed:
             raise ValueError(f"iteration: expected {self.completed} (the next one to record), got {iteration}")
-        values = {tag: float(value) for tag, value in scalars.items()}
+        values = {tag: float(value.detach() if isinstance(value, torch.Tensor) else value)
+                  for tag, value in scalars.items()}
         for tag, value in values.items():
             self.history.setdefault(tag, []).append(value)
         self.logger.log_scalars(values, iteration)

@@ -1,0 +1,165 @@
+"""Method comparison on motor primitives (Peters & Schaal, Neural Networks 2008, Sec. 4): the "via_point" task.
+
+A planar 3-DOF arm (`planar3`) runs a joint-space DMP (zero forcing weights at the start: a straight
+joint-space movement from the home configuration to the goal configuration) through a PD-plus-gravity
+controller; the task rewards passing a task-space via point at half time and reaching the goal at rest
+with little torque. Every method improves the DMP weights from the same initial policy with the same
+episodic Gaussian exploration (`GaussianSearch`, std `--sigma` per weight), the same episode budget and
+the same seed, `--batch` episodes per iteration simulated in one batched environment:
+finite differences (FD), REINFORCE, GPOMDP, the natural policy gradient (autograd Fisher-vector products),
+eNAC, reward-weighted regression (RWR) and PoWER.
+
+Each method gets its own TensorBoard run (`<logdir>/<method>`: return of the exploring episodes, return
+and via-point/goal errors of the deterministic policy, learner statistics) and checkpoints; the
+combined learning curves (deterministic return against episodes) are written to
+`<logdir>/learning_curves.png`. `--resume <logdir>` resumes every method where its checkpoint left it.
+Success of a method = its final deterministic policy passes the via point and stops at the goal
+within `--tolerance` metres; `success_rate` is the fraction of methods that succeed.
+"""
+
+from __future__ import annotations
+
+import copy
+import sys
+from pathlib import Path
+
+if __package__ in (None, ""):
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import torch
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+from mpskills.control import PDGravityController
+from mpskills.learning import ENAC, GPOMDP, RWR, FiniteDifference, NaturalPG, PoWER, Reinforce
+from mpskills.logging import TensorBoardLogger
+from mpskills.policies import GaussianSearch
+from mpskills.policies.dmp_policy import DMPPolicy
+from mpskills.primitives import DMP
+from mpskills.robots import Robot
+from mpskills.sim import make_env
+from train.common import Run, make_parser, print_summary, seed_everything
+
+METHODS = {
+    "fd": lambda search, kl: FiniteDifference(search, kl_bound=kl, ridge=1e-6),
+    "reinforce": lambda search, kl: Reinforce(search, kl_bound=kl),
+    "gpomdp": lambda search, kl: GPOMDP(search, kl_bound=kl),
+    "natural_pg": lambda search, kl: NaturalPG(search, kl_bound=kl),
+    "enac": lambda search, kl: ENAC(search, kl_bound=kl, ridge=1e-6),
+    "rwr": lambda search, kl: RWR(search),
+    "power": lambda search, kl: PoWER(search, transform="exponential"),
+}
+
+
+def build_parser():
+    parser = make_parser("primitives", __doc__, episodes=600)
+    parser.add_argument("--methods", nargs="+", choices=sorted(METHODS), default=list(METHODS),
+                        help="methods to compare (default all)")
+    parser.add_argument("--batch", type=int, default=20, help="episodes per iteration (default 20)")
+    parser.add_argument("--n-basis", type=int, default=5, help="basis functions per joint (default 5)")
+    parser.add_argument("--sigma", type=float, default=2.0, help="exploration std of each weight (default 2.0)")
+    parser.add_argument("--kl-bound", type=float, default=0.1, help="KL bound of the gradient methods (default 0.1)")
+    parser.add_argument("--horizon", type=int, default=100, help="control steps per episode (default 100)")
+    parser.add_argument("--tolerance", type=float, default=0.05, help="via-point/goal tolerance in m (default 0.05)")
+    return parser
+
+
+def initial_dmp(env, n_basis: int) -> DMP:
+    """Zero-weight DMP from the home configuration to the joint configuration the task's goal was made from."""
+    start = env.q0
+    goal = start + torch.tensor([0.6, -0.6, 0.6], dtype=start.dtype)[: env.n_dofs]
+    return DMP(env.n_dofs, n_basis, y0=start, goal=goal, tau=env.horizon * env.dt, dtype=torch.float64)
+
+
+def evaluate(env, policy) -> dict:
+    """Return and via-point / goal errors (m) of the deterministic policy (the task has no start noise)."""
+    with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
+        episodes = env.rollout(env.horizon, policy, break_when_any_done=False)
+    ee = episodes["next", "ee_pos"][0]
+    return {"return": episodes["next", "reward"][0].sum().item(),
+            "via_error": (ee[env.via_step - 1] - env.via_point.to(ee)).norm().item(),
+            "goal_error": (ee[-1] - env.goal.to(ee)).norm().item()}
+
+
+def train_method(method: str, args, robot) -> dict:
+    """One method's learning run in its own log directory; returns its history and final evaluation."""
+    method_args = copy.copy(args)
+    method_args.logdir = args.logdir / method
+    method_args.resume = None if args.resume is None else args.resume / method
+    seed_everything(args.seed)
+    env = make_env("via_point", robot=robot, num_envs=args.batch, seed=args.seed, horizon=args.horizon)
+    eval_env = make_env("via_point", robot=robot, num_envs=1, seed=args.seed, horizon=args.horizon)
+    controller = PDGravityController.from_bandwidth(robot, env.q0, omega=20.0)
+    dmp = initial_dmp(env, args.n_basis)
+    generator = torch.Generator().manual_seed(args.seed)
+    mean = DMPPolicy(dmp, controller, env.dt, env.horizon).mean_theta()
+    search = GaussianSearch(mean, args.sigma)
+    policy = DMPPolicy(dmp, controller, env.dt, env.horizon, search=search, generator=generator)
+    learner = METHODS[method](search, args.kl_bound)
+    stateful = {"search": search, **({"learner": learner} if hasattr(learner, "state_dict") else {})}
+    run = Run(method_args, f"primitives/{method}", stateful=stateful,
+              generators={"exploration": generator, "starts": env._generator},
+              config={"method": method, "batch": args.batch, "n_basis": args.n_basis, "sigma": args.sigma,
+                      "kl_bound": args.kl_bound, "horizon": args.horizon})
+    iterations = max(1, args.episodes // args.batch)
+    for iteration in run.iterations(iterations):
+        with torch.no_grad():
+            episodes = env.rollout(env.horizon, policy, break_when_any_done=False)
+        stats = learner.tell(episodes["theta"][:, 0], episodes["next", "reward"].sum((1, 2)))
+        final = evaluate(eval_env, policy)
+        run.record(iteration, {"return/mean": stats["return_mean"], "return/std": stats["return_std"],
+                               "eval/return": final["return"], "eval/via_error": final["via_error"],
+                               "eval/goal_error": final["goal_error"], "episodes": (iteration + 1) * args.batch,
+                               "exploration/scale": search.stddev.mean(),
+                               **{f"learner/{k}": v for k, v in stats.items()
+                                  if k not in ("return_mean", "return_std")}})
+        run.logger.log_histograms({"mean": search.mean, "std": search.stddev}, iteration, prefix="search")
+    final = evaluate(eval_env, policy)
+    success = final["via_error"] <= args.tolerance and final["goal_error"] <= args.tolerance
+    run.finish({**final, "success": success, "episodes": iterations * args.batch}, echo=False)
+    return {"history": run.history, "final": final, "success": success, "wall_s": run.elapsed()}
+
+
+def plot_curves(results: dict, batch: int, path: Path):
+    """Deterministic return against learning episodes, one line per method; saved to `path`."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    figure, axes = plt.subplots(figsize=(6, 4))
+    for method, result in results.items():
+        curve = result["history"]["eval/return"]
+        axes.plot([batch * (i + 1) for i in range(len(curve))], curve, label=method)
+    axes.set(xlabel="episodes", ylabel="return of the deterministic policy", yscale="symlog",
+             title="via_point on planar3: same budget, same seed")
+    axes.legend()
+    figure.tight_layout()
+    figure.savefig(path, dpi=120)
+    return figure
+
+
+def main(argv=None) -> dict:
+    args = build_parser().parse_args(argv)
+    if args.logdir is None:
+        args.logdir = args.resume if args.resume is not None else Run.default_logdir("primitives")
+    robot = Robot.load("planar3")
+    results = {method: train_method(method, args, robot) for method in args.methods}
+    png = args.logdir / "learning_curves.png"
+    with TensorBoardLogger(args.logdir) as logger:
+        logger.log_figure("learning_curves", plot_curves(results, args.batch, png), 0)
+    result = {
+        "success_rate": sum(r["success"] for r in results.values()) / len(results),
+        "episodes": max(1, args.episodes // args.batch) * args.batch,
+        "returns": {m: round(r["final"]["return"], 4) for m, r in results.items()},
+        "via_errors": {m: round(r["final"]["via_error"], 4) for m, r in results.items()},
+        "goal_errors": {m: round(r["final"]["goal_error"], 4) for m, r in results.items()},
+        "learning_curves": str(png),
+        "wall_s": round(sum(r["wall_s"] for r in results.values()), 3),
+        "logdir": str(args.logdir),
+    }
+    print_summary(result, args.json)
+    return result
+
+
+if __name__ == "__main__":
+    main()
