@@ -56,7 +56,12 @@ def make_collector(
     processes) and ``"ray"`` (``RayCollector`` with ``num_workers`` remote collectors, on
     ``ray.init(address=ray_address, **ray_init_config)``: a local cluster by default). Policy weights reach
     the workers before every batch (``update_at_each_batch`` / ``update_after_each_batch``), i.e. after
-    every learner update; ``collector.update_policy_weights_()`` pushes them at any other time.
+    every learner update; ``collector.update_policy_weights_()`` pushes them at any other time. TorchRL
+starts worker processes with ``spawn`` (each imports torch, TorchRL and MuJoCo afresh: tens of seconds
+on a loaded machine, and the calling script needs an ``if __name__ == "__main__":`` guard) unless the
+program chose another start method (``multiprocessing.set_start_method("fork")``). A policy given an
+explicit ``generator`` would repeat the same draws in every worker: leave it ``None`` there (TorchRL
+seeds each worker's global generator from ``seed``).
 
     Args:
         env_fn: builds one environment (``batch_size=[num_envs]``, attribute ``horizon``).
