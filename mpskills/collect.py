@@ -123,7 +123,7 @@ def _ray_collector(env_fn, policy, workers, address, init_config, common):
     """
     from torchrl.collectors.distributed import RayCollector
 
-    return RayCollector(
+    collector = RayCollector(
         [env_fn] * workers,
         policy,
         num_collectors=workers,
@@ -134,3 +134,5 @@ def _ray_collector(env_fn, policy, workers, address, init_config, common):
         ray_init_config={"address": address, **(init_config or {})},
         **common,
     )
+    collector.update_policy_weights_()  # starts the weight sync: the workers run the caller's policy from batch 1
+    return collector
