@@ -1,27 +1,33 @@
-"""Policy learning on motor primitives: the method comparison of Peters & Schaal (Neural Networks 2008, sec. 4.3).
+"""Policy learning on motor primitives: the method comparison of Peters & Schaal (Neural Networks 2008, sec. 4).
 
 Two pure-torch tasks (`mpskills.learning.testing`; the DMP's kinematic rollout is the outcome, no physics),
 10 basis functions per DoF, the DMP's weights learned from zero:
   (1) reach: 1 DoF from 0 to 1 in 0.5 s with minimal squared acceleration (P = 10);
   (2) via point: 2 DoF from (0, 0) to (1, 1) through (0.2, 0.8) at 0.25 s, smoothly (P = 20).
-Every method sees B = 2P episodes per update and the same initial DMP:
+Every method sees B = 2P episodes per update (eNAC's regression has P + 1 unknowns) and the same initial DMP:
 - step-based exploration of the forcing term, `a_t ~ N(f_t, 1)` (the setting of the paper's policy
-  gradients): REINFORCE and GPOMDP (optimal baselines), eNAC (ridge 1e-4), NaturalPG (CG, 10 iterations);
+  gradients): REINFORCE and GPOMDP (optimal baselines), eNAC (plain least squares with the constant: B = 2P
+  episodes for P + 1 unknowns), NaturalPG (CG, 10 iterations);
 - parameter perturbations / search distributions `N(w, 20^2 I)`: finite differences (regression with
   the constant), RWR and PoWER (episodic EM, exponential transform, std kept >= 0.5), and CMA-ES (`cma` package,
   sigma0 = 20, popsize = B) as an outside reference.
-The gradient methods take their step from one grid of KL bounds per update (`STEP_GRID`, the same for all);
-RWR and PoWER have no step size and take their temperature (target effective sample size) from `ESS_GRID`.
-The grid value is chosen by the mean return over the learning curve on the first `--grid-seeds` seeds; the
-chosen value then runs on all `--seeds` seeds (the grid seeds included). A curve is the return of the
+Step rules, as in the paper: FD, REINFORCE, GPOMDP and eNAC follow their own gradient estimate with a fixed
+learning rate, `theta += alpha g`, `alpha` from one common log grid (`LR_GRID`); NaturalPG keeps the issue's
+KL-bounded step `alpha = sqrt(2 eps / g^T F^-1 g)` with `eps` from `KL_GRID`, and so does the row `eNAC-KL`
+(eNAC with that step and ridge 1e-4, the protocol of the previous version of this benchmark, for contrast); RWR and PoWER have no step size
+and take their temperature (target effective sample size) from `ESS_GRID`. A grid value is chosen by the mean
+return over the learning curve on `--grid-seeds` held-out seeds (`GRID_SEED0 + k`, never among the reported
+ones); the grid is walked upwards and left once a value diverges on every held-out seed (larger steps only
+diverge sooner). The chosen value then runs on seeds `0 .. --seeds - 1`. A curve is the return of the
 noise-free policy (the mean) after each update, against episodes used.
 
 `episodes_to_95pct[task][method]`: episodes until the seed-mean curve first reaches 95% of the way from the
-initial return to the best seed-mean return of any method (null if never within the budget).
+initial return to the best seed-mean return of any method, CMA-ES included (the issue's definition; null if
+never within the budget); `episodes_to_95pct_excluding_cmaes` uses the best of the issue's learners instead.
 Also timed: one `NaturalPG` update for a 2,084-parameter MLP Gaussian policy on 256 episodes x 50 steps.
 
 `python benchmarks/learning.py --json` saves the figure (PNG), logs the curves to TensorBoard and ends with
-one JSON line. Seeds, grids and budgets are flags; the default run takes a few minutes on 2 CPU cores.
+one JSON line. Seeds, grids and budgets are flags; the default run takes about ten minutes on 2 busy CPU cores.
 """
 
 from __future__ import annotations
@@ -46,49 +52,57 @@ from mpskills.policies import GaussianPolicy  # noqa: E402
 
 TASKS = {"reach": reach_task, "via_point": via_point_task}
 STEP_STD, SEARCH_STD, MIN_STD = 1.0, 20.0, 0.5
-STEP_GRID = [1.0, 3.0, 10.0, 30.0, 100.0]
-ESS_GRID = [0.1, 0.2, 0.3, 0.5]
+LR_GRID = [10.0 ** (k / 2) for k in range(-2, 13)]  # 0.1 ... 1e6, half decades: fixed learning rates
+KL_GRID = [1.0, 3.0, 10.0, 30.0, 100.0, 300.0, 1000.0]  # KL bounds per update (NaturalPG)
+ESS_GRID = [0.1, 0.2, 0.3, 0.5]  # target effective sample size fractions (RWR, PoWER)
+GRID_SEED0 = 1000  # held-out seeds for the grid search
+DIVERGED = 10.0  # a grid run below 10x the initial return has diverged
 STEP_BASED = {
-    "Reinforce": lambda policy, step: Reinforce(policy, kl_bound=step),
-    "GPOMDP": lambda policy, step: GPOMDP(policy, kl_bound=step),
-    "eNAC": lambda policy, step: ENAC(policy, kl_bound=step, ridge=1e-4),
+    "Reinforce": lambda policy, step: Reinforce(policy, lr=step),
+    "GPOMDP": lambda policy, step: GPOMDP(policy, lr=step),
+    "eNAC": lambda policy, step: ENAC(policy, lr=step),  # plain least squares: B = 2P >= P + 1 episodes
+    "eNAC-KL": lambda policy, step: ENAC(policy, kl_bound=step, ridge=1e-4),  # the previous protocol, for contrast
     "NaturalPG": lambda policy, step: NaturalPG(policy, kl_bound=step),
 }
 EPISODIC = {
-    "FD": lambda search, step, batch: FiniteDifference(search, kl_bound=step),
+    "FD": lambda search, step, batch: FiniteDifference(search, lr=step),
     "RWR": lambda search, ess, batch: RWR(search, ess_fraction=ess, min_std=MIN_STD),
     "PoWER": lambda search, ess, batch: PoWER(search, transform="exponential", ess_fraction=ess, n_best=batch,
                                               min_std=MIN_STD),
 }
-METHODS = ["FD", "Reinforce", "GPOMDP", "eNAC", "NaturalPG", "RWR", "PoWER", "CMA-ES"]
+METHODS = ["FD", "Reinforce", "GPOMDP", "eNAC", "eNAC-KL", "NaturalPG", "RWR", "PoWER", "CMA-ES"]
+STEP_RULE = {"FD": "lr", "Reinforce": "lr", "GPOMDP": "lr", "eNAC": "lr", "eNAC-KL": "kl", "NaturalPG": "kl", "RWR": "ess",
+             "PoWER": "ess", "CMA-ES": "own"}
+GRIDS = {"lr": LR_GRID, "kl": KL_GRID, "ess": ESS_GRID, "own": [None]}
 FRACTIONS = (0.5, 0.8, 0.95)
 
 
-def _grid(method: str) -> list[float | None]:
-    if method == "CMA-ES":
-        return [None]
-    return ESS_GRID if method in ("RWR", "PoWER") else STEP_GRID
+def learning_curve(task_name: str, method: str, step: float | None, seed: int, iterations: int,
+                   stop_below: float = -float("inf")) -> torch.Tensor:
+    """Returns of the noise-free policy after each of ``iterations`` updates, ``[iterations]``.
 
-
-def learning_curve(task_name: str, method: str, step: float | None, seed: int, iterations: int) -> torch.Tensor:
-    """Returns of the noise-free policy after each of ``iterations`` updates, ``[iterations]``."""
+    A run whose return is not finite or falls below ``stop_below`` has diverged: it stops there and the rest
+    of its curve is ``-inf`` (used by the grid search; the reported runs keep the default and run in full).
+    """
     task = TASKS[task_name]()
     batch = 2 * task.n_params
     generator = torch.Generator().manual_seed(seed)
-    curve = torch.empty(iterations, dtype=torch.float64)
+    curve = torch.full((iterations,), -float("inf"), dtype=torch.float64)
     if method in STEP_BASED:
         policy = task.policy(STEP_STD)
         learner = STEP_BASED[method](policy, step)
-        for i in range(iterations):
+
+        def iterate():
             learner.update(task.episodes(policy, batch, generator))
-            curve[i] = task.expected_return_of_mean()
+            return task.expected_return_of_mean()
     elif method in EPISODIC:
         search = task.search(SEARCH_STD)
         learner = EPISODIC[method](search, step, batch)
-        for i in range(iterations):
+
+        def iterate():
             thetas = learner.ask(batch, generator)
             learner.tell(thetas, task.returns(thetas))
-            curve[i] = task.returns(search.mean.detach()[None])[0]
+            return task.returns(search.mean.detach()[None])[0]
     else:
         import cma
 
@@ -96,39 +110,106 @@ def learning_curve(task_name: str, method: str, step: float | None, seed: int, i
             task.dmp.weights.detach().reshape(-1).tolist(), SEARCH_STD,
             {"popsize": batch, "seed": seed + 1, "verbose": -9},
         )
-        for i in range(iterations):
+
+        def iterate():
             thetas = es.ask()
             returns = task.returns(torch.as_tensor(np.asarray(thetas), dtype=torch.float64))
             es.tell(thetas, (-returns).tolist())  # cma minimises
-            curve[i] = task.returns(torch.tensor(es.mean, dtype=torch.float64)[None])[0]
+            return task.returns(torch.tensor(es.mean, dtype=torch.float64)[None])[0]
+    for i in range(iterations):
+        value = iterate()
+        if not bool(torch.isfinite(value)) or value < stop_below:
+            break
+        curve[i] = value
     return curve
 
 
-def compare(task_name: str, seeds: int, grid_seeds: int, iterations: int) -> dict:
-    """Grid-select each method's step on ``grid_seeds`` seeds, then run all ``seeds``; curves ``[seeds, iterations]``."""
+def compare(task_name: str, methods: list[str], seeds: int, grid_seeds: int, iterations: int, initial: float) -> dict:
+    """Grid-select each method's step on held-out seeds, then run ``seeds`` seeds; curves ``[seeds, iterations]``.
+
+    Grid runs stop once they fall below ``DIVERGED x initial`` (far worse than the start); the grid is walked
+    upwards and left after the first value that diverges on every held-out seed.
+    """
     results = {}
-    for method in METHODS:
+    for method in methods:
         scores = {}
-        runs = {}
-        for step in _grid(method):
-            runs[step] = [learning_curve(task_name, method, step, seed, iterations) for seed in range(grid_seeds)]
-            scores[step] = torch.stack(runs[step]).mean().item()
+        for step in GRIDS[STEP_RULE[method]]:
+            runs = [learning_curve(task_name, method, step, GRID_SEED0 + k, iterations, DIVERGED * initial)
+                    for k in range(grid_seeds)]
+            scores[step] = torch.stack(runs).mean().item()
+            if all(bool(torch.isinf(run[-1])) for run in runs):
+                break
         best = max(scores, key=scores.get)
-        curves = runs[best] + [learning_curve(task_name, method, best, s, iterations) for s in range(grid_seeds, seeds)]
-        results[method] = {"step": best, "grid_scores": scores, "curves": torch.stack(curves)}
-        print(f"  {task_name:9s} {method:9s} step {best}: final {results[method]['curves'][:, -1].mean():.4f}", flush=True)
+        curves = torch.stack([learning_curve(task_name, method, best, seed, iterations) for seed in range(seeds)])
+        results[method] = {"step": best, "rule": STEP_RULE[method], "grid_scores": scores, "curves": curves}
+        print(f"  {task_name:9s} {method:9s} {STEP_RULE[method]} {best}: final {curves[:, -1].mean():.4f} "
+              f"(grid {', '.join(f'{k}: {v:.3g}' for k, v in scores.items())})", flush=True)
     return results
 
 
-def episodes_to_fraction(results: dict, initial: float, batch: int, fraction: float = 0.95) -> dict:
-    """Episodes until each method's seed-mean curve reaches ``fraction`` of the way from ``initial`` to the best."""
-    best = max(r["curves"].mean(0).max().item() for r in results.values())
+def episodes_to_fraction(results: dict, initial: float, batch: int, fraction: float = 0.95,
+                         reference: list[str] | None = None) -> dict:
+    """Episodes until each method's seed-mean curve reaches ``fraction`` of the way from ``initial`` to the best
+    seed-mean return of the ``reference`` methods (default: all)."""
+    reference = list(results) if reference is None else reference
+    best = max(results[m]["curves"].mean(0).max().item() for m in reference)
     threshold = initial + fraction * (best - initial)
     counts = {}
     for method, r in results.items():
         reached = (r["curves"].mean(0) >= threshold).nonzero()
         counts[method] = int((reached[0, 0] + 1) * batch) if reached.numel() else None
     return counts
+
+
+def enac_ratios(counts: dict, budgets: dict) -> tuple[dict, dict]:
+    """Episodes of REINFORCE, GPOMDP and FD over eNAC's, per task, and whether the issue's target is met.
+
+    A method that never reached the threshold counts as the budget (its ratio is then a lower bound); the target
+    is a ratio >= 3 for REINFORCE and GPOMDP and > 1 for FD. Missing methods count as not reached.
+    """
+    ratios, targets = {}, {}
+    for t, count in counts.items():
+        enac = count.get("eNAC")
+        ratios[t] = {m: (None if enac is None else (count.get(m) or budgets[t]) / enac) for m in ("Reinforce", "GPOMDP", "FD")}
+        targets[t] = enac is not None and min(ratios[t]["Reinforce"], ratios[t]["GPOMDP"]) >= 3 and ratios[t]["FD"] > 1
+    return ratios, targets
+
+
+def exact_gradient_updates(task, fraction: float = 0.95, max_updates: int = 20000) -> dict:
+    r"""Updates that noise-free gradient ascent needs to reach ``fraction`` of the way to the optimum, per metric.
+
+    The return of the mean policy is quadratic in the weights (the rollout is linear in them):
+    ``J(w) = J0 + g0^T w - 1/2 w^T H w``, ``w* = H^-1 g0``. Ascent ``w += alpha M^-1 grad J(w)`` with the exact
+    gradient and each ``alpha`` of ``LR_GRID``: ``M = I`` (the vanilla direction of FD, REINFORCE, GPOMDP) or
+    ``M = F``, the Fisher of the step-based exploration ``a_t ~ N(f_t, STEP_STD^2)``,
+    ``F = sum_d (g_d - y0_d)^2 Phi^T Phi / sigma^2`` per DoF (eNAC's direction). The fewest updates over the grid
+    say what each direction can do on the task itself, without estimation noise.
+    """
+    dmp, shape = task.dmp, task.dmp.weights.shape
+
+    def value(w):
+        return task.rewards(*dmp.rollout(task.n_steps, task.dt, weights=w.reshape(shape))).sum()
+
+    w0 = torch.zeros(task.n_params, dtype=task.features.dtype)
+    hessian = -torch.autograd.functional.hessian(value, w0)
+    g0 = torch.autograd.functional.jacobian(value, w0)
+    j0, optimum = value(w0).item(), value(torch.linalg.solve(hessian, g0)).item()
+    threshold = j0 + fraction * (optimum - j0)
+    amplitude = (dmp.goal - dmp.y0).detach()
+    fisher = torch.block_diag(*[a.square() * task.features.mT @ task.features / STEP_STD**2 for a in amplitude])
+    alphas = torch.tensor(LR_GRID, dtype=w0.dtype)[:, None]
+    result = {"optimum": optimum, "threshold": threshold}
+    for name, metric in (("vanilla", torch.eye(task.n_params, dtype=w0.dtype)), ("natural", fisher)):
+        preconditioner = torch.linalg.inv(metric)
+        w, reached = w0.expand(len(LR_GRID), -1).clone(), torch.full((len(LR_GRID),), max_updates + 1)
+        with torch.no_grad():
+            for i in range(max_updates):
+                w = w + alphas * ((g0 - w @ hessian) @ preconditioner)
+                returns = j0 + w @ g0 - 0.5 * ((w @ hessian) * w).sum(-1)
+                reached = torch.where((returns >= threshold) & (reached > max_updates), i + 1, reached)
+        best = int(reached.argmin())
+        result[name] = {"lr": LR_GRID[best], "updates": None if reached[best] > max_updates else int(reached[best])}
+    return result
 
 
 def time_natural_pg(n_episodes: int = 256, horizon: int = 50, repeats: int = 15) -> dict:
@@ -171,7 +252,7 @@ def plot(all_results: dict, batches: dict, path: Path):
             curves = r["curves"]
             episodes = batches[task_name] * torch.arange(1, curves.shape[1] + 1)
             mean, spread = curves.mean(0), curves.std(0)
-            ax.plot(episodes, mean, label=f"{method} ({r['step']})")
+            ax.plot(episodes, mean, label=f"{method} ({r['rule']} {r['step']:.3g})" if r["step"] else method)
             ax.fill_between(episodes, mean - spread, mean + spread, alpha=0.15)
         ax.set_xscale("log")
         ax.set_xlabel("episodes")
@@ -194,25 +275,35 @@ def main(argv=None) -> dict:
     parser.add_argument("--threads", type=int, default=1,
                         help="torch intra-op threads (1: these tensors are tiny and a shared machine's thread "
                              "pool wake-ups cost more than the work)")
+    parser.add_argument("--methods", default=",".join(METHODS), help="comma-separated subset of the methods")
     parser.add_argument("--json", action="store_true", help="end with one JSON line of the results")
     args = parser.parse_args(argv)
-    if not 1 <= args.grid_seeds <= args.seeds:
-        parser.error("need 1 <= --grid-seeds <= --seeds")
+    if args.grid_seeds < 1 or args.seeds < 1:
+        parser.error("need --seeds >= 1 and --grid-seeds >= 1")
+    methods = args.methods.split(",")
+    if not set(methods) <= set(METHODS):
+        parser.error(f"--methods must be a comma-separated subset of {','.join(METHODS)}, got {args.methods}")
     warnings.simplefilter("ignore", RuntimeWarning)  # refused updates are counted in the curves, not printed
     torch.set_num_threads(args.threads)
     start = time.perf_counter()
-    all_results, batches, fractions, initial = {}, {}, {}, {}
+    all_results, batches, fractions, fractions_excl, initial = {}, {}, {}, {}, {}
     for task_name, make in TASKS.items():
         task = make()
         batches[task_name] = 2 * task.n_params
         initial[task_name] = task.expected_return_of_mean().item()
-        all_results[task_name] = compare(task_name, args.seeds, args.grid_seeds, args.iterations)
-        fractions[task_name] = {f: episodes_to_fraction(all_results[task_name], initial[task_name], batches[task_name], f)
+        results = all_results[task_name] = compare(task_name, methods, args.seeds, args.grid_seeds, args.iterations,
+                                                   initial[task_name])
+        learners = [m for m in results if m != "CMA-ES"]
+        fractions[task_name] = {f: episodes_to_fraction(results, initial[task_name], batches[task_name], f)
                                 for f in FRACTIONS}
+        fractions_excl[task_name] = {f: episodes_to_fraction(results, initial[task_name], batches[task_name], f, learners)
+                                     for f in FRACTIONS}
     counts = {t: fractions[t][0.95] for t in TASKS}
+    counts_excl = {t: fractions_excl[t][0.95] for t in TASKS}
     args.figure.parent.mkdir(parents=True, exist_ok=True)
     torch.save({t: {m: r["curves"] for m, r in res.items()} for t, res in all_results.items()},
                args.figure.with_suffix(".curves.pt"))
+    exact = {t: exact_gradient_updates(make()) for t, make in TASKS.items()}
     timing = time_natural_pg()
     figure = plot(all_results, batches, args.figure)
 
@@ -227,33 +318,45 @@ def main(argv=None) -> dict:
 
     print(f"\nepisodes until the seed-mean return is X of the way from the initial to the best return "
           f"(budget {args.iterations} updates = {', '.join(f'{t} {args.iterations * batches[t]}' for t in TASKS)})")
-    print(f"{'method':10s}" + "".join(f"{t + ' ' + format(f, '.0%'):>16s}" for t in TASKS for f in FRACTIONS)
-          + "".join(f"{'final ' + t:>18s}" for t in TASKS))
-    for method in METHODS:
-        print(f"{method:10s}" + "".join(f"{str(fractions[t][f][method]):>16s}" for t in TASKS for f in FRACTIONS)
+    print("(in brackets: 95% of the way to the best return excluding CMA-ES)")
+    print(f"{'method':10s}{'step':>12s}" + "".join(f"{t + ' ' + format(f, '.0%'):>16s}" for t in TASKS for f in FRACTIONS)
+          + "".join(f"{'(' + t + ' 95%)':>18s}" for t in TASKS) + "".join(f"{'final ' + t:>18s}" for t in TASKS))
+    for method in methods:
+        steps = "/".join(f"{all_results[t][method]['step']:.3g}" if all_results[t][method]["step"] else "-" for t in TASKS)
+        print(f"{method:10s}{STEP_RULE[method] + ' ' + steps:>12s}"
+              + "".join(f"{str(fractions[t][f][method]):>16s}" for t in TASKS for f in FRACTIONS)
+              + "".join(f"{'(' + str(counts_excl[t][method]) + ')':>18s}" for t in TASKS)
               + "".join(f"{all_results[t][method]['curves'][:, -1].mean().item():>18.4f}" for t in TASKS))
+    for t, e in exact.items():
+        print(f"{t}: noise-free gradient ascent to 95% of the optimum {e['optimum']:.4f}, best lr of the grid: vanilla "
+              f"{e['vanilla']['updates']} updates (lr {e['vanilla']['lr']:.3g}), natural {e['natural']['updates']} "
+              f"updates (lr {e['natural']['lr']:.3g})")
     print(f"NaturalPG update, {timing['n_params']} parameters, {timing['n_episodes']} episodes x {timing['horizon']} "
           f"steps, {args.threads} thread(s): {timing['update_ms_median_full']:.1f} ms median with the Fisher on all "
           f"episodes, {timing['update_ms_median_fisher_fraction_0.2']:.1f} ms on every 5th (target < 50 ms)")
-    ratios, targets = {}, {}
-    for t in TASKS:
-        enac, budget = counts[t]["eNAC"], args.iterations * batches[t]
-        # a method that never reached the threshold counts as the budget: its ratio is then a lower bound
-        ratios[t] = {m: (None if enac is None else (counts[t][m] or budget) / enac) for m in ("Reinforce", "GPOMDP", "FD")}
-        targets[t] = enac is not None and min(ratios[t]["Reinforce"], ratios[t]["GPOMDP"]) >= 3 and ratios[t]["FD"] > 1
-    print(f"eNAC target (>= 3x fewer episodes than REINFORCE and GPOMDP, fewer than FD): {targets}")
+    budgets = {t: args.iterations * batches[t] for t in TASKS}
+    ratios, targets = enac_ratios(counts, budgets)
+    ratios_excl, targets_excl = enac_ratios(counts_excl, budgets)
+    print(f"eNAC target (>= 3x fewer episodes than REINFORCE and GPOMDP, fewer than FD): {targets}; "
+          f"with the reference excluding CMA-ES: {targets_excl}")
     summary = {
         "benchmark": "learning",
         "episodes_to_95pct": counts,
         "episodes_to_fraction": {t: {str(f): c for f, c in fr.items()} for t, fr in fractions.items()},
+        "episodes_to_95pct_excluding_cmaes": counts_excl,
         "ratio_to_enac": ratios,
         "enac_target_met": targets,
+        "ratio_to_enac_excluding_cmaes": ratios_excl,
+        "enac_target_met_excluding_cmaes": targets_excl,
+        "step_rule": {m: STEP_RULE[m] for m in methods},
         "initial_return": initial,
         "best_step": {t: {m: r["step"] for m, r in res.items()} for t, res in all_results.items()},
         "final_return_mean": {t: {m: r["curves"][:, -1].mean().item() for m, r in res.items()} for t, res in all_results.items()},
+        "exact_gradient_updates_to_95pct_of_optimum": exact,
         "natural_pg_timing": timing,
         "threads": args.threads,
         "seeds": args.seeds,
+        "grid_seeds": [GRID_SEED0 + k for k in range(args.grid_seeds)],
         "iterations": args.iterations,
         "wall_s": time.perf_counter() - start,
     }
