@@ -83,10 +83,11 @@ class LearnedOSC(nn.Module):
 
     Policy: ``u ~ N(mu(s), Sigma(q))`` with ``s = (q, q', x''_cmd)``, a blend of local linear models
     ``mu(s) = sum_k a_k(q) theta_k^T phi(s) / sum_k a_k(q)`` over Gaussian receptive fields in joint space,
-    ``a_k(q) = exp(-||q - c_k||^2 / (2 h^2))``. The features ``phi(s) = [1, dq, q', vech(q' q'^T), x'', x'' (x) dq]``
-    (``dq = q - q_c``, ``q_c`` the mean centre) make each local model linear in its parameters and able to hold the
-    exact law ``u = K(q) (x'' - J' q') + k(q, q')`` to first order in ``dq`` (``J' q'`` and the Coriolis forces are
-    quadratic in ``q'``, gravity and ``K(q)`` vary with ``q``).
+    ``a_k(q) = exp(-||q - c_k||^2 / (2 h^2))``. The features
+    ``phi(s) = [1, dq, vech(dq dq^T), q', vech(q' q'^T), x'', x'' (x) dq]`` (``dq = q - q_c``, ``q_c`` the mean centre)
+    make each local model linear in its parameters and able to hold the exact law
+    ``u = K(q) (x'' - J' q') + k(q, q')`` to first order in ``dq`` for ``K`` and second order for the gravity part
+    of ``k`` (``J' q'`` and the Coriolis forces are quadratic in ``q'``).
 
     Learning as immediate-reward RL: at ``S`` states, ``A`` commands are sampled from the policy around the desired
     ``x''_cmd``, and MuJoCo's one-step forward dynamics gives each one's ``q''``. Each sample is relabelled with the
@@ -159,17 +160,18 @@ class LearnedOSC(nn.Module):
 
     @property
     def n_features(self) -> int:
-        """``P = 1 + 2 n + n (n + 1) / 2 + k (1 + n)``."""
+        """``P = 1 + 2 n + n (n + 1) + k (1 + n)``."""
         n, k = self.task.robot.n_dofs, self.task.n_task
-        return 1 + 2 * n + n * (n + 1) // 2 + k * (1 + n)
+        return 1 + 2 * n + n * (n + 1) + k * (1 + n)
 
     def features(self, q: Tensor, qd: Tensor, xdd: Tensor) -> Tensor:
-        """``phi(s) = [1, dq, q', vech(q' q'^T), x'', vec(x'' dq^T)]``. Shapes: -> ``[*batch, P]``."""
+        """``phi(s) = [1, dq, vech(dq dq^T), q', vech(q' q'^T), x'', vec(x'' dq^T)]``. Shapes: -> ``[*batch, P]``."""
         n = q.shape[-1]
         rows, cols = torch.triu_indices(n, n, device=q.device)
         dq = q - self.q_centre.to(q)
         outer = (xdd.unsqueeze(-1) * dq.unsqueeze(-2)).flatten(-2)
-        return torch.cat([torch.ones_like(q[..., :1]), dq, qd, qd[..., rows] * qd[..., cols], xdd, outer], dim=-1)
+        return torch.cat([torch.ones_like(q[..., :1]), dq, dq[..., rows] * dq[..., cols], qd, qd[..., rows] * qd[..., cols],
+                          xdd, outer], dim=-1)
 
     def activations(self, q: Tensor) -> Tensor:
         """Receptive-field activations ``a_k(q) = exp(-||q - c_k||^2 / (2 h^2))``. Shapes: -> ``[*batch, K]``."""
