@@ -87,7 +87,14 @@ def test_actions_are_clipped_to_effort_limits(robots):
     np.testing.assert_allclose(applied, [40.0, -25.0, 5.0])
 
 
-def test_unstable_simulation_is_flagged_and_the_batch_goes_on():
+@pytest.fixture
+def in_tmp_path(tmp_path, monkeypatch):
+    """Run in a temporary directory: MuJoCo logs its instability warnings to ./MUJOCO_LOG.TXT."""
+    monkeypatch.chdir(tmp_path)
+    return tmp_path
+
+
+def test_unstable_simulation_is_flagged_and_the_batch_goes_on(in_tmp_path):
     """A huge torque on simulation 1 ends its episode (flag, penalty, frozen); 0 and 2 run on unchanged."""
     robot = Robot.load("planar3")
     robot.effort_limits = torch.full((3,), 1e30, dtype=torch.float64)  # motors strong enough to blow up
@@ -114,7 +121,7 @@ def test_unstable_simulation_is_flagged_and_the_batch_goes_on():
     assert not env.reset()["unstable"].any()
 
 
-def test_non_finite_action_is_unstable(robots):
+def test_non_finite_action_is_unstable(robots, in_tmp_path):
     env = ViaPointTask(robots["planar3"], num_envs=2, seed=0)
     td = env.reset()
     td["action"] = torch.tensor([[0.0, math.nan, 0.0], [0.0, 0.0, 0.0]], dtype=torch.float64)
