@@ -54,8 +54,9 @@ class _DMPExecution(nn.Module):
         }
 
     # ------------------------------------------------------------------ episodes
-    def _new_episodes(self, ids: torch.Tensor, q: torch.Tensor, qd: torch.Tensor) -> None:
-        """Sample the exploration of episodes ``ids`` and precompute their reference with one batched rollout."""
+    def _new_episodes(self, ids: torch.Tensor, q: torch.Tensor, qd: torch.Tensor, n_envs: int) -> None:
+        """Sample the exploration of episodes ``ids`` (starting at ``q, qd`` ``[n, n_dofs]``) and precompute
+        their reference with one batched rollout, on the DMP's device."""
         n, d, T = len(ids), self.dmp.n_dofs, self.horizon
         deterministic = exploration_type() in _DETERMINISTIC
         like = self.dmp.weights
@@ -68,7 +69,7 @@ class _DMPExecution(nn.Module):
         theta = theta.to(like)
         overrides = self.unflatten(theta)
         if self.start_from_state:
-            overrides.update(y0=q[ids].to(like), yd0=qd[ids].to(like))
+            overrides.update(y0=q.to(like), yd0=qd.to(like))
         coupling = None
         if self.coupling_std is not None:
             noise = torch.randn(n, T, d, generator=self.generator, dtype=like.dtype, device=like.device)
@@ -76,11 +77,10 @@ class _DMPExecution(nn.Module):
             overrides["coupling"] = coupling
         with torch.no_grad():
             reference = self.dmp.rollout(T, self.dt, **overrides)
-        self._store(ids, theta, coupling, reference, q)
+        self._store(ids, theta, coupling, reference, n_envs)
 
-    def _store(self, ids, theta, coupling, reference, q) -> None:
+    def _store(self, ids, theta, coupling, reference, n_envs: int) -> None:
         """Write the new episodes' rows into the running buffers (allocated on the first batch)."""
-        n_envs = q.shape[0]
         if self._reference is None or self._reference[0].shape[0] != n_envs:
             self._reference = [r.new_zeros(n_envs, *r.shape[1:]) for r in reference]
             self._theta = theta.new_zeros(n_envs, theta.shape[-1])
@@ -101,15 +101,17 @@ class _DMPExecution(nn.Module):
         new = k == 0
         if self._reference is None or self._reference[0].shape[0] != q.shape[0]:
             new = torch.ones_like(new)
+        device = self.dmp.weights.device  # the episode buffers live with the DMP; q with the env
         if new.any():
-            self._new_episodes(new.nonzero().squeeze(-1), q, qd)
-        rows = torch.arange(q.shape[0], device=q.device)
+            ids = new.nonzero().squeeze(-1)
+            self._new_episodes(ids.to(device), q[ids], qd[ids], q.shape[0])
+        rows, k = torch.arange(q.shape[0], device=device), k.to(device)
         q_ref, qd_ref, qdd_ref = (r[rows, k].to(q) for r in self._reference)
         with torch.no_grad():
             action = self.controller(q, qd, q_ref, qd_ref, qdd_ref, **dict(zip(self.model_inputs, model)))
-        out = [action, self._theta.clone(), q_ref]
+        out = [action, self._theta.to(q.device, copy=True), q_ref]
         if self.coupling_std is not None:
-            coupling = self._coupling[rows, k]
+            coupling = self._coupling[rows, k].to(q.device)
             out += [coupling, _normal_log_prob(coupling, self.coupling_std.to(coupling))]
         return tuple(out)
 
