@@ -5,6 +5,7 @@ import multiprocessing
 
 import pytest
 import torch
+from torchrl.envs.utils import ExplorationType
 
 from mpskills.collect import make_collector
 from mpskills.control import PDGravityController
@@ -58,6 +59,11 @@ def test_local_collector():
     torch.manual_seed(0)
     again = _collect_two_batches("local")[0]
     torch.testing.assert_close(again["next", "q"], first["next", "q"], rtol=0, atol=0)  # seeded runs repeat
+    policy = _policy()
+    evaluation = make_collector(ENV_FN, policy, 2, total_batches=1, exploration_type=ExplorationType.DETERMINISTIC)
+    batch = next(iter(evaluation))
+    evaluation.shutdown()
+    assert (batch["theta"] == policy.search.mean.detach()).all()  # the mean, no exploration
 
 
 @pytest.fixture
