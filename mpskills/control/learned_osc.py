@@ -94,8 +94,11 @@ class LearnedOSC(nn.Module):
     task acceleration it achieved, ``x'' = J q'' + J' q'`` (direct inverse modelling), so it solves its own task
     exactly and the immediate reward ``r = exp(-cost / T)`` ranks the commands by the cost
     ``(u - u0)^T N (u - u0)`` of the analytical controller's metric ``N`` and null-space torque ``u0`` (the task
-    term of the cost vanishes on relabelled samples). The fixed point of the reward-weighted regression is then the
-    point-wise optimal law ``u = u0 + N^-1/2 (J M^-1 N^-1/2)^+ (b - J M^-1 (u0 + F))``. The temperature ``T``
+    term of the cost vanishes on relabelled samples). With Gaussian exploration the reward-weighted fit of ``u`` on
+    the achieved ``x''`` is ``argmin (u - mu)^T Sigma^-1 (u - mu) + (u - u0)^T N (u - u0) / T`` among the commands
+    achieving ``x''``, whose fixed point ``mu = u*`` is the point-wise optimal law
+    ``u* = u0 + N^-1/2 (J M^-1 N^-1/2)^+ (b - J M^-1 (u0 + F))`` (``N (u* - u0)`` is orthogonal to the null space of
+    ``J M^-1``). The temperature ``T``
     adapts per state so that its ``A`` commands keep an effective sample size of ``ess_fraction * A``
     (``mpskills.learning.temperature_for_ess``). ``Sigma_k`` is the reward- and field-weighted covariance of the
     residuals (plus ``min_std^2 I``): the achieved task acceleration explains the task-space part of a command, so
@@ -108,7 +111,7 @@ class LearnedOSC(nn.Module):
     selects one command per state, the same that neighbouring models see; (2) soft, overlapping receptive-field
     weights (``overlap`` sets ``h`` relative to the spacing of the centres), so neighbours fit largely the same
     samples; (3) one shared feature map and a ridge prior ``ridge ||theta_k - theta_g||^2`` toward the global
-    reward-weighted fit ``theta_g`` of all samples, which every local model also starts from.
+    reward-weighted fit ``theta_g`` of all samples, so a field with few samples falls back to the shared solution.
 
     Only the inverse dynamics is learned: the task kinematics (``x``, ``x'``, and ``J``, ``J' q'`` to relabel
     samples) and the feedback ``x''_cmd = x''_ref + Kd (x'_ref - x') + Kp (x_ref - x)`` come from ``task``, and the
@@ -255,7 +258,8 @@ class LearnedOSC(nn.Module):
         covariance = (local_residual * field.unsqueeze(-1)).mT @ local_residual
         self.covariance.copy_(covariance + self.min_std**2 * torch.eye(n, dtype=u.dtype, device=u.device))
         return {"temperature": float(temperature.mean()), "cost": float(cost.mean()),
-                "std": float(self.covariance.diagonal(dim1=-2, dim2=-1).mean().sqrt()), "ess_fraction": float(effective_sample_size(weights.reshape(S, A)).mean() / A)}
+                "std": float(self.covariance.diagonal(dim1=-2, dim2=-1).mean().sqrt()),
+                "ess_fraction": float(effective_sample_size(weights.reshape(S, A)).mean() / A)}
 
     def task_error(self, q: Tensor, qd: Tensor, xdd_cmd: Tensor, dynamics: MujocoForwardDynamics) -> Tensor:
         """``||J q''(mu) + J' q' - x''_cmd||`` of the mean command at each state, from MuJoCo. Shapes: -> ``[S]``."""
