@@ -9,8 +9,8 @@ At ``num_envs`` simulations and ``horizon`` control steps (frame_skip MuJoCo sub
 (d) multiprocess: ``make_collector(..., backend="multiprocess")`` with 2 workers of ``num_envs / 2`` envs.
 
 The controller compensates the simulator's own ``h(q, q')`` (``dynamics="sim"``, read from the env's
-``"bias_forces"``); ``*_torchdyn`` repeats (b) and (c) with the gravity torques of the ``Robot``'s torch
-rigid-body model (``dynamics="robot"``), which adds its cost per step.
+``"bias_forces"``); with ``--torch-dynamics``, ``*_torchdyn`` repeats (b) and (c) with the gravity torques
+of the ``Robot``'s torch rigid-body model (``dynamics="robot"``), which adds its cost per step.
 
 Env-steps = simulations x control steps. Each figure is the median of ``--repeats`` timed runs after one
 warm-up, (a)-(c) interleaved round by round so that they share the machine's load. The last line printed is one JSON object; ``collector_over_raw_arm7`` = (c) / (a) on arm7.
@@ -104,13 +104,13 @@ def main(argv=None) -> dict:
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--workers", type=int, default=2, help="multiprocess workers (0 skips (d))")
     parser.add_argument("--robots", nargs="+", default=["planar3", "arm7"])
-    parser.add_argument("--no-torch-dynamics", action="store_true",
-                        help="skip (b), (c) with the Robot's torch dynamics in the controller")
+    parser.add_argument("--torch-dynamics", action="store_true",
+                        help="also time (b), (c) with the Robot's torch dynamics in the controller (slow)")
     parser.add_argument("--json", action="store_true", help="print only the JSON line")
     args = parser.parse_args(argv)
     results = {}
     for robot in args.robots:
-        rates = bench_robot(robot, args.num_envs, args.horizon, args.repeats, args.workers, not args.no_torch_dynamics)
+        rates = bench_robot(robot, args.num_envs, args.horizon, args.repeats, args.workers, args.torch_dynamics)
         for name, rate in rates.items():
             results[f"{name}_{robot}"] = rate
         if not args.json:
