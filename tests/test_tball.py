@@ -99,7 +99,7 @@ def test_imitation_hits_weakly_and_a_lowered_swing_succeeds(arm7):
     from mpskills.primitives import DMP
 
     demo = load_swing_demo()
-    env = make_env("tball", robot=arm7, num_envs=8, seed=0)
+    env = make_env("tball", robot=arm7, num_envs=8, seed=0, horizon=70)  # 0.7 s: through the contact
     controller = ComputedTorqueController(arm7, kp=400.0, kd=40.0)
     outcome = {}
     for name, pitch_offset in (("demo", 0.0), ("lowered", -0.03)):

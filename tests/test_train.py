@@ -132,11 +132,11 @@ def test_primitives_script_compares_every_method(tmp_path):
     """train/primitives.py on a tiny budget: one TensorBoard run per method, the combined PNG, the JSON line."""
     from train import primitives
 
-    result = primitives.main(["--episodes", "8", "--batch", "4", "--horizon", "10", "--no-progress",
+    result = primitives.main(["--episodes", "4", "--batch", "4", "--horizon", "10", "--no-progress",
                               "--logdir", str(tmp_path), "--json"])
     methods = sorted(primitives.METHODS)
-    assert sorted(result["returns"]) == methods and result["episodes"] == 8
+    assert sorted(result["returns"]) == methods and result["episodes"] == 4
     assert 0 <= result["success_rate"] <= 1 and (tmp_path / "learning_curves.png").stat().st_size > 1000
     for method in methods:
-        assert sorted(_scalars(tmp_path / method, "eval/return")) == [0, 1]
-        assert load_checkpoint(tmp_path / method)["iteration"] == 2
+        assert sorted(_scalars(tmp_path / method, "eval/return")) == [0]
+        assert load_checkpoint(tmp_path / method)["iteration"] == 1

@@ -49,7 +49,7 @@ from tqdm.auto import tqdm
 from mpskills.logging import TensorBoardLogger
 
 __all__ = [
-    "CHECKPOINT_NAME", "Run", "capture_rng", "load_checkpoint", "make_parser", "restore_rng",
+    "CHECKPOINT_NAME", "Run", "capture_rng", "dmp_exploration_std", "load_checkpoint", "make_parser", "restore_rng",
     "print_summary", "save_checkpoint", "seed_everything",
 ]
 
@@ -99,6 +99,19 @@ def _positive(text: str) -> int:
     if value < 1:
         raise argparse.ArgumentTypeError(f"expected a positive integer, got {text}")
     return value
+
+
+# ------------------------------------------------------------------------------------------ exploration
+
+def dmp_exploration_std(dmp, sigma_q: float) -> torch.Tensor:
+    """Std `[n_dofs * n_basis]` of a search over a DMP's weights giving about `sigma_q` of joint displacement each.
+
+    A weight `w_i` moves the DMP's steady state by `w_i a_d / (alpha_z beta_z)` with `a_d` the forcing
+    amplitude of its DoF (`g - y0`, or 1), so the std is `sigma_q alpha_z beta_z / |a_d|` per DoF,
+    flattened row-major like `DMPPolicy`'s `theta`.
+    """
+    per_dof = sigma_q * dmp.alpha_z * dmp.beta_z / dmp.amplitude(dmp.goal, dmp.y0).detach().abs()
+    return per_dof[:, None].expand(dmp.n_dofs, dmp.n_basis).reshape(-1)
 
 
 # ----------------------------------------------------------------------------------------------- RNG

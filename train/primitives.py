@@ -1,10 +1,11 @@
 """Method comparison on motor primitives (Peters & Schaal, Neural Networks 2008, Sec. 4): the "via_point" task.
 
 A planar 3-DOF arm (`planar3`) runs a joint-space DMP (zero forcing weights at the start: a straight
-joint-space movement from the home configuration to the goal configuration) through a PD-plus-gravity
+joint-space movement from the home configuration to the goal configuration) through a computed-torque
 controller; the task rewards passing a task-space via point at half time and reaching the goal at rest
 with little torque. Every method improves the DMP weights from the same initial policy with the same
-episodic Gaussian exploration (`GaussianSearch`, std `--sigma` per weight), the same episode budget and
+episodic Gaussian exploration (`GaussianSearch`, fixed diagonal scale of about `--sigma-q` radians of joint
+displacement per weight), the same episode budget and
 the same seed, `--batch` episodes per iteration simulated in one batched environment:
 finite differences (FD), REINFORCE, GPOMDP, the natural policy gradient (autograd Fisher-vector products),
 eNAC, reward-weighted regression (RWR) and PoWER.
@@ -29,7 +30,7 @@ if __package__ in (None, ""):
 import torch
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-from mpskills.control import PDGravityController
+from mpskills.control import ComputedTorqueController
 from mpskills.learning import ENAC, GPOMDP, RWR, FiniteDifference, NaturalPG, PoWER, Reinforce
 from mpskills.logging import TensorBoardLogger
 from mpskills.policies import GaussianSearch
@@ -37,7 +38,7 @@ from mpskills.policies.dmp_policy import DMPPolicy
 from mpskills.primitives import DMP
 from mpskills.robots import Robot
 from mpskills.sim import make_env
-from train.common import Run, make_parser, print_summary, seed_everything
+from train.common import Run, dmp_exploration_std, make_parser, print_summary, seed_everything
 
 METHODS = {
     "fd": lambda search, kl: FiniteDifference(search, kl_bound=kl, ridge=1e-6),
@@ -56,8 +57,9 @@ def build_parser():
                         help="methods to compare (default all)")
     parser.add_argument("--batch", type=int, default=20, help="episodes per iteration (default 20)")
     parser.add_argument("--n-basis", type=int, default=5, help="basis functions per joint (default 5)")
-    parser.add_argument("--sigma", type=float, default=2.0, help="exploration std of each weight (default 2.0)")
-    parser.add_argument("--kl-bound", type=float, default=0.1, help="KL bound of the gradient methods (default 0.1)")
+    parser.add_argument("--sigma-q", type=float, default=0.05,
+                        help="exploration scale in joint radians per basis function (default 0.05)")
+    parser.add_argument("--kl-bound", type=float, default=1.0, help="KL bound of the gradient methods (default 1.0)")
     parser.add_argument("--horizon", type=int, default=100, help="control steps per episode (default 100)")
     parser.add_argument("--tolerance", type=float, default=0.05, help="via-point/goal tolerance in m (default 0.05)")
     return parser
@@ -88,17 +90,17 @@ def train_method(method: str, args, robot) -> dict:
     seed_everything(args.seed)
     env = make_env("via_point", robot=robot, num_envs=args.batch, seed=args.seed, horizon=args.horizon)
     eval_env = make_env("via_point", robot=robot, num_envs=1, seed=args.seed, horizon=args.horizon)
-    controller = PDGravityController.from_bandwidth(robot, env.q0, omega=20.0)
+    controller = ComputedTorqueController(robot, kp=400.0, kd=40.0)
     dmp = initial_dmp(env, args.n_basis)
     generator = torch.Generator().manual_seed(args.seed)
     mean = DMPPolicy(dmp, controller, env.dt, env.horizon).mean_theta()
-    search = GaussianSearch(mean, args.sigma)
+    search = GaussianSearch(mean, dmp_exploration_std(dmp, args.sigma_q), learn_std=False)
     policy = DMPPolicy(dmp, controller, env.dt, env.horizon, search=search, generator=generator)
     learner = METHODS[method](search, args.kl_bound)
     stateful = {"search": search, **({"learner": learner} if hasattr(learner, "state_dict") else {})}
     run = Run(method_args, f"primitives/{method}", stateful=stateful,
               generators={"exploration": generator, "starts": env._generator},
-              config={"method": method, "batch": args.batch, "n_basis": args.n_basis, "sigma": args.sigma,
+              config={"method": method, "batch": args.batch, "n_basis": args.n_basis, "sigma_q": args.sigma_q,
                       "kl_bound": args.kl_bound, "horizon": args.horizon})
     iterations = max(1, args.episodes // args.batch)
     for iteration in run.iterations(iterations):

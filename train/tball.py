@@ -33,7 +33,7 @@ from mpskills.policies.dmp_policy import DMPPolicy
 from mpskills.primitives import DMP
 from mpskills.robots import Robot
 from mpskills.sim import load_swing_demo, make_env
-from train.common import Run, make_parser, seed_everything
+from train.common import Run, dmp_exploration_std, make_parser, seed_everything
 
 LEARNERS = {
     "enac": lambda search, args: ENAC(search, kl_bound=args.kl_bound, ridge=1e-6),
@@ -61,12 +61,6 @@ def build_parser():
     return parser
 
 
-def exploration_std(dmp: DMP, sigma_q: float) -> torch.Tensor:
-    """`[n_dofs * n_basis]` std of the weights: `sigma_q alpha_z beta_z / |a_d|` with `a_d` the forcing amplitude."""
-    per_dof = sigma_q * dmp.alpha_z * dmp.beta_z / dmp.amplitude(dmp.goal, dmp.y0).detach().abs()
-    return per_dof[:, None].expand(dmp.n_dofs, dmp.n_basis).reshape(-1)
-
-
 def evaluate(env, policy) -> dict:
     """Success rate and mean flight distance of the deterministic policy over `env.num_envs` perturbed starts."""
     with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
@@ -89,7 +83,7 @@ def main(argv=None) -> dict:
     controller = ComputedTorqueController(env.robot, kp=400.0, kd=40.0).to(device)
     generator = torch.Generator(device=device).manual_seed(args.seed)
     imitation = DMPPolicy(dmp, controller, env.dt, env.horizon)
-    search = GaussianSearch(imitation.mean_theta(), exploration_std(dmp, args.sigma_q), learn_std=False)
+    search = GaussianSearch(imitation.mean_theta(), dmp_exploration_std(dmp, args.sigma_q), learn_std=False)
     policy = DMPPolicy(dmp, controller, env.dt, env.horizon, search=search, generator=generator)
     learner = LEARNERS[args.algo](search, args)
     iterations = max(1, args.episodes // args.batch)
