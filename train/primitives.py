@@ -102,7 +102,7 @@ def train_method(method: str, args, robot) -> dict:
               generators={"exploration": generator, "starts": env._generator},
               config={"method": method, "batch": args.batch, "n_basis": args.n_basis, "sigma_q": args.sigma_q,
                       "kl_bound": args.kl_bound, "horizon": args.horizon})
-    iterations = max(1, args.episodes // args.batch)
+    iterations = args.iterations if args.iterations is not None else max(1, args.episodes // args.batch)
     for iteration in run.iterations(iterations):
         with torch.no_grad():
             episodes = env.rollout(env.horizon, policy, break_when_any_done=False)
@@ -118,7 +118,8 @@ def train_method(method: str, args, robot) -> dict:
     final = evaluate(eval_env, policy)
     success = final["via_error"] <= args.tolerance and final["goal_error"] <= args.tolerance
     run.finish({**final, "success": success, "episodes": iterations * args.batch}, echo=False)
-    return {"history": run.history, "final": final, "success": success, "wall_s": run.elapsed()}
+    return {"history": run.history, "final": final, "success": success, "wall_s": run.elapsed(),
+            "episodes": iterations * args.batch}
 
 
 def plot_curves(results: dict, batch: int, path: Path):
@@ -151,7 +152,7 @@ def main(argv=None) -> dict:
         logger.log_figure("learning_curves", plot_curves(results, args.batch, png), 0)
     result = {
         "success_rate": sum(r["success"] for r in results.values()) / len(results),
-        "episodes": max(1, args.episodes // args.batch) * args.batch,
+        "episodes": max(r["episodes"] for r in results.values()),
         "returns": {m: round(r["final"]["return"], 4) for m, r in results.items()},
         "via_errors": {m: round(r["final"]["via_error"], 4) for m, r in results.items()},
         "goal_errors": {m: round(r["final"]["goal_error"], 4) for m, r in results.items()},

@@ -86,7 +86,7 @@ def main(argv=None) -> dict:
     search = GaussianSearch(imitation.mean_theta(), dmp_exploration_std(dmp, args.sigma_q), learn_std=False)
     policy = DMPPolicy(dmp, controller, env.dt, env.horizon, search=search, generator=generator)
     learner = LEARNERS[args.algo](search, args)
-    iterations = max(1, args.episodes // args.batch)
+    iterations = args.iterations if args.iterations is not None else max(1, args.episodes // args.batch)
     stateful = {"search": search}
     if hasattr(learner, "state_dict"):
         stateful["learner"] = learner
