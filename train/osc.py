@@ -45,7 +45,7 @@ SETTLE_S = 0.5  # the tracking RMS is taken after the first half second (the ref
 
 
 def parse_args(argv=None):
-    parser = make_parser("osc", __doc__, iterations=60)
+    parser = make_parser("osc", __doc__, iterations=20)
     parser.add_argument("--robot", choices=["planar3", "arm7"], default="planar3")
     parser.add_argument("--metric", choices=["inertia", "inertia_sq", "identity"], default="inertia",
                         help="N = M^-1 (Khatib), M^-2 or I (default inertia)")
