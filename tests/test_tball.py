@@ -94,8 +94,8 @@ def test_missed_swing_earns_no_distance_and_pays_effort_and_clearance(arm7):
 
 def test_imitation_hits_weakly_and_a_lowered_swing_succeeds(arm7):
     """The shipped demonstration passes a little high: lowering the shoulder pitch by 0.03 rad hits far."""
-    from mpskills.control.joint import ComputedTorqueController
-    from mpskills.policies.dmp_policy import DMPPolicy
+    from mpskills.control import ComputedTorqueController
+    from mpskills.policies import DMPPolicy
     from mpskills.primitives import DMP
 
     demo = load_swing_demo()

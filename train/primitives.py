@@ -33,8 +33,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from mpskills.control import ComputedTorqueController
 from mpskills.learning import ENAC, GPOMDP, RWR, FiniteDifference, NaturalPG, PoWER, Reinforce
 from mpskills.logging import TensorBoardLogger
-from mpskills.policies import GaussianSearch
-from mpskills.policies.dmp_policy import DMPPolicy
+from mpskills.policies import DMPPolicy, GaussianSearch
 from mpskills.primitives import DMP
 from mpskills.robots import Robot
 from mpskills.sim import make_env

@@ -25,11 +25,10 @@ if __package__ in (None, ""):
 import torch
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-from mpskills.control.joint import ComputedTorqueController
+from mpskills.control import ComputedTorqueController
 from mpskills.learning import ENAC, RWR, FiniteDifference, NaturalPG, PoWER, Reinforce
 from mpskills.logging import render_frames
-from mpskills.policies import GaussianSearch
-from mpskills.policies.dmp_policy import DMPPolicy
+from mpskills.policies import DMPPolicy, GaussianSearch
 from mpskills.primitives import DMP
 from mpskills.robots import Robot
 from mpskills.sim import load_swing_demo, make_env
