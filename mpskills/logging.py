@@ -88,7 +88,8 @@ def render_frames(model, qpos, *, width: int = 320, height: int = 240, camera: s
     Each frame sets `qpos`, runs the kinematics (`mj_forward`) and renders from `camera` (a named or
     indexed camera of the model; None is the free default camera). `every` keeps every n-th frame.
     Returns `[T', height, width, 3]` uint8, or None (with a warning) when no offscreen OpenGL context
-    is available. The renderer is always closed.
+    is available, including the case of no display and no `MUJOCO_GL` (where MuJoCo's default GLFW
+    backend would abort the process). The renderer is always closed.
     """
     import mujoco
 
@@ -97,6 +98,11 @@ def render_frames(model, qpos, *, width: int = 320, height: int = 240, camera: s
         raise ValueError(f"qpos: expected [T, nq={model.nq}], got shape {qpos.shape}")
     if every < 1:
         raise ValueError(f"every: expected a positive integer, got {every}")
+    if not os.environ.get("MUJOCO_GL") and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+        # MuJoCo's default GLFW context crashes the process (not an exception) without a display
+        warnings.warn("offscreen rendering unavailable: no display and MUJOCO_GL is not set; set MUJOCO_GL=osmesa "
+                      "(or egl) before importing mujoco to log videos", RuntimeWarning)
+        return None
     try:
         renderer = mujoco.Renderer(model, height=height, width=width)
     except Exception as error:  # no display, no OSMesa/EGL: degrade to a warning

@@ -98,3 +98,12 @@ def test_render_without_opengl_warns_instead_of_crashing(monkeypatch):
     model = mujoco.MjModel.from_xml_string(_SCENE)
     with pytest.warns(RuntimeWarning, match="offscreen rendering unavailable"):
         assert render_frames(model, [[0.0]]) is None
+
+
+def test_render_without_display_or_backend_warns_instead_of_aborting(monkeypatch):
+    """No MUJOCO_GL and no display: GLFW would abort the process, so render_frames declines with a warning."""
+    for name in ("MUJOCO_GL", "DISPLAY", "WAYLAND_DISPLAY"):
+        monkeypatch.delenv(name, raising=False)
+    model = mujoco.MjModel.from_xml_string(_SCENE)
+    with pytest.warns(RuntimeWarning, match="MUJOCO_GL is not set"):
+        assert render_frames(model, [[0.0]]) is None
