@@ -11,6 +11,7 @@ from torchrl.envs.utils import check_env_specs
 
 from mpskills.robots import Robot
 from mpskills.sim import TBallTask, build_tball_model, landing_point, load_swing_demo, make_env
+from train.common import torch_threads
 
 
 @pytest.fixture(scope="module")
@@ -106,7 +107,7 @@ def test_imitation_hits_weakly_and_a_lowered_swing_succeeds(arm7):
         q = demo["q"].clone()
         q[:, 1] += pitch_offset
         dmp = DMP.from_demonstration(q, demo["dt"], n_basis=8)
-        with torch.no_grad():
+        with torch.no_grad(), torch_threads(1):
             episodes = env.rollout(env.horizon, DMPPolicy(dmp, controller, env.dt, env.horizon),
                                    break_when_any_done=False)
         outcome[name] = episodes["next"][:, -1]

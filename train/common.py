@@ -39,6 +39,7 @@ import sys
 import tempfile
 import time
 from collections.abc import Iterator, Mapping
+from contextlib import contextmanager
 from datetime import datetime
 from pathlib import Path
 
@@ -50,7 +51,7 @@ from mpskills.logging import TensorBoardLogger
 
 __all__ = [
     "CHECKPOINT_NAME", "Run", "capture_rng", "dmp_exploration_std", "load_checkpoint", "make_parser", "restore_rng",
-    "print_summary", "save_checkpoint", "seed_everything",
+    "print_summary", "save_checkpoint", "seed_everything", "torch_threads",
 ]
 
 CHECKPOINT_NAME = "checkpoint.pt"
@@ -79,6 +80,9 @@ def make_parser(experiment: str, description: str | None, *, iterations: int | N
     parser.add_argument("--video-every", type=int, default=0, metavar="N",
                         help="render a video of the deterministic policy every N iterations (0: at the end only, "
                              "-1: never; default 0)")
+    parser.add_argument("--threads", type=_positive, default=1,
+                        help="torch intra-op threads (default 1: per-step tensors are small, and extra threads "
+                             "cost more than they give, badly so on a shared machine)")
     parser.add_argument("--json", action="store_true", help="end with one JSON line of the final figures")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     return parser
@@ -115,6 +119,17 @@ def dmp_exploration_std(dmp, sigma_q: float) -> torch.Tensor:
 
 
 # ----------------------------------------------------------------------------------------------- RNG
+
+@contextmanager
+def torch_threads(n: int):
+    """Run the block with `n` torch intra-op threads, then restore the previous number."""
+    previous = torch.get_num_threads()
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(previous)
+
 
 def seed_everything(seed: int) -> None:
     """Seed the torch, numpy and python global RNGs; call it before building any module."""

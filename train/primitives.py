@@ -37,7 +37,7 @@ from mpskills.policies import DMPPolicy, GaussianSearch
 from mpskills.primitives import DMP
 from mpskills.robots import Robot
 from mpskills.sim import make_env
-from train.common import Run, dmp_exploration_std, make_parser, print_summary, seed_everything
+from train.common import Run, dmp_exploration_std, make_parser, print_summary, seed_everything, torch_threads
 
 METHODS = {
     "fd": lambda search, kl: FiniteDifference(search, kl_bound=kl, ridge=1e-6),
@@ -142,6 +142,11 @@ def plot_curves(results: dict, batch: int, path: Path):
 
 def main(argv=None) -> dict:
     args = build_parser().parse_args(argv)
+    with torch_threads(args.threads):
+        return _main(args)
+
+
+def _main(args) -> dict:
     if args.logdir is None:
         args.logdir = args.resume if args.resume is not None else Run.default_logdir("primitives")
     robot = Robot.load("planar3")

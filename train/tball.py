@@ -32,7 +32,7 @@ from mpskills.policies import DMPPolicy, GaussianSearch
 from mpskills.primitives import DMP
 from mpskills.robots import Robot
 from mpskills.sim import load_swing_demo, make_env
-from train.common import Run, dmp_exploration_std, make_parser, seed_everything
+from train.common import Run, dmp_exploration_std, make_parser, seed_everything, torch_threads
 
 LEARNERS = {
     "enac": lambda search, args: ENAC(search, kl_bound=args.kl_bound, ridge=1e-6),
@@ -71,6 +71,11 @@ def evaluate(env, policy) -> dict:
 
 def main(argv=None) -> dict:
     args = build_parser().parse_args(argv)
+    with torch_threads(args.threads):
+        return _main(args)
+
+
+def _main(args) -> dict:
     seed_everything(args.seed)
     device = args.device
     demo = load_swing_demo()
