@@ -318,3 +318,22 @@ def test_bad_names_paths_and_shapes_raise(tmp_path):
         robot.jacobian_dot_qdot(q, torch.zeros(4, 3, dtype=DT))
     with pytest.raises(ValueError, match="link: expected a link on the chain"):
         robot.forward_kinematics(q, link="base")
+
+
+@pytest.mark.parametrize("name", ROBOT_NAMES)
+def test_links_of_a_joint_never_collide(name):
+    """MuJoCo's parent filter skips a parent welded to the world; the exclusions cover every joint's two links."""
+    robot = Robot.load(name)
+    model, data = robot.mj_model, mujoco.MjData(robot.mj_model)
+    neighbours = {frozenset((j.parent, j.child)) for j in robot.urdf.robot.joints}
+    lo, hi = robot.joint_limits.numpy().T
+    rng = np.random.default_rng(0)
+    for q in [np.zeros(robot.n_dofs), *rng.uniform(lo, hi, size=(100, robot.n_dofs))]:
+        data.qpos[:] = np.clip(q, lo, hi)
+        mujoco.mj_forward(model, data)
+        touching = {frozenset((model.body(model.geom_bodyid[c.geom1]).name, model.body(model.geom_bodyid[c.geom2]).name))
+                    for c in data.contact[:data.ncon]}
+        assert not touching & neighbours, f"{name}: contact between joint neighbours {touching & neighbours} at q={q}"
+    data.qpos[:] = 0.0
+    mujoco.mj_forward(model, data)
+    assert data.ncon == 0, f"{name}: {data.ncon} contacts at the zero configuration"

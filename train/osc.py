@@ -9,8 +9,8 @@ acceleration); each iteration samples ``--actions`` commands at ``--states`` sta
 MuJoCo, and refits the local models. Every iteration the current learned controller tracks the figure 8 in
 closed loop.
 
-Contacts are switched off in the arm's MuJoCo model: figure-8 tracking touches nothing, and MuJoCo does not
-filter the contact between link1 and the base link welded to the world, which pushes on joint 1.
+Contacts are switched off in the arm's MuJoCo model: figure-8 tracking touches nothing, and neither law models
+contact forces.
 
 Outputs (in --logdir): TensorBoard scalars (reward, temperature, effective sample size, exploration, task
 acceleration error, command error against the analytical law, tracking RMS), the figures

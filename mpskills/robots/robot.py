@@ -75,9 +75,9 @@ class Robot:
         where the URDF gives none), ``joint_damping`` ``[n_dofs]`` (0 where none), all exact float64 CPU
         tensors (``.to(q)`` before mixing them with ``q``); ``moving_links`` (child link of each movable
         joint), ``link_offsets`` (each chain link's moving link and fixed 4x4 offset);
-      - ``mj_model`` (MuJoCo, compiled by ``mujoco.MjModel.from_xml_path``): the bare arm, no actuators (a
-        URDF creates none), gravity ``-9.81 z``; joint torques enter as ``qfrc_applied`` or through actuators
-        added in a task scene. Body ``ee_link`` is the end effector (kept by ``fusestatic="false"``);
+      - ``mj_model`` (MuJoCo, compiled from the URDF by ``mujoco.MjSpec``, contacts between the two links of
+        a joint excluded): the bare arm, no actuators (a URDF creates none), gravity ``-9.81 z``; joint
+        torques enter as ``qfrc_applied`` or through actuators added in a task scene. Body ``ee_link`` is the end effector (kept by ``fusestatic="false"``);
       - torch: batched forward kinematics, Jacobians and a composite-rigid-body / recursive Newton-Euler
         model of the chain root -> ``ee_link`` (:mod:`mpskills.robots.kinematics`, :mod:`~.dynamics`), and the
         same chain as a pytorch-kinematics ``SerialChain`` (:meth:`pk_chain`, the tests' reference).
@@ -173,7 +173,16 @@ class Robot:
                              f"{self.urdf.base_link!r} to {self.ee_link!r}; expected a serial chain")
 
     def _compile_mujoco(self) -> mujoco.MjModel:
-        model = mujoco.MjModel.from_xml_path(str(self.urdf_path))
+        """Compile the URDF in MuJoCo, excluding contacts between the two links of every joint.
+
+        MuJoCo filters parent-child contacts only when the parent moves; a first link whose parent is welded to
+        the world (the base) would otherwise collide with it at every configuration.
+        """
+        spec = mujoco.MjSpec.from_file(str(self.urdf_path))
+        for joint in self.urdf.robot.joints:
+            exclude = spec.add_exclude()
+            exclude.bodyname1, exclude.bodyname2 = joint.parent, joint.child
+        model = spec.compile()
         if mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, self.ee_link) < 0:
             raise ValueError(f"urdf_path: MuJoCo fused the fixed link {self.ee_link!r} away; add "
                              '<mujoco><compiler fusestatic="false"/></mujoco> to the URDF')
