@@ -73,6 +73,8 @@ def test_reset_puts_the_ball_on_the_moved_tee_reproducibly(arm7):
     env.set_seed(3)
     torch.testing.assert_close(env.reset()["ball_pos"], first["ball_pos"])
     check_env_specs(TBallTask(arm7, num_envs=2, seed=0, horizon=5))
+    qpos = env.scene_qpos(first["q"], first["ball_pos"])
+    torch.testing.assert_close(qpos, torch.from_numpy(env._qpos.copy()))  # the reset state, ball at rest
 
 
 def test_missed_swing_earns_no_distance_and_pays_effort_and_clearance(arm7):

@@ -147,11 +147,7 @@ def _log_swing(run: Run, env, episodes, iteration: int) -> None:
     axes.set(xlabel="t [s]", ylabel="q [rad]", title=f"swing after iteration {iteration} (dotted: DMP reference)")
     axes.legend(fontsize=6, ncol=2)
     run.logger.log_figure("swing/joints", figure, iteration)
-    qpos = torch.zeros(q.shape[0], env.model.nq, dtype=torch.float64)
-    qpos[:, env._qadr] = q.to(torch.float64)
-    ball = env._ball_q
-    qpos[:, ball:ball + 3] = episodes["ball_pos"][0].cpu().to(torch.float64)
-    qpos[:, ball + 3] = 1.0
+    qpos = env.scene_qpos(episodes["q"][0], episodes["ball_pos"][0])
     frames = render_frames(env.model, qpos, width=320, height=240, camera="side", every=2)
     if frames is not None:
         run.logger.log_video("swing/video", frames, iteration, fps=50)

@@ -169,6 +169,15 @@ class TBallTask(BatchedMujocoEnv):
         self._ball_start[ids] = start
         self._closest_gap[ids] = np.inf
 
+    def scene_qpos(self, q: torch.Tensor, ball_pos: torch.Tensor) -> torch.Tensor:
+        """The scene's full MuJoCo `qpos` `[*batch, nq]` (float64, CPU) from joints `q` `[*batch, n_dofs]` and
+        ball positions `[*batch, 3]` (ball orientation: identity), e.g. to render an episode."""
+        qpos = torch.zeros(*q.shape[:-1], self.model.nq, dtype=torch.float64)
+        qpos[..., torch.from_numpy(self._qadr)] = q.detach().cpu().to(torch.float64)
+        qpos[..., self._ball_q:self._ball_q + 3] = ball_pos.detach().cpu().to(torch.float64)
+        qpos[..., self._ball_q + 3] = 1.0
+        return qpos
+
     # ---------------------------------------------------------------- observations and reward
     def _ball_state(self) -> tuple[np.ndarray, np.ndarray]:
         return (self._qpos[:, self._ball_q:self._ball_q + 3].copy(),
