@@ -140,3 +140,17 @@ def test_primitives_script_compares_every_method(tmp_path):
     for method in methods:
         assert sorted(_scalars(tmp_path / method, "eval/return")) == [0]
         assert load_checkpoint(tmp_path / method)["iteration"] == 1
+
+
+def test_power_resume_restores_its_kept_episodes(tmp_path):
+    """PoWER keeps its best episodes between updates; a resumed run must get them back (AttributeState)."""
+    from train import tball
+
+    tiny = ["--algo", "power", "--batch", "3", "--eval-episodes", "2", "--n-basis", "4", "--no-progress",
+            "--checkpoint-every", "1", "--horizon", "8", "--video-every", "-1"]
+    full = tball.main(tiny + ["--episodes", "9", "--logdir", str(tmp_path / "full")])
+    tball.main(tiny + ["--episodes", "3", "--logdir", str(tmp_path / "cut")])
+    assert load_checkpoint(tmp_path / "cut")["state"]["learner"]["kept_theta"].shape == (3, 28)
+    tball.main(tiny + ["--episodes", "9", "--resume", str(tmp_path / "cut")])
+    assert _scalars(tmp_path / "cut", "return/mean") == _scalars(tmp_path / "full", "return/mean")
+    assert full["episodes"] == 9

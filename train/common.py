@@ -50,8 +50,9 @@ from tqdm.auto import tqdm
 from mpskills.logging import TensorBoardLogger
 
 __all__ = [
-    "CHECKPOINT_NAME", "Run", "capture_rng", "dmp_exploration_std", "load_checkpoint", "make_parser", "restore_rng",
-    "print_summary", "save_checkpoint", "seed_everything", "torch_threads",
+    "AttributeState", "CHECKPOINT_NAME", "Run", "capture_rng", "dmp_exploration_std", "learner_state",
+    "load_checkpoint", "make_parser", "print_summary", "restore_rng", "save_checkpoint", "seed_everything",
+    "torch_threads",
 ]
 
 CHECKPOINT_NAME = "checkpoint.pt"
@@ -216,6 +217,32 @@ def load_checkpoint(path: str | os.PathLike, map_location: str | torch.device | 
 
 
 # ------------------------------------------------------------------------------------------------ run
+
+class AttributeState:
+    """`state_dict()`/`load_state_dict()` over named tensor attributes of an object without them.
+
+    For learners that keep tensors between updates (e.g. PoWER's `kept_theta`, `kept_return`), so a
+    `Run` checkpoints them too.
+    """
+
+    def __init__(self, obj: object, names: tuple[str, ...]):
+        self.obj, self.names = obj, tuple(names)
+
+    def state_dict(self) -> dict:
+        return {name: getattr(self.obj, name) for name in self.names}
+
+    def load_state_dict(self, state: Mapping) -> None:
+        for name in self.names:
+            setattr(self.obj, name, state[name])
+
+
+def learner_state(learner: object) -> dict:
+    """What of `learner` a checkpoint must hold: `{"learner": ...}` if it has state, else `{}`."""
+    if hasattr(learner, "state_dict"):
+        return {"learner": learner}
+    kept = tuple(name for name in ("kept_theta", "kept_return") if isinstance(getattr(learner, name, None), torch.Tensor))
+    return {"learner": AttributeState(learner, kept)} if kept else {}
+
 
 class Run:
     """One training run: log directory, TensorBoard logger, history, checkpoints, progress bar, resume.

@@ -37,7 +37,8 @@ from mpskills.policies import DMPPolicy, GaussianSearch
 from mpskills.primitives import DMP
 from mpskills.robots import Robot
 from mpskills.sim import make_env
-from train.common import Run, dmp_exploration_std, make_parser, print_summary, seed_everything, torch_threads
+from train.common import (Run, dmp_exploration_std, learner_state, make_parser, print_summary, seed_everything,
+                          torch_threads)
 
 METHODS = {
     "fd": lambda search, kl: FiniteDifference(search, kl_bound=kl, ridge=1e-6),
@@ -96,7 +97,7 @@ def train_method(method: str, args, robot) -> dict:
     search = GaussianSearch(mean, dmp_exploration_std(dmp, args.sigma_q), learn_std=False)
     policy = DMPPolicy(dmp, controller, env.dt, env.horizon, search=search, generator=generator)
     learner = METHODS[method](search, args.kl_bound)
-    stateful = {"search": search, **({"learner": learner} if hasattr(learner, "state_dict") else {})}
+    stateful = {"search": search, **learner_state(learner)}
     run = Run(method_args, f"primitives/{method}", stateful=stateful,
               generators={"exploration": generator, "starts": env._generator},
               config={"method": method, "batch": args.batch, "n_basis": args.n_basis, "sigma_q": args.sigma_q,

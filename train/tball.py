@@ -32,14 +32,14 @@ from mpskills.policies import DMPPolicy, GaussianSearch
 from mpskills.primitives import DMP
 from mpskills.robots import Robot
 from mpskills.sim import load_swing_demo, make_env
-from train.common import Run, dmp_exploration_std, make_parser, seed_everything, torch_threads
+from train.common import Run, dmp_exploration_std, learner_state, make_parser, seed_everything, torch_threads
 
 LEARNERS = {
     "enac": lambda search, args: ENAC(search, kl_bound=args.kl_bound, ridge=1e-6),
     "natural_pg": lambda search, args: NaturalPG(search, kl_bound=args.kl_bound),
     "reinforce": lambda search, args: Reinforce(search, kl_bound=args.kl_bound),
     "rwr": lambda search, args: RWR(search),
-    "power": lambda search, args: PoWER(search),
+    "power": lambda search, args: PoWER(search, transform="exponential"),
     "fd": lambda search, args: FiniteDifference(search, kl_bound=args.kl_bound),
 }
 
@@ -91,9 +91,7 @@ def _main(args) -> dict:
     policy = DMPPolicy(dmp, controller, env.dt, env.horizon, search=search, generator=generator)
     learner = LEARNERS[args.algo](search, args)
     iterations = args.iterations if args.iterations is not None else max(1, args.episodes // args.batch)
-    stateful = {"search": search}
-    if hasattr(learner, "state_dict"):
-        stateful["learner"] = learner
+    stateful = {"search": search, **learner_state(learner)}
     run = Run(args, "tball", stateful=stateful, generators={"exploration": generator, "starts": env._generator},
               config={"algo": args.algo, "batch": args.batch, "n_basis": args.n_basis, "sigma_q": args.sigma_q,
                       "kl_bound": args.kl_bound, "eval_episodes": args.eval_episodes,
