@@ -3,11 +3,19 @@ PY      ?= python3
 VENV    := .venv
 BIN     := $(VENV)/bin
 STAMP   := $(VENV)/.installed
-export MUJOCO_GL ?= osmesa
+# Offscreen rendering (videos in TensorBoard, notebook frames) uses OSMesa on machines without a display:
+# install libosmesa6 when we can (root with apt), and only ask MuJoCo for it when the library is there.
+HAVE_OSMESA = ldconfig -p | grep -q libOSMesa
+WITH_GL     = if [ -z "$${MUJOCO_GL:-}" ] && $(HAVE_OSMESA); then export MUJOCO_GL=osmesa; fi;
 
-.PHONY: venv test train bench clean
+.PHONY: venv osmesa test train bench clean
 
-venv: $(STAMP)
+venv: $(STAMP) osmesa
+
+osmesa:
+	@$(HAVE_OSMESA) || { [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null \
+	  && (apt-get update -qq && apt-get install -y -qq libosmesa6) >/dev/null 2>&1; } \
+	  || echo "note: libosmesa6 is not installed; offscreen videos will be skipped with a warning"
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -17,18 +25,18 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 test: venv
-	$(BIN)/python -m pytest -q
+	@$(WITH_GL) $(BIN)/python -m pytest -q
 
 train: venv
 	@logdir=runs/tball/$$(date +%Y%m%d-%H%M%S); \
 	echo "== T-ball on arm7: imitation of the shipped swing, then eNAC (train/tball.py, default budget)"; \
 	echo "   TensorBoard logs and checkpoints: $$logdir"; \
 	echo "   watch them with:  $(BIN)/tensorboard --logdir runs"; \
-	$(BIN)/python train/tball.py --logdir $$logdir
+	$(WITH_GL) $(BIN)/python train/tball.py --logdir $$logdir
 
 bench: venv
 	$(BIN)/pip install -q -e '.[bench]'
-	@for b in benchmarks/*.py; do echo "== $$b"; $(BIN)/python $$b --json || exit 1; done
+	@$(WITH_GL) for b in benchmarks/*.py; do echo "== $$b"; $(BIN)/python $$b --json || exit 1; done
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache
