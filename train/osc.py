@@ -39,7 +39,7 @@ from torchrl.envs.utils import step_mdp
 from mpskills.control import LearnedOSC, MujocoForwardDynamics, OperationalSpaceController
 from mpskills.robots import Robot
 from mpskills.sim import make_env
-from train.common import Run, make_parser, seed_everything
+from train.common import Run, make_parser, seed_everything, torch_threads
 
 SETTLE_S = 0.5  # the tracking RMS is taken after the first half second (the reference starts moving at t = 0)
 
@@ -134,6 +134,12 @@ def figure_torques(analytic: dict, learned: dict):
 
 def main(argv=None) -> dict:
     args = parse_args(argv)
+    with torch_threads(args.threads):
+        return _experiment(args)
+
+
+def _experiment(args) -> dict:
+    """Track with the analytical law, learn the controller by RWR, track with it; figures and figures of merit."""
     seed_everything(args.seed)
     generator = torch.Generator().manual_seed(args.seed)
     robot = Robot.load(args.robot)
