@@ -29,6 +29,7 @@ from mpskills.robots.kinematics import (
     matvec,
     prefix_sum,
     suffix_sum,
+    sum_of_products,
     times_constant,
     velocity_product_acceleration,
 )
@@ -100,11 +101,11 @@ def composite_rigid_body(motion: SpatialVector, inertia: SpatialInertia) -> torc
     ``F_j = I^c_j S_j``; ``M_ij = S_i^T F_j`` for ``i <= j``, ``M_ji = M_ij``.
     Shapes: ``motion [n, 3, B]`` each (S) -> ``[B, n, n]`` (batch-first).
     """
-    force = inertia.composite().apply(motion).cat()
-    products = torch.einsum("ikb,jkb->bij", motion.cat(), force)  # (b, i, j) = S_i . F_j
-    n = products.shape[-1]
-    upper = torch.ones(n, n, dtype=torch.bool, device=products.device).triu()
-    return torch.where(upper, products, products.transpose(-1, -2))
+    force = inertia.composite().apply(motion)
+    products = sum_of_products((s[:, None, k], f[None, :, k]) for s, f in zip(motion, force) for k in range(3))
+    n = products.shape[0]  # products (i, j, b) = S_i . F_j
+    upper = torch.ones(n, n, dtype=torch.bool, device=products.device).triu().unsqueeze(-1)
+    return torch.where(upper, products, products.transpose(0, 1)).permute(2, 0, 1)
 
 
 def recursive_newton_euler(motion: SpatialVector, inertia: SpatialInertia, qd: torch.Tensor,

@@ -43,19 +43,33 @@ def cross(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
                         torch.addcmul(a0 * b1, a1, b0, value=-1)], -2)
 
 
+def sum_of_products(pairs) -> torch.Tensor:
+    """``sum_k x_k * y_k`` over ``(x_k, y_k)`` pairs (broadcasting), accumulated in place in one new tensor.
+
+    The batched small products below are sums of a few elementwise products; accumulating them with
+    ``addcmul_`` writes one output and no ``[..., k, ..., B]`` temporary (autograd-safe: ``addcmul_`` saves
+    only its factors).
+    """
+    (x, y), *rest = pairs
+    out = x * y
+    for x, y in rest:
+        out.addcmul_(x, y)
+    return out
+
+
 def matvec(m: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
     """``M v`` of batch-last matrices and vectors. Shapes broadcast: ``[*, r, c, B]``, ``[*, c, B]`` -> ``[*, r, B]``."""
-    return (m * v.unsqueeze(-3)).sum(-2)
+    return sum_of_products((m[..., k, :], v[..., k:k + 1, :]) for k in range(m.shape[-2]))
 
 
 def matmul(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """``A B`` of batch-last matrices. Shapes broadcast: ``[*, r, k, B]``, ``[*, k, c, B]`` -> ``[*, r, c, B]``."""
-    return (a.unsqueeze(-2) * b.unsqueeze(-4)).sum(-3)
+    return sum_of_products((a[..., :, k:k + 1, :], b[..., k:k + 1, :, :]) for k in range(a.shape[-2]))
 
 
 def matmul_transposed(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """``A B^T`` of batch-last matrices. Shapes broadcast: ``[*, r, k, B]``, ``[*, c, k, B]`` -> ``[*, r, c, B]``."""
-    return (a.unsqueeze(-3) * b.unsqueeze(-4)).sum(-2)
+    return sum_of_products((a[..., :, None, k, :], b[..., None, :, k, :]) for k in range(a.shape[-2]))
 
 
 def times_constant(m: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
