@@ -25,7 +25,6 @@ import torch
 from mpskills.robots.kinematics import (
     SpatialVector,
     cross,
-    matmul_transposed,
     matvec,
     prefix_sum,
     suffix_sum,
@@ -89,10 +88,13 @@ def spatial_inertia(links: LinkInertials, rot: torch.Tensor, pos: torch.Tensor) 
     """
     c = pos + times_constant(rot, links.com.unsqueeze(-1)).squeeze(-2)
     m = links.mass[:, None, None]
-    eye = torch.eye(3, dtype=c.dtype, device=c.device).unsqueeze(-1)
-    shift = (c * c).sum(-2, keepdim=True).unsqueeze(-2) * eye - c.unsqueeze(-2) * c.unsqueeze(-3)
-    rotational = matmul_transposed(times_constant(rot, links.inertia), rot) + m.unsqueeze(-1) * shift
-    return SpatialInertia(m, m * c, rotational)
+    h = m * c
+    # R I R^T - m c c^T, accumulated in one tensor; then + m |c|^2 on the diagonal
+    rotated = times_constant(rot, links.inertia)
+    rotational = sum_of_products([(rotated[:, :, None, k], rot[:, None, :, k]) for k in range(3)]
+                                 + [(-h[:, :, None], c[:, None, :])])
+    rotational.diagonal(dim1=1, dim2=2).add_((h * c).sum(-2).unsqueeze(-1))
+    return SpatialInertia(m, h, rotational)
 
 
 def composite_rigid_body(motion: SpatialVector, inertia: SpatialInertia) -> torch.Tensor:

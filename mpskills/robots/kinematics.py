@@ -59,17 +59,17 @@ def sum_of_products(pairs) -> torch.Tensor:
 
 def matvec(m: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
     """``M v`` of batch-last matrices and vectors. Shapes broadcast: ``[*, r, c, B]``, ``[*, c, B]`` -> ``[*, r, B]``."""
-    return sum_of_products((m[..., k, :], v[..., k:k + 1, :]) for k in range(m.shape[-2]))
+    return sum_of_products(zip(m.unbind(-2), v.unsqueeze(-2).unbind(-3)))
 
 
 def matmul(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """``A B`` of batch-last matrices. Shapes broadcast: ``[*, r, k, B]``, ``[*, k, c, B]`` -> ``[*, r, c, B]``."""
-    return sum_of_products((a[..., :, k:k + 1, :], b[..., k:k + 1, :, :]) for k in range(a.shape[-2]))
+    return sum_of_products(zip(a.unsqueeze(-2).unbind(-3), b.unsqueeze(-4).unbind(-3)))
 
 
 def matmul_transposed(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """``A B^T`` of batch-last matrices. Shapes broadcast: ``[*, r, k, B]``, ``[*, c, k, B]`` -> ``[*, r, c, B]``."""
-    return sum_of_products((a[..., :, None, k, :], b[..., None, :, k, :]) for k in range(a.shape[-2]))
+    return sum_of_products(zip(a.unsqueeze(-3).unbind(-2), b.unsqueeze(-4).unbind(-2)))
 
 
 def times_constant(m: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
@@ -179,13 +179,14 @@ def link_frames(chain: ChainConstants, q: torch.Tensor) -> tuple[torch.Tensor, t
         slide = torch.where(revolute, torch.zeros_like(qt), qt)
         local_pos = chain.trans0.unsqueeze(-1) + slide * (chain.rot0 @ chain.axis.unsqueeze(-1))
     angle = angle.unsqueeze(1)  # [n, 1, 1, B]
-    local_rot = torch.addcmul(torch.addcmul(chain.rot0.unsqueeze(-1), angle.sin(), chain.k1.unsqueeze(-1)),
-                              1 - angle.cos(), chain.k2.unsqueeze(-1))
-    rot, pos = [local_rot[0]], [local_pos[0]]
+    local_rot = torch.addcmul(chain.rot0.unsqueeze(-1), angle.sin(), chain.k1.unsqueeze(-1))
+    local_rot.addcmul_(1 - angle.cos(), chain.k2.unsqueeze(-1))
+    rot = [local_rot[0]]
     for i in range(1, len(chain.axis)):
-        pos.append(pos[-1] + matvec(rot[-1], local_pos[i]))
         rot.append(matmul(rot[-1], local_rot[i]))
-    return torch.stack(rot), torch.stack(pos)
+    rot = torch.stack(rot)
+    pos = prefix_sum(torch.cat([local_pos[:1], matvec(rot[:-1], local_pos[1:])]))
+    return rot, pos
 
 
 def motion_subspace(chain: ChainConstants, rot: torch.Tensor, pos: torch.Tensor) -> SpatialVector:
