@@ -89,10 +89,10 @@ def spatial_inertia(links: LinkInertials, rot: torch.Tensor, pos: torch.Tensor) 
     c = pos + times_constant(rot, links.com.unsqueeze(-1)).squeeze(-2)
     m = links.mass[:, None, None]
     h = m * c
-    # R I R^T - m c c^T, accumulated in one tensor; then + m |c|^2 on the diagonal
+    # R I R^T - m c c^T (sums of column outer products) accumulated in one tensor, then + m |c|^2 on the diagonal
     rotated = times_constant(rot, links.inertia)
-    rotational = sum_of_products([(rotated[:, :, None, k], rot[:, None, :, k]) for k in range(3)]
-                                 + [(-h[:, :, None], c[:, None, :])])
+    outer = zip(rotated.unsqueeze(-3).unbind(-2), rot.unsqueeze(-4).unbind(-2))
+    rotational = sum_of_products([*outer, (-h.unsqueeze(-2), c.unsqueeze(-3))])
     rotational.diagonal(dim1=1, dim2=2).add_((h * c).sum(-2).unsqueeze(-1))
     return SpatialInertia(m, h, rotational)
 
@@ -104,7 +104,8 @@ def composite_rigid_body(motion: SpatialVector, inertia: SpatialInertia) -> torc
     Shapes: ``motion [n, 3, B]`` each (S) -> ``[B, n, n]`` (batch-first).
     """
     force = inertia.composite().apply(motion)
-    products = sum_of_products((s[:, None, k], f[None, :, k]) for s, f in zip(motion, force) for k in range(3))
+    products = sum_of_products(pair for s, f in zip(motion, force) for pair in zip(s.unsqueeze(1).unbind(2),
+                                                                                   f.unsqueeze(0).unbind(2)))
     n = products.shape[0]  # products (i, j, b) = S_i . F_j
     upper = torch.ones(n, n, dtype=torch.bool, device=products.device).triu().unsqueeze(-1)
     return torch.where(upper, products, products.transpose(0, 1)).permute(2, 0, 1)

@@ -39,8 +39,8 @@ def cross(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """``a x b`` of batch-last vectors. Shapes broadcast: ``[*, 3, B]``."""
     a0, a1, a2 = a.unbind(-2)
     b0, b1, b2 = b.unbind(-2)
-    return torch.stack([torch.addcmul(a1 * b2, a2, b1, value=-1), torch.addcmul(a2 * b0, a0, b2, value=-1),
-                        torch.addcmul(a0 * b1, a1, b0, value=-1)], -2)
+    return torch.stack([(a1 * b2).addcmul_(a2, b1, value=-1), (a2 * b0).addcmul_(a0, b2, value=-1),
+                        (a0 * b1).addcmul_(a1, b0, value=-1)], -2)
 
 
 def sum_of_products(pairs) -> torch.Tensor:
@@ -65,11 +65,6 @@ def matvec(m: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
 def matmul(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """``A B`` of batch-last matrices. Shapes broadcast: ``[*, r, k, B]``, ``[*, k, c, B]`` -> ``[*, r, c, B]``."""
     return sum_of_products(zip(a.unsqueeze(-2).unbind(-3), b.unsqueeze(-4).unbind(-3)))
-
-
-def matmul_transposed(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """``A B^T`` of batch-last matrices. Shapes broadcast: ``[*, r, k, B]``, ``[*, c, k, B]`` -> ``[*, r, c, B]``."""
-    return sum_of_products(zip(a.unsqueeze(-3).unbind(-2), b.unsqueeze(-4).unbind(-2)))
 
 
 def times_constant(m: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
