@@ -59,8 +59,9 @@ class SpatialInertia(NamedTuple):
 
     def apply(self, v: SpatialVector) -> SpatialVector:
         """Momentum ``I v = [I_o w + h x u;  m u - h x w]`` of motion vectors ``v = [w; u]`` ``[n, 3, B]``."""
-        w, u = v
-        return SpatialVector(matvec(self.rotational, w) + cross(self.moment, u), self.mass * u - cross(self.moment, w))
+        w, u = v  # accumulated in place into fresh results (-h x w = w x h)
+        return SpatialVector(matvec(self.rotational, w).add_(cross(self.moment, u)),
+                             cross(w, self.moment).addcmul_(self.mass, u))
 
     def composite(self) -> "SpatialInertia":
         """Composite inertias ``I^c_i = sum_{j >= i} I_j`` of the subtrees of a chain."""
@@ -122,11 +123,13 @@ def recursive_newton_euler(motion: SpatialVector, inertia: SpatialInertia, qd: t
     Shapes: ``motion [n, 3, B]`` each, ``qd``/``qdd [B, n]``, ``gravity`` ``g [3, 1]`` -> ``[B, n]``.
     """
     vel, acc = velocity_product_acceleration(motion, qd)
-    acc = SpatialVector(acc.angular, acc.linear - gravity)
+    acc.linear.sub_(gravity)  # in place: acc is a fresh prefix sum
     if qdd is not None:
         qdd = qdd.T.unsqueeze(1)
         acc = acc.plus(motion.map(lambda x: prefix_sum(x * qdd)))
     (w, u), (n, p) = vel, inertia.apply(vel)
-    # v x* (I v) = [w x n + u x p;  w x p]  (RBDA eq. 2.32)
-    force = inertia.apply(acc).plus(SpatialVector(cross(w, n) + cross(u, p), cross(w, p)))
+    # f = I a + v x* (I v) with v x* (I v) = [w x n + u x p;  w x p] (RBDA eq. 2.32), added in place
+    force = inertia.apply(acc)
+    force.angular.add_(cross(w, n)).add_(cross(u, p))
+    force.linear.add_(cross(w, p))
     return motion.dot(force.map(suffix_sum)).T

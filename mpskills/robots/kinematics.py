@@ -90,7 +90,8 @@ class SpatialVector(NamedTuple):
 
     def dot(self, other: "SpatialVector") -> torch.Tensor:
         """Scalar product ``[*, B]`` (motion . force = power)."""
-        return (self.angular * other.angular).sum(-2) + (self.linear * other.linear).sum(-2)
+        return sum_of_products(zip((*self.angular.unbind(-2), *self.linear.unbind(-2)),
+                                   (*other.angular.unbind(-2), *other.linear.unbind(-2))))
 
     def cat(self) -> torch.Tensor:
         """The 6-vectors ``[*, 6, B]``."""
@@ -99,7 +100,7 @@ class SpatialVector(NamedTuple):
 
 def cross_motion(v: SpatialVector, m: SpatialVector) -> SpatialVector:
     """Spatial cross product of motion vectors, ``v x m = [w x m_w;  w x m_u + u x m_w]`` for ``v = [w; u]`` (RBDA eq. 2.31)."""
-    return SpatialVector(cross(v.angular, m.angular), cross(v.angular, m.linear) + cross(v.linear, m.angular))
+    return SpatialVector(cross(v.angular, m.angular), cross(v.angular, m.linear).add_(cross(v.linear, m.angular)))
 
 
 def prefix_sum(x: torch.Tensor) -> torch.Tensor:
