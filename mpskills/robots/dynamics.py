@@ -24,7 +24,7 @@ import torch
 
 from mpskills.robots.kinematics import (
     SpatialVector,
-    cross,
+    add_cross,
     matvec,
     prefix_sum,
     suffix_sum,
@@ -60,8 +60,8 @@ class SpatialInertia(NamedTuple):
     def apply(self, v: SpatialVector) -> SpatialVector:
         """Momentum ``I v = [I_o w + h x u;  m u - h x w]`` of motion vectors ``v = [w; u]`` ``[n, 3, B]``."""
         w, u = v  # accumulated in place into fresh results (-h x w = w x h)
-        return SpatialVector(matvec(self.rotational, w).add_(cross(self.moment, u)),
-                             cross(w, self.moment).addcmul_(self.mass, u))
+        return SpatialVector(add_cross(matvec(self.rotational, w), self.moment, u),
+                             add_cross(self.mass * u, w, self.moment))
 
     def composite(self) -> "SpatialInertia":
         """Composite inertias ``I^c_i = sum_{j >= i} I_j`` of the subtrees of a chain."""
@@ -130,6 +130,6 @@ def recursive_newton_euler(motion: SpatialVector, inertia: SpatialInertia, qd: t
     (w, u), (n, p) = vel, inertia.apply(vel)
     # f = I a + v x* (I v) with v x* (I v) = [w x n + u x p;  w x p] (RBDA eq. 2.32), added in place
     force = inertia.apply(acc)
-    force.angular.add_(cross(w, n)).add_(cross(u, p))
-    force.linear.add_(cross(w, p))
+    add_cross(add_cross(force.angular, w, n), u, p)
+    add_cross(force.linear, w, p)
     return motion.dot(force.map(suffix_sum)).T

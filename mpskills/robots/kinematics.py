@@ -43,6 +43,19 @@ def cross(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
                         (a0 * b1).addcmul_(a1, b0, value=-1)], -2)
 
 
+def add_cross(out: torch.Tensor, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """``out += a x b`` in place, component by component (no temporary); returns `out`. Shapes: ``[*, 3, B]``.
+
+    `out` must be a fresh result that autograd has not saved (the in-place updates are differentiable).
+    """
+    a0, a1, a2 = a.unbind(-2)
+    b0, b1, b2 = b.unbind(-2)
+    out.select(-2, 0).addcmul_(a1, b2).addcmul_(a2, b1, value=-1)
+    out.select(-2, 1).addcmul_(a2, b0).addcmul_(a0, b2, value=-1)
+    out.select(-2, 2).addcmul_(a0, b1).addcmul_(a1, b0, value=-1)
+    return out
+
+
 def sum_of_products(pairs) -> torch.Tensor:
     """``sum_k x_k * y_k`` over ``(x_k, y_k)`` pairs (broadcasting), accumulated in place in one new tensor.
 
@@ -100,7 +113,7 @@ class SpatialVector(NamedTuple):
 
 def cross_motion(v: SpatialVector, m: SpatialVector) -> SpatialVector:
     """Spatial cross product of motion vectors, ``v x m = [w x m_w;  w x m_u + u x m_w]`` for ``v = [w; u]`` (RBDA eq. 2.31)."""
-    return SpatialVector(cross(v.angular, m.angular), cross(v.angular, m.linear).add_(cross(v.linear, m.angular)))
+    return SpatialVector(cross(v.angular, m.angular), add_cross(cross(v.angular, m.linear), v.linear, m.angular))
 
 
 def prefix_sum(x: torch.Tensor) -> torch.Tensor:
