@@ -7,7 +7,9 @@ part first (Featherstone, "Rigid Body Dynamics Algorithms" (RBDA), 2008, ch. 2),
 Internal layout, chosen for speed on batched CPU queries: the link dimension first and the batch LAST,
 vectors ``[n, 3, B]`` and matrices ``[n, 3, 3, B]``. Every small-matrix operation is then a few
 elementwise operations over contiguous slabs of the whole batch (:func:`cross`, :func:`matvec`,
-:func:`matmul`), and a recursion over the links a product with a triangular matrix (:func:`prefix_sum`).
+:func:`matmul`), accumulated in place into one fresh result where possible (:func:`sum_of_products`,
+:func:`add_cross`: at large batches the cost is memory traffic, not arithmetic), and a recursion over the
+links a product with a triangular matrix (:func:`prefix_sum`).
 
 The same chain is also available as a pytorch-kinematics ``SerialChain`` (:func:`build_pk_chain`), assembled
 from the same yourdfpy parse in float64 (pytorch-kinematics' own URDF builder rounds every joint origin
@@ -113,7 +115,8 @@ class SpatialVector(NamedTuple):
 
 def cross_motion(v: SpatialVector, m: SpatialVector) -> SpatialVector:
     """Spatial cross product of motion vectors, ``v x m = [w x m_w;  w x m_u + u x m_w]`` for ``v = [w; u]`` (RBDA eq. 2.31)."""
-    return SpatialVector(cross(v.angular, m.angular), add_cross(cross(v.angular, m.linear), v.linear, m.angular))
+    w, u = v
+    return SpatialVector(cross(w, m.angular), add_cross(cross(w, m.linear), u, m.angular))
 
 
 def prefix_sum(x: torch.Tensor) -> torch.Tensor:
