@@ -93,7 +93,7 @@ def spatial_inertia(links: LinkInertials, rot: torch.Tensor, pos: torch.Tensor) 
     # R I R^T - m c c^T (sums of column outer products) accumulated in one tensor, then + m |c|^2 on the diagonal
     rotated = times_constant(rot, links.inertia)
     outer = zip(rotated.unsqueeze(-3).unbind(-2), rot.unsqueeze(-4).unbind(-2))
-    rotational = sum_of_products([*outer, (-h.unsqueeze(-2), c.unsqueeze(-3))])
+    rotational = sum_of_products(outer).addcmul_(h.unsqueeze(-2), c.unsqueeze(-3), value=-1)
     rotational.diagonal(dim1=1, dim2=2).add_((h * c).sum(-2).unsqueeze(-1))
     return SpatialInertia(m, h, rotational)
 
