@@ -152,6 +152,24 @@ def test_command_minimises_metric_among_task_solutions(name, task, axes, metric,
     assert residual.abs().max() <= 1e-8 * (N @ (u - u0).unsqueeze(-1)).abs().max()
 
 
+@pytest.mark.parametrize("name", ["planar3", "arm7"])
+def test_posture_torque_compensates_bias_forces_and_keeps_joint_damping(name):
+    """``u0 = M q''_0 + h`` with MuJoCo's ``h = qfrc_bias``: the passive damping ``D q'`` is not cancelled."""
+    robot = _robot(name)
+    osc = OperationalSpaceController(robot, null_space="posture", clip_torques=False)
+    q, qd, _ = _random_states(robot, 8, seed=5)
+    M, F, _ = _mujoco(robot, q, qd)
+    model = copy.copy(robot.mj_model)
+    model.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_CONSTRAINT
+    batch = Batch(model, q.shape[0], persistent=True)
+    batch.bind("qpos")[:], batch.bind("qvel")[:] = q.numpy(), qd.numpy()
+    batch.forward()
+    h = torch.from_numpy(batch.bind("qfrc_bias").copy())
+    qdd0 = osc.kp_null * (osc.q_rest - q) - osc.kd_null * qd
+    expected = (M @ qdd0.unsqueeze(-1)).squeeze(-1) + h
+    torch.testing.assert_close(osc.null_space_torque(q, qd, M, F), expected, atol=1e-9, rtol=1e-9)
+
+
 def test_torch_dynamics_path_matches_mujoco_and_is_differentiable():
     """Without M, F the robot's torch dynamics (with joint damping) give MuJoCo's command; gradients flow."""
     robot = _robot("planar3")

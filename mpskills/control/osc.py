@@ -82,9 +82,13 @@ class OperationalSpaceController(nn.Module):
     Cholesky factor ``L`` of ``N^-1`` (``L L^T = N^-1``): the law is invariant to the choice of square root.
 
     Null space: ``null_space=None`` is the paper's law (``u0 = 0``; self-motion is then uncontrolled and gravity acts
-    in it); ``"posture"`` sets ``u0 = M q''_0 - F`` with the joint-space posture PD acceleration
+    in it); ``"posture"`` sets ``u0 = M q''_0 - F - D q' = M q''_0 + h`` with the joint-space posture PD acceleration
     ``q''_0 = kp_null (q_rest - q) - kd_null q'``, projected into the null space of the task in the metric N; a
-    callable ``(q, q') -> q''_0`` gives any other null-space acceleration.
+    callable ``(q, q') -> q''_0`` gives any other null-space acceleration. ``u0`` compensates the bias forces ``h``
+    but leaves the joints' viscous damping ``D q'`` (``robot.joint_damping``) acting in the null space: cancelling it
+    would be a positive velocity feedback of gain ``D``, and on a light link (arm7's last joint: ``D / M_77`` ~ 200/s)
+    that loop, held over a 10 ms command, is stable only when ``D`` is cancelled exactly, which a learned controller
+    cannot do (it drifted off the figure 8 within 0.2 s). The task rows are met exactly either way.
 
     Task: ``"position"`` (rows ``x, y, z`` of the end-effector origin) or ``"pose"`` (position and orientation,
     ``x'`` = (v, w), orientation error the rotation vector of ``R_ref R^T``, see :func:`rotation_error`);
@@ -238,14 +242,17 @@ class OperationalSpaceController(nn.Module):
         return M.to(q), F.to(q)
 
     def null_space_torque(self, q: Tensor, qd: Tensor, M: Tensor, F: Tensor) -> Tensor | None:
-        """``u0 = M q''_0 - F`` of the null-space acceleration ``q''_0`` (None without a null-space term)."""
+        """``u0 = M q''_0 - F - D q'`` of the null-space acceleration ``q''_0``, the joint damping ``D q'`` left acting.
+
+        None without a null-space term. Shapes: ``q, qd, F`` ``[*batch, n]``, ``M`` ``[*batch, n, n]`` -> ``[*batch, n]``.
+        """
         if self.null_space is None:
             return None
         if self.null_space == "posture":
             qdd0 = self.kp_null * (self.q_rest.to(q) - q) - self.kd_null * qd
         else:
             qdd0 = self.null_space(q, qd)
-        return (M @ qdd0.unsqueeze(-1)).squeeze(-1) - F
+        return (M @ qdd0.unsqueeze(-1)).squeeze(-1) - F - self.robot.joint_damping.to(qd) * qd
 
     def optimal_command(self, q: Tensor, J: Tensor, b: Tensor, M: Tensor, F: Tensor, u0: Tensor | None = None) -> Tensor:
         """The point-wise optimal law ``u = u0 + N^-1/2 (J M^-1 N^-1/2)^+ (b - J M^-1 (u0 + F))``, unclipped.
