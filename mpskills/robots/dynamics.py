@@ -109,7 +109,7 @@ def composite_rigid_body(motion: SpatialVector, inertia: SpatialInertia) -> torc
                                                                                    f.unsqueeze(0).unbind(2)))
     n = products.shape[0]  # products (i, j, b) = S_i . F_j
     upper = torch.ones(n, n, dtype=torch.bool, device=products.device).triu().unsqueeze(-1)
-    return torch.where(upper, products, products.transpose(0, 1)).permute(2, 0, 1)
+    return torch.where(upper, products, products.transpose(0, 1)).permute(2, 0, 1).contiguous()  # batch-first in memory
 
 
 def recursive_newton_euler(motion: SpatialVector, inertia: SpatialInertia, qd: torch.Tensor,
