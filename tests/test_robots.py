@@ -337,3 +337,27 @@ def test_links_of_a_joint_never_collide(name):
     data.qpos[:] = 0.0
     mujoco.mj_forward(model, data)
     assert data.ncon == 0, f"{name}: {data.ncon} contacts at the zero configuration"
+
+
+@pytest.mark.parametrize("name", ROBOT_NAMES)
+def test_pytorch_kinematics_backend_matches_mujoco(name):
+    """``kinematics="pytorch_kinematics"``: J from its chain, J'q' by jvp; checked against MuJoCo's mj_jacBody/mj_jacDot."""
+    robot = Robot.load(name, kinematics="pytorch_kinematics")
+    model, data = robot.mj_model, mujoco.MjData(robot.mj_model)
+    generator = torch.Generator().manual_seed(1)
+    lo, hi = robot.joint_limits.T
+    q = lo + (hi - lo) * torch.rand(4, robot.n_dofs, generator=generator, dtype=torch.float64)
+    qd = torch.randn(4, robot.n_dofs, generator=generator, dtype=torch.float64)
+    jac, jac_dot_qd = robot.jacobian_and_dot_qdot(q, qd)
+    assert torch.equal(robot.jacobian(q), jac)
+    body = model.body(robot.ee_link).id
+    for i in range(len(q)):
+        data.qpos[:], data.qvel[:] = q[i].numpy(), qd[i].numpy()
+        mujoco.mj_forward(model, data)
+        jacp, jacr, dp, dr = (np.zeros((3, model.nv)) for _ in range(4))
+        mujoco.mj_jacBody(model, data, jacp, jacr, body)
+        mujoco.mj_jacDot(model, data, dp, dr, data.xpos[body], body)
+        np.testing.assert_allclose(jac[i].numpy(), np.vstack([jacp, jacr]), atol=1e-9)
+        np.testing.assert_allclose(jac_dot_qd[i].numpy(), np.vstack([dp, dr]) @ qd[i].numpy(), atol=1e-9)
+    with pytest.raises(ValueError, match="kinematics"):
+        Robot.load(name, kinematics="kdl")

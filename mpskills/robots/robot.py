@@ -45,6 +45,9 @@ ROBOT_NAMES = ("planar3", "arm7")
 _MOVABLE = ("revolute", "continuous", "prismatic")
 
 
+_KINEMATICS = ("native", "pytorch_kinematics")
+
+
 def _resolve(name_or_path: str | Path) -> Path:
     """Path of a shipped robot name or of a URDF file; raises ValueError / FileNotFoundError."""
     if str(name_or_path) in ROBOT_NAMES:
@@ -77,10 +80,15 @@ class Robot:
         joint), ``link_offsets`` (each chain link's moving link and fixed 4x4 offset);
       - ``mj_model`` (MuJoCo, compiled from the URDF by ``mujoco.MjSpec``, contacts between the two links of
         a joint excluded): the bare arm, no actuators (a URDF creates none), gravity ``-9.81 z``; joint
-        torques enter as ``qfrc_applied`` or through actuators added in a task scene. Body ``ee_link`` is the end effector (kept by ``fusestatic="false"``);
+        torques enter as ``qfrc_applied`` or through actuators added in a task scene. Body ``ee_link`` is the
+        end effector (kept by ``fusestatic="false"``);
       - torch: batched forward kinematics, Jacobians and a composite-rigid-body / recursive Newton-Euler
         model of the chain root -> ``ee_link`` (:mod:`mpskills.robots.kinematics`, :mod:`~.dynamics`), and the
         same chain as a pytorch-kinematics ``SerialChain`` (:meth:`pk_chain`, the tests' reference).
+
+    ``kinematics`` picks who computes :meth:`jacobian` and :meth:`jacobian_and_dot_qdot`: ``"native"`` (the
+    default: this package's batched chain, ~10x faster) or ``"pytorch_kinematics"`` (``chain.jacobian`` on the
+    whole flattened batch, and ``J'`` by ``torch.func.jvp`` of it); both agree to ~1e-15 (tested).
 
     ``gravity`` (float64 ``[3]``, from ``mj_model.opt.gravity``) enters :meth:`bias_forces`; the inertial
     parameters are ``constants()[1]``.
@@ -90,7 +98,10 @@ class Robot:
     Jacobians are in the base (root link) frame, which MuJoCo puts at the world origin.
     """
 
-    def __init__(self, urdf_path: str | Path, ee_link: str | None = None):
+    def __init__(self, urdf_path: str | Path, ee_link: str | None = None, kinematics: str = "native"):
+        if kinematics not in _KINEMATICS:
+            raise ValueError(f"kinematics: expected one of {_KINEMATICS}, got {kinematics!r}")
+        self.kinematics = kinematics
         path = Path(urdf_path)
         if not path.is_file():
             raise FileNotFoundError(f"urdf_path: URDF file {str(path)!r} does not exist")
@@ -123,14 +134,14 @@ class Robot:
         self.gravity = torch.as_tensor(self.mj_model.opt.gravity.copy(), dtype=torch.float64)
 
     @classmethod
-    def load(cls, name_or_path: str | Path, ee_link: str | None = None) -> "Robot":
+    def load(cls, name_or_path: str | Path, ee_link: str | None = None, kinematics: str = "native") -> "Robot":
         """Load a shipped robot by name (``"planar3"``, ``"arm7"``) or any URDF by path.
 
         `ee_link` defaults to the URDF's only leaf link (``"ee_link"`` for the shipped robots).
         Raises ValueError for an unknown name, a non-serial chain or a moving link without inertial, and
         FileNotFoundError for a missing file.
         """
-        return cls(_resolve(name_or_path), ee_link=ee_link)
+        return cls(_resolve(name_or_path), ee_link=ee_link, kinematics=kinematics)
 
     def __repr__(self) -> str:
         return f"Robot({self.urdf_path.name!r}, n_dofs={self.n_dofs}, ee_link={self.ee_link!r})"
@@ -276,8 +287,12 @@ class Robot:
 
     def jacobian(self, q: torch.Tensor) -> torch.Tensor:
         """Geometric Jacobian of the ``ee_link`` origin, ``[x'; w] = J q'`` (linear rows first). ``[*batch, 6, n_dofs]``."""
-        rot, pos, motion = self._frames(self._flat(q, "q"))
-        jac = point_jacobian(motion, self._pose(rot, pos, self.ee_link)[1])
+        q_flat = self._flat(q, "q")
+        if self.kinematics == "pytorch_kinematics":
+            jac = self.pk_chain(q.dtype, q.device).jacobian(q_flat)
+        else:
+            rot, pos, motion = self._frames(q_flat)
+            jac = point_jacobian(motion, self._pose(rot, pos, self.ee_link)[1])
         return jac.reshape(*q.shape[:-1], 6, self.n_dofs)
 
     def jacobian_and_dot_qdot(self, q: torch.Tensor, qd: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -286,10 +301,14 @@ class Robot:
         ``[x''; w'] = J q'' + J' q'``: ``J' q'`` is the end-effector acceleration at ``q'' = 0`` (no gravity).
         """
         q_flat, qd_flat = self._flat_pair(q, qd)
+        batch = q.shape[:-1]
+        if self.kinematics == "pytorch_kinematics":
+            jac, jac_dot = torch.func.jvp(self.pk_chain(q.dtype, q.device).jacobian, (q_flat,), (qd_flat,))
+            return (jac.reshape(*batch, 6, self.n_dofs),
+                    (jac_dot @ qd_flat.unsqueeze(-1)).reshape(*batch, 6))
         rot, pos, motion = self._frames(q_flat)
         point = self._pose(rot, pos, self.ee_link)[1]
         vel, acc = velocity_product_acceleration(motion, qd_flat)
-        batch = q.shape[:-1]
         return (point_jacobian(motion, point).reshape(*batch, 6, self.n_dofs),
                 point_acceleration(vel.map(lambda x: x[-1]), acc.map(lambda x: x[-1]), point).reshape(*batch, 6))
 
