@@ -1,13 +1,15 @@
 """Robot models: torch kinematics/dynamics against MuJoCo's C functions, yourdfpy, finite differences, gradcheck."""
 
 import functools
+import importlib.metadata
+import sys
 
 import mujoco
 import numpy as np
 import pytest
 import torch
 
-from mpskills.robots import ROBOT_NAMES, Robot
+from mpskills.robots import ROBOT_NAMES, URDF_DIR, Robot, robot as robot_module, urdf_dir
 
 DT = torch.float64
 N_STATES = 16
@@ -361,3 +363,58 @@ def test_pytorch_kinematics_backend_matches_mujoco(name):
         np.testing.assert_allclose(jac_dot_qd[i].numpy(), np.vstack([dp, dr]) @ qd[i].numpy(), atol=1e-9)
     with pytest.raises(ValueError, match="kinematics"):
         Robot.load(name, kinematics="kdl")
+
+
+# ------------------------------------------------------------------------- where the shipped URDFs are found
+def _ship(directory, names=ROBOT_NAMES):
+    directory.mkdir(parents=True, exist_ok=True)
+    for name in names:
+        (directory / f"{name}.urdf").write_text("<robot/>")
+    return directory
+
+
+def test_urdf_dir_searches_checkout_then_prefix_then_target_layout_then_record(tmp_path, monkeypatch):
+    source, prefix, recorded = tmp_path / "site" / "urdf", tmp_path / "prefix", tmp_path / "recorded" / "urdf"
+    monkeypatch.setattr(robot_module, "_SOURCE_URDF_DIR", source)
+    monkeypatch.setattr(sys, "prefix", str(prefix))
+    monkeypatch.setattr(robot_module, "_recorded_urdf_dir", lambda: recorded)
+    installed = prefix / "share" / "mpskills" / "urdf"
+    target = tmp_path / "site" / "share" / "mpskills" / "urdf"
+    assert list(robot_module._urdf_dir_candidates()) == [source, installed, target, recorded]
+
+    with pytest.raises(FileNotFoundError, match="robot descriptions") as error:
+        urdf_dir()
+    for path in (source, installed, target, recorded):
+        assert str(path) in str(error.value)
+    _ship(recorded, names=ROBOT_NAMES[:1])  # a directory missing one of the robots does not count
+    with pytest.raises(FileNotFoundError):
+        urdf_dir()
+    for candidate in (recorded, target, installed, source):  # filled from the last: each earlier one wins
+        assert _ship(candidate) == urdf_dir()
+
+    monkeypatch.setattr(robot_module, "_recorded_urdf_dir", lambda: None)  # no installed distribution
+    assert list(robot_module._urdf_dir_candidates()) == [source, installed, target]
+
+
+def test_recorded_urdf_dir_follows_the_distributions_record(tmp_path, monkeypatch):
+    dist_info = tmp_path / "lib" / "site-packages" / "mpskills-0.1.0.dist-info"
+    dist_info.mkdir(parents=True)
+    (dist_info / "RECORD").write_text("mpskills/__init__.py,,\n" + "".join(
+        f"../../share/mpskills/urdf/{name},,\n" for name in ("arm7.urdf", "planar3.urdf", "tball.xml")))
+    distribution = importlib.metadata.PathDistribution(dist_info)
+    monkeypatch.setattr(importlib.metadata, "distribution", lambda name: distribution)
+    assert robot_module._recorded_urdf_dir() == (tmp_path / "share" / "mpskills" / "urdf").resolve()
+
+    def missing(name):
+        raise importlib.metadata.PackageNotFoundError(name)
+
+    monkeypatch.setattr(importlib.metadata, "distribution", missing)
+    assert robot_module._recorded_urdf_dir() is None
+
+
+def test_checkout_uses_the_top_level_urdf_dir_for_robots_and_the_tball_scene():
+    from mpskills.sim.tball import TBALL_SCENE
+
+    assert URDF_DIR == urdf_dir() == robot_module._SOURCE_URDF_DIR
+    assert TBALL_SCENE == URDF_DIR / "tball.xml" and TBALL_SCENE.is_file()
+    assert all(_robot(name).urdf_path == URDF_DIR / f"{name}.urdf" for name in ROBOT_NAMES)

@@ -2,6 +2,6 @@
 
 from mpskills.robots.dynamics import LinkInertials, SpatialInertia
 from mpskills.robots.kinematics import ChainConstants
-from mpskills.robots.robot import ROBOT_NAMES, URDF_DIR, Robot
+from mpskills.robots.robot import ROBOT_NAMES, URDF_DIR, Robot, urdf_dir
 
-__all__ = ["Robot", "ROBOT_NAMES", "URDF_DIR", "ChainConstants", "LinkInertials", "SpatialInertia"]
+__all__ = ["Robot", "ROBOT_NAMES", "URDF_DIR", "urdf_dir", "ChainConstants", "LinkInertials", "SpatialInertia"]

@@ -7,6 +7,9 @@ exactly MuJoCo's ``M qacc = qfrc_applied + qfrc_passive - qfrc_bias`` without co
 
 from __future__ import annotations
 
+import importlib.metadata
+import sys
+from collections.abc import Iterable
 from pathlib import Path
 
 import mujoco
@@ -36,11 +39,66 @@ from mpskills.robots.kinematics import (
     velocity_product_acceleration,
 )
 
-URDF_DIR = Path(__file__).resolve().parents[2] / "urdf"
-"""Directory of the shipped robot descriptions."""
-
 ROBOT_NAMES = ("planar3", "arm7")
 """Names accepted by :meth:`Robot.load` (files ``URDF_DIR / f"{name}.urdf"``)."""
+
+_SOURCE_URDF_DIR = Path(__file__).resolve().parents[2] / "urdf"
+"""``urdf/`` at the top of a source checkout (also what an editable install sees)."""
+
+_INSTALLED_URDF_DIR = Path("share", "mpskills", "urdf")
+"""Where a wheel puts ``urdf/`` under the install's data prefix (``[tool.setuptools.data-files]``)."""
+
+
+def _recorded_urdf_dir() -> Path | None:
+    """The installed ``share/mpskills/urdf`` as listed in the mpskills distribution's RECORD, or None.
+
+    Covers installs whose data prefix is not ``sys.prefix`` (``pip install --user``, ``--prefix``).
+    """
+    try:
+        files = importlib.metadata.distribution("mpskills").files or ()
+    except importlib.metadata.PackageNotFoundError:
+        return None
+    marker = (*_INSTALLED_URDF_DIR.parts, f"{ROBOT_NAMES[0]}.urdf")
+    for file in files:
+        if file.parts[-len(marker):] == marker:
+            return Path(file.locate()).resolve().parent
+    return None
+
+
+def _urdf_dir_candidates() -> Iterable[Path]:
+    """Directories searched for the robot descriptions, in order (lazily: the last one costs a metadata lookup)."""
+    yield _SOURCE_URDF_DIR
+    yield Path(sys.prefix) / _INSTALLED_URDF_DIR
+    yield _SOURCE_URDF_DIR.parent / _INSTALLED_URDF_DIR  # pip install --target DIR: DIR/mpskills, DIR/share
+    recorded = _recorded_urdf_dir()
+    if recorded is not None:
+        yield recorded
+
+
+def urdf_dir() -> Path:
+    """The directory of the shipped robot descriptions (``planar3.urdf``, ``arm7.urdf``, ``tball.xml``).
+
+    The first of: the repository's top-level ``urdf/`` next to the package (source checkout, editable
+    install); ``sys.prefix / "share/mpskills/urdf"`` (a wheel installed into this environment); ``share/
+    mpskills/urdf`` beside the package's directory (``pip install --target``); the same directory wherever
+    the installed distribution's RECORD puts it (``pip install --user`` or ``--prefix``). A directory counts
+    when it holds every ``f"{name}.urdf"`` of :data:`ROBOT_NAMES`. Raises FileNotFoundError naming every
+    directory searched.
+    """
+    searched = []
+    for candidate in _urdf_dir_candidates():
+        if all((candidate / f"{name}.urdf").is_file() for name in ROBOT_NAMES):
+            return candidate
+        if str(candidate) not in searched:
+            searched.append(str(candidate))
+    raise FileNotFoundError(
+        f"mpskills: the robot descriptions ({', '.join(f'{n}.urdf' for n in ROBOT_NAMES)}) were not found; "
+        f"searched {searched}. Use a source checkout (its top-level urdf/) or reinstall mpskills from one "
+        f"(pip install .), which puts them in <prefix>/{_INSTALLED_URDF_DIR.as_posix()}")
+
+
+URDF_DIR = urdf_dir()
+"""Directory of the shipped robot descriptions (:func:`urdf_dir`, resolved once at import)."""
 
 _MOVABLE = ("revolute", "continuous", "prismatic")
 

@@ -1,8 +1,8 @@
 """The T-ball task (Peters & Schaal 2007, Fig. 3): swing a bat mounted on the arm's flange to hit a ball off a tee.
 
-Scene: `urdf/tball.xml` (ground, tee, ball, bat, light, camera) assembled with the robot's URDF by
-`build_tball_model` through `mujoco.MjSpec` (an MJCF `<include>` cannot take a URDF). Contacts exist only
-between ball and bat and between ball and tee.
+Scene: `urdf/tball.xml` (ground, tee, ball, bat, light, camera; found next to the robots' URDFs, in
+`mpskills.robots.URDF_DIR`) assembled with the robot's URDF by `build_tball_model` through `mujoco.MjSpec`
+(an MJCF `<include>` cannot take a URDF). Contacts exist only between ball and bat and between ball and tee.
 
 Landing point. Once the ball has left bat and tee it is in free flight (nothing else collides with it,
 and it falls through the ground), so its landing point on the ground plane is a closed-form function of
@@ -38,11 +38,12 @@ import torch
 from tensordict import TensorDictBase
 from torchrl.data import Binary, Unbounded
 
+from mpskills.robots.robot import URDF_DIR
 from mpskills.sim.env import BatchedMujocoEnv
 
 __all__ = ["TBALL_SCENE", "TBallTask", "build_tball_model", "landing_point", "load_swing_demo"]
 
-TBALL_SCENE = Path(__file__).resolve().parents[2] / "urdf" / "tball.xml"
+TBALL_SCENE = URDF_DIR / "tball.xml"
 _SWING = Path(__file__).resolve().parent / "data" / "tball_swing.npz"
 
 
