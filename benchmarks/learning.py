@@ -1,25 +1,28 @@
 """Policy learning on motor primitives: the method comparison of Peters & Schaal (Neural Networks 2008, sec. 4).
 
 Two pure-torch tasks (`mpskills.learning.testing`; the DMP's kinematic rollout is the outcome, no physics),
-10 basis functions per DoF, the DMP's weights learned from zero:
-  (1) reach: 1 DoF from 0 to 1 in 0.5 s with minimal squared acceleration (P = 10);
+10 basis functions per DoF, the DMP's weights learned from zero; movement time tau = 0.5 s, rolled out for
+2 tau = 1 s (50 steps of 20 ms) so that the attractor reaches the goal:
+  (1) reach: 1 DoF from 0 to 1 with minimal squared acceleration (P = 10);
   (2) via point: 2 DoF from (0, 0) to (1, 1) through (0.2, 0.8) at 0.25 s, smoothly (P = 20).
-Every method sees B = 2P episodes per update (eNAC's regression has P + 1 unknowns) and the same initial DMP:
-- step-based exploration of the forcing term, `a_t ~ N(f_t, 1)` (the setting of the paper's policy
-  gradients): REINFORCE and GPOMDP (optimal baselines), eNAC (plain least squares with the constant: B = 2P
-  episodes for P + 1 unknowns), NaturalPG (CG, 10 iterations);
+Every method sees B = 4P episodes per update (eNAC's regression has P + 1 unknowns; every estimator gets the
+same data) and the same initial DMP:
+- step-based exploration of the forcing term, `a_t ~ N(f_t, sigma^2)` (the setting of the paper's policy
+  gradients): REINFORCE and GPOMDP (optimal baselines), eNAC (plain least squares with the constant),
+  NaturalPG (CG, 10 iterations); `sigma` is chosen per method from `STD_GRID`, jointly with the step;
 - parameter perturbations / search distributions `N(w, 20^2 I)`: finite differences (regression with
   the constant), RWR and PoWER (episodic EM, exponential transform, std kept >= 0.5), and CMA-ES (`cma` package,
   sigma0 = 20, popsize = B) as an outside reference.
 Step rules, as in the paper: FD, REINFORCE, GPOMDP and eNAC follow their own gradient estimate with a fixed
 learning rate, `theta += alpha g`, `alpha` from one common log grid (`LR_GRID`); NaturalPG keeps the issue's
 KL-bounded step `alpha = sqrt(2 eps / g^T F^-1 g)` with `eps` from `KL_GRID`, and so does the row `eNAC-KL`
-(eNAC with that step and ridge 1e-4, the protocol of the previous version of this benchmark, for contrast); RWR and PoWER have no step size
-and take their temperature (target effective sample size) from `ESS_GRID`. A grid value is chosen by the mean
-return over the learning curve on `--grid-seeds` held-out seeds (`GRID_SEED0 + k`, never among the reported
-ones); the grid is walked upwards and left once a value diverges on every held-out seed (larger steps only
-diverge sooner). The chosen value then runs on seeds `0 .. --seeds - 1`. A curve is the return of the
-noise-free policy (the mean) after each update, against episodes used.
+(eNAC with that step and ridge 1e-4, for contrast); RWR and PoWER have no step size and take their
+temperature (target effective sample size) from `ESS_GRID`. A setting is chosen by the mean return over the
+learning curve on `--grid-seeds` held-out seeds (`GRID_SEED0 + k`, never among the reported ones); for each
+exploration std the step grid is walked upwards and left once a value diverges on every held-out seed (larger
+steps only diverge sooner) or scores below the best so far twice in a row (past the peak). The chosen setting
+then runs on seeds `0 .. --seeds - 1`. A curve is the return of the noise-free policy (the mean) after each
+update, against episodes used.
 
 `episodes_to_95pct[task][method]`: episodes until the seed-mean curve first reaches 95% of the way from the
 initial return to the best seed-mean return of any method, CMA-ES included (the issue's definition; null if
@@ -51,9 +54,11 @@ from mpskills.learning.testing import reach_task, via_point_task  # noqa: E402
 from mpskills.policies import GaussianPolicy  # noqa: E402
 
 TASKS = {"reach": reach_task, "via_point": via_point_task}
-STEP_STD, SEARCH_STD, MIN_STD = 1.0, 20.0, 0.5
-LR_GRID = [10.0 ** (k / 2) for k in range(-2, 13)]  # 0.1 ... 1e6, half decades: fixed learning rates
-KL_GRID = [1.0, 3.0, 10.0, 30.0, 100.0, 300.0, 1000.0]  # KL bounds per update (NaturalPG)
+BATCH_PER_PARAM = 4  # B = 4P episodes per update, for every method
+STD_GRID = [0.01, 0.03, 0.1, 0.3, 1.0]  # per-step exploration std of the forcing term (step-based methods)
+SEARCH_STD, MIN_STD = 20.0, 0.5
+LR_GRID = [10.0 ** (k / 2) for k in range(0, 21)]  # 1 ... 1e10, half decades: fixed learning rates
+KL_GRID = [10.0 ** (k / 2) for k in range(0, 15)]  # 1 ... 1e7: KL bounds per update (KL scales as 1 / sigma^2)
 ESS_GRID = [0.1, 0.2, 0.3, 0.5]  # target effective sample size fractions (RWR, PoWER)
 GRID_SEED0 = 1000  # held-out seeds for the grid search
 DIVERGED = 10.0  # a grid run below 10x the initial return has diverged
@@ -77,19 +82,22 @@ GRIDS = {"lr": LR_GRID, "kl": KL_GRID, "ess": ESS_GRID, "own": [None]}
 FRACTIONS = (0.5, 0.8, 0.95)
 
 
-def learning_curve(task_name: str, method: str, step: float | None, seed: int, iterations: int,
+def learning_curve(task_name: str, method: str, std: float | None, step: float | None, seed: int, iterations: int,
                    stop_below: float = -float("inf")) -> torch.Tensor:
     """Returns of the noise-free policy after each of ``iterations`` updates, ``[iterations]``.
+
+    ``std`` is the per-step exploration std of a step-based method (None for the episodic ones, which
+    search with ``SEARCH_STD``); ``step`` its learning rate, KL bound or ESS fraction (None for CMA-ES).
 
     A run whose return is not finite or falls below ``stop_below`` has diverged: it stops there and the rest
     of its curve is ``-inf`` (used by the grid search; the reported runs keep the default and run in full).
     """
     task = TASKS[task_name]()
-    batch = 2 * task.n_params
+    batch = BATCH_PER_PARAM * task.n_params
     generator = torch.Generator().manual_seed(seed)
     curve = torch.full((iterations,), -float("inf"), dtype=torch.float64)
     if method in STEP_BASED:
-        policy = task.policy(STEP_STD)
+        policy = task.policy(std)
         learner = STEP_BASED[method](policy, step)
 
         def iterate():
@@ -125,25 +133,32 @@ def learning_curve(task_name: str, method: str, step: float | None, seed: int, i
 
 
 def compare(task_name: str, methods: list[str], seeds: int, grid_seeds: int, iterations: int, initial: float) -> dict:
-    """Grid-select each method's step on held-out seeds, then run ``seeds`` seeds; curves ``[seeds, iterations]``.
+    """Grid-select each method's (exploration std, step) on held-out seeds, then run ``seeds`` seeds.
 
-    Grid runs stop once they fall below ``DIVERGED x initial`` (far worse than the start); the grid is walked
-    upwards and left after the first value that diverges on every held-out seed.
+    Grid runs stop once they fall below ``DIVERGED x initial`` (far worse than the start); for each std the step
+    grid is walked upwards and left after the first value that diverges on every held-out seed, or after two
+    values in a row that score below the best so far. Curves ``[seeds, iterations]``.
     """
     results = {}
     for method in methods:
         scores = {}
-        for step in GRIDS[STEP_RULE[method]]:
-            runs = [learning_curve(task_name, method, step, GRID_SEED0 + k, iterations, DIVERGED * initial)
-                    for k in range(grid_seeds)]
-            scores[step] = torch.stack(runs).mean().item()
-            if all(bool(torch.isinf(run[-1])) for run in runs):
-                break
-        best = max(scores, key=scores.get)
-        curves = torch.stack([learning_curve(task_name, method, best, seed, iterations) for seed in range(seeds)])
-        results[method] = {"step": best, "rule": STEP_RULE[method], "grid_scores": scores, "curves": curves}
-        print(f"  {task_name:9s} {method:9s} {STEP_RULE[method]} {best}: final {curves[:, -1].mean():.4f} "
-              f"(grid {', '.join(f'{k}: {v:.3g}' for k, v in scores.items())})", flush=True)
+        for std in STD_GRID if method in STEP_BASED else [None]:
+            best_here, worse = -float("inf"), 0
+            for step in GRIDS[STEP_RULE[method]]:
+                runs = [learning_curve(task_name, method, std, step, GRID_SEED0 + k, iterations, DIVERGED * initial)
+                        for k in range(grid_seeds)]
+                score = scores[std, step] = torch.stack(runs).mean().item()
+                worse = worse + 1 if score < best_here else 0
+                best_here = max(best_here, score)
+                if all(bool(torch.isinf(run[-1])) for run in runs) or worse == 2:
+                    break
+        std, step = max(scores, key=scores.get)
+        curves = torch.stack([learning_curve(task_name, method, std, step, seed, iterations) for seed in range(seeds)])
+        results[method] = {"std": std, "step": step, "rule": STEP_RULE[method], "curves": curves,
+                           "grid_scores": {f"{k[0]}/{k[1]}": v for k, v in scores.items()}}
+        print(f"  {task_name:9s} {method:9s} std {std} {STEP_RULE[method]} {step}: final {curves[:, -1].mean():.4f} "
+              f"(grid std/step: {', '.join(f'{k}: {v:.3g}' for k, v in results[method]['grid_scores'].items())})",
+              flush=True)
     return results
 
 
@@ -181,9 +196,10 @@ def exact_gradient_updates(task, fraction: float = 0.95, max_updates: int = 2000
     The return of the mean policy is quadratic in the weights (the rollout is linear in them):
     ``J(w) = J0 + g0^T w - 1/2 w^T H w``, ``w* = H^-1 g0``. Ascent ``w += alpha M^-1 grad J(w)`` with the exact
     gradient and each ``alpha`` of ``LR_GRID``: ``M = I`` (the vanilla direction of FD, REINFORCE, GPOMDP) or
-    ``M = F``, the Fisher of the step-based exploration ``a_t ~ N(f_t, STEP_STD^2)``,
-    ``F = sum_d (g_d - y0_d)^2 Phi^T Phi / sigma^2`` per DoF (eNAC's direction). The fewest updates over the grid
-    say what each direction can do on the task itself, without estimation noise.
+    ``M = F``, the Fisher of the step-based exploration ``a_t ~ N(f_t, sigma^2)``,
+    ``F = sum_d (g_d - y0_d)^2 Phi^T Phi / sigma^2`` per DoF (eNAC's direction; ``sigma = 1``: its value only
+    rescales the best ``alpha``). The fewest updates over the grid say what each direction can do on the task
+    itself, without estimation noise.
     """
     dmp, shape = task.dmp, task.dmp.weights.shape
 
@@ -196,7 +212,7 @@ def exact_gradient_updates(task, fraction: float = 0.95, max_updates: int = 2000
     j0, optimum = value(w0).item(), value(torch.linalg.solve(hessian, g0)).item()
     threshold = j0 + fraction * (optimum - j0)
     amplitude = (dmp.goal - dmp.y0).detach()
-    fisher = torch.block_diag(*[a.square() * task.features.mT @ task.features / STEP_STD**2 for a in amplitude])
+    fisher = torch.block_diag(*[a.square() * task.features.mT @ task.features for a in amplitude])
     alphas = torch.tensor(LR_GRID, dtype=w0.dtype)[:, None]
     result = {"optimum": optimum, "threshold": threshold}
     for name, metric in (("vanilla", torch.eye(task.n_params, dtype=w0.dtype)), ("natural", fisher)):
@@ -252,7 +268,8 @@ def plot(all_results: dict, batches: dict, path: Path):
             curves = r["curves"]
             episodes = batches[task_name] * torch.arange(1, curves.shape[1] + 1)
             mean, spread = curves.mean(0), curves.std(0)
-            ax.plot(episodes, mean, label=f"{method} ({r['rule']} {r['step']:.3g})" if r["step"] else method)
+            setting = ("" if r["std"] is None else f"std {r['std']:g}, ") + (f"{r['rule']} {r['step']:.3g}" if r["step"] else "")
+            ax.plot(episodes, mean, label=f"{method} ({setting})" if setting else method)
             ax.fill_between(episodes, mean - spread, mean + spread, alpha=0.15)
         ax.set_xscale("log")
         ax.set_xlabel("episodes")
@@ -269,7 +286,7 @@ def main(argv=None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--seeds", type=int, default=10)
     parser.add_argument("--grid-seeds", type=int, default=3)
-    parser.add_argument("--iterations", type=int, default=100, help="updates per run (episodes = 2P per update)")
+    parser.add_argument("--iterations", type=int, default=100, help="updates per run (episodes = 4P per update)")
     parser.add_argument("--figure", type=Path, default=Path(__file__).resolve().parent / "results" / "learning.png")
     parser.add_argument("--logdir", type=Path, default=Path("runs") / "learning_benchmark")
     parser.add_argument("--threads", type=int, default=1,
@@ -289,7 +306,7 @@ def main(argv=None) -> dict:
     all_results, batches, fractions, fractions_excl, initial = {}, {}, {}, {}, {}
     for task_name, make in TASKS.items():
         task = make()
-        batches[task_name] = 2 * task.n_params
+        batches[task_name] = BATCH_PER_PARAM * task.n_params
         initial[task_name] = task.expected_return_of_mean().item()
         results = all_results[task_name] = compare(task_name, methods, args.seeds, args.grid_seeds, args.iterations,
                                                    initial[task_name])
@@ -319,11 +336,12 @@ def main(argv=None) -> dict:
     print(f"\nepisodes until the seed-mean return is X of the way from the initial to the best return "
           f"(budget {args.iterations} updates = {', '.join(f'{t} {args.iterations * batches[t]}' for t in TASKS)})")
     print("(in brackets: 95% of the way to the best return excluding CMA-ES)")
-    print(f"{'method':10s}{'step':>12s}" + "".join(f"{t + ' ' + format(f, '.0%'):>16s}" for t in TASKS for f in FRACTIONS)
+    print(f"{'method':10s}{'std':>12s}{'step':>19s}" + "".join(f"{t + ' ' + format(f, '.0%'):>16s}" for t in TASKS for f in FRACTIONS)
           + "".join(f"{'(' + t + ' 95%)':>18s}" for t in TASKS) + "".join(f"{'final ' + t:>18s}" for t in TASKS))
     for method in methods:
         steps = "/".join(f"{all_results[t][method]['step']:.3g}" if all_results[t][method]["step"] else "-" for t in TASKS)
-        print(f"{method:10s}{STEP_RULE[method] + ' ' + steps:>12s}"
+        stds = "/".join(f"{all_results[t][method]['std']:g}" if all_results[t][method]["std"] else "-" for t in TASKS)
+        print(f"{method:10s}{stds:>12s}{STEP_RULE[method] + ' ' + steps:>19s}"
               + "".join(f"{str(fractions[t][f][method]):>16s}" for t in TASKS for f in FRACTIONS)
               + "".join(f"{'(' + str(counts_excl[t][method]) + ')':>18s}" for t in TASKS)
               + "".join(f"{all_results[t][method]['curves'][:, -1].mean().item():>18.4f}" for t in TASKS))
@@ -351,6 +369,7 @@ def main(argv=None) -> dict:
         "step_rule": {m: STEP_RULE[m] for m in methods},
         "initial_return": initial,
         "best_step": {t: {m: r["step"] for m, r in res.items()} for t, res in all_results.items()},
+        "best_std": {t: {m: r["std"] for m, r in res.items()} for t, res in all_results.items()},
         "final_return_mean": {t: {m: r["curves"][:, -1].mean().item() for m, r in res.items()} for t, res in all_results.items()},
         "exact_gradient_updates_to_95pct_of_optimum": exact,
         "natural_pg_timing": timing,

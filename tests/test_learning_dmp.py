@@ -6,14 +6,14 @@ import torch
 from mpskills.learning import ENAC, GPOMDP, RWR, FiniteDifference, NaturalPG, PoWER, Reinforce
 from mpskills.learning.testing import via_point_task
 
-STEP_STD, SEARCH_STD, ITERATIONS = 1.0, 20.0, 15
+STEP_STD, SEARCH_STD, ITERATIONS = 0.1, 20.0, 15
 
 LEARNERS = {
     "FiniteDifference": (True, lambda s: FiniteDifference(s, kl_bound=1.0)),
-    "Reinforce": (False, lambda p: Reinforce(p, kl_bound=30.0)),
-    "GPOMDP": (False, lambda p: GPOMDP(p, kl_bound=30.0)),
-    "NaturalPG": (False, lambda p: NaturalPG(p, kl_bound=30.0)),
-    "ENAC": (False, lambda p: ENAC(p, kl_bound=30.0, ridge=1e-4)),
+    "Reinforce": (False, lambda p: Reinforce(p, lr=3e4)),
+    "GPOMDP": (False, lambda p: GPOMDP(p, lr=3e4)),
+    "NaturalPG": (False, lambda p: NaturalPG(p, kl_bound=3000.0)),
+    "ENAC": (False, lambda p: ENAC(p, kl_bound=3000.0, ridge=1e-4)),
     "RWR": (True, lambda s: RWR(s, ess_fraction=0.3)),
     "PoWER": (True, lambda s: PoWER(s, transform="exponential", n_best=40, ess_fraction=0.3)),
 }
@@ -39,5 +39,6 @@ def test_learner_improves_dmp_on_via_point_task(name):
         for _ in range(ITERATIONS):
             assert learner.update(task.episodes(policy, batch, generator))["refused"] == 0.0
         final = task.expected_return_of_mean().item()
-    # the via-point cost dominates the initial return (-6.9); every learner must remove a clear part of it
-    assert final > initial + 0.05 * abs(initial), f"{name}: {initial:.3f} -> {final:.3f}"
+    # the via-point cost dominates the initial return (-6.6); every learner must remove a clear part of it in
+    # 15 updates (measured gains: RWR 17%, FD 30%, the others 47% to 71% of |initial|)
+    assert final > initial + 0.1 * abs(initial), f"{name}: {initial:.3f} -> {final:.3f}"

@@ -254,17 +254,25 @@ class DMPTask:
 
 
 def reach_task(n_basis: int = 10, dtype: torch.dtype = torch.float64, device=None) -> DMPTask:
-    """Task 1: 1 DoF from 0 to 1 in 0.5 s with minimal squared acceleration (terminal goal and rest cost)."""
+    """Task 1: 1 DoF from 0 to 1 with minimal squared acceleration (terminal goal and rest cost).
+
+    Movement time ``tau = 0.5 s``, rolled out for ``2 tau = 1 s`` (50 steps of 20 ms) so that the attractor
+    brings the DMP to its goal (Peters & Schaal, Neural Networks 2008, sec. 4.3: the goal is guaranteed by the
+    primitive, the reward is the squared acceleration).
+    """
     dmp = DMP(1, n_basis, goal=torch.ones(1, dtype=dtype, device=device), y0=torch.zeros(1, dtype=dtype, device=device),
               tau=0.5)
-    return DMPTask(dmp, n_steps=10, dt=0.05, acc_weight=1e-4, goal_weight=10.0)
+    return DMPTask(dmp, n_steps=50, dt=0.02, acc_weight=1e-4, goal_weight=10.0)
 
 
 def via_point_task(n_basis: int = 10, dtype: torch.dtype = torch.float64, device=None) -> DMPTask:
-    """Task 2: 2 DoF from (0, 0) to (1, 1) in 0.5 s through the via point (0.2, 0.8) at 0.25 s, smoothly."""
+    """Task 2: 2 DoF from (0, 0) to (1, 1) through the via point (0.2, 0.8) at 0.25 s, smoothly.
+
+    ``tau = 0.5 s``, rolled out for ``2 tau = 1 s`` (50 steps of 20 ms), as ``reach_task``.
+    """
     factory = dict(dtype=dtype, device=device)
     dmp = DMP(2, n_basis, goal=torch.ones(2, **factory), y0=torch.zeros(2, **factory), tau=0.5)
     return DMPTask(
-        dmp, n_steps=10, dt=0.05, acc_weight=1e-5, goal_weight=10.0,
+        dmp, n_steps=50, dt=0.02, acc_weight=1e-5, goal_weight=10.0,
         via_point=torch.tensor([0.2, 0.8], **factory), via_time=0.25, via_weight=10.0,
     )
