@@ -30,7 +30,7 @@ never within the budget); `episodes_to_95pct_excluding_cmaes` uses the best of t
 Also timed: one `NaturalPG` update for a 2,084-parameter MLP Gaussian policy on 256 episodes x 50 steps.
 
 `python benchmarks/learning.py --json` saves the figure (PNG), logs the curves to TensorBoard and ends with
-one JSON line. Seeds, grids and budgets are flags; the default run takes about ten minutes on 2 busy CPU cores.
+one JSON line. Seeds, grids and budgets are flags; the default run takes about 18 minutes on the 2-core machine.
 """
 
 from __future__ import annotations
@@ -256,7 +256,9 @@ def time_natural_pg(n_episodes: int = 256, horizon: int = 50, repeats: int = 15)
     return result
 
 
-def plot(all_results: dict, batches: dict, path: Path):
+def plot(all_results: dict, batches: dict, initial: dict, path: Path):
+    """Learning curves as the remaining gap ``(J_best - J) / (J_best - J_0)`` (log scale; 0.05 = the 95% line),
+    ``J_best`` the best seed-mean return of any method: seed mean, and the 25-75% quantiles across seeds."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -264,17 +266,20 @@ def plot(all_results: dict, batches: dict, path: Path):
 
     figure, axes = plt.subplots(1, len(all_results), figsize=(6 * len(all_results), 4.2))
     for ax, (task_name, results) in zip(axes, all_results.items()):
+        best = max(r["curves"].mean(0).max().item() for r in results.values())
         for method, r in results.items():
-            curves = r["curves"]
-            episodes = batches[task_name] * torch.arange(1, curves.shape[1] + 1)
-            mean, spread = curves.mean(0), curves.std(0)
+            gap = ((best - r["curves"]) / (best - initial[task_name])).clamp(min=1e-4)
+            episodes = batches[task_name] * torch.arange(1, gap.shape[1] + 1)
             setting = ("" if r["std"] is None else f"std {r['std']:g}, ") + (f"{r['rule']} {r['step']:.3g}" if r["step"] else "")
-            ax.plot(episodes, mean, label=f"{method} ({setting})" if setting else method)
-            ax.fill_between(episodes, mean - spread, mean + spread, alpha=0.15)
+            ax.plot(episodes, gap.mean(0).clamp(min=1e-4), label=f"{method} ({setting})" if setting else method)
+            ax.fill_between(episodes, gap.quantile(0.25, 0), gap.quantile(0.75, 0), alpha=0.15)
+        ax.axhline(0.05, color="k", linestyle="--", linewidth=0.8)
         ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.set_ylim(1e-3, 2.0)
         ax.set_xlabel("episodes")
-        ax.set_ylabel("return of the mean policy")
-        ax.set_title(f"{task_name} (mean and std over {curves.shape[0]} seeds)")
+        ax.set_ylabel("remaining gap to the best return (fraction)")
+        ax.set_title(f"{task_name} (seed mean, 25-75% band, {gap.shape[0]} seeds)")
         ax.legend(fontsize=7)
     figure.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -322,7 +327,7 @@ def main(argv=None) -> dict:
                args.figure.with_suffix(".curves.pt"))
     exact = {t: exact_gradient_updates(make()) for t, make in TASKS.items()}
     timing = time_natural_pg()
-    figure = plot(all_results, batches, args.figure)
+    figure = plot(all_results, batches, initial, args.figure)
 
     from mpskills.logging import TensorBoardLogger
 
@@ -336,12 +341,12 @@ def main(argv=None) -> dict:
     print(f"\nepisodes until the seed-mean return is X of the way from the initial to the best return "
           f"(budget {args.iterations} updates = {', '.join(f'{t} {args.iterations * batches[t]}' for t in TASKS)})")
     print("(in brackets: 95% of the way to the best return excluding CMA-ES)")
-    print(f"{'method':10s}{'std':>12s}{'step':>19s}" + "".join(f"{t + ' ' + format(f, '.0%'):>16s}" for t in TASKS for f in FRACTIONS)
+    print(f"{'method':10s}{'std':>12s} {'step':>21s}" + "".join(f"{t + ' ' + format(f, '.0%'):>16s}" for t in TASKS for f in FRACTIONS)
           + "".join(f"{'(' + t + ' 95%)':>18s}" for t in TASKS) + "".join(f"{'final ' + t:>18s}" for t in TASKS))
     for method in methods:
         steps = "/".join(f"{all_results[t][method]['step']:.3g}" if all_results[t][method]["step"] else "-" for t in TASKS)
         stds = "/".join(f"{all_results[t][method]['std']:g}" if all_results[t][method]["std"] else "-" for t in TASKS)
-        print(f"{method:10s}{stds:>12s}{STEP_RULE[method] + ' ' + steps:>19s}"
+        print(f"{method:10s}{stds:>12s} {STEP_RULE[method] + ' ' + steps:>21s}"
               + "".join(f"{str(fractions[t][f][method]):>16s}" for t in TASKS for f in FRACTIONS)
               + "".join(f"{'(' + str(counts_excl[t][method]) + ')':>18s}" for t in TASKS)
               + "".join(f"{all_results[t][method]['curves'][:, -1].mean().item():>18.4f}" for t in TASKS))
