@@ -49,7 +49,7 @@ def parse_args(argv=None):
     parser.add_argument("--robot", choices=["planar3", "arm7"], default="planar3")
     parser.add_argument("--metric", choices=["inertia", "inertia_sq", "identity"], default="inertia",
                         help="N = M^-1 (Khatib), M^-2 or I (default inertia)")
-    parser.add_argument("--states", type=int, default=1024, help="states per RWR iteration (default 1024)")
+    parser.add_argument("--states", type=int, default=2048, help="states per RWR iteration (default 2048)")
     parser.add_argument("--actions", type=int, default=8, help="sampled commands per state (default 8)")
     parser.add_argument("--models", type=int, default=20, help="local linear models (k-means centres, default 20)")
     parser.add_argument("--figures", type=Path, default=None, help="also copy the two PNGs into this directory")
