@@ -336,6 +336,7 @@ def main(argv=None) -> dict:
             for i in range(args.iterations):
                 episodes = batches[task_name] * (i + 1)
                 logger.log_scalars({f"{task_name}/{m}": r["curves"][:, i].mean() for m, r in results.items()}, episodes)
+                logger.log_scalars({f"{task_name}_std/{m}": r["curves"][:, i].std() for m, r in results.items()}, episodes)
         logger.log_figure("learning_curves", figure, 0)
 
     print(f"\nepisodes until the seed-mean return is X of the way from the initial to the best return "
