@@ -257,33 +257,42 @@ def time_natural_pg(n_episodes: int = 256, horizon: int = 50, repeats: int = 15)
 
 
 def plot(all_results: dict, batches: dict, initial: dict, path: Path):
-    """Learning curves as the remaining gap ``(J_best - J) / (J_best - J_0)`` (log scale; 0.05 = the 95% line),
-    ``J_best`` the best seed-mean return of any method: seed mean, and the 25-75% quantiles across seeds."""
+    """Learning curves per task: top, the return of the mean policy (seed mean and std band); bottom, the same as
+    the remaining gap ``(J_best - J) / (J_best - J_0)`` on log axes (seed mean and 25-75% band; 0.05 = the 95% line),
+    ``J_best`` the best seed-mean return of any method."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    figure, axes = plt.subplots(1, len(all_results), figsize=(6 * len(all_results), 4.2))
-    for ax, (task_name, results) in zip(axes, all_results.items()):
+    figure, axes = plt.subplots(2, len(all_results), figsize=(6 * len(all_results), 8.4), squeeze=False)
+    for (top, bottom), (task_name, results) in zip(axes.T, all_results.items()):
         best = max(r["curves"].mean(0).max().item() for r in results.values())
         for method, r in results.items():
-            gap = ((best - r["curves"]) / (best - initial[task_name])).clamp(min=1e-4)
-            episodes = batches[task_name] * torch.arange(1, gap.shape[1] + 1)
+            curves = r["curves"]
+            episodes = batches[task_name] * torch.arange(1, curves.shape[1] + 1)
             setting = ("" if r["std"] is None else f"std {r['std']:g}, ") + (f"{r['rule']} {r['step']:.3g}" if r["step"] else "")
-            ax.plot(episodes, gap.mean(0).clamp(min=1e-4), label=f"{method} ({setting})" if setting else method)
-            ax.fill_between(episodes, gap.quantile(0.25, 0), gap.quantile(0.75, 0), alpha=0.15)
-        ax.axhline(0.05, color="k", linestyle="--", linewidth=0.8)
-        ax.set_xscale("log")
-        ax.set_yscale("log")
-        ax.set_ylim(1e-3, 2.0)
-        ax.set_xlabel("episodes")
-        ax.set_ylabel("remaining gap to the best return (fraction)")
-        ax.set_title(f"{task_name} (seed mean, 25-75% band, {gap.shape[0]} seeds)")
-        ax.legend(fontsize=7)
+            mean, spread = curves.mean(0), curves.std(0)
+            line, = top.plot(episodes, mean, label=f"{method} ({setting})" if setting else method)
+            top.fill_between(episodes, mean - spread, mean + spread, alpha=0.15, color=line.get_color())
+            gap = ((best - curves) / (best - initial[task_name])).clamp(min=1e-4)
+            bottom.plot(episodes, gap.mean(0).clamp(min=1e-4), color=line.get_color())
+            bottom.fill_between(episodes, gap.quantile(0.25, 0), gap.quantile(0.75, 0), alpha=0.15, color=line.get_color())
+        top.set_ylim(1.1 * initial[task_name], 0.0)
+        top.set_ylabel("return of the mean policy")
+        top.set_title(f"{task_name} (mean and std over {curves.shape[0]} seeds)")
+        top.legend(fontsize=7)
+        bottom.axhline(0.05, color="k", linestyle="--", linewidth=0.8)
+        bottom.set_yscale("log")
+        bottom.set_ylim(1e-3, 2.0)
+        bottom.set_ylabel("remaining gap to the best return (fraction)")
+        bottom.set_title(f"{task_name}: remaining gap (seed mean, 25-75% band; dashed: 95%)", fontsize=10)
+        for ax in (top, bottom):
+            ax.set_xscale("log")
+            ax.set_xlabel("episodes")
     figure.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
-    figure.savefig(path, dpi=110)
+    figure.savefig(path, dpi=100)
     return figure
 
 
