@@ -128,6 +128,38 @@ def test_tball_script_end_to_end_and_resume(tmp_path):
         assert events.Images("swing/video")[-1].encoded_image_string[:6] == b"GIF89a"
 
 
+@pytest.mark.parametrize("method", ["enac", "natural_pg", "reinforce", "fd", "rwr", "power"])
+def test_tball_every_method_runs_logs_checkpoints_and_resumes(tmp_path, method):
+    """`train/tball.py --method M` on a tiny budget: TensorBoard labels the method, the checkpoint holds its
+    state, and a run cut after one iteration and resumed gives the uninterrupted curve."""
+    from train import tball
+
+    assert method in tball.METHODS
+    tiny = ["--method", method, "--batch", "3", "--eval-episodes", "2", "--n-basis", "4", "--no-progress",
+            "--checkpoint-every", "1", "--horizon", "8", "--video-every", "-1"]
+    full = tball.main(tiny + ["--episodes", "6", "--logdir", str(tmp_path / "full")])
+    assert full["algo"] == method and full["episodes"] == 6 and 0 <= full["success_rate"] <= 1
+    checkpoint = load_checkpoint(tmp_path / "full")
+    assert checkpoint["iteration"] == 2 and checkpoint["config"]["algo"] == method
+    tball.main(tiny + ["--episodes", "3", "--logdir", str(tmp_path / "cut")])
+    tball.main(tiny + ["--episodes", "6", "--resume", str(tmp_path / "cut")])
+    assert _scalars(tmp_path / "cut", "return/mean") == _scalars(tmp_path / "full", "return/mean")
+    assert sorted(_scalars(tmp_path / "full", "return/mean")) == [0, 1]
+    events = EventAccumulator(str(tmp_path / "cut"))
+    events.Reload()
+    labels = [event.tensor_proto.string_val[0].decode() for event in events.Tensors("method/text_summary")]
+    assert len(labels) == 1 and labels[0].startswith(f"{method} (")
+
+
+def test_tball_refuses_a_setting_of_another_method():
+    from train import tball
+
+    with pytest.raises(SystemExit):
+        tball.main(["--method", "rwr", "--kl-bound", "1.0"])
+    with pytest.raises(SystemExit):
+        tball.main(["--ess-fraction", "0.5"])
+
+
 def test_primitives_script_compares_every_method(tmp_path):
     """train/primitives.py on a tiny budget: one TensorBoard run per method, the combined PNG, the JSON line."""
     from train import primitives

@@ -9,7 +9,11 @@
    fixed scale) with the per-joint standard deviation `sigma_q alpha_z beta_z / |g - y0|`, i.e. about
    `sigma_q` radians of joint displacement per basis function whatever the joint's amplitude; each
    iteration runs `--batch` episodes in ONE batched environment and hands `(theta_i, R_i)` to the
-   learner (`tell`). `--algo` picks eNAC (default) or any other episodic learner.
+   learner (`tell`). `--method` (alias `--algo`) picks eNAC (default) or another learner of the episodic
+   interface: `natural_pg`, `reinforce`, `fd` (KL-bounded steps, `--kl-bound`) or the EM learners `rwr`,
+   `power` (ESS-matched temperature, `--ess-fraction`; they also refit the exploration variance). Each
+   method's default setting was chosen on seeds 100-101 (README, "T-ball"). GPOMDP is left out: with one
+   parameter draw per episode and episode returns it is REINFORCE.
 
 The episode budget `--episodes` counts learning episodes; evaluation rollouts are reported apart.
 """
@@ -34,19 +38,22 @@ from mpskills.robots import Robot
 from mpskills.sim import load_swing_demo, make_env
 from train.common import Run, dmp_exploration_std, learner_state, make_parser, seed_everything, torch_threads
 
-LEARNERS = {
-    "enac": lambda search, args: ENAC(search, kl_bound=args.kl_bound, ridge=1e-6),
-    "natural_pg": lambda search, args: NaturalPG(search, kl_bound=args.kl_bound),
-    "reinforce": lambda search, args: Reinforce(search, kl_bound=args.kl_bound),
-    "rwr": lambda search, args: RWR(search),
-    "power": lambda search, args: PoWER(search, transform="exponential"),
-    "fd": lambda search, args: FiniteDifference(search, kl_bound=args.kl_bound),
+# method -> (learner built from the search distribution and args, its step setting, that setting's default)
+METHODS = {
+    "enac": (lambda search, args: ENAC(search, kl_bound=args.kl_bound, ridge=1e-6), "kl_bound", 4.0),
+    "natural_pg": (lambda search, args: NaturalPG(search, kl_bound=args.kl_bound), "kl_bound", 4.0),
+    "reinforce": (lambda search, args: Reinforce(search, kl_bound=args.kl_bound), "kl_bound", 2.0),
+    "fd": (lambda search, args: FiniteDifference(search, kl_bound=args.kl_bound, ridge=1e-6), "kl_bound", 16.0),
+    "rwr": (lambda search, args: RWR(search, ess_fraction=args.ess_fraction), "ess_fraction", 0.5),
+    "power": (lambda search, args: PoWER(search, transform="exponential", ess_fraction=args.ess_fraction),
+              "ess_fraction", 0.5),
 }
 
 
 def build_parser():
     parser = make_parser("tball", __doc__, episodes=500)
-    parser.add_argument("--algo", choices=sorted(LEARNERS), default="enac", help="learner (default enac)")
+    parser.add_argument("--method", "--algo", dest="algo", choices=sorted(METHODS), default="enac",
+                        metavar="METHOD", help=f"learner: {', '.join(METHODS)} (default enac)")
     parser.add_argument("--batch", type=int, default=50, help="episodes per iteration, one batched env (default 50)")
     parser.add_argument("--eval-episodes", type=int, default=50,
                         help="start perturbations the deterministic policy is evaluated on (default 50)")
@@ -56,7 +63,11 @@ def build_parser():
                         help="exploration scale in joint radians per basis function (default 0.05)")
     parser.add_argument("--horizon", type=int, default=120,
                         help="control steps of 10 ms per episode (default 120: the swing and the hit)")
-    parser.add_argument("--kl-bound", type=float, default=4.0, help="KL bound of the gradient steps (default 4.0)")
+    for setting, text in (("kl_bound", "KL bound of the gradient steps"),
+                          ("ess_fraction", "effective sample size over --batch that sets the EM temperature")):
+        defaults = ", ".join(f"{method} {value}" for method, (_, name, value) in METHODS.items() if name == setting)
+        parser.add_argument(f"--{setting.replace('_', '-')}", type=float, default=None,
+                            help=f"{text} (default per method: {defaults})")
     return parser
 
 
@@ -70,7 +81,14 @@ def evaluate(env, policy) -> dict:
 
 
 def main(argv=None) -> dict:
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    setting, default = METHODS[args.algo][1:]
+    for name in ("kl_bound", "ess_fraction"):
+        if name != setting and getattr(args, name) is not None:
+            parser.error(f"--{name.replace('_', '-')} does not apply to --method {args.algo}")
+    if getattr(args, setting) is None:
+        setattr(args, setting, default)
     with torch_threads(args.threads):
         return _main(args)
 
@@ -89,13 +107,16 @@ def _main(args) -> dict:
     imitation = DMPPolicy(dmp, controller, env.dt, env.horizon)
     search = GaussianSearch(imitation.mean_theta(), dmp_exploration_std(dmp, args.sigma_q), learn_std=False)
     policy = DMPPolicy(dmp, controller, env.dt, env.horizon, search=search, generator=generator)
-    learner = LEARNERS[args.algo](search, args)
+    make_learner, setting, _ = METHODS[args.algo]
+    learner = make_learner(search, args)
     iterations = args.iterations if args.iterations is not None else max(1, args.episodes // args.batch)
     stateful = {"search": search, **learner_state(learner)}
     run = Run(args, "tball", stateful=stateful, generators={"exploration": generator, "starts": env._generator},
               config={"algo": args.algo, "batch": args.batch, "n_basis": args.n_basis, "sigma_q": args.sigma_q,
-                      "kl_bound": args.kl_bound, "eval_episodes": args.eval_episodes,
+                      setting: getattr(args, setting), "eval_episodes": args.eval_episodes,
                       "horizon": args.horizon})
+    if run.start == 0:  # label the run in TensorBoard (Text tab) with its method and step setting
+        run.logger.writer.add_text("method", f"{args.algo} ({setting} {getattr(args, setting)})", 0)
 
     before = evaluate(eval_env, imitation)
     eval_env.set_seed(args.seed + 1)  # every evaluation sees the same start perturbations
