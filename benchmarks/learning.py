@@ -162,12 +162,16 @@ def compare(task_name: str, methods: list[str], seeds: int, grid_seeds: int, ite
     return results
 
 
+def best_return(results: dict, reference: list[str] | None = None) -> float:
+    """The best seed-mean return reached by any of the ``reference`` methods (default: all)."""
+    return max(results[m]["curves"].mean(0).max().item() for m in (results if reference is None else reference))
+
+
 def episodes_to_fraction(results: dict, initial: float, batch: int, fraction: float = 0.95,
                          reference: list[str] | None = None) -> dict:
     """Episodes until each method's seed-mean curve reaches ``fraction`` of the way from ``initial`` to the best
     seed-mean return of the ``reference`` methods (default: all)."""
-    reference = list(results) if reference is None else reference
-    best = max(results[m]["curves"].mean(0).max().item() for m in reference)
+    best = best_return(results, reference)
     threshold = initial + fraction * (best - initial)
     counts = {}
     for method, r in results.items():
@@ -267,7 +271,7 @@ def plot(all_results: dict, batches: dict, initial: dict, path: Path):
 
     figure, axes = plt.subplots(2, len(all_results), figsize=(6 * len(all_results), 8.4), squeeze=False)
     for (top, bottom), (task_name, results) in zip(axes.T, all_results.items()):
-        best = max(r["curves"].mean(0).max().item() for r in results.values())
+        best = best_return(results)
         for method, r in results.items():
             curves = r["curves"]
             episodes = batches[task_name] * torch.arange(1, curves.shape[1] + 1)
