@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 from typing import Sequence
 
 import torch
@@ -10,45 +9,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import nn
 
-_LOG_2PI = math.log(2.0 * math.pi)
-
-
-def _diag_normal_log_prob(x: torch.Tensor, mean: torch.Tensor, std: torch.Tensor) -> torch.Tensor:
-    """``log N(x; mean, diag(std^2))`` summed over the last dimension; all inputs broadcast, ``[*, D] -> [*]``."""
-    z = (x - mean) / std
-    return (-0.5 * z.square() - std.log() - 0.5 * _LOG_2PI).sum(-1)
-
-
-def _diag_normal_kl(
-    mean0: torch.Tensor, std0: torch.Tensor, mean1: torch.Tensor, std1: torch.Tensor
-) -> torch.Tensor:
-    """``KL(N(mean0, diag std0^2) || N(mean1, diag std1^2))`` summed over the last dimension, ``[*, D] -> [*]``.
-
-    ``KL = sum_d log(s1/s0) + (s0^2 + (m0 - m1)^2) / (2 s1^2) - 1/2``.
-    """
-    var_ratio = (std0 / std1).square()
-    mahalanobis = ((mean0 - mean1) / std1).square()
-    return 0.5 * (var_ratio + mahalanobis - 1.0 - var_ratio.log()).sum(-1)
-
-
-def _diag_normal_metric(std: torch.Tensor, tangent: tuple) -> tuple[torch.Tensor, torch.Tensor]:
-    r"""Fisher metric of ``N(mean, diag std^2)`` in ``(mean, std)`` applied to a tangent: ``(dm / s^2, 2 ds / s^2)``.
-
-    The Hessian of ``KL(N(m, s) || N(m + dm, s + ds))`` at zero (Gauss-Newton factor of the policy's Fisher).
-    """
-    d_mean, d_std = tangent
-    precision = std.square().reciprocal()
-    return d_mean * precision, 2.0 * d_std * precision
-
-
-def _positive_std(std, name: str = "std") -> torch.Tensor:
-    """``std`` as a floating tensor, checked finite and > 0 (raises ValueError naming ``name``)."""
-    std = torch.as_tensor(std)
-    if not std.is_floating_point():
-        std = std.to(torch.get_default_dtype())
-    if not bool(torch.isfinite(std).all()) or not bool((std > 0).all()):
-        raise ValueError(f"{name} must be finite and > 0, got {std}")
-    return std
+from .normal import LOG_2PI, diag_normal_kl, diag_normal_log_prob, diag_normal_metric, positive_std
 
 
 class GaussianPolicy(TensorDictModuleBase):
@@ -86,7 +47,7 @@ class GaussianPolicy(TensorDictModuleBase):
         super().__init__()
         if not isinstance(mean_module, nn.Module):
             raise ValueError(f"mean_module must be a torch.nn.Module, got {type(mean_module).__name__}")
-        std = _positive_std(std)
+        std = positive_std(std)
         if std.ndim > 1:
             raise ValueError(f"std must be a scalar or [A], got shape {tuple(std.shape)}")
         self.mean_module = mean_module
@@ -114,17 +75,17 @@ class GaussianPolicy(TensorDictModuleBase):
     @staticmethod
     def kl_from_parameters(old: tuple, new: tuple) -> torch.Tensor:
         """``KL(pi_old(.|s) || pi_new(.|s))`` per step from two ``distribution_parameters`` tuples, ``[*batch]``."""
-        return _diag_normal_kl(*old, *new)
+        return diag_normal_kl(*old, *new)
 
     @staticmethod
     def fisher_metric(parameters: tuple, tangent: tuple) -> tuple[torch.Tensor, torch.Tensor]:
         """The Fisher metric in ``distribution_parameters`` coordinates applied to ``tangent`` (per step)."""
-        return _diag_normal_metric(parameters[1], tangent)
+        return diag_normal_metric(parameters[1], tangent)
 
     def log_prob(self, tensordict: TensorDictBase) -> torch.Tensor:
         """``log pi(a_t | s_t)`` of the actions stored under ``out_key``, ``[*batch]``."""
         mean, std = self.distribution_parameters(tensordict)
-        return _diag_normal_log_prob(tensordict.get(self.out_key), mean, std)
+        return diag_normal_log_prob(tensordict.get(self.out_key), mean, std)
 
     def entropy(self, action_dim: int | None = None) -> torch.Tensor:
         """Entropy ``sum_d (1/2 log(2 pi e) + log sigma_d)``; a scalar ``std`` needs ``action_dim``."""
@@ -133,7 +94,7 @@ class GaussianPolicy(TensorDictModuleBase):
             if action_dim is None:
                 raise ValueError("action_dim is required for the entropy of a policy with a scalar std")
             log_std = log_std.expand(action_dim)
-        return (0.5 * (_LOG_2PI + 1.0) + log_std).sum()
+        return (0.5 * (LOG_2PI + 1.0) + log_std).sum()
 
     def forward(self, tensordict: TensorDictBase, generator: torch.Generator | None = None) -> TensorDictBase:
         """Sample ``a ~ N(mu_phi(s), sigma^2)`` into ``out_key`` and its log-probability into ``log_prob_key``."""
@@ -142,5 +103,5 @@ class GaussianPolicy(TensorDictModuleBase):
             noise = torch.randn(mean.shape, generator=generator, dtype=mean.dtype, device=mean.device)
             action = mean + std * noise
             tensordict.set(self.out_key, action)
-            tensordict.set(self.log_prob_key, _diag_normal_log_prob(action, mean, std))
+            tensordict.set(self.log_prob_key, diag_normal_log_prob(action, mean, std))
         return tensordict

@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from .gaussian import _LOG_2PI, _diag_normal_kl, _diag_normal_log_prob, _diag_normal_metric, _positive_std
+from .normal import LOG_2PI, diag_normal_kl, diag_normal_log_prob, diag_normal_metric, positive_std
 
 _COVARIANCES = ("diag", "full")
 
@@ -54,7 +54,7 @@ class GaussianSearch(nn.Module):
             raise ValueError("mean must be finite")
         if covariance not in _COVARIANCES:
             raise ValueError(f"covariance must be one of {_COVARIANCES}, got {covariance!r}")
-        std = _positive_std(std).to(dtype=mean.dtype, device=mean.device)
+        std = positive_std(std).to(dtype=mean.dtype, device=mean.device)
         if std.ndim > 1 or (std.ndim == 1 and std.shape[0] != mean.shape[0]):
             raise ValueError(f"std must be a scalar or [P={mean.shape[0]}], got shape {tuple(std.shape)}")
         self.covariance = covariance
@@ -103,7 +103,7 @@ class GaussianSearch(nn.Module):
     def kl_from_parameters(self, old: tuple, new: tuple) -> torch.Tensor:
         """``KL(N_old || N_new)`` from two ``distribution_parameters`` tuples, a scalar."""
         if self.covariance == "diag":
-            return _diag_normal_kl(*old, *new)
+            return diag_normal_kl(*old, *new)
         return _full_normal_kl(*old, *new)
 
     def fisher_metric(self, parameters: tuple, tangent: tuple) -> tuple[torch.Tensor, torch.Tensor]:
@@ -113,7 +113,7 @@ class GaussianSearch(nn.Module):
         ``dSigma = dL L^T + L dL^T``, the gradient of the KL's second-order term ``1/4 tr((Sigma^-1 dSigma)^2)``.
         """
         if self.covariance == "diag":
-            return _diag_normal_metric(parameters[1], tangent)
+            return diag_normal_metric(parameters[1], tangent)
         tril, (d_mean, d_tril) = parameters[1], tangent
         d_sigma = d_tril @ tril.mT + tril @ d_tril.mT
         inverse_transpose = torch.linalg.solve_triangular(tril.mT, torch.eye(tril.shape[0], dtype=tril.dtype, device=tril.device), upper=True)
@@ -143,15 +143,15 @@ class GaussianSearch(nn.Module):
         if theta.ndim < 1 or theta.shape[-1] != self.n_params:
             raise ValueError(f"theta must have shape [*batch, P={self.n_params}], got {tuple(theta.shape)}")
         if self.covariance == "diag":
-            return _diag_normal_log_prob(theta, self.mean, self.log_std.exp())
+            return diag_normal_log_prob(theta, self.mean, self.log_std.exp())
         diff = (theta - self.mean).reshape(-1, self.n_params).mT
         z = torch.linalg.solve_triangular(self.scale_tril, diff, upper=False)
         log_det = self.log_std.sum()
-        return (-0.5 * z.square().sum(0) - log_det - 0.5 * self.n_params * _LOG_2PI).reshape(theta.shape[:-1])
+        return (-0.5 * z.square().sum(0) - log_det - 0.5 * self.n_params * LOG_2PI).reshape(theta.shape[:-1])
 
     def entropy(self) -> torch.Tensor:
         """``1/2 log det(2 pi e Sigma) = P/2 (1 + log 2 pi) + sum log L_jj``, a scalar."""
-        return 0.5 * self.n_params * (1.0 + _LOG_2PI) + self.log_std.sum()
+        return 0.5 * self.n_params * (1.0 + LOG_2PI) + self.log_std.sum()
 
     @torch.no_grad()
     def set_parameters(self, mean: torch.Tensor | None = None, covariance: torch.Tensor | None = None) -> None:
