@@ -10,7 +10,7 @@ import pytest
 import torch
 from scipy.integrate import solve_ivp
 
-from mpskills.primitives import DMP, Trajectory, finite_difference
+from mpskills.primitives import DMP, RhythmicDMP, Trajectory, finite_difference
 
 F64 = torch.float64
 
@@ -287,6 +287,51 @@ def test_bad_rollout_arguments_raise():
         DMP(1, 3, y0=torch.tensor([float("nan")]))
     with pytest.raises(ValueError, match="tau"):
         DMP(1, 3).tau = -1.0
+
+
+def _flat_parameter_primitives():
+    """(primitive, parameter_names) pairs exercising every block of the flat-parameter interface."""
+    rhythmic = RhythmicDMP(2, 8, weights=torch.randn(2, 8, generator=torch.Generator().manual_seed(1), dtype=F64),
+                           goal=torch.tensor([0.3, -0.2], dtype=F64))
+    return [(_random_dmp(), ("weights",)), (_random_dmp(), ("goal", "weights")), (rhythmic, ("weights", "goal"))]
+
+
+@pytest.mark.parametrize("index", range(3))
+def test_flat_parameters_round_trip_and_drive_rollout(index):
+    """theta = get_parameters() reproduces the rollout through unflatten; set_parameters(theta) = rollout(**unflatten(theta))."""
+    primitive, names = _flat_parameter_primitives()[index]
+    primitive.parameter_names = names
+    assert primitive.parameter_names == names
+    theta = primitive.get_parameters()
+    assert theta.shape == (primitive.n_parameters,) and not theta.requires_grad
+    reference = primitive.rollout(50, 0.01)
+    for a, b in zip(primitive.rollout(50, 0.01, **primitive.unflatten(theta)), reference):
+        torch.testing.assert_close(a, b, rtol=0, atol=1e-12)
+    new = theta + 0.1 * torch.randn(theta.shape, generator=torch.Generator().manual_seed(2), dtype=F64)
+    batch = torch.stack([theta, new])  # [2, P] -> overrides with batch [2]
+    overridden = primitive.rollout(50, 0.01, **primitive.unflatten(batch))
+    primitive.set_parameters(new)
+    torch.testing.assert_close(primitive.get_parameters(), new, rtol=0, atol=1e-12)
+    for a, b, c in zip(overridden, reference, primitive.rollout(50, 0.01)):
+        torch.testing.assert_close(a[0], b, rtol=0, atol=1e-10)
+        torch.testing.assert_close(a[1], c, rtol=0, atol=1e-10)
+
+
+def test_flat_parameters_layout_and_errors():
+    dmp = _random_dmp(n_dofs=3, n_basis=4)
+    assert dmp.parameter_names == ("weights",) and dmp.n_parameters == 12
+    dmp.parameter_names = ("weights", "goal")
+    theta = dmp.get_parameters()
+    torch.testing.assert_close(theta, torch.cat([dmp.weights.detach().reshape(-1), dmp.goal.detach()]))
+    overrides = dmp.unflatten(torch.zeros(5, 7, 15, dtype=F64))
+    assert overrides["weights"].shape == (5, 7, 3, 4) and overrides["goal"].shape == (5, 7, 3)
+    with pytest.raises(ValueError, match=r"theta: expected shape \[\*batch, 15\]"):
+        dmp.unflatten(torch.zeros(14, dtype=F64))
+    with pytest.raises(ValueError, match="theta"):
+        dmp.set_parameters(torch.zeros(2, 15, dtype=F64))  # a batch the unbatched DMP cannot hold
+    for bad in [("y0",), (), ("weights", "weights")]:
+        with pytest.raises(ValueError, match="parameter_names"):
+            dmp.parameter_names = bad
 
 
 def test_readme_quick_start_runs():

@@ -3,10 +3,12 @@
 from .basis import gaussian_centres, normalised_gaussians, normalised_von_mises, von_mises_centres
 from .dmp import DMP, Trajectory, transformation_matrix, zero_order_hold
 from .imitation import check_demonstration, finite_difference, periodic_finite_difference, ridge_regression
+from .parameters import FlatParameters
 from .rhythmic import RhythmicDMP
 
 __all__ = [
     "DMP",
+    "FlatParameters",
     "RhythmicDMP",
     "Trajectory",
     "check_demonstration",

@@ -10,6 +10,7 @@ from torch import nn
 
 from .basis import gaussian_centres, normalised_gaussians
 from .imitation import check_demonstration, check_derivative, finite_difference, ridge_regression
+from .parameters import FlatParameters, _copy_into
 
 
 class Trajectory(NamedTuple):
@@ -86,7 +87,7 @@ def _block_transition(A: torch.Tensor, dt_over_tau: torch.Tensor, n: int) -> tor
     return torch.cat([powers.permute(1, 0, 2), response.permute(2, 0, 1)], dim=-1)
 
 
-class DMP(nn.Module):
+class DMP(FlatParameters, nn.Module):
     """Discrete dynamic movement primitive for `n_dofs` DoFs and any leading batch shape.
 
     Per DoF (Ijspeert, Nakanishi & Schaal; Peters & Schaal, ICONIP 2007, Sect. 2.1):
@@ -113,9 +114,14 @@ class DMP(nn.Module):
     Parameters (`nn.Parameter`): `weights [*batch, n_dofs, n_basis]`, `goal [*batch, n_dofs]`,
     `y0 [*batch, n_dofs]`; buffers: `yd0 [*batch, n_dofs]` (initial velocity), `tau []` (temporal scale, the
     movement's duration for an imitated DMP). The batch shapes of the four broadcast together.
+
+    Flat parameters (`FlatParameters`): `parameter_names` from `("weights", "goal")` (default `("weights",)`),
+    `theta = (weights row-major [n_dofs * n_basis], goal [n_dofs])`; `unflatten(theta [*batch, P])` gives
+    `{"weights": [*batch, n_dofs, n_basis], "goal": [*batch, n_dofs]}` for `rollout`.
     """
 
     min_amplitude = 1e-8
+    _parameter_choices = ("weights", "goal")
 
     def __init__(
         self,
@@ -175,6 +181,19 @@ class DMP(nn.Module):
     def batch_shape(self) -> torch.Size:
         """Broadcast batch shape of `weights`, `goal`, `y0` and `yd0`."""
         return torch.broadcast_shapes(self.weights.shape[:-2], self.goal.shape[:-1], self.y0.shape[:-1], self.yd0.shape[:-1])
+
+    # flat parameters: the blocks of theta are the module's own parameters
+    def _block_shape(self, name: str) -> tuple:
+        return (self.n_dofs, self.n_basis) if name == "weights" else (self.n_dofs,)
+
+    def _read_block(self, name: str) -> torch.Tensor:
+        return getattr(self, name)
+
+    def _write_block(self, name: str, value: torch.Tensor) -> None:
+        _copy_into(getattr(self, name), value)
+
+    def _block_overrides(self, name: str, value: torch.Tensor) -> dict:
+        return {name: value}
 
     @staticmethod
     def _check_param(value, name: str, trailing: tuple, factory: dict) -> torch.Tensor:
