@@ -8,7 +8,7 @@ STAMP   := $(VENV)/.installed
 HAVE_OSMESA = ldconfig -p | grep -q libOSMesa
 WITH_GL     = if [ -z "$${MUJOCO_GL:-}" ] && $(HAVE_OSMESA); then export MUJOCO_GL=osmesa; fi;
 
-.PHONY: venv osmesa test train bench clean
+.PHONY: venv osmesa test train bench report clean
 
 venv: $(STAMP) osmesa
 
@@ -37,6 +37,10 @@ train: venv
 bench: venv
 	$(BIN)/pip install -q -e '.[bench]'
 	@$(WITH_GL) for b in benchmarks/*.py; do echo "== $$b"; $(BIN)/python $$b --json || exit 1; done
+
+# the docs' tables and the README's results table, regenerated from benchmarks/results/*.json
+report: venv
+	$(BIN)/python benchmarks/report.py
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache

@@ -23,11 +23,16 @@ from __future__ import annotations
 import argparse
 import json
 import statistics
+import sys
 import time
+from pathlib import Path
 
 import mujoco
 import numpy as np
 import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from benchmarks.results import machine_info, write_result  # noqa: E402
 from mujoco.batch import Batch
 
 from mpskills.robots import Robot
@@ -166,6 +171,7 @@ def main(argv=None) -> dict:
     parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads = mujoco.batch threads")
     parser.add_argument("--json", action="store_true", help="print only the JSON line")
     args = parser.parse_args(argv)
+    start = machine_info()
     result = run(args.batch_sizes, args.repeats, getattr(torch, args.dtype), args.device, args.threads)
     last = result["rows_ms"][-1]
     result["dynamics_speedup_vs_mujoco"] = last["dynamics_speedup"]
@@ -186,6 +192,7 @@ def main(argv=None) -> dict:
                       f"({r['pk_kinematics_speedup' + clock]:.2f}) | {r['torch_dynamics' + clock]:.3f} "
                       f"| {r['mujoco_loop_dynamics' + clock]:.3f} | {r['mujoco_batch_dynamics' + clock]:.3f} "
                       f"| {r['dynamics_speedup' + clock]:.2f} |")
+    write_result(f"robots_{result['dtype']}", result, start=start)
     print(json.dumps(result))
     return result
 

@@ -22,11 +22,16 @@ import argparse
 import functools
 import json
 import statistics
+import sys
 import time
+from pathlib import Path
 
 import mujoco
 import numpy as np
 import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from benchmarks.results import machine_info, write_result  # noqa: E402
 from mujoco.batch import Batch
 
 from mpskills.collect import make_collector
@@ -108,6 +113,7 @@ def main(argv=None) -> dict:
                         help="also time (b), (c) with the Robot's torch dynamics in the controller (slow)")
     parser.add_argument("--json", action="store_true", help="print only the JSON line")
     args = parser.parse_args(argv)
+    start = machine_info()
     results = {}
     for robot in args.robots:
         rates = bench_robot(robot, args.num_envs, args.horizon, args.repeats, args.workers, args.torch_dynamics)
@@ -123,6 +129,7 @@ def main(argv=None) -> dict:
                 summary[f"collector_over_raw{variant}_{robot}"] = round(ratio, 3)
     summary.update(num_envs=args.num_envs, horizon=args.horizon, repeats=args.repeats,
                    torch_threads=torch.get_num_threads())
+    write_result("sim", summary, start=start)
     print(json.dumps(summary))
     return summary
 

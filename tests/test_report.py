@@ -1,0 +1,50 @@
+"""The docs' tables are generated from the committed result files (benchmarks/report.py)."""
+
+import json
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+from benchmarks import report  # noqa: E402
+from benchmarks.results import read_result, write_result  # noqa: E402
+
+
+def test_committed_docs_match_committed_results():
+    assert report.main(["--check"]) == 0, "a docs table differs from benchmarks/results/*.json: run `make report`"
+
+
+def test_every_result_file_has_its_provenance():
+    for path in sorted((ROOT / "benchmarks" / "results").glob("*.json")):
+        record = json.loads(path.read_text())
+        assert set(record) >= {"name", "command", "date", "machine", "versions", "results"}, path.name
+        assert record["name"] == path.stem
+        assert {"cpu", "cores", "torch_threads"} <= set(record["machine"]), path.name
+        assert "torch" in record["versions"], path.name
+
+
+def test_render_fills_blocks_and_rejects_unknown_names(tmp_path, monkeypatch):
+    monkeypatch.setitem(report.TABLES, "demo", lambda: "| a |\n|---|\n| 1 |\n")
+    text = "before\n<!-- report:demo -->\nstale\n<!-- /report:demo -->\nafter\n"
+    assert report.render(text) == "before\n<!-- report:demo -->\n| a |\n|---|\n| 1 |\n<!-- /report:demo -->\nafter\n"
+    with pytest.raises(ValueError, match="unknown report block 'nope'"):
+        report.render("<!-- report:nope -->\n<!-- /report:nope -->")
+
+
+def test_result_round_trip_and_errors(tmp_path):
+    path = write_result("probe", {"x": 1.5}, directory=tmp_path)
+    assert path == tmp_path / "probe.json"
+    record = read_result("probe", directory=tmp_path)
+    assert record["results"] == {"x": 1.5} and record["name"] == "probe"
+    with pytest.raises(FileNotFoundError, match="missing.json"):
+        read_result("missing", directory=tmp_path)
+    with pytest.raises(ValueError, match="name must be a plain file stem"):
+        write_result("../escape", {}, directory=tmp_path)
+
+
+@pytest.mark.parametrize("value, text", [(1234.5, "1,234"), (0.95, "0.950"), (3e-7, "3.00e-07"), (12, "12"),
+                                         (True, "yes"), (None, "n/a")])
+def test_number_format(value, text):
+    assert report.fmt(value) == text
