@@ -34,7 +34,7 @@ def _random_states(robot, n, seed):
 
 
 def _mujoco(robot, q, qd, u=None):
-    """MuJoCo's dense M, F = qfrc_passive - qfrc_bias and (with torques u) qacc of the states, batched.
+    """MuJoCo's dense M, h = qfrc_bias and (with torques u) qacc of the states, batched.
 
     Constraints (contacts between links at random states, joint limits) are switched off: the law is
     checked against the unconstrained rigid-body dynamics it is derived for.
@@ -52,8 +52,8 @@ def _mujoco(robot, q, qd, u=None):
     M = np.zeros((q.shape[0], model.nv, model.nv))
     M[:, rows, model.M_colind] = sparse
     M[:, model.M_colind, rows] = sparse
-    F = batch.bind("qfrc_passive") - batch.bind("qfrc_bias")
-    return torch.from_numpy(M), torch.from_numpy(F.copy()), torch.from_numpy(batch.bind("qacc").copy())
+    h = batch.bind("qfrc_bias")
+    return torch.from_numpy(M), torch.from_numpy(h.copy()), torch.from_numpy(batch.bind("qacc").copy())
 
 
 def _references(osc, q, g):
@@ -81,12 +81,12 @@ def test_commanded_task_acceleration_matches_mujoco(name, task, axes, null_space
     """J qacc + J' qd from MuJoCo's forward dynamics of the command equals b = x''_cmd - J' qd to 1e-8."""
     robot = _robot(name)
     q, qd, g = _random_states(robot, N_STATES, seed=1)
-    M, F, _ = _mujoco(robot, q, qd)
+    M, h, _ = _mujoco(robot, q, qd)
     for metric in ("inertia", "inertia_sq", "identity"):
         osc = OperationalSpaceController(robot, metric, task, axes=axes, null_space=null_space, clip_torques=False,
                                          singular_threshold=0.0)
         x_ref, xd_ref, xdd_ref, rot_ref = _references(osc, q, g)
-        u = osc(q, qd, x_ref, xd_ref, xdd_ref, rot_ref=rot_ref, M=M, F=F)
+        u = osc(q, qd, x_ref, xd_ref, xdd_ref, rot_ref=rot_ref, mass_matrix=M, bias_forces=h)
         _, _, qacc = _mujoco(robot, q, qd, u)
         kin = osc.kinematics(q, qd)
         b = osc.desired_acceleration(kin, x_ref, xd_ref, xdd_ref, rot_ref) - kin.dJqd
@@ -104,12 +104,12 @@ def test_inertia_metric_is_khatibs_controller(name, task, axes):
     robot = _robot(name)
     osc = OperationalSpaceController(robot, "inertia", task, axes=axes, clip_torques=False)
     q, qd, g = _random_states(robot, N_STATES, seed=2)
-    M, F, _ = _mujoco(robot, q, qd)
+    M, h, _ = _mujoco(robot, q, qd)
     x_ref, xd_ref, xdd_ref, rot_ref = _references(osc, q, g)
-    u = osc(q, qd, x_ref, xd_ref, xdd_ref, rot_ref=rot_ref, M=M, F=F)
+    u = osc(q, qd, x_ref, xd_ref, xdd_ref, rot_ref=rot_ref, mass_matrix=M, bias_forces=h)
     kin = osc.kinematics(q, qd)
     b = osc.desired_acceleration(kin, x_ref, xd_ref, xdd_ref, rot_ref) - kin.dJqd
-    J, Minv = kin.J, torch.linalg.inv(M)
+    J, Minv, F = kin.J, torch.linalg.inv(M), -h - robot.joint_damping * qd  # F = qfrc_passive - qfrc_bias
     Lambda = torch.linalg.inv(J @ Minv @ J.mT)
     khatib = (J.mT @ Lambda @ (b - (J @ Minv @ F.unsqueeze(-1)).squeeze(-1)).unsqueeze(-1)).squeeze(-1)
     torch.testing.assert_close(u, khatib, atol=1e-9, rtol=1e-9)
@@ -130,10 +130,10 @@ def test_command_minimises_metric_among_task_solutions(name, task, axes, metric,
     robot = _robot(name)
     osc = OperationalSpaceController(robot, metric, task, axes=axes, null_space=null_space, clip_torques=False)
     q, qd, g = _random_states(robot, N_STATES, seed=3)
-    M, F, _ = _mujoco(robot, q, qd)
+    M, h, _ = _mujoco(robot, q, qd)
     x_ref, xd_ref, xdd_ref, rot_ref = _references(osc, q, g)
-    u = osc(q, qd, x_ref, xd_ref, xdd_ref, M=M, F=F)
-    u0 = osc.null_space_torque(q, qd, M, F)
+    u = osc(q, qd, x_ref, xd_ref, xdd_ref, mass_matrix=M, bias_forces=h)
+    u0 = osc.null_space_torque(q, qd, *osc.dynamics(q, qd, M, h))
     u0 = torch.zeros_like(u) if u0 is None else u0
     kin = osc.kinematics(q, qd)
     D = kin.J @ torch.linalg.inv(M)
@@ -158,7 +158,7 @@ def test_posture_torque_compensates_bias_forces_and_keeps_joint_damping(name):
     robot = _robot(name)
     osc = OperationalSpaceController(robot, null_space="posture", clip_torques=False)
     q, qd, _ = _random_states(robot, 8, seed=5)
-    M, F, _ = _mujoco(robot, q, qd)
+    M, h, _ = _mujoco(robot, q, qd)
     model = copy.copy(robot.mj_model)
     model.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_CONSTRAINT
     batch = Batch(model, q.shape[0], persistent=True)
@@ -167,18 +167,23 @@ def test_posture_torque_compensates_bias_forces_and_keeps_joint_damping(name):
     h = torch.from_numpy(batch.bind("qfrc_bias").copy())
     qdd0 = osc.kp_null * (osc.q_rest - q) - osc.kd_null * qd
     expected = (M @ qdd0.unsqueeze(-1)).squeeze(-1) + h
-    torch.testing.assert_close(osc.null_space_torque(q, qd, M, F), expected, atol=1e-9, rtol=1e-9)
+    torch.testing.assert_close(osc.null_space_torque(q, qd, *osc.dynamics(q, qd, M, h)), expected, atol=1e-9, rtol=1e-9)
+    # a per-call posture replaces q_rest
+    q_rest = q + 0.1
+    expected = (M @ (osc.kp_null * 0.1 - osc.kd_null * qd).unsqueeze(-1)).squeeze(-1) + h
+    torch.testing.assert_close(osc.null_space_torque(q, qd, *osc.dynamics(q, qd, M, h), q_rest), expected,
+                               atol=1e-9, rtol=1e-9)
 
 
 def test_torch_dynamics_path_matches_mujoco_and_is_differentiable():
-    """Without M, F the robot's torch dynamics (with joint damping) give MuJoCo's command; gradients flow."""
+    """Without mass_matrix, bias_forces the robot's torch dynamics (with joint damping) give MuJoCo's command; gradients flow."""
     robot = _robot("planar3")
     osc = OperationalSpaceController(robot, "inertia", axes=(0, 2), null_space="posture", clip_torques=False)
     q, qd, g = _random_states(robot, 8, seed=4)
-    M, F, _ = _mujoco(robot, q, qd)
+    M, h, _ = _mujoco(robot, q, qd)
     x_ref, xd_ref, xdd_ref, _ = _references(osc, q, g)
     torch.testing.assert_close(osc(q, qd, x_ref, xd_ref, xdd_ref),
-                               osc(q, qd, x_ref, xd_ref, xdd_ref, M=M, F=F), atol=1e-6, rtol=1e-6)
+                               osc(q, qd, x_ref, xd_ref, xdd_ref, mass_matrix=M, bias_forces=h), atol=1e-6, rtol=1e-6)
     # du/dx_ref = N^-1/2 (J M^-1 N^-1/2)^+ Kp S (S the row selection) on the task rows
     jac = torch.autograd.functional.jacobian(lambda x: osc(q, qd, x, xd_ref, xdd_ref), x_ref)  # [B, n, B, 3]
     jac = torch.einsum("bibj->bij", jac)
@@ -253,5 +258,10 @@ def test_bad_call_arguments_raise():
     with pytest.raises(ValueError, match="rot_ref"):
         v = torch.zeros(2, 6, dtype=DT)
         OperationalSpaceController(robot, task="pose")(q, q, x, v, v)
-    with pytest.raises(ValueError, match="M, F"):
-        OperationalSpaceController(robot)(q, q, x, x, x, M=torch.eye(3, dtype=DT).expand(2, 3, 3))
+    with pytest.raises(ValueError, match="mass_matrix, bias_forces: pass both"):
+        OperationalSpaceController(robot)(q, q, x, x, x, mass_matrix=torch.eye(7, dtype=DT).expand(2, 7, 7))
+    with pytest.raises(ValueError, match="mass_matrix, bias_forces: expected shapes"):
+        OperationalSpaceController(robot)(q, q, x, x, x, mass_matrix=torch.eye(3, dtype=DT).expand(2, 3, 3),
+                                          bias_forces=q)
+    with pytest.raises(ValueError, match="q_rest: a per-call posture"):
+        OperationalSpaceController(robot)(q, q, x, x, x, q_rest=q)

@@ -52,7 +52,8 @@ def test_computed_torque_is_mujoco_inverse_dynamics(arm7):
     # the simulator's model passed in gives the same command
     full = np.zeros((7, 7))
     mujoco.mj_fullM(arm7.mj_model, data, full)
-    u_sim = controller(q, qd, q + 0.1, qd - 0.2, qdd, mass=torch.from_numpy(full), bias=torch.from_numpy(data.qfrc_bias))
+    u_sim = controller(q, qd, q + 0.1, qd - 0.2, qdd, mass_matrix=torch.from_numpy(full),
+                     bias_forces=torch.from_numpy(data.qfrc_bias))
     torch.testing.assert_close(u_sim, u_err, atol=1e-8, rtol=0)
 
 
@@ -173,11 +174,11 @@ def test_policy_errors(planar3):
         DMPPolicy(dmp, controller, env.dt, 5, search=GaussianSearch(torch.zeros(18), 1.0), coupling_std=1.0)
     with pytest.raises(ValueError, match="search must be over P = 18"):
         DMPPolicy(dmp, controller, env.dt, 5, search=GaussianSearch(torch.zeros(5), 1.0))
-    with pytest.raises(ValueError, match="parameters must be"):
+    with pytest.raises(ValueError, match="parameter_names"):
         DMPPolicy(dmp, controller, env.dt, 5, parameters=("tau",))
     with pytest.raises(ValueError, match="dynamics must be"):
         DMPPolicy(dmp, controller, env.dt, 5, dynamics="oracle")
-    with pytest.raises(ValueError, match="theta must have shape"):
+    with pytest.raises(ValueError, match="theta: expected shape"):
         DMPPolicy(dmp, controller, env.dt, 5).unflatten(torch.zeros(3, 7))
     both = DMPPolicy(dmp, controller, env.dt, 5, parameters=("weights", "goal"))
     parts = both.unflatten(both.mean_theta())

@@ -18,9 +18,8 @@ def _gain(value, n_dofs: int, name: str) -> torch.Tensor:
 class _JointController(nn.Module):
     """Shared gains ``K_p, K_d`` ``[n_dofs]`` (buffers: they follow ``.to(dtype/device)``) and the robot.
 
-    ``model_inputs`` names the model quantities a caller may pass instead of the robot's torch model
-    (``mass`` ``M(q)`` ``[*batch, n, n]``, ``bias`` ``h(q, q')`` ``[*batch, n]``), e.g. the simulator's
-    own (``BatchedMujocoEnv(dynamics_observations=True)``), which costs nothing per step.
+    ``model_inputs`` names the model quantities a caller may pass instead of the robot's torch model (see
+    :mod:`mpskills.control`).
     """
 
     model_inputs: tuple = ()
@@ -44,13 +43,13 @@ class PDGravityController(_JointController):
 
     ``u = K_p (q_d - q) + K_d (q'_d - q') + g(q)``, ``g(q) = h(q, 0)`` the gravity torques of the robot's
     rigid-body model (``Robot.bias_forces`` at zero velocity); asymptotically stable for a constant
-    ``q_d`` with any positive gains (Takegaki & Arimoto 1981). Given ``bias`` (a model's ``h(q, q')``,
+    ``q_d`` with any positive gains (Takegaki & Arimoto 1981). Given ``bias_forces`` (a model's ``h(q, q')``,
     e.g. MuJoCo's ``qfrc_bias``), it compensates that instead: gravity plus the velocity terms.
 
     Shapes: ``q, qd, q_ref, qd_ref [*batch, n_dofs]`` -> ``u [*batch, n_dofs]`` (q's dtype and device).
     """
 
-    model_inputs = ("bias",)
+    model_inputs = ("bias_forces",)
 
     @classmethod
     def from_bandwidth(cls, robot, q, omega: float = 10.0, zeta: float = 1.0) -> "PDGravityController":
@@ -63,10 +62,10 @@ class PDGravityController(_JointController):
         inertia = robot.mass_matrix(torch.as_tensor(q, dtype=torch.float64)).diagonal(dim1=-2, dim2=-1)
         return cls(robot, omega**2 * inertia, 2 * zeta * omega * inertia)
 
-    def forward(self, q, qd, q_ref, qd_ref, qdd_ref=None, bias=None):
-        if bias is None:
-            bias = self.robot.bias_forces(q, torch.zeros_like(q))
-        return self._errors(q, qd, q_ref, qd_ref) + bias
+    def forward(self, q, qd, q_ref, qd_ref, qdd_ref=None, bias_forces=None):
+        if bias_forces is None:
+            bias_forces = self.robot.bias_forces(q, torch.zeros_like(q))
+        return self._errors(q, qd, q_ref, qd_ref) + bias_forces
 
 
 class ComputedTorqueController(_JointController):
@@ -75,19 +74,22 @@ class ComputedTorqueController(_JointController):
     ``u = M(q) (q''_d + K_p (q_d - q) + K_d (q'_d - q')) + h(q, q') + D q'`` with ``M, h`` of the robot's
     rigid-body model and ``D`` its joint damping, so the tracking error obeys
     ``e'' + K_d e' + K_p e = 0`` on the model (critically damped for ``K_d = 2 sqrt(K_p)``). Given
-    ``mass`` and ``bias`` (e.g. MuJoCo's ``M`` and ``qfrc_bias``) it uses them instead of the torch model.
+    ``mass_matrix`` and ``bias_forces`` (e.g. MuJoCo's ``M`` and ``qfrc_bias``) it uses them instead of the torch
+    model: a tool on the flange (the T-ball bat) is then part of the model.
 
     Shapes: ``q, qd, q_ref, qd_ref, qdd_ref [*batch, n_dofs]`` -> ``u [*batch, n_dofs]``.
     """
 
-    model_inputs = ("mass", "bias")
+    model_inputs = ("mass_matrix", "bias_forces")
 
     def __init__(self, robot, kp=100.0, kd=20.0):
         super().__init__(robot, kp, kd)
 
-    def forward(self, q, qd, q_ref, qd_ref, qdd_ref, mass=None, bias=None):
-        if mass is None or bias is None:
-            mass, bias = self.robot.mass_matrix_and_bias_forces(q, qd)
+    def forward(self, q, qd, q_ref, qd_ref, qdd_ref, mass_matrix=None, bias_forces=None):
+        if (mass_matrix is None) != (bias_forces is None):
+            raise ValueError("mass_matrix, bias_forces: pass both model inputs or neither")
+        if mass_matrix is None:
+            mass_matrix, bias_forces = self.robot.mass_matrix_and_bias_forces(q, qd)
         qdd = qdd_ref + self._errors(q, qd, q_ref, qd_ref)
         damping = self.robot.joint_damping.to(q) * qd
-        return (mass @ qdd.unsqueeze(-1)).squeeze(-1) + bias + damping
+        return (mass_matrix @ qdd.unsqueeze(-1)).squeeze(-1) + bias_forces + damping

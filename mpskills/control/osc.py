@@ -100,13 +100,16 @@ class OperationalSpaceController(nn.Module):
     (arm7, pose task: ~1e3 typical with ``N = M^-1``, ~1e5 with ``N = I``, from the light wrist); the default
     threshold 1e-6 damps only close to a kinematic singularity, where the command stays finite and is clipped.
     Torques are clipped to ``robot.effort_limits`` when ``clip_torques`` (the clipped command no longer meets the
-    task exactly). ``M`` and ``F`` are either passed in (e.g. bound from ``mujoco.batch``) or computed by the
-    robot's torch dynamics, and then the command is differentiable in ``q, q'`` and the references.
+    task exactly). The model ``M``, ``h`` is either passed in (``mass_matrix``, ``bias_forces``: e.g. the simulator's, see
+    :mod:`mpskills.control`) or computed by the robot's torch dynamics, and then the command is differentiable in
+    ``q, q'`` and the references.
 
     Shapes: ``q, qd`` ``[*batch, n_dofs]``; position task ``x_ref, xd_ref, xdd_ref`` ``[*batch, 3]``; pose task
-    ``x_ref`` ``[*batch, 3]``, ``rot_ref`` ``[*batch, 3, 3]``, ``xd_ref, xdd_ref`` ``[*batch, 6]``; ``M``
-    ``[*batch, n, n]``, ``F`` ``[*batch, n]``; output ``[*batch, n_dofs]`` torques.
+    ``x_ref`` ``[*batch, 3]``, ``rot_ref`` ``[*batch, 3, 3]``, ``xd_ref, xdd_ref`` ``[*batch, 6]``; ``mass_matrix``
+    ``[*batch, n, n]``, ``bias_forces`` ``[*batch, n]``; output ``[*batch, n_dofs]`` torques.
     """
+
+    model_inputs = ("mass_matrix", "bias_forces")
 
     def __init__(
         self,
@@ -225,31 +228,37 @@ class OperationalSpaceController(nn.Module):
         L = self.inverse_metric_root(q, M)
         return torch.linalg.solve_triangular(L, u.unsqueeze(-1), upper=False).squeeze(-1).square().sum(-1)
 
-    def dynamics(self, q: Tensor, qd: Tensor, M: Tensor | None = None, F: Tensor | None = None) -> tuple[Tensor, Tensor]:
-        """``M(q)`` and ``F(q, q') = -h(q, q') - D q'``, from the arguments where given, else the robot's torch dynamics.
+    def dynamics(self, q: Tensor, qd: Tensor, mass_matrix: Tensor | None = None,
+                 bias_forces: Tensor | None = None) -> tuple[Tensor, Tensor]:
+        """``M(q)`` and ``F(q, q') = -h(q, q') - D q'`` from the model inputs where given, else the robot's torch dynamics.
 
-        ``D = diag(robot.joint_damping)`` is the URDF's viscous joint damping, which MuJoCo applies as
-        ``qfrc_passive``; so the torch ``F`` equals MuJoCo's ``qfrc_passive - qfrc_bias`` of the bare arm.
+        ``mass_matrix`` ``M`` and ``bias_forces`` ``h`` (MuJoCo's ``qfrc_bias``, e.g. the observations of an env made
+        with ``dynamics_observations=True``) are taken together; ``D = diag(robot.joint_damping)`` is the URDF's viscous
+        joint damping, which MuJoCo applies as ``qfrc_passive``, so ``F`` equals MuJoCo's ``qfrc_passive - qfrc_bias``.
         """
         n = self.robot.n_dofs
-        if M is None or F is None:
-            M_model, h = self.robot.mass_matrix_and_bias_forces(q, qd)
-            M = M_model if M is None else M
-            F = -h - self.robot.joint_damping.to(qd) * qd if F is None else F
-        if M.shape != q.shape + (n,) or F.shape != q.shape:
-            raise ValueError(f"M, F: expected shapes {tuple(q.shape) + (n,)} and {tuple(q.shape)}, "
-                             f"got {tuple(M.shape)}, {tuple(F.shape)}")
-        return M.to(q), F.to(q)
+        if (mass_matrix is None) != (bias_forces is None):
+            raise ValueError("mass_matrix, bias_forces: pass both model inputs or neither")
+        if mass_matrix is None:
+            mass_matrix, bias_forces = self.robot.mass_matrix_and_bias_forces(q, qd)
+        if mass_matrix.shape != q.shape + (n,) or bias_forces.shape != q.shape:
+            raise ValueError(f"mass_matrix, bias_forces: expected shapes {tuple(q.shape) + (n,)} and {tuple(q.shape)}, "
+                             f"got {tuple(mass_matrix.shape)}, {tuple(bias_forces.shape)}")
+        F = -bias_forces.to(q) - self.robot.joint_damping.to(qd) * qd
+        return mass_matrix.to(q), F
 
-    def null_space_torque(self, q: Tensor, qd: Tensor, M: Tensor, F: Tensor) -> Tensor | None:
+    def null_space_torque(self, q: Tensor, qd: Tensor, M: Tensor, F: Tensor, q_rest: Tensor | None = None) -> Tensor | None:
         """``u0 = M q''_0 - F - D q'`` of the null-space acceleration ``q''_0``, the joint damping ``D q'`` left acting.
 
-        None without a null-space term. Shapes: ``q, qd, F`` ``[*batch, n]``, ``M`` ``[*batch, n, n]`` -> ``[*batch, n]``.
+        ``q_rest`` ``[*batch, n]`` overrides the posture's rest configuration for this call (a posture path, e.g. a
+        joint-space demonstration sampled at the current step). None without a null-space term.
+        Shapes: ``q, qd, F`` ``[*batch, n]``, ``M`` ``[*batch, n, n]`` -> ``[*batch, n]``.
         """
         if self.null_space is None:
             return None
         if self.null_space == "posture":
-            qdd0 = self.kp_null * (self.q_rest.to(q) - q) - self.kd_null * qd
+            q_rest = self.q_rest if q_rest is None else q_rest
+            qdd0 = self.kp_null * (q_rest.to(q) - q) - self.kd_null * qd
         else:
             qdd0 = self.null_space(q, qd)
         return (M @ qdd0.unsqueeze(-1)).squeeze(-1) - F - self.robot.joint_damping.to(qd) * qd
@@ -276,17 +285,21 @@ class OperationalSpaceController(nn.Module):
         xd_ref: Tensor,
         xdd_ref: Tensor,
         rot_ref: Tensor | None = None,
-        M: Tensor | None = None,
-        F: Tensor | None = None,
+        mass_matrix: Tensor | None = None,
+        bias_forces: Tensor | None = None,
+        q_rest: Tensor | None = None,
     ) -> Tensor:
         """Joint torques ``u`` tracking the reference (clipped to the effort limits if ``clip_torques``).
 
-        Shapes: see the class docstring; output ``[*batch, n_dofs]``.
+        ``mass_matrix``, ``bias_forces``: the model inputs (see :meth:`dynamics`); ``q_rest``: the posture for this
+        call (see :meth:`null_space_torque`). Shapes: see the class docstring; output ``[*batch, n_dofs]``.
         """
+        if q_rest is not None and self.null_space != "posture":
+            raise ValueError(f"q_rest: a per-call posture needs null_space='posture', got {self.null_space!r}")
         kin = self.kinematics(q, qd)
         b = self.desired_acceleration(kin, x_ref, xd_ref, xdd_ref, rot_ref) - kin.dJqd
-        M, F = self.dynamics(q, qd, M, F)
-        u = self.optimal_command(q, kin.J, b, M, F, self.null_space_torque(q, qd, M, F))
+        M, F = self.dynamics(q, qd, mass_matrix, bias_forces)
+        u = self.optimal_command(q, kin.J, b, M, F, self.null_space_torque(q, qd, M, F, q_rest))
         return self.clip(u)
 
     def clip(self, u: Tensor) -> Tensor:
