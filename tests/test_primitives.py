@@ -187,7 +187,7 @@ def test_amplitude_scaling_fallback_never_gives_nan():
     assert torch.isfinite(torch.stack(traj)).all()
     unscaled = DMP(2, 10, weights=torch.ones(2, 10), goal=torch.tensor([1.0, 0.0]), amplitude_scaling=False)
     assert torch.allclose(traj.pos[:, 1], unscaled.rollout(300, 0.005).pos[:, 1])
-    assert torch.allclose(dmp.amplitude(dmp.goal, dmp.y0), torch.tensor([1.0, 1.0]))
+    assert torch.allclose(dmp.amplitude(dmp.goal - dmp.y0), torch.tensor([1.0, 1.0]))
 
 
 def test_dtype_and_parameters_follow_the_module():

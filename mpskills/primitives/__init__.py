@@ -1,9 +1,11 @@
-"""mpskills.primitives: movement primitives (discrete and rhythmic DMPs), their basis functions and imitation."""
+"""mpskills.primitives: movement primitives (discrete and rhythmic DMPs, unit-quaternion and pose DMPs), their
+basis functions, imitation, quaternion algebra and the flat-parameter interface."""
 
 from .basis import gaussian_centres, normalised_gaussians, normalised_von_mises, von_mises_centres
 from .dmp import DMP, Trajectory, transformation_matrix, zero_order_hold
-from .imitation import check_demonstration, finite_difference, periodic_finite_difference, ridge_regression
+from .imitation import check_demonstration, finite_difference, periodic_finite_difference, ridge_regression, ridge_solve
 from .parameters import FlatParameters
+from .quaternion import quat_conjugate, quat_continuous, quat_exp, quat_log, quat_multiply, quat_normalise
 from .rhythmic import RhythmicDMP
 
 __all__ = [
@@ -17,7 +19,14 @@ __all__ = [
     "normalised_gaussians",
     "normalised_von_mises",
     "periodic_finite_difference",
+    "quat_conjugate",
+    "quat_continuous",
+    "quat_exp",
+    "quat_log",
+    "quat_multiply",
+    "quat_normalise",
     "ridge_regression",
+    "ridge_solve",
     "transformation_matrix",
     "von_mises_centres",
     "zero_order_hold",

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import warnings
 from collections import OrderedDict
 from typing import NamedTuple
 
@@ -9,7 +10,7 @@ import torch
 from torch import nn
 
 from .basis import gaussian_centres, normalised_gaussians
-from .imitation import check_demonstration, check_derivative, finite_difference, ridge_regression
+from .imitation import check_demonstration, check_derivative, finite_difference, ridge_solve
 from .parameters import FlatParameters, _copy_into
 
 
@@ -87,7 +88,163 @@ def _block_transition(A: torch.Tensor, dt_over_tau: torch.Tensor, n: int) -> tor
     return torch.cat([powers.permute(1, 0, 2), response.permute(2, 0, 1)], dim=-1)
 
 
-class DMP(FlatParameters, nn.Module):
+
+def _check_count(value, name: str) -> int:
+    """A positive integer (`3` or `3.0`, not `2.5`), else a ValueError naming `name`."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or int(value) != value or value < 1:
+        raise ValueError(f"{name}: expected a positive integer, got {value!r}")
+    return int(value)
+
+
+def _factory(dtype, device, *values) -> dict:
+    """dtype and device of a new module: the given ones, else those of the first tensor among `values`."""
+    given = next((v for v in values if isinstance(v, torch.Tensor)), None)
+    dtype = dtype or (given.dtype if given is not None and given.is_floating_point() else torch.get_default_dtype())
+    device = torch.device(device) if device is not None else (given.device if given is not None else None)
+    return dict(dtype=dtype, device=device)
+
+
+class _DiscretePrimitive(FlatParameters, nn.Module):
+    """What the discrete primitives (`DMP`, `QuaternionDMP`) share: the gains `alpha_z, beta_z`, the canonical
+    system `tau x' = -alpha_x x` and its kernels, the temporal scale `tau`, the checks of their inputs, the
+    forcing features, the amplitude rule and the ridge fit of the forcing weights.
+
+    Amplitude scaling multiplies the forcing of axis `i` by its span `s_i` (`g - y0` for a DMP,
+    `2 log(g * conj(q0))` for a quaternion DMP). An imitated primitive scales only the axes whose span is at
+    least `min_relative_amplitude` (0.1) times the demonstration's range along that axis (max - min over time):
+    dividing the forcing target by a span much smaller than the movement itself (a loop, a stroke that
+    returns) gives huge weights that a new goal then multiplies into a huge movement. The other axes are
+    left unscaled (factor 1, with one warning), so such a demonstration generalises to a new goal by its
+    attractor alone. The choice is the boolean buffer `amplitude_scaled [*batch, n_axes]`; an axis whose span
+    is at most `min_amplitude` (1e-8) is never scaled.
+    """
+
+    min_amplitude = 1e-8
+    min_relative_amplitude = 0.1
+
+    def __init__(self, n_axes: int, n_basis: int, *, tau, alpha_z, beta_z, alpha_x, amplitude_scaling, factory):
+        super().__init__()
+        self.n_basis = _check_count(n_basis, "n_basis")
+        self.alpha_z = float(alpha_z)
+        self.beta_z = float(beta_z) if beta_z is not None else self.alpha_z / 4
+        self.alpha_x = float(alpha_x) if alpha_x is not None else self.alpha_z / 3
+        self.amplitude_scaling = bool(amplitude_scaling)
+        centres, widths = self._kernel_parameters(factory)
+        self.register_buffer("centres", centres, persistent=False)
+        self.register_buffer("widths", widths, persistent=False)
+        self.register_buffer("_tau", self._check_tau(tau, factory).detach())
+        self.register_buffer("amplitude_scaled", torch.full((n_axes,), self.amplitude_scaling, device=factory["device"]))
+
+    # ------------------------------------------------------------------ parameters and checks
+    @property
+    def tau(self) -> torch.Tensor:
+        """Temporal scale `tau` (a 0-dim tensor); assign a positive number or 0-dim tensor to change it."""
+        return self._tau
+
+    @tau.setter
+    def tau(self, value) -> None:
+        self._tau = self._check_tau(value, dict(dtype=self._tau.dtype, device=self._tau.device)).detach()
+
+    @staticmethod
+    def _check_param(value, name: str, trailing: tuple, factory: dict) -> torch.Tensor:
+        if value is None:
+            return torch.zeros(trailing, **factory)
+        value = _check_shape(torch.as_tensor(value).detach().to(**factory), name, trailing)
+        if not bool(torch.isfinite(value).all()):
+            raise ValueError(f"{name}: expected finite values, got NaN or inf")
+        return value.clone()
+
+    @staticmethod
+    def _check_tau(tau, factory: dict) -> torch.Tensor:
+        tau = torch.as_tensor(tau, **factory)
+        if tau.dim() != 0 or not bool(tau > 0) or not bool(torch.isfinite(tau)):
+            raise ValueError(f"tau: expected a positive finite scalar, got {tau!r}")
+        return tau
+
+    def _check_override(self, value, name: str, trailing: tuple) -> torch.Tensor:
+        like = self._parameter_like()
+        value = _check_shape(torch.as_tensor(value, dtype=like.dtype, device=like.device), name, trailing)
+        if not bool(torch.isfinite(value.detach()).all()):
+            raise ValueError(f"{name}: expected finite values, got NaN or inf")
+        return value
+
+    @staticmethod
+    def _check_steps(n_steps, dt) -> tuple[int, float]:
+        n_steps = _check_count(n_steps, "n_steps")
+        if not 0 < float(dt) < float("inf"):
+            raise ValueError(f"dt: expected a positive finite time step, got {dt!r}")
+        return n_steps, float(dt)
+
+    # ------------------------------------------------------------------ canonical system and forcing term
+    def phase(self, t: torch.Tensor, tau=None) -> torch.Tensor:
+        """Canonical system `tau x' = -alpha_x x`, `x(0) = 1`, solved exactly: `x(t) = exp(-alpha_x t / tau)`."""
+        tau = self._tau if tau is None else tau
+        return torch.exp(-self.alpha_x * t / tau)
+
+    def _kernel_parameters(self, factory: dict) -> tuple[torch.Tensor, torch.Tensor]:
+        return gaussian_centres(self.n_basis, self.alpha_x, **factory)
+
+    def _features_at(self, t: torch.Tensor, tau: torch.Tensor) -> torch.Tensor:
+        """`psi(x(t)) / sum psi(x(t)) * x(t)` at the times `t [T]` -> `[T, n_basis]`."""
+        x = self.phase(t, tau)
+        return normalised_gaussians(x, self.centres.to(x.dtype), self.widths.to(x.dtype)) * x[..., None]
+
+    def forcing_features(self, n_steps: int, dt: float, tau=None) -> torch.Tensor:
+        """Features multiplying the weights in the forcing term of each rollout step (before amplitude scaling).
+
+        `phi_k = psi(x_k) / sum_i psi_i(x_k) * x_k` at the step's midpoint phase `x_k = x(t_k + dt / 2)`, so that
+        the forcing of step k is `f_k = phi_k^T w * s` (`s` the amplitude factor): a rollout with weights `w + dw`
+        equals one with weights `w` and coupling `C_k = phi_k^T dw * s`.
+
+        Returns `[T, n_basis]` in the parameters' dtype and device.
+        """
+        n_steps, dt = self._check_steps(n_steps, dt)
+        tau = self._resolve_tau(tau)
+        t = self._sample_times(n_steps, dt, tau.dtype) + dt / 2
+        return self._features_at(t, tau).to(self._parameter_like().dtype)
+
+    def amplitude(self, span: torch.Tensor) -> torch.Tensor:
+        """Amplitude factor of the forcing term per axis: the span `s` where `amplitude_scaled` and `|s| >
+        min_amplitude`, else 1. Shapes: `span [*batch, n_axes]` -> `[*batch, n_axes]`."""
+        scaled = self.amplitude_scaled & (span.abs() > self.min_amplitude)
+        return torch.where(scaled, span, torch.ones_like(span))
+
+    def _resolve_tau(self, tau) -> torch.Tensor:
+        if tau is None:
+            tau = self._tau
+        elif not isinstance(tau, torch.Tensor) or not tau.requires_grad:
+            tau = self._check_tau(tau, dict(dtype=self._tau.dtype, device=self._tau.device))
+        elif tau.dim() != 0 or not bool(tau.detach() > 0):
+            raise ValueError(f"tau: expected a positive finite scalar, got {tau!r}")
+        return tau.to(_work_dtype(self._tau.device, self._tau.dtype))
+
+    def _sample_times(self, n_steps: int, dt: float, dtype) -> torch.Tensor:
+        return torch.arange(n_steps, dtype=dtype, device=self._tau.device) * dt
+
+    # ------------------------------------------------------------------ imitation
+    def _fit_forcing(self, projected: torch.Tensor, features: torch.Tensor, span: torch.Tensor,
+                     extent: torch.Tensor, ridge: float) -> None:
+        """Set the weights to the ridge least-squares fit of the forcing target along the demonstrations.
+
+        `projected = X^T f_target [*batch, n_basis, n_axes]`, the forcing target projected on the features
+        `X [T, n_basis]` at the sample times; it is divided by the amplitude factor (decided here from the
+        span and the demonstrations' extent `[*batch, n_axes]`, see the class docstring) and solved with one
+        Cholesky factorisation of `X^T X + ridge I` for all demonstrations and axes.
+        """
+        if self.amplitude_scaling:
+            scaled = (span.abs() >= self.min_relative_amplitude * extent) & (span.abs() > self.min_amplitude)
+            if not bool(scaled.all()):
+                warnings.warn(
+                    f"{int((~scaled).sum())} of {scaled.numel()} demonstrated axes have a span |goal - start| below "
+                    f"{self.min_relative_amplitude} x their range (or {self.min_amplitude}): their forcing is not "
+                    "amplitude-scaled", 
+                    stacklevel=4)
+            self.amplitude_scaled = scaled
+        projected = projected / self.amplitude(span)[..., None, :]
+        self.weights = nn.Parameter(ridge_solve(features, projected, ridge).transpose(-1, -2).contiguous())
+
+
+class DMP(_DiscretePrimitive):
     """Discrete dynamic movement primitive for `n_dofs` DoFs and any leading batch shape.
 
     Per DoF (Ijspeert, Nakanishi & Schaal; Peters & Schaal, ICONIP 2007, Sect. 2.1):
@@ -104,23 +261,22 @@ class DMP(FlatParameters, nn.Module):
     continuous ODE), and the 2x2 linear system is integrated exactly (`zero_order_hold`). `vel[k] = z_k / tau`
     and `acc[k] = (alpha_z (beta_z (g - y_k) - z_k) + f_k + C_k) / tau^2` is the acceleration at the start of
     step k. Without coupling, the rollout is affine in `(w (g - y0), g, y0, yd0)`, so it is one matrix product
-    with a cached trajectory basis; with coupling it steps the same discrete system (`_block_transition`: 64 steps
-    unrolled into one matrix product at a time, the state carried from block to block).
+    with a cached trajectory basis (`method="basis"`); otherwise it steps the same discrete system
+    (`method="zoh"`: `_block_transition`, 64 steps unrolled into one matrix product at a time, the state
+    carried from block to block).
 
-    Amplitude scaling (`amplitude_scaling=True`, the default) multiplies the forcing by `g - y0`; in a DoF where
-    `|g - y0| <= min_amplitude` the forcing is left unscaled (factor 1) instead, both when imitating and when
-    rolling out, so `g == y0` never produces NaN or infinite weights.
+    Amplitude scaling (`amplitude_scaling=True`, the default) multiplies the forcing by `g - y0`, per DoF, with
+    the imitation rule of `_DiscretePrimitive` for demonstrations whose goal lies close to their start.
 
     Parameters (`nn.Parameter`): `weights [*batch, n_dofs, n_basis]`, `goal [*batch, n_dofs]`,
     `y0 [*batch, n_dofs]`; buffers: `yd0 [*batch, n_dofs]` (initial velocity), `tau []` (temporal scale, the
-    movement's duration for an imitated DMP). The batch shapes of the four broadcast together.
+    movement's duration for an imitated DMP), `amplitude_scaled [*batch, n_dofs]`. Their batch shapes broadcast.
 
     Flat parameters (`FlatParameters`): `parameter_names` from `("weights", "goal")` (default `("weights",)`),
     `theta = (weights row-major [n_dofs * n_basis], goal [n_dofs])`; `unflatten(theta [*batch, P])` gives
     `{"weights": [*batch, n_dofs, n_basis], "goal": [*batch, n_dofs]}` for `rollout`.
     """
 
-    min_amplitude = 1e-8
     _parameter_choices = ("weights", "goal")
 
     def __init__(
@@ -140,26 +296,14 @@ class DMP(FlatParameters, nn.Module):
         dtype: torch.dtype | None = None,
         device=None,
     ):
-        super().__init__()
-        if int(n_dofs) != n_dofs or n_dofs < 1:
-            raise ValueError(f"n_dofs: expected a positive integer, got {n_dofs!r}")
-        self.n_dofs, self.n_basis = int(n_dofs), int(n_basis)
-        given = next((v for v in (weights, goal, y0, yd0) if isinstance(v, torch.Tensor)), None)
-        dtype = dtype or (given.dtype if given is not None and given.is_floating_point() else torch.get_default_dtype())
-        device = torch.device(device) if device is not None else (given.device if given is not None else None)
-        factory = dict(dtype=dtype, device=device)
-        self.alpha_z = float(alpha_z)
-        self.beta_z = float(beta_z) if beta_z is not None else self.alpha_z / 4
-        self.alpha_x = float(alpha_x) if alpha_x is not None else self.alpha_z / 3
-        self.amplitude_scaling = bool(amplitude_scaling)
-        centres, widths = self._kernel_parameters(factory)
-        self.register_buffer("centres", centres, persistent=False)
-        self.register_buffer("widths", widths, persistent=False)
+        self.n_dofs = _check_count(n_dofs, "n_dofs")
+        factory = _factory(dtype, device, weights, goal, y0, yd0)
+        super().__init__(self.n_dofs, n_basis, tau=tau, alpha_z=alpha_z, beta_z=beta_z, alpha_x=alpha_x,
+                         amplitude_scaling=amplitude_scaling, factory=factory)
         self.weights = nn.Parameter(self._check_param(weights, "weights", (self.n_dofs, self.n_basis), factory))
         self.goal = nn.Parameter(self._check_param(goal, "goal", (self.n_dofs,), factory))
         self.y0 = nn.Parameter(self._check_param(y0, "y0", (self.n_dofs,), factory))
         self.register_buffer("yd0", self._check_param(yd0, "yd0", (self.n_dofs,), factory))
-        self.register_buffer("_tau", self._check_tau(tau, factory).detach())
         self._basis_cache: OrderedDict = OrderedDict()
 
     def extra_repr(self) -> str:
@@ -167,20 +311,11 @@ class DMP(FlatParameters, nn.Module):
                 f"tau={float(self._tau):.4g}, alpha_z={self.alpha_z:g}, beta_z={self.beta_z:g}, "
                 f"alpha_x={self.alpha_x:g}, amplitude_scaling={self.amplitude_scaling}")
 
-    # ------------------------------------------------------------------ parameters and checks
-    @property
-    def tau(self) -> torch.Tensor:
-        """Temporal scale `tau` (a 0-dim tensor); assign a positive number or 0-dim tensor to change it."""
-        return self._tau
-
-    @tau.setter
-    def tau(self, value) -> None:
-        self._tau = self._check_tau(value, dict(dtype=self._tau.dtype, device=self._tau.device)).detach()
-
     @property
     def batch_shape(self) -> torch.Size:
-        """Broadcast batch shape of `weights`, `goal`, `y0` and `yd0`."""
-        return torch.broadcast_shapes(self.weights.shape[:-2], self.goal.shape[:-1], self.y0.shape[:-1], self.yd0.shape[:-1])
+        """Broadcast batch shape of `weights`, `goal`, `y0`, `yd0` and `amplitude_scaled`."""
+        return torch.broadcast_shapes(self.weights.shape[:-2], self.goal.shape[:-1], self.y0.shape[:-1],
+                                      self.yd0.shape[:-1], self.amplitude_scaled.shape[:-1])
 
     # flat parameters: the blocks of theta are the module's own parameters
     def _block_shape(self, name: str) -> tuple:
@@ -195,88 +330,12 @@ class DMP(FlatParameters, nn.Module):
     def _block_overrides(self, name: str, value: torch.Tensor) -> dict:
         return {name: value}
 
-    @staticmethod
-    def _check_param(value, name: str, trailing: tuple, factory: dict) -> torch.Tensor:
-        if value is None:
-            return torch.zeros(trailing, **factory)
-        value = _check_shape(torch.as_tensor(value).detach().to(**factory), name, trailing)
-        if not bool(torch.isfinite(value).all()):
-            raise ValueError(f"{name}: expected finite values, got NaN or inf")
-        return value.clone()
-
-    @staticmethod
-    def _check_tau(tau, factory: dict) -> torch.Tensor:
-        tau = torch.as_tensor(tau, **factory)
-        if tau.dim() != 0 or not bool(tau > 0) or not bool(torch.isfinite(tau)):
-            raise ValueError(f"tau: expected a positive finite scalar, got {tau!r}")
-        return tau
-
-    def _check_override(self, value, name: str, trailing: tuple) -> torch.Tensor:
-        return _check_shape(torch.as_tensor(value, dtype=self.weights.dtype, device=self.weights.device), name, trailing)
-
-    @staticmethod
-    def _check_steps(n_steps, dt) -> tuple[int, float]:
-        if int(n_steps) != n_steps or n_steps < 1:
-            raise ValueError(f"n_steps: expected a positive integer, got {n_steps!r}")
-        if not float(dt) > 0:
-            raise ValueError(f"dt: expected a positive time step, got {dt!r}")
-        return int(n_steps), float(dt)
-
-    # ------------------------------------------------------------------ forcing term
-    def phase(self, t: torch.Tensor, tau=None) -> torch.Tensor:
-        """Canonical system `tau x' = -alpha_x x`, `x(0) = 1`, solved exactly: `x(t) = exp(-alpha_x t / tau)`."""
-        tau = self._tau if tau is None else tau
-        return torch.exp(-self.alpha_x * t / tau)
-
     def _basis_settings(self) -> tuple:
-        """Constants the trajectory basis depends on besides (n_steps, dt, tau): part of its cache key."""
-        return (self.alpha_z, self.beta_z, self.alpha_x)
-
-    def _kernel_parameters(self, factory: dict) -> tuple[torch.Tensor, torch.Tensor]:
-        return gaussian_centres(self.n_basis, self.alpha_x, **factory)
-
-    def _features_at(self, t: torch.Tensor, tau: torch.Tensor) -> torch.Tensor:
-        """`psi(x(t)) / sum psi(x(t)) * x(t)` at the times `t [T]` -> `[T, n_basis]`."""
-        x = self.phase(t, tau)
-        return normalised_gaussians(x, self.centres.to(x.dtype), self.widths.to(x.dtype)) * x[..., None]
-
-    def forcing_features(self, n_steps: int, dt: float, tau=None) -> torch.Tensor:
-        """Features multiplying the weights in the forcing term of each rollout step (before amplitude scaling).
-
-        `phi_k = psi(x_k) / sum_i psi_i(x_k) * x_k` at the step's midpoint phase `x_k = x(t_k + dt / 2)`, so that
-        the forcing of step k is `f_k = phi_k^T w * (g - y0)`: a rollout with weights `w + dw` equals one with
-        weights `w` and coupling `C_k = phi_k^T dw * (g - y0)`.
-
-        Returns `[T, n_basis]` in the parameters' dtype and device.
-        """
-        n_steps, dt = self._check_steps(n_steps, dt)
-        tau = self._resolve_tau(tau)
-        t = self._sample_times(n_steps, dt, tau.dtype) + dt / 2
-        return self._features_at(t, tau).to(self.weights.dtype)
-
-    def amplitude(self, goal: torch.Tensor, y0: torch.Tensor) -> torch.Tensor:
-        """Amplitude factor of the forcing term: `g - y0`, or 1 where `|g - y0| <= min_amplitude` or scaling is off.
-
-        Shapes: `goal, y0 [*batch, n_dofs]` -> `[*batch, n_dofs]`.
-        """
-        if not self.amplitude_scaling:
-            return torch.ones_like(goal + y0)
-        scale = goal - y0
-        return torch.where(scale.abs() > self.min_amplitude, scale, torch.ones_like(scale))
+        """Constants the trajectory basis depends on besides (n_steps, dt, tau): part of its cache key, the
+        kernels' values included (assigning `dmp.widths` or changing it in place rebuilds the basis)."""
+        return (self.alpha_z, self.beta_z, self.alpha_x, tuple(self.centres.tolist()), tuple(self.widths.tolist()))
 
     # ------------------------------------------------------------------ rollout
-    def _resolve_tau(self, tau) -> torch.Tensor:
-        if tau is None:
-            tau = self._tau
-        elif not isinstance(tau, torch.Tensor) or not tau.requires_grad:
-            tau = self._check_tau(tau, dict(dtype=self._tau.dtype, device=self._tau.device))
-        elif tau.dim() != 0 or not bool(tau.detach() > 0):
-            raise ValueError(f"tau: expected a positive finite scalar, got {tau!r}")
-        return tau.to(_work_dtype(self._tau.device, self._tau.dtype))
-
-    def _sample_times(self, n_steps: int, dt: float, dtype) -> torch.Tensor:
-        return torch.arange(n_steps, dtype=dtype, device=self.weights.device) * dt
-
     def trajectory_basis(self, n_steps: int, dt: float, tau=None) -> torch.Tensor:
         """Trajectory basis `Q`: every rollout without coupling is `Q @ (w (g - y0), g, y0, yd0)` per DoF.
 
@@ -331,13 +390,16 @@ class DMP(FlatParameters, nn.Module):
         weights=None,
         coupling=None,
         yd0=None,
+        *,
+        method: str | None = None,
     ) -> Trajectory:
         """Roll the DMP out for `n_steps` samples `t_k = k dt`; overrides broadcast against the batch.
 
-        Without `coupling`: one matrix product with `trajectory_basis`. With `coupling C [*batch, T, n_dofs]`
-        (an additive acceleration-level input of the transformation system, held over each step): exact
-        zero-order-hold stepping of the same discrete system. Both are differentiable w.r.t. weights, goal,
-        y0 and a `tau` tensor that requires grad.
+        `method="basis"`: one matrix product with `trajectory_basis` (no coupling allowed); `method="zoh"`:
+        exact zero-order-hold stepping of the same discrete system, with the coupling
+        `C [*batch, T, n_dofs]` (an additive acceleration-level input of the transformation system, held over
+        each step; zero if not given). The default picks `"basis"` without coupling and `"zoh"` with it. Both
+        are differentiable w.r.t. weights, goal, y0 and a `tau` tensor that requires grad.
 
         Shapes: `goal, y0, yd0 [*batch, n_dofs]`, `weights [*batch, n_dofs, n_basis]`, `tau []`
         -> `Trajectory` of `[*batch, T, n_dofs]` tensors. Memory is time-major (`[T, *batch, n_dofs]` strides,
@@ -345,16 +407,18 @@ class DMP(FlatParameters, nn.Module):
         episode-major memory.
         """
         n_steps, dt = self._check_steps(n_steps, dt)
+        method = _rollout_method(method, coupling)
         d = self.n_dofs
         w = self.weights if weights is None else self._check_override(weights, "weights", (d, self.n_basis))
         g = self.goal if goal is None else self._check_override(goal, "goal", (d,))
         start = self.y0 if y0 is None else self._check_override(y0, "y0", (d,))
         v0 = self.yd0 if yd0 is None else self._check_override(yd0, "yd0", (d,))
         tau = self._resolve_tau(tau)
-        effective = w * self.amplitude(g, start)[..., None]
-        if coupling is None:
+        effective = w * self.amplitude(g - start)[..., None]
+        if method == "basis":
             return self._rollout_basis(n_steps, dt, tau, effective, g, start, v0)
-        coupling = self._check_override(coupling, "coupling", (n_steps, d))
+        coupling = torch.zeros((), dtype=w.dtype, device=w.device).expand(n_steps, d) if coupling is None else \
+            self._check_override(coupling, "coupling", (n_steps, d))
         return self._rollout_steps(n_steps, dt, tau, effective, g, start, v0, coupling)
 
     def _rollout_basis(self, n_steps, dt, tau, effective, g, start, v0) -> Trajectory:
@@ -396,6 +460,18 @@ class DMP(FlatParameters, nn.Module):
         return Trajectory(*_kinematics(A, tau, y, z, inputs.view(n_steps, *shape).movedim(0, -2)))
 
     # ------------------------------------------------------------------ imitation
+    _derivative = staticmethod(finite_difference)  # velocity estimate of a sampled demonstration
+
+    @staticmethod
+    def _demonstration_tau(n_steps: int, dt: float) -> float:
+        """Temporal scale of a demonstration of `n_steps` samples: its duration `(T - 1) dt`."""
+        return (n_steps - 1) * dt
+
+    @staticmethod
+    def _demonstration_goal(demo: torch.Tensor) -> torch.Tensor:
+        """Goal of a demonstration `[*batch, T, n_dofs]`: its last sample."""
+        return demo[..., -1, :]
+
     @classmethod
     def from_demonstration(
         cls,
@@ -415,31 +491,66 @@ class DMP(FlatParameters, nn.Module):
         `f_target(t_k) = tau^2 y''_k - alpha_z (beta_z (g - y_k) - tau y'_k)` with `g = y_{T-1}`, `y0 = y_0`,
         `yd0 = y'_0`, `tau = (T - 1) dt` unless given; the weights minimise
         `sum_k (phi(t_k)^T w (g - y0) - f_target(t_k))^2 + ridge ||w||^2` (Ijspeert et al. 2013, Sect. 2.1.4).
-        Velocities and accelerations default to second-order finite differences of `demo`.
+        Velocities and accelerations default to second-order finite differences of `demo`; the target is then a
+        linear map of the demonstration, `f_target = L y - alpha_z beta_z g`, and its projection on the
+        features `X^T f_target = (L^T X)^T y - ...` is one matrix product with the demonstrations (the adjoint
+        `L^T X` is built once per call by autograd), so the demonstrations are read once.
 
         Shapes: `demo, vel, acc [*batch, T, n_dofs]` (or a sequence of `[T, n_dofs]`) -> a DMP with
         `weights [*batch, n_dofs, n_basis]`. Extra keyword arguments go to the constructor.
         """
-        demo = check_demonstration(demo, "demo")
+        demo = check_demonstration(demo, "demo", finite=False)
+        low, high = torch.aminmax(demo, dim=-2)  # the range of every DoF, and a finiteness check in one pass
+        if not bool(torch.isfinite(high - low).all()):
+            check_demonstration(demo, "demo")  # raises, naming the batch index
         n_steps, dt = cls._check_steps(demo.shape[-2], dt)
-        vel = finite_difference(demo, dt) if vel is None else check_derivative(vel, demo, "vel")
-        acc = finite_difference(vel, dt) if acc is None else check_derivative(acc, demo, "acc")
-        tau = (n_steps - 1) * dt if tau is None else tau
-        dmp = cls(demo.shape[-1], n_basis, goal=demo[..., -1, :], y0=demo[..., 0, :], yd0=vel[..., 0, :], tau=tau,
+        tau = cls._demonstration_tau(n_steps, dt) if tau is None else tau
+        dmp = cls(demo.shape[-1], n_basis, goal=cls._demonstration_goal(demo), y0=demo[..., 0, :], tau=tau,
                   dtype=demo.dtype, device=demo.device, **kwargs)
-        dmp._fit_forcing(demo, vel, acc, dt, ridge)
+        dmp._imitate(demo, vel, acc, dt, ridge, high - low)
         return dmp
 
-    def _fit_forcing(self, pos: torch.Tensor, vel: torch.Tensor, acc: torch.Tensor, dt: float, ridge: float) -> None:
-        """Set the weights to the ridge least-squares fit of the forcing target along a demonstration.
-
-        `f_target(t_k) = tau^2 y''_k - alpha_z (beta_z (g - y_k) - tau y'_k)`, divided by the amplitude factor,
-        regressed on the features `phi(t_k)` at the sample times, one Cholesky solve for all demos and DoFs.
-        """
+    def _imitate(self, pos: torch.Tensor, vel, acc, dt: float, ridge: float, extent: torch.Tensor) -> None:
+        """Set `yd0` and the weights from demonstrations `pos [*batch, T, n_dofs]` with ranges
+        `extent [*batch, n_dofs]` (see `from_demonstration`)."""
         work = _work_dtype(pos.device, pos.dtype)
-        tau = self.tau
-        g = self.goal.detach()
-        target = tau**2 * acc - self.alpha_z * (self.beta_z * (g[..., None, :] - pos) - tau * vel)
-        target = target / self.amplitude(g, self.y0.detach())[..., None, :]
-        features = self._features_at(self._sample_times(pos.shape[-2], dt, work), tau.to(work))
-        self.weights = nn.Parameter(ridge_regression(features, target, ridge))
+        tau, n_steps = self.tau.to(work), pos.shape[-2]
+        g, y0 = self.goal.detach(), self.y0.detach()
+        features = self._features_at(self._sample_times(n_steps, dt, work), tau)  # X: [T, n_basis]
+        ab = self.alpha_z * self.beta_z
+        if vel is None and acc is None:
+            adjoint = self._target_adjoint(features, dt, tau).to(pos.dtype)  # [T, n_basis + 1]
+            out = adjoint.T @ pos  # (X^T L y, y'_0): [*batch, n_basis + 1, n_dofs]
+            projected = out[..., :-1, :] - ab * features.sum(0).to(pos.dtype)[:, None] * g[..., None, :]
+            yd0 = out[..., -1, :]
+        else:
+            vel = self._derivative(pos, dt) if vel is None else check_derivative(vel, pos, "vel")
+            acc = self._derivative(vel, dt) if acc is None else check_derivative(acc, pos, "acc")
+            target = tau.to(pos.dtype) ** 2 * acc - self.alpha_z * (self.beta_z * (g[..., None, :] - pos) - tau.to(pos.dtype) * vel)
+            projected = features.T.to(pos.dtype) @ target
+            yd0 = vel[..., 0, :]
+        self.yd0 = yd0.clone()
+        self._fit_forcing(projected, features, g - y0, extent, ridge)
+
+    def _target_adjoint(self, features: torch.Tensor, dt: float, tau: torch.Tensor) -> torch.Tensor:
+        """`[L^T X, D^T e_0] [T, n_basis + 1]`: the adjoints of the forcing target's linear part
+        `L y = tau^2 D D y + alpha_z tau D y + alpha_z beta_z y` applied to the features `X`, and of the first
+        velocity sample `(D y)_0` (`D` the finite-difference derivative), by one backward pass."""
+        with torch.inference_mode(False), torch.enable_grad():
+            y = torch.zeros(features.shape[0], features.shape[1] + 1, dtype=features.dtype, device=features.device,
+                            requires_grad=True)
+            vel = self._derivative(y, dt)
+            linear = tau**2 * self._derivative(vel, dt) + self.alpha_z * tau * vel + self.alpha_z * self.beta_z * y
+            (adjoint,) = torch.autograd.grad((linear[:, :-1] * features).sum() + vel[0, -1], y)
+        return adjoint
+
+
+def _rollout_method(method, coupling) -> str:
+    """The rollout path: `method` if given (`"basis"` refuses a coupling term), else basis without coupling."""
+    if method is None:
+        return "basis" if coupling is None else "zoh"
+    if method not in ("basis", "zoh"):
+        raise ValueError(f"method: expected 'basis', 'zoh' or None (automatic), got {method!r}")
+    if method == "basis" and coupling is not None:
+        raise ValueError("method: 'basis' rolls out without coupling; use method='zoh' (or None) with a coupling term")
+    return method

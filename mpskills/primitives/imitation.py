@@ -8,12 +8,13 @@ from collections.abc import Sequence
 import torch
 
 
-def check_demonstration(demo, name: str = "demo", *, n_dofs: int | None = None) -> torch.Tensor:
+def check_demonstration(demo, name: str = "demo", *, n_dofs: int | None = None, finite: bool = True) -> torch.Tensor:
     """Validate one or many demonstrations and return them as one floating tensor `[*batch, T, n_dofs]`.
 
     A sequence of equally shaped `[T, n_dofs]` tensors is stacked along a new leading batch dimension.
     Raises `ValueError` naming `name` (and the offending batch index) for a wrong number of dimensions,
-    fewer than 3 samples, a DoF count other than `n_dofs`, or NaN/inf values.
+    fewer than 3 samples, a DoF count other than `n_dofs`, or NaN/inf values (unless `finite=False`, for a
+    caller that checks finiteness on a reduction it computes anyway and calls this again to name the index).
     """
     if isinstance(demo, Sequence) and not isinstance(demo, torch.Tensor):
         demo = [torch.as_tensor(d) for d in demo]
@@ -34,6 +35,8 @@ def check_demonstration(demo, name: str = "demo", *, n_dofs: int | None = None) 
         raise ValueError(f"{name}: expected at least 3 samples along T (dim -2), got {demo.shape[-2]}")
     if n_dofs is not None and demo.shape[-1] != n_dofs:
         raise ValueError(f"{name}: expected {n_dofs} DoFs in the last dimension, got shape {tuple(demo.shape)}")
+    if not finite:
+        return demo
     finite = torch.isfinite(demo).flatten(-2).all(-1)
     if not bool(finite.all()):
         index = tuple(int(i) for i in torch.nonzero(~finite)[0])
@@ -60,11 +63,21 @@ def finite_difference(y: torch.Tensor, dt: float) -> torch.Tensor:
 
 def ridge_regression(features: torch.Tensor, targets: torch.Tensor, ridge: float) -> torch.Tensor:
     """Weights minimising `||X w - f||^2 + lambda ||w||^2` for a design matrix shared by all demonstrations
-    and DoFs, in one solve: `w = (X^T X + lambda I)^-1 X^T f` (Cholesky of the Gram matrix, in the precision
-    of `features`; `X^T f` as one matrix product over all demonstrations and DoFs in the targets' precision).
+    and DoFs, in one solve: `w = (X^T X + lambda I)^-1 X^T f` (`X^T f` as one matrix product over all
+    demonstrations and DoFs in the targets' precision, then `ridge_solve`).
 
     Shapes: `features X [T, n_basis]`, `targets f [*batch, T, n_dofs]` -> weights `[*batch, n_dofs, n_basis]`,
     in the targets' dtype.
+    """
+    return ridge_solve(features, features.T.to(targets.dtype) @ targets, ridge).transpose(-1, -2)
+
+
+def ridge_solve(features: torch.Tensor, projected: torch.Tensor, ridge: float) -> torch.Tensor:
+    """`(X^T X + lambda I)^-1 b` for projected targets `b = X^T f`, one Cholesky factorisation of the Gram
+    matrix (in the precision of `features`) shared by all right-hand sides.
+
+    Shapes: `features X [T, n_basis]`, `projected b [*batch, n_basis, n]` -> `[*batch, n_basis, n]` in the dtype
+    of `projected`.
     """
     if not ridge >= 0:
         raise ValueError(f"ridge: expected a non-negative number, got {ridge!r}")
@@ -73,10 +86,10 @@ def ridge_regression(features: torch.Tensor, targets: torch.Tensor, ridge: float
     factor, info = torch.linalg.cholesky_ex(gram)
     if int(info) != 0:
         raise ValueError(f"ridge: the normal equations X^T X + ridge I are singular for ridge={ridge!r}; use ridge > 0")
-    batch, (n_steps, n_dofs) = targets.shape[:-2], targets.shape[-2:]
-    rhs = features.T.to(targets.dtype) @ targets.movedim(-2, 0).reshape(n_steps, -1)  # X^T f: [n_basis, batch * dofs]
-    weights = torch.cholesky_solve(rhs.to(gram.dtype), factor).to(targets.dtype)
-    return weights.view(-1, *batch, n_dofs).movedim(0, -1)
+    batch, (n_basis, n) = projected.shape[:-2], projected.shape[-2:]
+    rhs = projected.movedim(-2, 0).reshape(n_basis, -1)  # [n_basis, batch * n]
+    solution = torch.cholesky_solve(rhs.to(gram.dtype), factor).to(projected.dtype)
+    return solution.view(n_basis, *batch, n).movedim(0, -2)
 
 
 def periodic_finite_difference(y: torch.Tensor, dt: float) -> torch.Tensor:

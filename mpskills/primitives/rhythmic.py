@@ -9,7 +9,7 @@ import torch
 
 from .basis import normalised_von_mises, von_mises_centres
 from .dmp import DMP
-from .imitation import check_demonstration, check_derivative, periodic_finite_difference
+from .imitation import periodic_finite_difference
 
 
 class RhythmicDMP(DMP):
@@ -63,6 +63,19 @@ class RhythmicDMP(DMP):
         kernels = normalised_von_mises(phi, self.centres.to(phi.dtype), self.widths.to(phi.dtype))
         return kernels * self.canonical_amplitude(t, tau)[..., None]
 
+    # imitation: DMP's, with a periodic derivative, the period's mean as anchor and tau from the period
+    _derivative = staticmethod(periodic_finite_difference)
+
+    @staticmethod
+    def _demonstration_tau(n_steps: int, dt: float) -> float:
+        """`tau = T dt / (2 pi)`: the demonstration is one period of `T` samples."""
+        return n_steps * dt / (2 * math.pi)
+
+    @staticmethod
+    def _demonstration_goal(demo: torch.Tensor) -> torch.Tensor:
+        """The anchor: the period's mean."""
+        return demo.mean(-2)
+
     @classmethod
     def from_demonstration(cls, demo, dt: float, n_basis: int, vel=None, acc=None, ridge: float = 1e-8, *,
                            tau=None, **kwargs) -> "RhythmicDMP":
@@ -71,18 +84,10 @@ class RhythmicDMP(DMP):
         `demo` samples one period at `t_k = k dt`, `k = 0 .. T-1`, without repeating its first sample, so the
         period is `T dt` and `tau = T dt / (2 pi)` unless given. The anchor is the period's mean, `y0`/`yd0` its
         first sample; velocities and accelerations default to central differences that wrap around the
-        period. The forcing target and the fit are those of `DMP.from_demonstration`, with `r = r0`
-        (`r_start` defaults to `r0`).
+        period. The forcing target and the fit are those of `DMP.from_demonstration` (the same code), with
+        `r = r0` (`r_start` defaults to `r0`).
 
         Shapes: `demo, vel, acc [*batch, T, n_dofs]` (or a sequence of `[T, n_dofs]`) -> weights
         `[*batch, n_dofs, n_basis]`.
         """
-        demo = check_demonstration(demo, "demo")
-        n_steps, dt = cls._check_steps(demo.shape[-2], dt)
-        vel = periodic_finite_difference(demo, dt) if vel is None else check_derivative(vel, demo, "vel")
-        acc = periodic_finite_difference(vel, dt) if acc is None else check_derivative(acc, demo, "acc")
-        tau = n_steps * dt / (2 * math.pi) if tau is None else tau
-        dmp = cls(demo.shape[-1], n_basis, goal=demo.mean(-2), y0=demo[..., 0, :], yd0=vel[..., 0, :], tau=tau,
-                  dtype=demo.dtype, device=demo.device, **kwargs)
-        dmp._fit_forcing(demo, vel, acc, dt, ridge)
-        return dmp
+        return super().from_demonstration(demo, dt, n_basis, vel, acc, ridge, tau=tau, **kwargs)

@@ -1,0 +1,87 @@
+"""Unit-quaternion algebra, scalar first `(w, x, y, z)` as MuJoCo: product, conjugate, the exponential and
+logarithmic maps between rotation vectors and unit quaternions, and sign continuity of sampled orientations.
+
+All functions are batched over leading dimensions and differentiable, including at the identity.
+"""
+
+from __future__ import annotations
+
+import torch
+
+
+def quat_multiply(p: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
+    """Hamilton product `p * q = (p_w q_w - p_v . q_v, p_w q_v + q_w p_v + p_v x q_v)`.
+
+    Shapes: `p, q [*, 4]` (broadcast) -> `[*, 4]`.
+    """
+    p, q = torch.broadcast_tensors(p, q)
+    pw, pv = p[..., :1], p[..., 1:]
+    qw, qv = q[..., :1], q[..., 1:]
+    w = pw * qw - (pv * qv).sum(-1, keepdim=True)
+    v = pw * qv + qw * pv + torch.linalg.cross(pv, qv, dim=-1)
+    return torch.cat([w, v], dim=-1)
+
+
+def quat_conjugate(q: torch.Tensor) -> torch.Tensor:
+    """Conjugate `conj(q) = (w, -x, -y, -z)`, the inverse of a unit quaternion. Shapes: `[*, 4] -> [*, 4]`."""
+    return q * torch.tensor([1.0, -1.0, -1.0, -1.0], dtype=q.dtype, device=q.device)
+
+
+def _small(squared_norm: torch.Tensor) -> torch.Tensor:
+    """Where a norm is small enough for the second-order Taylor branch (error below the dtype's round-off)."""
+    return squared_norm < torch.finfo(squared_norm.dtype).eps
+
+
+def quat_exp(r: torch.Tensor) -> torch.Tensor:
+    """Exponential map of a 3-vector to a unit quaternion, `exp(r) = (cos |r|, sin |r| r / |r|)`.
+
+    `exp(theta / 2 * u)` is the rotation by the angle `theta` about the unit axis `u` (Ude et al., ICRA 2014, eq. 7).
+
+    Shapes: `r [*, 3]` -> `[*, 4]`.
+    """
+    n2 = (r * r).sum(-1, keepdim=True)
+    small = _small(n2)
+    n = torch.sqrt(torch.where(small, torch.ones_like(n2), n2))
+    cos = torch.where(small, 1 - n2 / 2, torch.cos(n))
+    sinc = torch.where(small, 1 - n2 / 6, torch.sin(n) / n)
+    return torch.cat([cos, sinc * r], dim=-1)
+
+
+def quat_log(q: torch.Tensor) -> torch.Tensor:
+    """Logarithmic map of a unit quaternion, `log(q) = arccos(w) v / |v|` (`0` at the identity).
+
+    The inverse of `quat_exp` for `|r| < pi`; `2 log(q)` is the rotation vector (angle times axis) of `q`
+    (Ude et al., ICRA 2014, eq. 8). Computed as `atan2(|v|, w) v / |v|`, accurate near the identity.
+
+    Shapes: `q [*, 4]` -> `[*, 3]`.
+    """
+    w, v = q[..., :1], q[..., 1:]
+    n2 = (v * v).sum(-1, keepdim=True)
+    small = _small(n2)
+    n = torch.sqrt(torch.where(small, torch.ones_like(n2), n2))
+    factor = torch.where(small, (1 - n2 / (3 * w * w)) / w, torch.atan2(n, w) / n)
+    return factor * v
+
+
+def quat_continuous(q: torch.Tensor, dim: int = -2) -> torch.Tensor:
+    """Sign-continuous samples: `q_k` flipped to `-q_k` (the same orientation) wherever it points away from the
+    previous sample, so that `q_k . q_{k-1} >= 0` along `dim` (the first sample is kept).
+
+    Shapes: `q [*, T, 4]` -> `[*, T, 4]`.
+    """
+    q = q.movedim(dim, -2)
+    dots = (q[..., 1:, :] * q[..., :-1, :]).sum(-1)
+    flips = torch.cumprod(torch.where(dots < 0, -1.0, 1.0).to(q.dtype), dim=-1)
+    signs = torch.cat([torch.ones_like(flips[..., :1]), flips], dim=-1)
+    return (q * signs[..., None]).movedim(-2, dim)
+
+
+def quat_normalise(q: torch.Tensor, name: str = "quat") -> torch.Tensor:
+    """`q / |q|`, ValueError naming `name` unless every `q` is finite with a norm within 1e-3 of 1 (a unit
+    quaternion up to the round-off of a stored or single-precision value). Shapes: `[*, 4] -> [*, 4]`."""
+    if q.shape[-1:] != (4,):
+        raise ValueError(f"{name}: expected unit quaternions [*batch, 4] (w, x, y, z), got shape {tuple(q.shape)}")
+    norm = torch.linalg.vector_norm(q, dim=-1, keepdim=True)
+    if not bool(torch.isfinite(q).all()) or not bool(((norm - 1).abs() <= 1e-3).all()):
+        raise ValueError(f"{name}: expected finite unit quaternions (w, x, y, z), norms within 1e-3 of 1")
+    return q / norm
