@@ -1,0 +1,58 @@
+"""Smoke test of the defaults benchmark's harness (benchmarks/defaults.py): the JSON it writes and its ratio."""
+
+import json
+import math
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from benchmarks import defaults  # noqa: E402
+
+
+def test_defaults_over_tuned_hand_example():
+    # start -10, tuned reaches -2 (improvement 8), defaults reach -4 (improvement 6): 6 / 8
+    assert defaults.defaults_over_tuned(-10.0, -4.0, -2.0, best_improvement=8.0) == pytest.approx(0.75, abs=1e-15)
+    # defaults better than the grid's pick on the reported seeds: above 1
+    assert defaults.defaults_over_tuned(1.0, 4.0, 3.0, best_improvement=5.0) == pytest.approx(1.5, abs=1e-15)
+    # far worse than the start: clipped at -1
+    assert defaults.defaults_over_tuned(0.0, -100.0, 1.0, best_improvement=1.0) == -1.0
+    # tuned improvement below 1 % of the best learner's on the problem: undefined
+    assert defaults.defaults_over_tuned(0.0, 0.001, 0.009, best_improvement=1.0) is None
+    assert defaults.defaults_over_tuned(0.0, 0.0, 0.0, best_improvement=0.0) is None
+
+
+def test_problems_are_vectorised_and_start_below_their_optimum():
+    for problem in defaults.problems():
+        theta = problem.mean + problem.std * torch.randn(7, problem.n_params, generator=torch.Generator().manual_seed(0),
+                                                         dtype=problem.mean.dtype)
+        batch = problem.value(theta)
+        one_by_one = torch.stack([problem.value(t[None])[0] for t in theta])
+        assert batch.shape == (7,) and torch.allclose(batch, one_by_one, rtol=1e-12, atol=0)
+        if problem.optimum is not None:
+            assert problem.value(problem.mean[None])[0] < problem.optimum
+
+
+def test_quick_run_writes_the_summary(tmp_path):
+    figures = defaults.main(["--quick", "--results-dir", str(tmp_path), "--learners", "FD,RWR,PoWER"])
+    record = json.loads((tmp_path / "defaults.json").read_text())
+    results = record["results"]
+    assert record["name"] == "defaults" and results["quick"] and results == json.loads(json.dumps(figures))
+    assert set(results["defaults_over_tuned"]) == {p.name for p in defaults.problems()}
+    assert set(results["defaults_over_tuned"]["power_one_episode"]) == {"PoWER"}
+    assert set(results["defaults_over_tuned"]["negative_offset"]) == {"FD", "RWR", "PoWER"}
+    defined = [v for row in results["defaults_over_tuned"].values() for v in row.values() if v is not None]
+    assert results["n_defined"] == len(defined) and results["defaults_over_tuned_min"] == min(defined)
+    for problem, row in results["details"].items():
+        start = results["problems"][problem]["initial_return"]
+        for name, detail in row.items():
+            default, tuned = detail["default"], detail["tuned"]
+            assert len(default["curve_mean"]) == results["problems"][problem]["updates"] + 1
+            assert default["curve_mean"][0] == pytest.approx(start, rel=1e-12)
+            assert all(0 < f <= 1 or math.isnan(f) for f in default["std_fraction_min"])
+            ratio = results["defaults_over_tuned_raw"][problem][name]
+            if ratio is not None:  # the ratio of the recorded seed-mean finals
+                expected = (default["final_mean"] - start) / (tuned["final_mean"] - start)
+                assert ratio == pytest.approx(expected, rel=1e-12)
