@@ -78,19 +78,19 @@ def test_weighted_least_squares_equals_numpy_and_temperature_hits_ess():
 # -- Fisher-vector products and conjugate gradient -------------------------------------------------------------
 def _explicit_fisher(learner, inputs):
     """Independent reference: Hessian of the mean KL (torch.distributions) in the flat parameters at theta."""
-    policy = learner.policy
-    flat0 = learner._flatten(learner._detached_params())
+    policy, function = learner.policy, learner.function
+    flat0 = function.flatten(function.detached_params())
 
     def dists(flat):
-        params = learner._unflatten(flat)
-        eta = learner.distribution_parameters(params, inputs)
+        params = function.unflatten(flat)
+        eta = function.distribution_parameters(params, inputs)
         if isinstance(policy, GaussianSearch) and policy.covariance == "full":
             return torch.distributions.MultivariateNormal(eta[0], scale_tril=eta[1])
         return torch.distributions.Independent(torch.distributions.Normal(*eta), 1)
 
 
     def mean_kl(flat):
-        return torch.distributions.kl_divergence(dists(flat0), dists(flat)).sum() / learner._n_trajectories(inputs)
+        return torch.distributions.kl_divergence(dists(flat0), dists(flat)).sum() / function.n_trajectories(inputs)
 
     return torch.autograd.functional.hessian(mean_kl, flat0)
 
@@ -103,7 +103,8 @@ def test_fisher_vector_product_equals_explicit_fisher(kind):
         policy = problem.policy(torch.tensor([0.7, 1.3], dtype=D64))
         episodes = problem.episodes(policy, 16, gen)
     else:
-        policy = GaussianSearch(torch.zeros(3, dtype=D64), torch.tensor([0.5, 1.0, 2.0], dtype=D64), covariance=kind)
+        policy = GaussianSearch(torch.zeros(3, dtype=D64), torch.tensor([0.5, 1.0, 2.0], dtype=D64), covariance=kind,
+                                learn_std=True)
         if kind == "full":
             with torch.no_grad():
                 policy.scale_offdiag.copy_(0.3 * torch.randn(3, 3, generator=gen, dtype=D64))
@@ -136,7 +137,8 @@ def test_conjugate_gradient_equals_direct_solve():
     episodes = problem.episodes(policy, 32, gen)
     natural, g = learner.natural_gradient(episodes)
     fisher = _explicit_fisher(learner, learner._read(episodes).inputs)
-    direct = torch.linalg.solve(fisher + 1e-3 * torch.eye(fisher.shape[0], dtype=D64), g)
+    damping = 1e-3 * (g @ fisher @ g) / (g @ g)  # the damping is relative to the curvature along g
+    direct = torch.linalg.solve(fisher + damping * torch.eye(fisher.shape[0], dtype=D64), g)
     torch.testing.assert_close(natural, direct, rtol=1e-6, atol=1e-6)
 
 
@@ -218,7 +220,7 @@ def test_rwr_update_is_weighted_least_squares():
     search = GaussianSearch(torch.zeros(3, dtype=D64), 1.0, covariance="full")
     thetas = search.sample(64, torch.Generator().manual_seed(0))
     returns = quadratic.returns(thetas)
-    RWR(search, temperature=2.0).tell(thetas, returns)
+    RWR(search, temperature=2.0, unbiased=False).tell(thetas, returns)  # the plain weighted fit
     u = torch.exp((returns - returns.max()) / 2.0).numpy()
     mean = weighted_least_squares(torch.ones(64, 1, dtype=D64), thetas, torch.as_tensor(u))[0]
     torch.testing.assert_close(search.mean.detach(), mean, rtol=0, atol=1e-10)
@@ -227,13 +229,19 @@ def test_rwr_update_is_weighted_least_squares():
     np.testing.assert_allclose(search.covariance_matrix.detach().numpy(), covariance, rtol=0, atol=1e-10)
     fit_mean, fit_cov = weighted_gaussian_fit(thetas, torch.as_tensor(u))
     torch.testing.assert_close(fit_cov, torch.as_tensor(covariance))
+    # the default divides the scatter by 1 - sum(u~^2) = 1 - 1/ESS (reliability weights)
+    unbiased = GaussianSearch(torch.zeros(3, dtype=D64), 1.0, covariance="full")
+    RWR(unbiased, temperature=2.0).tell(thetas, returns)
+    normalised = u / u.sum()
+    np.testing.assert_allclose(unbiased.covariance_matrix.detach().numpy(), covariance / (1 - (normalised**2).sum()),
+                               rtol=0, atol=1e-10)
 
 
 @pytest.mark.parametrize("method", ["rwr", "power"])
 def test_em_learners_improve_expected_return_monotonically(method):
     quadratic = _quadratic(positive=method == "power")
     search = GaussianSearch(torch.tensor([-1.0, 1.0, -1.0], dtype=D64), 0.6)
-    learner = RWR(search, ess_fraction=0.3) if method == "rwr" else PoWER(search, n_best=20)
+    learner = RWR(search, ess_fraction=0.3) if method == "rwr" else PoWER(search, n_best=20, transform=None)
     gen = torch.Generator().manual_seed(0)
     values = [quadratic.expected_return(search).item()]
     for _ in range(12):
@@ -242,15 +250,19 @@ def test_em_learners_improve_expected_return_monotonically(method):
         values.append(quadratic.expected_return(search).item())
         assert stats["refused"] == 0.0 and stats["kl"] >= 0.0
     steps = np.diff(values)
-    assert (steps > 0).all(), f"expected return not monotone: {values}"
+    # PoWER reaches its exploration floor (std >= sqrt(0.1) x 0.6) after ~8 updates; from there its mean jitters
+    # with the sampling noise (measured 4e-4 of J): monotone up to 1e-3 of J
+    tolerance = 0.0 if method == "rwr" else 1e-3 * values[-1]
+    assert (steps > -tolerance).all(), f"expected return not monotone: {values}"
+    assert values[-1] >= max(values) - 0.01 * (max(values) - values[0])
 
 
 def test_power_rejects_non_positive_returns_unless_transformed():
     search = GaussianSearch(torch.zeros(2, dtype=D64), 1.0)
     thetas = search.sample(10, torch.Generator().manual_seed(0))
     with pytest.raises(ValueError, match="returns > 0"):
-        PoWER(search).tell(thetas, -thetas.square().sum(-1))
-    stats = PoWER(search, transform="exponential").tell(thetas, -thetas.square().sum(-1))
+        PoWER(search, transform=None).tell(thetas, -thetas.square().sum(-1))
+    stats = PoWER(search).tell(thetas, -thetas.square().sum(-1))  # default: the exponential transform
     assert stats["refused"] == 0.0 and 1.0 <= stats["ess"] <= 10.0
 
 

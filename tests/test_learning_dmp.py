@@ -3,19 +3,22 @@
 import pytest
 import torch
 
-from mpskills.learning import ENAC, GPOMDP, RWR, FiniteDifference, NaturalPG, PoWER, Reinforce
+from mpskills.learning import CMAES, ENAC, GPOMDP, REPS, RWR, FiniteDifference, NaturalPG, PoWER, Reinforce
 from mpskills.learning.testing import via_point_task
 
 STEP_STD, SEARCH_STD, ITERATIONS = 0.1, 20.0, 15
 
 LEARNERS = {
     "FiniteDifference": (True, lambda s: FiniteDifference(s, kl_bound=1.0)),
-    "Reinforce": (False, lambda p: Reinforce(p, lr=3e4)),
-    "GPOMDP": (False, lambda p: GPOMDP(p, lr=3e4)),
+    # lr multiplies the gradient of standardised returns (was 3e4 on the raw returns before standardisation)
+    "Reinforce": (False, lambda p: Reinforce(p, lr=100.0)),
+    "GPOMDP": (False, lambda p: GPOMDP(p, lr=100.0)),
     "NaturalPG": (False, lambda p: NaturalPG(p, kl_bound=3000.0)),
     "ENAC": (False, lambda p: ENAC(p, kl_bound=3000.0, ridge=1e-4)),
     "RWR": (True, lambda s: RWR(s, ess_fraction=0.3)),
     "PoWER": (True, lambda s: PoWER(s, transform="exponential", n_best=40, ess_fraction=0.3)),
+    "REPS": (True, lambda s: REPS(s)),
+    "CMAES": (True, lambda s: CMAES(s, popsize=40)),
 }
 
 

@@ -20,6 +20,8 @@ Shapes: episode-level ``[B]``; step-level ``[B, T]``.
 
 from __future__ import annotations
 
+import math
+
 import torch
 
 
@@ -140,3 +142,39 @@ def weighted_gaussian_fit(theta: torch.Tensor, weights: torch.Tensor) -> tuple[t
     mean = (normalised[..., None] * theta).sum(-2)
     deviation = theta - mean[..., None, :]
     return mean, (deviation * normalised[..., None]).mT @ deviation
+
+
+def reps_temperature(returns: torch.Tensor, epsilon: float, iterations: int = 100) -> tuple[torch.Tensor, torch.Tensor]:
+    r"""The temperature ``eta`` of episodic REPS and the dual's value: ``argmin_eta g(eta)``, ``g(eta*)``.
+
+    Peters, Muelling & Altun (AAAI 2010), episodic form: ``g(eta) = eta epsilon + eta log(1/N sum_i exp(R_i / eta))``,
+    convex in ``eta > 0``, evaluated with log-sum-exp. Its derivative is ``g'(eta) = epsilon - KL(u~ || uniform)``
+    with ``u~_i = softmax(R / eta)_i``; the KL falls monotonically from ``log N`` (``eta -> 0``) to 0, so the
+    minimiser is where it equals ``epsilon``, found by bisection on ``log eta`` in float64 (deterministic). When
+    ``epsilon >= log N`` the infimum is at ``eta -> 0`` (all weight on the best): the smallest bracket end,
+    ``1e-8 (max R - min R)``, is returned.
+
+    Shapes: ``returns`` ``[N]`` (finite, not all equal) -> two scalars in ``returns``' dtype.
+    """
+    if not epsilon > 0:
+        raise ValueError(f"epsilon must be > 0, got {epsilon}")
+    _check_finite("returns", returns)
+    r = returns.to(torch.float64).reshape(-1)
+    r = r - r.amax()
+    spread = -r.amin()
+    if not bool(spread > 0):
+        raise ValueError("returns must not all be equal (the dual has no minimiser)")
+    log_n = math.log(r.shape[0])
+
+    def kl_from_uniform(log_eta):
+        log_w = torch.log_softmax(r / log_eta.exp(), 0)
+        return (log_w.exp() * (log_w + log_n)).sum()
+
+    low, high = (spread * 1e-8).log(), (spread * 1e8).log()
+    for _ in range(iterations):
+        middle = 0.5 * (low + high)
+        too_peaked = bool(kl_from_uniform(middle) > epsilon)
+        low, high = (middle, high) if too_peaked else (low, middle)
+    eta = high.exp()
+    dual = eta * epsilon + eta * (torch.logsumexp(r / eta, 0) - log_n) + returns.to(torch.float64).amax()
+    return eta.to(returns.dtype), dual.to(returns.dtype)

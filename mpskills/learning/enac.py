@@ -2,7 +2,8 @@ r"""Episodic Natural Actor-Critic: the natural gradient by regression on the com
 
 from __future__ import annotations
 
-from ._base import Learner, _Batch, _regression_with_offset
+from ._base import Learner, _regression_with_offset
+from .episodes import EpisodeBatch
 
 
 class ENAC(Learner):
@@ -12,31 +13,36 @@ class ENAC(Learner):
     compatible features plus a constant,
     ``R_i = (sum_t grad log pi(a_t|s_t))^T w + J``, solved by least squares;
     ``w`` is the natural gradient ``F^-1 g`` and ``J`` the value of the start state (the baseline).
-    The step is ``theta += alpha w``, ``alpha = lr`` or ``sqrt(2 eps / w^T F w)`` (one Fisher-vector product).
+    The step is ``theta += alpha w``, ``alpha = lr`` or ``sqrt(2 eps / w^T F w)`` (one Fisher-vector product;
+    default ``eps = P / 8``, see ``Learner``). The returns are standardised before the regression (``w`` is
+    then in units of the returns' std; the KL-bounded step does not depend on it).
 
-    The regression needs ``B >= P + 1`` episodes: with ``ridge = 0`` fewer raise a ValueError naming
-    the minimum; with ``ridge > 0`` the ridge-regularised solution (constant not shrunk) is used at any ``B``.
+    The regression solves its normal equations by Cholesky (bitwise reproducible) and needs ``B >= P + 1``
+    episodes: with ``ridge = 0`` fewer raise a ValueError naming the minimum; with ``ridge > 0`` (relative to
+    ``tr(Psi^T Psi) / P``) the ridge-regularised solution (constant not shrunk) is used at any ``B``.
 
     Args:
         policy: a ``GaussianSearch`` or a step-based policy (see ``Learner``).
         lr, kl_bound: the step (see ``Learner``).
-        ridge: ridge penalty on ``w``.
+        ridge: relative ridge penalty on ``w``.
+        theta_key, return_key, reward_key: episode keys (see ``Learner``).
     """
 
-    def __init__(self, policy, *, lr: float | None = None, kl_bound: float | None = 0.01, ridge: float = 0.0):
-        super().__init__(policy, lr=lr, kl_bound=kl_bound)
+    def __init__(self, policy, *, lr: float | None = None, kl_bound: float | None = None, ridge: float = 0.0, **keys):
+        super().__init__(policy, lr=lr, kl_bound=kl_bound, **keys)
         if ridge < 0:
             raise ValueError(f"ridge must be >= 0, got {ridge}")
         self.ridge = ridge
 
     def natural_gradient(self, episodes):
-        """The regression's ``(w [P], J [])`` for a batch of episodes, without a step."""
+        """The regression's ``(w [P], J [])`` for a batch of episodes (raw returns), without a step."""
         return self._regress(self._read(episodes))
 
-    def _regress(self, batch: _Batch):
-        psi = self.compatible_features(batch.inputs)
+    def _regress(self, batch: EpisodeBatch):
+        psi = self.function.compatible_features(batch.inputs)
         return _regression_with_offset(psi, batch.returns, self.ridge, "ENAC")
 
-    def _update(self, batch: _Batch) -> dict[str, float]:
+    def _update(self, batch: EpisodeBatch) -> dict[str, float]:
+        batch = self._standardised(batch)
         w, value = self._regress(batch)
         return {"natural_grad_norm": w.norm().item(), "baseline": value.item(), **self._step(batch, w)}

@@ -18,31 +18,35 @@ from typing import Callable
 import torch
 from torch.func import grad, jvp, vjp
 
+from .episodes import read_episodes
+from .functional import PolicyFunction
 
-def fisher_operator(learner, inputs, damping: float = 0.0) -> Callable[[torch.Tensor], torch.Tensor]:
-    r"""``v -> (F + damping I) v`` at the learner's current parameters for the episodes' ``inputs``.
 
-    ``learner`` is any ``mpskills.learning`` learner (it knows how to call its policy functionally).
+def fisher_operator(function: PolicyFunction, inputs, damping: float = 0.0) -> Callable[[torch.Tensor], torch.Tensor]:
+    r"""``v -> (F + damping I) v`` at the policy's current parameters for the episodes' ``inputs``.
+
+    ``function`` is the ``PolicyFunction`` of the policy (a learner's ``.function``; a learner is accepted too).
     The vjp is linearised once; each product costs two backward passes and one application of ``G``.
 
     Shapes: ``v`` ``[P]`` -> ``[P]``.
     """
-    params = learner._detached_params()
+    function = getattr(function, "function", function)
+    params = function.detached_params()
 
     def distribution(p):
-        return learner.distribution_parameters(p, inputs)
+        return function.distribution_parameters(p, inputs)
 
     eta0, pullback = vjp(distribution, params)  # u -> J^T u
     eta0 = tuple(e.detach().clone() for e in eta0)
     # J v as the vjp of the (linear) pullback: one trace of the backward pass, reused by every product
     _, push_forward = vjp(pullback, tuple(torch.zeros_like(e) for e in eta0))
-    metric = _metric(learner.policy, eta0)
-    normaliser = learner._n_trajectories(inputs)
+    metric = _metric(function.policy, eta0)
+    normaliser = function.n_trajectories(inputs)
 
     def product(v: torch.Tensor) -> torch.Tensor:
-        (tangent,) = push_forward((learner._unflatten(v),))
+        (tangent,) = push_forward((function.unflatten(v),))
         (pulled,) = pullback(metric(tangent))
-        return learner._flatten(pulled) / normaliser + damping * v
+        return function.flatten(pulled) / normaliser + damping * v
 
     return product
 
@@ -62,12 +66,13 @@ def fisher_vector_product(policy, episodes, vector: torch.Tensor, damping: float
 
     ``vector`` is flat in the order of the policy's trainable ``named_parameters``.
     """
-    from ._base import Learner
-
-    learner = Learner(policy)
-    if vector.shape != (learner.n_params,):
-        raise ValueError(f"vector must be [P={learner.n_params}], got {tuple(vector.shape)}")
-    return fisher_operator(learner, learner._read(episodes).inputs, damping)(vector)
+    function = PolicyFunction(policy)
+    if vector.shape != (function.n_params,):
+        raise ValueError(f"vector must be [P={function.n_params}], got {tuple(vector.shape)}")
+    dtype = next(iter(function.params().values())).dtype
+    n_theta = policy.n_params if function.episodic else function.n_params
+    inputs = read_episodes(episodes, episodic=function.episodic, n_params=n_theta, dtype=dtype).inputs
+    return fisher_operator(function, inputs, damping)(vector)
 
 
 def conjugate_gradient(

@@ -9,7 +9,8 @@ from __future__ import annotations
 
 import torch
 
-from ._base import Learner, _Batch
+from ._base import Learner
+from .episodes import EpisodeBatch
 
 _BASELINES = ("optimal", "mean", "none")
 
@@ -39,18 +40,19 @@ def _baseline(kind: str, features: torch.Tensor, returns: torch.Tensor) -> torch
 class _LikelihoodRatio(Learner):
     """Shared constructor and step of REINFORCE and GPOMDP; subclasses define ``gradient``."""
 
-    def __init__(self, policy, *, lr: float | None = None, kl_bound: float | None = 0.01, baseline: str = "optimal"):
-        super().__init__(policy, lr=lr, kl_bound=kl_bound)
+    def __init__(self, policy, *, lr: float | None = None, kl_bound: float | None = None, baseline: str = "optimal",
+                 **keys):
+        super().__init__(policy, lr=lr, kl_bound=kl_bound, **keys)
         if baseline not in _BASELINES:
             raise ValueError(f"baseline must be one of {_BASELINES}, got {baseline!r}")
         self.baseline = baseline
 
     def gradient(self, episodes) -> torch.Tensor:
-        """The gradient estimate ``g`` ``[P]`` for a batch of episodes, without a step."""
+        """The gradient estimate ``g`` ``[P]`` for a batch of episodes (raw returns), without a step."""
         return self._gradient(self._read(episodes))
 
-    def _update(self, batch: _Batch) -> dict[str, float]:
-        g = self._gradient(batch)
+    def _update(self, batch: EpisodeBatch) -> dict[str, float]:
+        g = self._gradient(self._standardised(batch))
         return {"grad_norm": g.norm().item(), **self._step(batch, g)}
 
 
@@ -59,16 +61,18 @@ class Reinforce(_LikelihoodRatio):
 
     ``g_h = 1/B sum_i psi_ih (R_i - b_h)``, ``psi_i = grad log p_theta(tau_i) = sum_t grad log pi(a_t|s_t)``,
     ``b_h = E[psi_h^2 R] / E[psi_h^2]`` (Peters & Schaal, Neural Networks 2008, eqs. 7-9): the gradient
-    of the reward-weighted bound at ``theta' = theta`` with weights ``w_i = R_i - b``.
+    of the reward-weighted bound at ``theta' = theta`` with weights ``w_i = R_i - b``. ``update`` uses
+    standardised returns and the KL-bounded step (default ``eps = P / 8``, see ``Learner``).
 
     Args:
         policy: a ``GaussianSearch`` or a step-based policy (see ``Learner``).
         lr, kl_bound: the step (see ``Learner``).
         baseline: ``"optimal"`` (per component), ``"mean"`` (``b = mean R``) or ``"none"``.
+        theta_key, return_key, reward_key: episode keys (see ``Learner``).
     """
 
-    def _gradient(self, batch: _Batch) -> torch.Tensor:
-        psi = self.compatible_features(batch.inputs)
+    def _gradient(self, batch: EpisodeBatch) -> torch.Tensor:
+        psi = self.function.compatible_features(batch.inputs)
         b = _baseline(self.baseline, psi, batch.returns)
         return (psi * (batch.returns[:, None] - b)).mean(0)
 
@@ -85,11 +89,11 @@ class GPOMDP(_LikelihoodRatio):
     Args: as ``Reinforce``.
     """
 
-    def _gradient(self, batch: _Batch) -> torch.Tensor:
+    def _gradient(self, batch: EpisodeBatch) -> torch.Tensor:
         rewards = batch.returns[:, None] if batch.rewards is None else batch.rewards
         if self.episodic:
-            cumulative = self.compatible_features(batch.inputs)[:, None, :].expand(-1, rewards.shape[1], -1)
+            cumulative = self.function.compatible_features(batch.inputs)[:, None, :].expand(-1, rewards.shape[1], -1)
         else:
-            cumulative = self.compatible_features(batch.inputs, per_step=True).cumsum(1)
+            cumulative = self.function.compatible_features(batch.inputs, per_step=True).cumsum(1)
         b = _baseline(self.baseline, cumulative, rewards)
         return (cumulative * (rewards[..., None] - b)).sum(1).mean(0)

@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import torch
 
-from ._base import Learner, _Batch
+from ._base import Learner
+from .episodes import EpisodeBatch
 from .bound import advantage_weights, reward_to_go
 from .fisher import conjugate_gradient, fisher_operator
 
@@ -16,17 +17,22 @@ class NaturalPG(Learner):
     Peters & Schaal, Neural Networks 2008, sec. 3): ``g = grad L`` at ``theta' = theta`` with weights
     ``w_i = R_i - mean R`` (episodic) or ``w_{i,t} = Q_{i,t} - mean_i Q_{i,t}`` (step-based, ``Q`` the reward
     to go), in one backward pass; ``F v`` by ``torch.func`` in Gauss-Newton form
-    (``mpskills.learning.fisher``), ``(F + damping I) x = g`` by conjugate gradient; the step size
-    makes the second-order KL of the step equal ``kl_bound``. Works for any policy module with
-    thousands of parameters: memory and time are a few forward/backward passes per CG iteration.
+    (``mpskills.learning.fisher``), ``(F + lambda I) x = g`` by conjugate gradient; the step size
+    makes the second-order KL of the step equal ``kl_bound`` (default ``P / 8``, see ``Learner``). Works for
+    any policy module with thousands of parameters: memory and time are a few forward/backward passes per CG
+    iteration. ``update`` uses standardised returns.
+
+    The damping is relative, so that it means the same at any parameter scale: ``lambda = damping *
+    g^T F g / g^T g`` (the Fisher's curvature along the gradient, one extra Fisher-vector product).
 
     Args:
         policy: a ``GaussianSearch`` or a step-based policy (see ``Learner``).
         kl_bound: ``eps``; or ``lr`` for a fixed step ``theta += lr F^-1 g``.
-        damping: Tikhonov damping added to ``F``.
+        damping: Tikhonov damping relative to the curvature along ``g``.
         cg_iterations: conjugate-gradient iterations.
         fisher_fraction: fraction of the (step-based) episodes, every ``1/fraction``-th one, on which the
             Fisher-vector products are evaluated (Schulman et al. 2015 use 0.1); the gradient uses all.
+        theta_key, return_key, reward_key: episode keys (see ``Learner``).
     """
 
     def __init__(
@@ -34,39 +40,45 @@ class NaturalPG(Learner):
         policy,
         *,
         lr: float | None = None,
-        kl_bound: float | None = 0.01,
+        kl_bound: float | None = None,
         damping: float = 1e-4,
         cg_iterations: int = 10,
         fisher_fraction: float = 1.0,
+        **keys,
     ):
-        super().__init__(policy, lr=lr, kl_bound=kl_bound)
+        super().__init__(policy, lr=lr, kl_bound=kl_bound, **keys)
         if damping < 0 or cg_iterations < 1:
             raise ValueError(f"damping must be >= 0 and cg_iterations >= 1, got {damping} and {cg_iterations}")
         if not 0.0 < fisher_fraction <= 1.0:
             raise ValueError(f"fisher_fraction must be in (0, 1], got {fisher_fraction}")
         self.damping, self.cg_iterations, self.fisher_fraction = damping, cg_iterations, fisher_fraction
 
-    def _weights(self, batch: _Batch) -> torch.Tensor:
+    def _weights(self, batch: EpisodeBatch) -> torch.Tensor:
         if self.episodic or batch.rewards is None:
             return advantage_weights(batch.returns, batch.returns.mean())
         to_go = reward_to_go(batch.rewards)
         return advantage_weights(to_go, to_go.mean(0))
 
     def natural_gradient(self, episodes) -> tuple[torch.Tensor, torch.Tensor]:
-        """``(x ~= (F + damping I)^-1 g, g)``, both ``[P]``, for a batch of episodes, without a step."""
+        """``(x ~= (F + lambda I)^-1 g, g)``, both ``[P]``, for a batch of episodes (raw returns), without a step."""
         x, g, _ = self._solve(self._read(episodes))
         return x, g
 
-    def _solve(self, batch: _Batch):
-        g = self.bound_gradient(batch.inputs, self._weights(batch))
+    def _solve(self, batch: EpisodeBatch):
+        g = self.function.bound_gradient(batch.inputs, self._weights(batch))
         fisher_inputs = batch.inputs
         if not self.episodic and self.fisher_fraction < 1.0:
             fisher_inputs = batch.inputs[:: max(1, round(1.0 / self.fisher_fraction))]
-        operator = fisher_operator(self, fisher_inputs, self.damping)
-        natural, cg_stats = conjugate_gradient(operator, g, iterations=self.cg_iterations)
-        return natural, g, cg_stats
+        fisher = fisher_operator(self.function, fisher_inputs)
+        damping = self.damping * (g @ fisher(g)) / (g @ g).clamp_min(torch.finfo(g.dtype).tiny)
 
-    def _update(self, batch: _Batch) -> dict[str, float]:
-        natural, g, cg_stats = self._solve(batch)
+        def operator(v):
+            return fisher(v) + damping * v
+
+        natural, cg_stats = conjugate_gradient(operator, g, iterations=self.cg_iterations)
+        return natural, g, {**cg_stats, "damping": float(damping)}
+
+    def _update(self, batch: EpisodeBatch) -> dict[str, float]:
+        natural, g, cg_stats = self._solve(self._standardised(batch))
         step = self._step(batch, natural, natural_norm=g @ natural)
         return {"grad_norm": g.norm().item(), "natural_grad_norm": natural.norm().item(), **cg_stats, **step}

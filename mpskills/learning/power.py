@@ -1,4 +1,4 @@
-r"""PoWER: policy learning by weighting exploration with the returns (Kober & Peters, NIPS 2008)."""
+r"""PoWER: policy learning by weighting exploration with the returns (Kober & Peters, NIPS 2008; MLJ 2011)."""
 
 from __future__ import annotations
 
@@ -6,70 +6,141 @@ import math
 
 import torch
 
-from ._base import _Batch, _SearchEM
+from ._base import _RefusedUpdate, _returns_without_signal, _SearchEM
+from .episodes import EpisodeBatch
+from .rwr import _ess_weights
+
+_TRANSFORMS = (None, "exponential")
 
 
 class PoWER(_SearchEM):
-    r"""PoWER, the EM update of Kober & Peters (NIPS 2008) on a Gaussian search distribution.
+    r"""PoWER, the EM update of Kober & Peters (NIPS 2008; MLJ 2011, episodic form, and their reference code).
 
-    Term 3 of the bound (Peters & Schaal, ICONIP 2007, sec. 3.2) with the returns themselves as weights
-    (an improper probability, so ``R_i > 0`` is required): over the ``n_best`` best episodes seen so far
-    (this batch and the kept ones of earlier batches: Kober & Peters' importance sampling),
+    Importance sampling over the best episodes seen so far: every evaluated episode ``(theta_j, R_j)`` is
+    kept with the exploration ``sigma_j`` it was drawn with (the search's std at the time). With the current
+    mean ``mu``, the ``n_best`` best kept episodes ``B_mu`` and the ``n_best_variance`` best ``B_sigma``:
 
-    ``mu' = mu + sum_i u_i (theta_i - mu) / sum_i u_i``,
-    ``sigma_h'^2 = sum_i u_i (theta_ih - mu_h)^2 / sum_i u_i`` (variance adaptation, clipped to
-    ``[min_std, max_std]``; a full covariance is refitted as ``sum u d d^T / sum u``).
+        ``mu'_h = mu_h + sum_{j in B_mu} W_jh u_j (theta_jh - mu_h) / sum_{j in B_mu} W_jh u_j``,
+        ``W_jh = sigma_jh^-2`` (per-sample weighting by the exploration of each sample),
 
-    Non-positive returns raise a ValueError unless ``transform="exponential"``, which uses
-    ``u_i = exp((R_i - max R) / T)`` over the selected episodes (``T`` fixed or from ``ess_fraction``).
+        ``sigma'_h^2 = sum_{j in B_sigma} u_j (theta_jh - mu_h)^2 / sum_{j in B_sigma} u_j``,
+        bounded to ``[lo, hi] sigma_{0h}^2`` with ``variance_bounds = (lo, hi)`` (default ``(0.1, 10)``,
+        Kober's code: the std stays within ``[0.32, 3.2]`` of its initial value); a full covariance is refitted
+        as ``sum u d d^T / sum u`` with its marginals bounded the same way.
+
+    Kober & Peters evaluate the *initial mean* first (the unperturbed policy); it enters the pool like any
+    episode, so the mean only moves to a sample that did better. Here ``ask(n)`` returns the mean as row 0
+    until the first update (``evaluate_mean=False`` turns this off); users of ``update`` include it themselves.
+    One episode per update (how PoWER is normally run) is the plain path: the pool carries the signal. The
+    variance is first updated once the pool holds 2 episodes.
+
+    Weights ``u_j``: ``transform=None`` uses the returns themselves, an improper probability (``R > 0``
+    required), as published; the default ``"exponential"`` uses ``u_j = exp((R_j - max R) / T)`` over each
+    pool with ``T`` fixed or giving an effective sample size ``1 + ess_fraction (n - 1)`` of the pool's ``n``
+    episodes: invariant to the returns' scale, offset and sign, and equal to PoWER on ``exp(R / T)``.
 
     Args:
         search: the ``GaussianSearch`` to improve.
-        n_best: how many of the best episodes (past and present) enter the update.
+        n_best: size of the mean's pool (Kober & Peters: 10).
+        n_best_variance: size of the variance's pool (Kober & Peters: 100, "to avoid rapid convergence to 0").
         transform: None (``u = R``) or ``"exponential"``.
         temperature, ess_fraction: of the exponential transform.
         adapt_variance: update the exploration variance.
-        min_std, max_std: bounds on the standard deviations.
+        variance_bounds: ``(lo, hi)`` relative to the initial variances.
+        min_std, max_std: absolute bounds on the standard deviations.
+        evaluate_mean: ``ask`` returns the mean as its first row until the first update.
+        theta_key, return_key, reward_key: episode keys (see ``Learner``).
+
+    State (``state_dict``): ``kept_theta`` ``[K, P]``, ``kept_return`` ``[K]`` (best first), ``kept_std`` ``[K, P]``.
     """
+
+    _needs_two_samples = False
 
     def __init__(
         self,
         search,
         *,
         n_best: int = 10,
-        transform: str | None = None,
+        n_best_variance: int = 100,
+        transform: str | None = "exponential",
         temperature: float | None = None,
         ess_fraction: float = 0.5,
         adapt_variance: bool = True,
+        variance_bounds: tuple[float, float] = (0.1, 10.0),
         min_std: float = 0.0,
         max_std: float = math.inf,
+        evaluate_mean: bool = True,
+        **keys,
     ):
-        super().__init__(search, temperature=temperature, ess_fraction=ess_fraction, min_std=min_std, max_std=max_std)
-        if not isinstance(n_best, int) or n_best < 1:
-            raise ValueError(f"n_best must be a positive int, got {n_best!r}")
-        if transform not in (None, "exponential"):
-            raise ValueError(f'transform must be None or "exponential", got {transform!r}')
-        self.n_best, self.transform, self.adapt_variance = n_best, transform, adapt_variance
+        super().__init__(search, variance_bounds=variance_bounds, min_std=min_std, max_std=max_std, **keys)
+        for name, value in (("n_best", n_best), ("n_best_variance", n_best_variance)):
+            if not isinstance(value, int) or value < 1:
+                raise ValueError(f"{name} must be a positive int, got {value!r}")
+        if transform not in _TRANSFORMS:
+            raise ValueError(f"transform must be one of {_TRANSFORMS}, got {transform!r}")
+        if temperature is not None and not temperature > 0:
+            raise ValueError(f"temperature must be > 0 or None, got {temperature}")
+        if not 0.0 < ess_fraction < 1.0:
+            raise ValueError(f"ess_fraction must be in (0, 1), got {ess_fraction}")
+        self.n_best, self.n_best_variance, self.transform = n_best, n_best_variance, transform
+        self.temperature, self.ess_fraction, self.adapt_variance = temperature, ess_fraction, adapt_variance
+        self.mean_pending = evaluate_mean
         self.kept_theta = search.mean.new_zeros(0, search.n_params)
         self.kept_return = search.mean.new_zeros(0)
+        self.kept_std = search.mean.new_zeros(0, search.n_params)
 
-    def _update(self, batch: _Batch) -> dict[str, float]:
+    def ask(self, n: int, generator: torch.Generator | None = None) -> torch.Tensor:
+        """``[n, P]`` parameter vectors: the unperturbed mean first until the first update, then ``n`` samples."""
+        if not self.mean_pending:
+            return super().ask(n, generator)
+        if not isinstance(n, int) or n < 1:
+            raise ValueError(f"n must be a positive int, got {n!r}")
+        mean = self.policy.mean.detach()[None]
+        return mean.clone() if n == 1 else torch.cat([mean, super().ask(n - 1, generator)])
+
+    def _no_signal(self, batch: EpisodeBatch) -> str | None:
+        return None  # the pool, not the batch, carries PoWER's signal (checked in _update)
+
+    def _weights(self, returns: torch.Tensor) -> torch.Tensor:
+        if self.transform is None:
+            return returns
+        return _ess_weights(returns, self.temperature, self.ess_fraction)[0]
+
+    def _update(self, batch: EpisodeBatch) -> dict[str, float]:
         if self.transform is None and not bool((batch.returns > 0).all()):
             raise ValueError(
                 f"PoWER needs returns > 0 (they weight the episodes), got min {batch.returns.min().item():.4g}; "
                 'pass transform="exponential" for returns of any sign'
             )
+        self.mean_pending = False
+        search, mean = self.policy, self.policy.mean.detach()
+        std = search.stddev.detach().expand_as(batch.inputs)
         theta = torch.cat([self.kept_theta, batch.inputs.detach()])
         returns = torch.cat([self.kept_return, batch.returns.detach()])
-        best = returns.topk(min(self.n_best, returns.shape[0])).indices
-        self.kept_theta, self.kept_return = theta[best], returns[best]
-        if self.transform is None:
-            weights, stats = self.kept_return, {}
-        else:
-            weights, temperature = self._exponential_weights(self.kept_return)
-            stats = {"temperature": temperature.item()}
-        normalised = weights / weights.sum()
-        deviation = self.kept_theta - self.policy.mean.detach()
-        mean = self.policy.mean.detach() + normalised @ deviation
-        covariance = (deviation * normalised[:, None]).mT @ deviation if self.adapt_variance else None
-        return {**stats, **self._set(mean, covariance, weights), "best_return": self.kept_return[0].item()}
+        stds = torch.cat([self.kept_std, std])
+        order = returns.argsort(descending=True, stable=True)[: max(self.n_best, self.n_best_variance)]
+        self.kept_theta, self.kept_return, self.kept_std = theta[order], returns[order], stds[order]
+        stats = {"pool_size": float(order.shape[0]), "best_return": self.kept_return[0].item()}
+        if order.shape[0] < 2:
+            return {**stats, "kl": 0.0}  # only one episode so far (the mean's rollout): nothing to weight
+        if _returns_without_signal(self.kept_return):
+            raise _RefusedUpdate("all kept returns are equal to round-off (no signal)")
+        deviation = self.kept_theta - mean
+        u = self._weights(self.kept_return[: self.n_best])
+        weight = u[:, None] * self.kept_std[: self.n_best].square().reciprocal()  # u_j W_j
+        new_mean = mean + (weight * deviation[: self.n_best]).sum(0) / weight.sum(0)
+        covariance = None
+        if self.adapt_variance:
+            v = self._weights(self.kept_return[: self.n_best_variance])
+            d = deviation[: self.n_best_variance]
+            covariance = (d * (v / v.sum())[:, None]).mT @ d
+        return {**stats, **self._set(new_mean, covariance, u)}
+
+    def state_dict(self) -> dict:
+        return {**super().state_dict(), "kept_theta": self.kept_theta, "kept_return": self.kept_return,
+                "kept_std": self.kept_std, "mean_pending": self.mean_pending}
+
+    def load_state_dict(self, state) -> None:
+        super().load_state_dict(state)
+        self.kept_theta, self.kept_return, self.kept_std = state["kept_theta"], state["kept_return"], state["kept_std"]
+        self.mean_pending = bool(state["mean_pending"])

@@ -4,8 +4,33 @@ from __future__ import annotations
 
 import math
 
-from ._base import _Batch, _SearchEM
-from .bound import weighted_gaussian_fit
+import torch
+
+from ._base import _RefusedUpdate, _SearchEM
+from .bound import effective_sample_size, reward_weights, temperature_for_ess, weighted_gaussian_fit
+from .episodes import EpisodeBatch
+
+
+def _ess_weights(returns: torch.Tensor, temperature: float | None, ess_fraction: float):
+    r"""``(u [N], T)``: ``u_i = exp((R_i - max R) / T)`` at a fixed ``T``, or at the ``T`` giving an effective sample
+    size of ``1 + ess_fraction (N - 1)`` (from 1, all weight on the best, to ``N``, uniform; at least 1 + f so
+    that the weighted covariance stays defined for any ``N >= 2``)."""
+    if temperature is None:
+        n = returns.shape[-1]
+        temperature = temperature_for_ess(returns, (1.0 + ess_fraction * (n - 1)) / n)[..., 0]
+    temperature = torch.as_tensor(temperature, dtype=returns.dtype, device=returns.device)
+    return reward_weights(returns, temperature), temperature
+
+
+def _weighted_fit(theta: torch.Tensor, weights: torch.Tensor, unbiased: bool):
+    r"""Weighted ML ``(mu, Sigma)`` (``bound.weighted_gaussian_fit``); with ``unbiased`` ``Sigma`` is divided by
+    ``1 - sum_i w~_i^2 = 1 - 1 / ESS`` (reliability weights; ``w~`` normalised), the factor by which the weighted
+    scatter about the weighted mean underestimates the covariance. ``Sigma`` is None when ``ESS ~= 1``."""
+    mean, covariance = weighted_gaussian_fit(theta, weights)
+    shrink = 1.0 - 1.0 / effective_sample_size(weights)
+    if not unbiased:
+        return mean, covariance
+    return mean, (covariance / shrink if bool(shrink > 1e-6) else None)
 
 
 class RWR(_SearchEM):
@@ -16,14 +41,24 @@ class RWR(_SearchEM):
     ``mu' = sum u_i theta_i / sum u_i``, ``Sigma' = sum u_i (theta_i - mu')(theta_i - mu')^T / sum u_i``
     (``bound.weighted_gaussian_fit``; for a mean linear in features it is ``bound.weighted_least_squares``,
     the immediate-reward form used by the learned OSC). No step size: the temperature ``T`` (fixed, or
-    set each update so the weights' effective sample size is ``ess_fraction * B``) plays its role.
+    set each update so the weights' effective sample size is ``1 + ess_fraction (B - 1)``) plays its role,
+    which makes the update invariant to the returns' scale and offset.
+
+    Exploration: the weighted scatter about its own mean underestimates the covariance by ``1 - 1/ESS``
+    (with ``ESS = 1`` it is zero: the collapse of the plain fit), so with ``unbiased`` (default) ``Sigma'`` is
+    divided by it; and each std stays within ``sqrt(variance_bounds)`` times its initial value, default
+    ``[0.01, 1]``: exploration may shrink 100-fold (a search that resolves the optimum 100x finer than the
+    scale the user started it with) but never below, and never grows beyond the user's initial scale.
 
     Args:
         search: the ``GaussianSearch`` to improve.
         temperature: fixed ``T``; None adapts it from ``ess_fraction``.
-        ess_fraction: target effective sample size as a fraction of the batch.
+        ess_fraction: target effective sample size, ``1 + ess_fraction (B - 1)``.
         update_covariance: also refit ``Sigma`` (else only ``mu`` moves).
-        min_std, max_std: bounds on the standard deviations after the update.
+        unbiased: divide the fitted covariance by ``1 - 1/ESS``.
+        variance_bounds: ``(lo, hi)``: each variance kept in ``[lo, hi]`` times its initial value.
+        min_std, max_std: absolute bounds on the standard deviations after the update.
+        theta_key, return_key, reward_key: episode keys (see ``Learner``).
     """
 
     def __init__(
@@ -33,14 +68,24 @@ class RWR(_SearchEM):
         temperature: float | None = None,
         ess_fraction: float = 0.25,
         update_covariance: bool = True,
+        unbiased: bool = True,
+        variance_bounds: tuple[float, float] = (1e-4, 1.0),
         min_std: float = 0.0,
         max_std: float = math.inf,
+        **keys,
     ):
-        super().__init__(search, temperature=temperature, ess_fraction=ess_fraction, min_std=min_std, max_std=max_std)
-        self.update_covariance = update_covariance
+        super().__init__(search, variance_bounds=variance_bounds, min_std=min_std, max_std=max_std, **keys)
+        if temperature is not None and not temperature > 0:
+            raise ValueError(f"temperature must be > 0 or None, got {temperature}")
+        if not 0.0 < ess_fraction < 1.0:
+            raise ValueError(f"ess_fraction must be in (0, 1), got {ess_fraction}")
+        self.temperature, self.ess_fraction = temperature, ess_fraction
+        self.update_covariance, self.unbiased = update_covariance, unbiased
 
-    def _update(self, batch: _Batch) -> dict[str, float]:
-        weights, temperature = self._exponential_weights(batch.returns)
-        mean, covariance = weighted_gaussian_fit(batch.inputs, weights)
+    def _update(self, batch: EpisodeBatch) -> dict[str, float]:
+        weights, temperature = _ess_weights(batch.returns, self.temperature, self.ess_fraction)
+        if not bool(torch.isfinite(weights).all()) or not bool(weights.sum() > 0):
+            raise _RefusedUpdate("the weights are not finite")
+        mean, covariance = _weighted_fit(batch.inputs, weights, self.unbiased)
         stats = self._set(mean, covariance if self.update_covariance else None, weights)
         return {"temperature": temperature.item(), **stats}

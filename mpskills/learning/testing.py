@@ -157,7 +157,7 @@ class ForcingMean(nn.Module):
 
     def forward(self, features: torch.Tensor) -> torch.Tensor:
         dmp = self.dmp
-        effective = dmp.weights * dmp.amplitude(dmp.goal.detach(), dmp.y0.detach())[..., None]
+        effective = dmp.weights * dmp.amplitude(dmp.goal.detach() - dmp.y0.detach())[..., None]
         return features @ effective.mT
 
 

@@ -35,6 +35,8 @@ class GaussianPolicy(TensorDictModuleBase):
     Shapes: observations ``[*batch, ...]``, actions ``[*batch, A]``, log-probabilities ``[*batch]``.
     """
 
+    episodic = False  # one decision per step: the learners read [B, T] step TensorDicts
+
     def __init__(
         self,
         mean_module: nn.Module,

@@ -32,18 +32,24 @@ class GaussianSearch(nn.Module):
     Parameterisation: ``mean`` (``mu``, ``[P]``) and ``log_std`` (``[P]``); with ``covariance="full"``
     ``Sigma = L L^T`` with the Cholesky factor ``L = diag(exp(log_std)) + tril(scale_offdiag, -1)``
     (``scale_offdiag`` ``[P, P]``, only its strictly lower part is used). With ``learn_std=False`` the
-    scale is a buffer: the learners then move only ``mu`` (EM learners still set it via ``set_parameters``).
+    scale is a buffer (the default): the gradient learners then move only ``mu``, spending their whole step on
+    it, and the EM learners and CMA-ES still set the scale via ``set_parameters``. ``learn_std=True`` makes the
+    scale trainable too (the gradient learners then estimate ``2P`` unknowns: the eNAC regression needs
+    ``B >= 2P + 1`` episodes instead of ``P + 1``). ``episodic = True`` tells the learners that ``theta`` is
+    drawn once per episode.
 
     Args:
         mean: initial ``mu``, ``[P]`` (its dtype/device are the module's).
         std: initial standard deviation, a positive scalar or ``[P]``.
         covariance: ``"diag"`` or ``"full"``.
-        learn_std: whether the scale is an ``nn.Parameter``.
+        learn_std: whether the scale is an ``nn.Parameter`` (default False: a buffer).
 
     Shapes: ``sample(n) -> [n, P]``, ``log_prob([*batch, P]) -> [*batch]``.
     """
 
-    def __init__(self, mean, std, covariance: str = "diag", learn_std: bool = True):
+    episodic = True
+
+    def __init__(self, mean, std, covariance: str = "diag", learn_std: bool = False):
         super().__init__()
         mean = torch.as_tensor(mean)
         if not mean.is_floating_point():
