@@ -168,10 +168,11 @@ def test_posture_torque_compensates_bias_forces_and_keeps_joint_damping(name):
     qdd0 = osc.kp_null * (osc.q_rest - q) - osc.kd_null * qd
     expected = (M @ qdd0.unsqueeze(-1)).squeeze(-1) + h
     torch.testing.assert_close(osc.null_space_torque(q, qd, *osc.dynamics(q, qd, M, h)), expected, atol=1e-9, rtol=1e-9)
-    # a per-call posture replaces q_rest
-    q_rest = q + 0.1
-    expected = (M @ (osc.kp_null * 0.1 - osc.kd_null * qd).unsqueeze(-1)).squeeze(-1) + h
-    torch.testing.assert_close(osc.null_space_torque(q, qd, *osc.dynamics(q, qd, M, h), q_rest), expected,
+    # a per-call posture reference (q_p, q'_p, q''_p) replaces (q_rest, 0, 0)
+    posture = (q + 0.1, qd - 0.2, torch.ones_like(q))
+    qdd0 = 1.0 + osc.kp_null * 0.1 + osc.kd_null * -0.2
+    expected = (M @ torch.full_like(q, qdd0).unsqueeze(-1)).squeeze(-1) + h
+    torch.testing.assert_close(osc.null_space_torque(q, qd, *osc.dynamics(q, qd, M, h), posture), expected,
                                atol=1e-9, rtol=1e-9)
 
 
@@ -263,5 +264,5 @@ def test_bad_call_arguments_raise():
     with pytest.raises(ValueError, match="mass_matrix, bias_forces: expected shapes"):
         OperationalSpaceController(robot)(q, q, x, x, x, mass_matrix=torch.eye(3, dtype=DT).expand(2, 3, 3),
                                           bias_forces=q)
-    with pytest.raises(ValueError, match="q_rest: a per-call posture"):
-        OperationalSpaceController(robot)(q, q, x, x, x, q_rest=q)
+    with pytest.raises(ValueError, match="posture: a posture reference needs"):
+        OperationalSpaceController(robot)(q, q, x, x, x, posture=(q, q, q))

@@ -33,28 +33,44 @@ class MujocoForwardDynamics:
         self.nthread = nthread
         self._batches: dict[int, Batch] = {}
 
-    def __call__(self, q: Tensor, qd: Tensor, u: Tensor) -> Tensor:
+    def _forward(self, q: Tensor, qd: Tensor, u: Tensor) -> Batch:
         if q.ndim != 2 or q.shape != qd.shape or q.shape != u.shape or q.shape[-1] != len(self._dof):
             raise ValueError(f"q, qd, u: expected matching [S, {len(self._dof)}], got "
                              f"{tuple(q.shape)}, {tuple(qd.shape)}, {tuple(u.shape)}")
         n = q.shape[0]
         if n not in self._batches:
             self._batches[n] = Batch(self.model, n, nthread=self.nthread)
-            self._batches[n].bind("qacc")  # an output is copied out only after calls made once it is bound
+            for name in ("qacc", "M", "qfrc_bias"):  # an output is copied out only after calls made once it is bound
+                self._batches[n].bind(name)
         batch = self._batches[n]
         qpos, qvel, qfrc = batch.bind("qpos"), batch.bind("qvel"), batch.bind("qfrc_applied")
         qpos[:, self._qadr] = q.detach().cpu().double().numpy()
         qvel[:, self._dof] = qd.detach().cpu().double().numpy()
         qfrc[:, self._dof] = u.detach().cpu().double().numpy()
         batch.forward()
-        return torch.from_numpy(batch.bind("qacc")[:, self._dof].copy()).to(q)
+        return batch
+
+    def __call__(self, q: Tensor, qd: Tensor, u: Tensor) -> Tensor:
+        return torch.from_numpy(self._forward(q, qd, u).bind("qacc")[:, self._dof].copy()).to(q)
+
+    def mass_matrix_and_bias_forces(self, q: Tensor, qd: Tensor) -> tuple[Tensor, Tensor]:
+        """The scene's ``M(q)`` ``[S, n, n]`` and ``h(q, q') = qfrc_bias`` ``[S, n]`` (the robot's block), as ``Robot``'s."""
+        batch = self._forward(q, qd, torch.zeros_like(q))
+        nv = self.model.nv
+        rows = np.repeat(np.arange(nv), self.model.M_rownnz)  # M: lower triangle in CSR order
+        full = np.zeros((q.shape[0], nv, nv))
+        sparse = batch.bind("M")
+        full[:, rows, self.model.M_colind] = sparse
+        full[:, self.model.M_colind, rows] = sparse
+        M = full[:, self._dof[:, None], self._dof]
+        return torch.from_numpy(M).to(q), torch.from_numpy(batch.bind("qfrc_bias")[:, self._dof].copy()).to(q)
 
 
 class Samples(NamedTuple):
     """One RWR batch: ``S`` states, ``A`` sampled commands each, relabelled with the task accelerations they achieved.
 
     Shapes: ``q, qd`` ``[S, n]``; ``u`` ``[S, A, n]``; ``xdd`` ``[S, A, k]`` (achieved ``J q'' + J' q'``); ``cost``
-    ``[S, A]``.
+    ``[S, A]``; ``qdd0`` ``[S, n]`` or None.
     """
 
     q: Tensor
@@ -62,6 +78,7 @@ class Samples(NamedTuple):
     u: Tensor
     xdd: Tensor
     cost: Tensor
+    qdd0: Tensor | None = None  # [S, n] null-space accelerations of the states (LearnedOSC(posture_input=True))
 
 
 def kmeans(points: Tensor, k: int, iterations: int = 25, generator: torch.Generator | None = None) -> Tensor:
@@ -113,10 +130,16 @@ class LearnedOSC(nn.Module):
     samples; (3) one shared feature map and a ridge prior ``ridge ||theta_k - theta_g||^2`` toward the global
     reward-weighted fit ``theta_g`` of all samples, so a field with few samples falls back to the shared solution.
 
+    Moving posture (``posture_input=True``): the null-space acceleration ``q''_0`` of a posture reference passed per
+    call (``OperationalSpaceController.null_space_acceleration``) joins the state, ``s = (q, q', x''_cmd, q''_0)``, and
+    the features (``phi(s) = [..., q''_0]``): the exact law is affine in ``u0 = M q''_0 + h``, so each local model
+    holds its ``q''_0`` part to zeroth order in ``dq``.
+
     Only the inverse dynamics is learned: the task kinematics (``x``, ``x'``, and ``J``, ``J' q'`` to relabel
     samples) and the feedback ``x''_cmd = x''_ref + Kd (x'_ref - x') + Kp (x_ref - x)`` come from ``task``, and the
-    reward uses the metric and null-space torque the analytical controller would use (computed from the robot's
-    torch dynamics: the learner's critic, never its actor).
+    reward uses the metric and null-space torque the analytical controller would use (computed from the model
+    ``M``, ``h`` of the scene the samples are simulated in, ``MujocoForwardDynamics.mass_matrix_and_bias_forces``: the
+    learner's critic, never its actor).
 
     Shapes: ``centres`` ``[K, n_dofs]``; ``theta`` ``[K, P, n_dofs]``; ``covariance`` ``[K, n_dofs, n_dofs]``; states
     ``[*batch, n_dofs]``, task accelerations ``[*batch, k]``.
@@ -132,6 +155,7 @@ class LearnedOSC(nn.Module):
         min_std: float = 1e-4,
         ridge: float = 1e-4,
         ess_fraction: float = 0.3,
+        posture_input: bool = False,
     ):
         super().__init__()
         n = task.robot.n_dofs
@@ -141,7 +165,9 @@ class LearnedOSC(nn.Module):
         if overlap <= 0 or min_std <= 0 or ridge < 0 or not 0 < ess_fraction < 1:
             raise ValueError(f"overlap, min_std > 0, ridge >= 0, 0 < ess_fraction < 1 expected, got "
                              f"{overlap}, {min_std}, {ridge}, {ess_fraction}")
-        self.task = task
+        if posture_input and task.null_space is None:
+            raise ValueError("posture_input: the task has no null-space term (null_space=None)")
+        self.task, self.posture_input = task, bool(posture_input)
         self.ridge, self.ess_fraction, self.min_std = ridge, ess_fraction, min_std
         self.register_buffer("centres", centres)
         self.register_buffer("q_centre", centres.mean(0))
@@ -163,18 +189,25 @@ class LearnedOSC(nn.Module):
 
     @property
     def n_features(self) -> int:
-        """``P = 1 + 2 n + n (n + 1) + k (1 + n)``."""
+        """``P = 1 + 2 n + n (n + 1) + k (1 + n)`` (``+ n`` with ``posture_input``)."""
         n, k = self.task.robot.n_dofs, self.task.n_task
-        return 1 + 2 * n + n * (n + 1) + k * (1 + n)
+        return 1 + 2 * n + n * (n + 1) + k * (1 + n) + n * self.posture_input
 
-    def features(self, q: Tensor, qd: Tensor, xdd: Tensor) -> Tensor:
-        """``phi(s) = [1, dq, vech(dq dq^T), q', vech(q' q'^T), x'', vec(x'' dq^T)]``. Shapes: -> ``[*batch, P]``."""
+    def _check_qdd0(self, qdd0: Tensor | None) -> None:
+        if (qdd0 is not None) != self.posture_input:
+            raise ValueError(f"qdd0: expected the null-space acceleration {'' if self.posture_input else 'only '}"
+                             f"with posture_input=True (posture_input={self.posture_input})")
+
+    def features(self, q: Tensor, qd: Tensor, xdd: Tensor, qdd0: Tensor | None = None) -> Tensor:
+        """``phi(s) = [1, dq, vech(dq dq^T), q', vech(q' q'^T), x'', vec(x'' dq^T)(, q''_0)]``. Shapes: -> ``[*batch, P]``."""
+        self._check_qdd0(qdd0)
         n = q.shape[-1]
         rows, cols = torch.triu_indices(n, n, device=q.device)
         dq = q - self.q_centre.to(q)
         outer = (xdd.unsqueeze(-1) * dq.unsqueeze(-2)).flatten(-2)
+        posture = [] if qdd0 is None else [qdd0]
         return torch.cat([torch.ones_like(q[..., :1]), dq, dq[..., rows] * dq[..., cols], qd, qd[..., rows] * qd[..., cols],
-                          xdd, outer], dim=-1)
+                          xdd, outer, *posture], dim=-1)
 
     def activations(self, q: Tensor) -> Tensor:
         """Receptive-field activations ``a_k(q) = exp(-||q - c_k||^2 / (2 h^2))``. Shapes: -> ``[*batch, K]``."""
@@ -186,52 +219,66 @@ class LearnedOSC(nn.Module):
         distance_sq = (q.unsqueeze(-2) - self.centres.to(q)).square().sum(-1)
         return torch.softmax(-0.5 * distance_sq / self.bandwidth.to(q).square(), dim=-1)
 
-    def mean(self, q: Tensor, qd: Tensor, xdd: Tensor) -> Tensor:
+    def mean(self, q: Tensor, qd: Tensor, xdd: Tensor, qdd0: Tensor | None = None) -> Tensor:
         """Mean command ``mu(s) = sum_k a_k theta_k^T phi(s) / sum_k a_k``. Shapes: -> ``[*batch, n_dofs]``."""
         theta = torch.einsum("...k,kpn->...pn", self._blend(q), self.theta.to(q))
-        return (self.features(q, qd, xdd).unsqueeze(-2) @ theta).squeeze(-2)
+        return (self.features(q, qd, xdd, qdd0).unsqueeze(-2) @ theta).squeeze(-2)
 
-    def local_means(self, q: Tensor, qd: Tensor, xdd: Tensor) -> Tensor:
+    def local_means(self, q: Tensor, qd: Tensor, xdd: Tensor, qdd0: Tensor | None = None) -> Tensor:
         """Every local model's command ``theta_k^T phi(s)``. Shapes: -> ``[*batch, K, n_dofs]``."""
-        return torch.einsum("...p,kpn->...kn", self.features(q, qd, xdd), self.theta.to(q))
+        return torch.einsum("...p,kpn->...kn", self.features(q, qd, xdd, qdd0), self.theta.to(q))
 
     def exploration(self, q: Tensor) -> Tensor:
         """Exploration covariance ``Sigma(q) = sum_k a_k Sigma_k / sum_k a_k``. Shapes: -> ``[*batch, n_dofs, n_dofs]``."""
         return torch.einsum("...k,kij->...ij", self._blend(q), self.covariance.to(q))
 
     def forward(self, q: Tensor, qd: Tensor, x_ref: Tensor, xd_ref: Tensor, xdd_ref: Tensor,
-                rot_ref: Tensor | None = None) -> Tensor:
-        """Mean command tracking the reference, clipped as the analytical controller clips. -> ``[*batch, n_dofs]``."""
-        kin = self.task.kinematics(q, qd)
-        return self.task.clip(self.mean(q, qd, self.task.desired_acceleration(kin, x_ref, xd_ref, xdd_ref, rot_ref)))
+                rot_ref: Tensor | None = None, posture=None) -> Tensor:
+        """Mean command tracking the reference, clipped as the analytical controller clips. -> ``[*batch, n_dofs]``.
 
-    def cost(self, q: Tensor, qd: Tensor, u: Tensor) -> Tensor:
+        ``posture`` ``(q_p, q'_p, q''_p)``: the posture reference of the task's null space (``posture_input`` only).
+        """
+        if posture is not None and not self.posture_input:
+            raise ValueError("posture: a posture reference needs a LearnedOSC made with posture_input=True")
+        kin = self.task.kinematics(q, qd)
+        xdd_cmd = self.task.desired_acceleration(kin, x_ref, xd_ref, xdd_ref, rot_ref)
+        qdd0 = self.task.null_space_acceleration(q, qd, posture) if self.posture_input else None
+        return self.task.clip(self.mean(q, qd, xdd_cmd, qdd0))
+
+    def cost(self, q: Tensor, qd: Tensor, u: Tensor, qdd0: Tensor | None = None, model=None) -> Tensor:
         """Effort cost ``(u - u0)^T N (u - u0)`` of the analytical controller's metric and null-space torque.
 
+        ``u0 = M q''_0 + h`` of the state's null-space acceleration ``qdd0`` (``posture_input``) or the task's own;
+        ``model = (mass_matrix, bias_forces)`` of the scene, else the robot's torch dynamics.
         Shapes: ``q, qd`` ``[*batch, n]``, ``u`` ``[*batch, A, n]`` -> ``[*batch, A]``.
         """
-        M, F = self.task.dynamics(q, qd)
-        u0 = self.task.null_space_torque(q, qd, M, F)
+        self._check_qdd0(qdd0)
+        M, F = self.task.dynamics(q, qd, *(model or ()))
+        if qdd0 is None:
+            u0 = self.task.null_space_torque(q, qd, M, F)
+        else:
+            u0 = (M @ qdd0.unsqueeze(-1)).squeeze(-1) - F - self.task.robot.joint_damping.to(qd) * qd
         deviation = u if u0 is None else u - u0.unsqueeze(-2)
         expand = (*u.shape[:-1], q.shape[-1])
         return self.task.metric_norm(q.unsqueeze(-2).expand(expand), M.unsqueeze(-3).expand(*expand, q.shape[-1]),
                                      deviation)
 
     def collect(self, q: Tensor, qd: Tensor, xdd_cmd: Tensor, dynamics: MujocoForwardDynamics, n_actions: int,
-                generator: torch.Generator | None = None) -> Samples:
-        """Sample ``A`` commands per state around ``mu(q, q', x''_cmd)``, simulate one step, relabel and cost them.
+                generator: torch.Generator | None = None, qdd0: Tensor | None = None) -> Samples:
+        """Sample ``A`` commands per state around ``mu(q, q', x''_cmd[, q''_0])``, simulate one step, relabel and cost
+        them (the cost with the scene's model, ``dynamics.mass_matrix_and_bias_forces``).
 
-        Shapes: ``q, qd`` ``[S, n]``, ``xdd_cmd`` ``[S, k]`` -> :class:`Samples`.
+        Shapes: ``q, qd`` ``[S, n]``, ``xdd_cmd`` ``[S, k]``, ``qdd0`` ``[S, n]`` -> :class:`Samples`.
         """
         S, n = q.shape
         noise = torch.randn(S, n_actions, n, generator=generator, dtype=q.dtype, device=q.device)
         noise = (torch.linalg.cholesky(self.exploration(q)).unsqueeze(1) @ noise.unsqueeze(-1)).squeeze(-1)
-        u = self.mean(q, qd, xdd_cmd).unsqueeze(1) + noise
+        u = self.mean(q, qd, xdd_cmd, qdd0).unsqueeze(1) + noise
         q_all, qd_all = q.repeat_interleave(n_actions, 0), qd.repeat_interleave(n_actions, 0)
         qdd = dynamics(q_all, qd_all, u.reshape(-1, n)).reshape(S, n_actions, n)
         kin = self.task.kinematics(q, qd)
         xdd = (kin.J.unsqueeze(1) @ qdd.unsqueeze(-1)).squeeze(-1) + kin.dJqd.unsqueeze(1)
-        return Samples(q, qd, u, xdd, self.cost(q, qd, u))
+        return Samples(q, qd, u, xdd, self.cost(q, qd, u, qdd0, dynamics.mass_matrix_and_bias_forces(q, qd)), qdd0)
 
     @torch.no_grad()
     def fit(self, samples: Samples) -> dict[str, float]:
@@ -241,11 +288,12 @@ class LearnedOSC(nn.Module):
         local fits ``theta_k = theta_g + argmin_D sum_i w_i a_k(q_i) ||u_i - (theta_g + D)^T phi_i||^2 / Z_k
         + ridge ||D||^2`` (``Z_k`` the field's total weight); ``Sigma_k`` the field-weighted residual covariance.
         """
-        q, qd, u, xdd, cost = samples
+        q, qd, u, xdd, cost, qdd0 = samples
         S, A, n = u.shape
         temperature = temperature_for_ess(-cost, self.ess_fraction)  # [S, 1]
         weights = (reward_weights(-cost, temperature) / A).reshape(-1)  # [S A]
-        phi = self.features(q.repeat_interleave(A, 0), qd.repeat_interleave(A, 0), xdd.reshape(S * A, -1))
+        phi = self.features(q.repeat_interleave(A, 0), qd.repeat_interleave(A, 0), xdd.reshape(S * A, -1),
+                            None if qdd0 is None else qdd0.repeat_interleave(A, 0))
         u = u.reshape(S * A, n)
         theta_g = weighted_least_squares(phi, u, weights / weights.sum(), _GLOBAL_RIDGE)
         field = self.activations(q).repeat_interleave(A, 0).mT * weights  # [K, S A]
@@ -261,9 +309,10 @@ class LearnedOSC(nn.Module):
                 "std": float(self.covariance.diagonal(dim1=-2, dim2=-1).mean().sqrt()),
                 "ess_fraction": float(effective_sample_size(weights.reshape(S, A)).mean() / A)}
 
-    def task_error(self, q: Tensor, qd: Tensor, xdd_cmd: Tensor, dynamics: MujocoForwardDynamics) -> Tensor:
+    def task_error(self, q: Tensor, qd: Tensor, xdd_cmd: Tensor, dynamics: MujocoForwardDynamics,
+                   qdd0: Tensor | None = None) -> Tensor:
         """``||J q''(mu) + J' q' - x''_cmd||`` of the mean command at each state, from MuJoCo. Shapes: -> ``[S]``."""
-        qdd = dynamics(q, qd, self.mean(q, qd, xdd_cmd))
+        qdd = dynamics(q, qd, self.mean(q, qd, xdd_cmd, qdd0))
         kin = self.task.kinematics(q, qd)
         return ((kin.J @ qdd.unsqueeze(-1)).squeeze(-1) + kin.dJqd - xdd_cmd).norm(dim=-1)
 

@@ -83,7 +83,8 @@ class OperationalSpaceController(nn.Module):
 
     Null space: ``null_space=None`` is the paper's law (``u0 = 0``; self-motion is then uncontrolled and gravity acts
     in it); ``"posture"`` sets ``u0 = M q''_0 - F - D q' = M q''_0 + h`` with the joint-space posture PD acceleration
-    ``q''_0 = kp_null (q_rest - q) - kd_null q'``, projected into the null space of the task in the metric N; a
+    ``q''_0 = kp_null (q_rest - q) - kd_null q'`` (or toward a moving posture reference passed per call: see
+    :meth:`null_space_acceleration`), projected into the null space of the task in the metric N; a
     callable ``(q, q') -> q''_0`` gives any other null-space acceleration. ``u0`` compensates the bias forces ``h``
     but leaves the joints' viscous damping ``D q'`` (``robot.joint_damping``) acting in the null space: cancelling it
     would be a positive velocity feedback of gain ``D``, and on a light link (arm7's last joint: ``D / M_77`` ~ 200/s)
@@ -247,20 +248,31 @@ class OperationalSpaceController(nn.Module):
         F = -bias_forces.to(q) - self.robot.joint_damping.to(qd) * qd
         return mass_matrix.to(q), F
 
-    def null_space_torque(self, q: Tensor, qd: Tensor, M: Tensor, F: Tensor, q_rest: Tensor | None = None) -> Tensor | None:
-        """``u0 = M q''_0 - F - D q'`` of the null-space acceleration ``q''_0``, the joint damping ``D q'`` left acting.
+    def null_space_acceleration(self, q: Tensor, qd: Tensor, posture=None) -> Tensor | None:
+        """The null-space acceleration ``q''_0`` ``[*batch, n]``, None without a null-space term.
 
-        ``q_rest`` ``[*batch, n]`` overrides the posture's rest configuration for this call (a posture path, e.g. a
-        joint-space demonstration sampled at the current step). None without a null-space term.
-        Shapes: ``q, qd, F`` ``[*batch, n]``, ``M`` ``[*batch, n, n]`` -> ``[*batch, n]``.
+        ``null_space="posture"``: ``q''_0 = q''_p + kp_null (q_p - q) + kd_null (q'_p - q')`` toward the posture
+        reference ``posture = (q_p, q'_p, q''_p)`` ``[*batch, n]`` each (a joint path sampled at the current step,
+        e.g. a joint-space demonstration), by default the fixed ``(q_rest, 0, 0)``; a callable: ``null_space(q, q')``.
         """
         if self.null_space is None:
             return None
-        if self.null_space == "posture":
-            q_rest = self.q_rest if q_rest is None else q_rest
-            qdd0 = self.kp_null * (q_rest.to(q) - q) - self.kd_null * qd
-        else:
-            qdd0 = self.null_space(q, qd)
+        if self.null_space != "posture":
+            return self.null_space(q, qd)
+        if posture is None:
+            return self.kp_null * (self.q_rest.to(q) - q) - self.kd_null * qd
+        q_p, qd_p, qdd_p = (x.to(q) for x in posture)
+        return qdd_p + self.kp_null * (q_p - q) + self.kd_null * (qd_p - qd)
+
+    def null_space_torque(self, q: Tensor, qd: Tensor, M: Tensor, F: Tensor, posture=None) -> Tensor | None:
+        """``u0 = M q''_0 - F - D q'`` of the null-space acceleration ``q''_0``, the joint damping ``D q'`` left acting.
+
+        ``posture``: see :meth:`null_space_acceleration`. None without a null-space term.
+        Shapes: ``q, qd, F`` ``[*batch, n]``, ``M`` ``[*batch, n, n]`` -> ``[*batch, n]``.
+        """
+        qdd0 = self.null_space_acceleration(q, qd, posture)
+        if qdd0 is None:
+            return None
         return (M @ qdd0.unsqueeze(-1)).squeeze(-1) - F - self.robot.joint_damping.to(qd) * qd
 
     def optimal_command(self, q: Tensor, J: Tensor, b: Tensor, M: Tensor, F: Tensor, u0: Tensor | None = None) -> Tensor:
@@ -287,19 +299,20 @@ class OperationalSpaceController(nn.Module):
         rot_ref: Tensor | None = None,
         mass_matrix: Tensor | None = None,
         bias_forces: Tensor | None = None,
-        q_rest: Tensor | None = None,
+        posture: tuple[Tensor, Tensor, Tensor] | None = None,
     ) -> Tensor:
         """Joint torques ``u`` tracking the reference (clipped to the effort limits if ``clip_torques``).
 
-        ``mass_matrix``, ``bias_forces``: the model inputs (see :meth:`dynamics`); ``q_rest``: the posture for this
-        call (see :meth:`null_space_torque`). Shapes: see the class docstring; output ``[*batch, n_dofs]``.
+        ``mass_matrix``, ``bias_forces``: the model inputs (see :meth:`dynamics`); ``posture``: the null-space posture
+        reference ``(q_p, q'_p, q''_p)`` of this call (see :meth:`null_space_acceleration`). Shapes: see the class
+        docstring; output ``[*batch, n_dofs]``.
         """
-        if q_rest is not None and self.null_space != "posture":
-            raise ValueError(f"q_rest: a per-call posture needs null_space='posture', got {self.null_space!r}")
+        if posture is not None and self.null_space != "posture":
+            raise ValueError(f"posture: a posture reference needs null_space='posture', got {self.null_space!r}")
         kin = self.kinematics(q, qd)
         b = self.desired_acceleration(kin, x_ref, xd_ref, xdd_ref, rot_ref) - kin.dJqd
         M, F = self.dynamics(q, qd, mass_matrix, bias_forces)
-        u = self.optimal_command(q, kin.J, b, M, F, self.null_space_torque(q, qd, M, F, q_rest))
+        u = self.optimal_command(q, kin.J, b, M, F, self.null_space_torque(q, qd, M, F, posture))
         return self.clip(u)
 
     def clip(self, u: Tensor) -> Tensor:

@@ -1,5 +1,6 @@
-"""mpskills.policies."""
+"""mpskills.policies: exploration around a primitive and its execution on the robot (one skill code path)."""
 
 from .gaussian import GaussianPolicy
 from .search import GaussianSearch
 from .dmp_policy import DMPPolicy
+from .task_space import TaskSpaceDMPPolicy
