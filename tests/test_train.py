@@ -61,11 +61,12 @@ def test_checkpoint_loads_with_weights_only_and_is_written_before_the_first_iter
     assert not list(tmp_path.glob("*.tmp"))  # the atomic write leaves no temporary behind
 
 
-def test_missing_and_corrupted_checkpoints_give_clear_errors(tmp_path):
+def test_missing_and_corrupted_checkpoints_give_clear_errors(tmp_path, capsys):
     with pytest.raises(FileNotFoundError, match="no checkpoint file"):
         load_checkpoint(tmp_path / "nothing.pt")
-    with pytest.raises(FileNotFoundError, match="no checkpoint file"):
+    with pytest.raises(SystemExit):
         _noisy_regression(["--resume", str(tmp_path)])
+    assert "argument --resume: no checkpoint file" in capsys.readouterr().err
     save_checkpoint(tmp_path / "checkpoint.pt", {"iteration": 3})
     data = (tmp_path / "checkpoint.pt").read_bytes()
     (tmp_path / "checkpoint.pt").write_bytes(data[: len(data) // 2])  # truncated, as by a crash mid-write

@@ -24,21 +24,34 @@ with `torch.load(weights_only=True)`: the `state_dict()` of every stateful objec
 numpy / python RNG states and each named `torch.Generator`'s state, the number of completed iterations
 and the logged history. They are written to a temporary file in the same directory, fsynced and
 `os.replace`d over the previous one, so a run killed at any moment leaves the last complete checkpoint.
-The first one is written before the first iteration. `--resume PATH` (a checkpoint file or a run
-directory) restores all of it and logs into the same directory; TensorBoard events the interrupted run
-wrote after its last checkpoint are purged, so the resumed curve is the uninterrupted one.
+The first one is written before the first iteration, one every `--checkpoint-every` iterations, and the
+final one by `Run.finish`, after the last evaluation, holding the run's summary too: a run killed at
+any point (during a checkpoint write, the last evaluation, the final video) loses at most one
+checkpoint interval. `--resume PATH` (a checkpoint file or a run directory) restores all of it and
+logs into the same directory; TensorBoard events the interrupted run wrote after its last checkpoint
+are purged, so the resumed curve is the uninterrupted one. Resuming a finished run reports its saved
+summary unchanged (nothing is re-run); a larger `--iterations`/`--episodes` extends it.
+
+Run directories: by default a new `runs/<experiment>/<timestamp>` (`-2`, `-3`, ... when that exists,
+claimed by an exclusive `mkdir`, so two runs started in the same second never share one). An existing,
+non-empty `--logdir` is refused (an argparse error) unless `--resume` continues it or `--overwrite`
+replaces it; the first checkpoint is created exclusively, so two runs racing for one directory cannot
+both write it. CLI values are checked by the parser (`positive_int`, `positive_float`, `--episodes` a
+multiple of a script's `--batch`), so a bad flag is an argparse error naming it.
 """
 
 from __future__ import annotations
 
 import argparse
+import copy
 import json
 import os
 import random
+import shutil
 import sys
 import tempfile
 import time
-from collections.abc import Iterator, Mapping
+from collections.abc import Callable, Iterator, Mapping
 from contextlib import contextmanager
 from datetime import datetime
 from pathlib import Path
@@ -50,38 +63,93 @@ from tqdm.auto import tqdm
 from mpskills.logging import TensorBoardLogger
 
 __all__ = [
-    "AttributeState", "CHECKPOINT_NAME", "Run", "capture_rng", "dmp_exploration_std", "learner_state",
-    "load_checkpoint", "make_parser", "print_summary", "restore_rng", "save_checkpoint", "seed_everything",
+    "AttributeState", "CHECKPOINT_NAME", "Run", "RunParser", "SUMMARY_NAME", "capture_rng", "claim_logdir",
+    "dmp_exploration_std", "learner_state", "load_checkpoint", "make_parser", "new_run_directory",
+    "positive_float", "positive_int", "print_summary", "restore_rng", "save_checkpoint", "seed_everything",
     "torch_threads",
 ]
 
 CHECKPOINT_NAME = "checkpoint.pt"
+SUMMARY_NAME = "summary.json"
 _FORMAT = "mpskills-checkpoint-v1"
 
 
+class RunParser(argparse.ArgumentParser):
+    """The parser of a training script: after parsing, checks what no single flag's type can.
+
+    - `--resume` must name a checkpoint, not be combined with `--overwrite`, and `--logdir` (if given)
+      must be the resumed run's directory;
+    - a new run's `--logdir` must not hold files unless `--overwrite` (which only replaces a directory
+      that holds a run: a checkpoint, a summary or TensorBoard events);
+    - a script with `--batch` episodes per iteration: `--episodes` (when it sets the number of
+      iterations) must be a positive multiple of `--batch`, so the run does exactly that budget.
+    """
+
+    def parse_args(self, args=None, namespace=None):
+        namespace = super().parse_args(args, namespace)
+        self._check_run_directory(namespace)
+        self._check_budget(namespace)
+        return namespace
+
+    def _check_run_directory(self, args: argparse.Namespace) -> None:
+        if args.resume is not None:
+            if args.overwrite:
+                self.error("argument --overwrite: not allowed with --resume (which continues the run)")
+            run_directory = _run_directory(args.resume)
+            if not (args.resume.is_file() or _holds_run(args.resume, CHECKPOINT_NAME)):
+                self.error(f"argument --resume: no checkpoint file at {args.resume}")
+            if args.logdir is not None and args.logdir.resolve() != run_directory.resolve():
+                self.error(f"argument --logdir: a resumed run logs into its own directory {run_directory}; "
+                           f"got {args.logdir} (omit --logdir)")
+        elif args.logdir is not None and args.logdir.exists():
+            if not args.logdir.is_dir():
+                self.error(f"argument --logdir: {args.logdir} is a file, not a directory")
+            if any(args.logdir.iterdir()) and not args.overwrite:
+                self.error(f"argument --logdir: {args.logdir} is not empty"
+                           f"{' (it holds a run)' if _holds_run(args.logdir) else ''}; continue that run with "
+                           f"--resume {args.logdir}, replace it with --overwrite, or choose another directory")
+            if args.overwrite and any(args.logdir.iterdir()) and not _holds_run(args.logdir):
+                self.error(f"argument --overwrite: {args.logdir} holds no run ({CHECKPOINT_NAME}, {SUMMARY_NAME} or "
+                           f"TensorBoard events); refusing to delete its files")
+
+    def _check_budget(self, args: argparse.Namespace) -> None:
+        batch = getattr(args, "batch", None)
+        if args.iterations is not None or args.episodes is None or not isinstance(batch, int) or batch < 1:
+            return
+        if args.episodes < batch or args.episodes % batch:
+            lower, upper = batch * max(1, args.episodes // batch), batch * (args.episodes // batch + 1)
+            self.error(f"argument --episodes: {args.episodes} is not a multiple of --batch {batch} (episodes per "
+                       f"iteration); use e.g. --episodes {lower if args.episodes >= batch else upper}"
+                       f"{f' or {upper}' if args.episodes >= batch else ''}")
+
+
 def make_parser(experiment: str, description: str | None, *, iterations: int | None = None,
-                episodes: int | None = None) -> argparse.ArgumentParser:
-    """The common CLI: `--seed --device --logdir --iterations --episodes --resume --json` and friends."""
-    parser = argparse.ArgumentParser(prog=f"train/{experiment}.py", description=description,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--seed", type=int, default=0, help="seed of every random number generator (default 0)")
+                episodes: int | None = None) -> RunParser:
+    """The common CLI: `--seed --device --logdir --iterations --episodes --resume --overwrite --json` and friends."""
+    parser = RunParser(prog=f"train/{experiment}.py", description=description,
+                       formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--seed", type=_nonnegative_int, default=0,
+                        help="seed of every random number generator (default 0)")
     parser.add_argument("--device", type=_device, default=torch.device("cpu"),
                         help="torch device for policies and learners, e.g. cpu or cuda:0 (default cpu)")
     parser.add_argument("--logdir", type=Path, default=None,
-                        help=f"TensorBoard/checkpoint directory (default runs/{experiment}/<timestamp>; "
-                             f"with --resume, the checkpoint's directory)")
-    parser.add_argument("--iterations", type=_positive, default=iterations,
+                        help=f"TensorBoard/checkpoint directory of a new run, refused if it holds files "
+                             f"(default: a new runs/{experiment}/<timestamp>; with --resume, the checkpoint's)")
+    parser.add_argument("--overwrite", action="store_true",
+                        help="replace the run in an existing --logdir (its files are deleted)")
+    parser.add_argument("--iterations", type=positive_int, default=iterations,
                         help=f"number of learning iterations (default {iterations})")
-    parser.add_argument("--episodes", type=_positive, default=episodes,
+    parser.add_argument("--episodes", type=positive_int, default=episodes,
                         help=f"total episode budget (default {episodes})")
     parser.add_argument("--resume", type=Path, default=None, metavar="PATH",
-                        help="continue the run saved in PATH (a checkpoint file or a run directory)")
-    parser.add_argument("--checkpoint-every", type=_positive, default=5, metavar="N",
+                        help="continue the run saved in PATH (a checkpoint file or a run directory); a finished "
+                             "run reports its saved summary")
+    parser.add_argument("--checkpoint-every", type=positive_int, default=5, metavar="N",
                         help="save a checkpoint every N iterations and at the end (default 5)")
-    parser.add_argument("--video-every", type=int, default=0, metavar="N",
+    parser.add_argument("--video-every", type=_video_every, default=0, metavar="N",
                         help="render a video of the deterministic policy every N iterations (0: at the end only, "
                              "-1: never; default 0)")
-    parser.add_argument("--threads", type=_positive, default=1,
+    parser.add_argument("--threads", type=positive_int, default=1,
                         help="torch intra-op threads (default 1: per-step tensors are small, and extra threads "
                              "cost more than they give, badly so on a shared machine)")
     parser.add_argument("--json", action="store_true", help="end with one JSON line of the final figures")
@@ -99,10 +167,37 @@ def _device(text: str) -> torch.device:
     return device
 
 
-def _positive(text: str) -> int:
-    value = int(text)
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text}")
+def _integer(text: str, low: int, expected: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected {expected}, got {text!r}") from None
+    if value < low:
+        raise argparse.ArgumentTypeError(f"expected {expected}, got {text}")
+    return value
+
+
+def positive_int(text: str) -> int:
+    """argparse type: an integer >= 1 (else an argparse error naming the flag)."""
+    return _integer(text, 1, "a positive integer")
+
+
+def _nonnegative_int(text: str) -> int:
+    return _integer(text, 0, "an integer >= 0")
+
+
+def _video_every(text: str) -> int:
+    return _integer(text, -1, "an integer >= -1 (-1: never, 0: at the end only)")
+
+
+def positive_float(text: str) -> float:
+    """argparse type: a finite number > 0 (else an argparse error naming the flag)."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a finite number > 0, got {text!r}") from None
+    if not (0 < value < float("inf")):
+        raise argparse.ArgumentTypeError(f"expected a finite number > 0, got {text}")
     return value
 
 
@@ -115,7 +210,9 @@ def dmp_exploration_std(dmp, sigma_q: float) -> torch.Tensor:
     amplitude of its DoF (`g - y0`, or 1), so the std is `sigma_q alpha_z beta_z / |a_d|` per DoF,
     flattened row-major like `DMPPolicy`'s `theta`.
     """
-    per_dof = sigma_q * dmp.alpha_z * dmp.beta_z / dmp.amplitude(dmp.goal, dmp.y0).detach().abs()
+    if not (0 < sigma_q < float("inf")):
+        raise ValueError(f"sigma_q: expected a finite exploration scale > 0 (joint radians), got {sigma_q}")
+    per_dof = sigma_q * dmp.alpha_z * dmp.beta_z / dmp.amplitude(dmp.goal - dmp.y0).detach().abs()
     return per_dof[:, None].expand(dmp.n_dofs, dmp.n_basis).reshape(-1)
 
 
@@ -174,17 +271,23 @@ def restore_rng(state: Mapping, generators: Mapping[str, torch.Generator] | None
 
 # ----------------------------------------------------------------------------------------- checkpoints
 
-def save_checkpoint(path: str | os.PathLike, state: Mapping) -> None:
-    """Write `state` to `path` atomically: a temporary file in the same directory, fsync, `os.replace`."""
-    path = Path(path)
+def _write_atomic(path: Path, write: Callable, *, exclusive: bool = False) -> None:
+    """`write(file)` into a temporary file beside `path`, fsync, then rename it to `path` (and fsync the directory).
+
+    `exclusive`: `path` must not exist yet (FileExistsError otherwise; linked, not replaced).
+    """
     path.parent.mkdir(parents=True, exist_ok=True)
     handle, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
         with os.fdopen(handle, "wb") as file:
-            torch.save({"format": _FORMAT, **state}, file)
+            write(file)
             file.flush()
             os.fsync(file.fileno())
-        os.replace(tmp, path)
+        if exclusive:
+            os.link(tmp, path)
+            os.unlink(tmp)
+        else:
+            os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
@@ -193,6 +296,14 @@ def save_checkpoint(path: str | os.PathLike, state: Mapping) -> None:
         os.fsync(directory)
     finally:
         os.close(directory)
+
+
+def save_checkpoint(path: str | os.PathLike, state: Mapping, *, exclusive: bool = False) -> None:
+    """Write `state` to `path` atomically: a temporary file in the same directory, fsync, `os.replace`.
+
+    `exclusive`: create `path`, raising FileExistsError if it exists (a new run claiming its directory).
+    """
+    _write_atomic(Path(path), lambda file: torch.save({"format": _FORMAT, **state}, file), exclusive=exclusive)
 
 
 def load_checkpoint(path: str | os.PathLike, map_location: str | torch.device | None = "cpu") -> dict:
@@ -214,6 +325,53 @@ def load_checkpoint(path: str | os.PathLike, map_location: str | torch.device | 
     if not isinstance(state, dict) or state.get("format") != _FORMAT:
         raise ValueError(f"checkpoint: {path} is not an mpskills training checkpoint (format {_FORMAT} expected)")
     return state
+
+
+# ------------------------------------------------------------------------------------- run directories
+
+def new_run_directory(experiment: str, root: str | os.PathLike = "runs") -> Path:
+    """Create and return a new, empty `root/<experiment>/<timestamp>` (`-2`, `-3`, ... appended while taken).
+
+    The directory is claimed with an exclusive `mkdir`, so concurrent runs always get different ones.
+    """
+    base = Path(root) / experiment / datetime.now().strftime("%Y%m%d-%H%M%S")
+    base.parent.mkdir(parents=True, exist_ok=True)
+    for suffix in range(1, 10_000):
+        candidate = base if suffix == 1 else base.with_name(f"{base.name}-{suffix}")
+        try:
+            candidate.mkdir()
+            return candidate
+        except FileExistsError:
+            continue
+    raise RuntimeError(f"new_run_directory: no free directory name left for {base}")
+
+
+def _holds_run(directory: Path, *names: str) -> bool:
+    """Whether `directory` or a directory right below it (one run per method) holds a run's file: one of
+    `names` (default: checkpoint, summary, TensorBoard events)."""
+    patterns = names or (CHECKPOINT_NAME, SUMMARY_NAME, "events.out.tfevents.*")
+    folders = [directory, *(child for child in directory.iterdir() if child.is_dir())] if directory.is_dir() else []
+    return any(any(folder.glob(pattern)) for folder in folders for pattern in patterns)
+
+
+def claim_logdir(logdir: str | os.PathLike | None, experiment: str, *, overwrite: bool = False) -> Path:
+    """The directory of a new run: `logdir`, created if missing, or `new_run_directory(experiment)` if None.
+
+    A `logdir` that holds files raises ValueError (naming --logdir) unless `overwrite`, which deletes
+    them first, and only if it holds a run (see `RunParser`).
+    """
+    if logdir is None:
+        return new_run_directory(experiment)
+    logdir = Path(logdir)
+    if logdir.is_dir() and any(logdir.iterdir()):
+        if not overwrite:
+            raise ValueError(f"--logdir: {logdir} is not empty; continue its run with --resume {logdir}, replace "
+                             f"it with --overwrite, or choose another directory")
+        if not _holds_run(logdir):
+            raise ValueError(f"--overwrite: {logdir} holds no run; refusing to delete its files")
+        shutil.rmtree(logdir)
+    logdir.mkdir(parents=True, exist_ok=True)
+    return logdir
 
 
 # ------------------------------------------------------------------------------------------------ run
@@ -251,7 +409,9 @@ class Run:
     distributions, learners, optimisers); `generators` maps names to the `torch.Generator`s the script
     samples from; `config` (plain values) must match on resume, so a run is never continued with other
     settings. After construction, `run.start` is the first iteration still to do and `run.history`
-    the logged curves (`tag -> list of floats`, one entry per completed iteration).
+    the logged curves (`tag -> list of floats`, one entry per completed iteration). `run.finished` is
+    the saved summary of a resumed run that had already finished (None otherwise): unless more
+    iterations are asked for, `finish` reports it unchanged.
     """
 
     def __init__(self, args: argparse.Namespace, experiment: str, *, stateful: Mapping[str, object],
@@ -265,6 +425,8 @@ class Run:
         self.start = 0
         self.completed = 0
         self.wall_s = 0.0
+        self.finished: dict | None = None
+        self._final_state = None
         self._progress = None
         self._postfix = None
         self._total = None
@@ -272,23 +434,22 @@ class Run:
             if not (hasattr(obj, "state_dict") and hasattr(obj, "load_state_dict")):
                 raise ValueError(f"stateful[{name!r}]: expected an object with state_dict()/load_state_dict(), "
                                  f"got {type(obj).__name__}")
+        self._clock = time.perf_counter()
         if args.resume is not None:
             checkpoint = load_checkpoint(args.resume)
-            self.logdir = Path(args.logdir) if args.logdir is not None else _run_directory(args.resume)
+            self.logdir = _run_directory(args.resume)
             self._restore(checkpoint)
+            for stale in self.logdir.glob(f".{CHECKPOINT_NAME}.*.tmp"):  # left by a kill during a checkpoint write
+                stale.unlink()
         else:
-            self.logdir = Path(args.logdir) if args.logdir is not None else self.default_logdir(experiment)
-        self.logdir.mkdir(parents=True, exist_ok=True)
+            self.logdir = claim_logdir(args.logdir, experiment, overwrite=args.overwrite)
         self.checkpoint_path = self.logdir / CHECKPOINT_NAME
-        self.logger = TensorBoardLogger(self.logdir, purge_step=self.start if args.resume is not None else None)
-        self._clock = time.perf_counter()
         if args.resume is None:
-            self.save()
-
-    @staticmethod
-    def default_logdir(experiment: str) -> Path:
-        """`runs/<experiment>/<timestamp>`."""
-        return Path("runs") / experiment / datetime.now().strftime("%Y%m%d-%H%M%S")
+            try:
+                save_checkpoint(self.checkpoint_path, self.state(0), exclusive=True)
+            except FileExistsError:
+                raise ValueError(f"--logdir: {self.logdir} was just claimed by another run") from None
+        self.logger = TensorBoardLogger(self.logdir, purge_step=self.start if args.resume is not None else None)
 
     def _restore(self, checkpoint: Mapping) -> None:
         saved = checkpoint["config"]
@@ -305,6 +466,7 @@ class Run:
         self.start = self.completed = int(checkpoint["iteration"])
         self.history = {tag: list(values) for tag, values in checkpoint["history"].items()}
         self.wall_s = float(checkpoint["wall_s"])
+        self.finished = checkpoint.get("summary")
 
     def state(self, iteration: int) -> dict:
         """Everything a checkpoint holds after `iteration` completed iterations."""
@@ -347,7 +509,9 @@ class Run:
         if self._progress is not None and self._postfix in values:
             self._progress.set_postfix({self._postfix.replace("/", "_"): f"{values[self._postfix]:.4g}"})
         self.completed += 1
-        if self.completed % self.args.checkpoint_every == 0 or self.completed == self._total:
+        if self.completed == self._total:  # the final checkpoint is written by finish(), with the summary
+            self._final_state = copy.deepcopy(self.state(self.completed))
+        elif self.completed % self.args.checkpoint_every == 0:
             self.logger.flush()
             self.save()
 
@@ -359,11 +523,21 @@ class Run:
         return iteration == total - 1 or (every > 0 and (iteration + 1) % every == 0)
 
     def finish(self, summary: Mapping[str, object], *, echo: bool = True) -> dict:
-        """Close the logger, write `summary.json` in the log directory and, if `echo`, print it (one JSON
-        line with --json, else one `key: value` line each)."""
-        result = {**summary, "wall_s": round(self.elapsed(), 3), "logdir": str(self.logdir)}
+        """Write the final checkpoint (the state after the last iteration, with the summary), close the
+        logger, write `summary.json` in the log directory and, if `echo`, print it (one JSON line with
+        --json, else one `key: value` line each); returns the summary.
+
+        A resumed run that had finished and did no iteration now reports its saved summary, not `summary`.
+        """
+        if self.finished is not None and self.completed == self.start:
+            result = {**self.finished, "logdir": str(self.logdir)}
+        else:
+            result = {**summary, "wall_s": round(self.elapsed(), 3), "logdir": str(self.logdir)}
+            state = self._final_state if self._final_state is not None else self.state(self.completed)
+            save_checkpoint(self.checkpoint_path, {**state, "summary": result})
         self.logger.close()
-        (self.logdir / "summary.json").write_text(json.dumps(result, indent=2) + "\n")
+        text = (json.dumps(result, indent=2) + "\n").encode()
+        _write_atomic(self.logdir / SUMMARY_NAME, lambda file: file.write(text))
         if echo:
             print_summary(result, self.args.json)
         return result

@@ -39,7 +39,7 @@ from torchrl.envs.utils import step_mdp
 from mpskills.control import LearnedOSC, MujocoForwardDynamics, OperationalSpaceController
 from mpskills.robots import Robot
 from mpskills.sim import make_env
-from train.common import Run, make_parser, seed_everything, torch_threads
+from train.common import Run, make_parser, positive_int, seed_everything, torch_threads
 
 SETTLE_S = 0.5  # the tracking RMS is taken after the first half second (the reference starts moving at t = 0)
 
@@ -49,9 +49,9 @@ def parse_args(argv=None):
     parser.add_argument("--robot", choices=["planar3", "arm7"], default="planar3")
     parser.add_argument("--metric", choices=["inertia", "inertia_sq", "identity"], default="inertia",
                         help="N = M^-1 (Khatib), M^-2 or I (default inertia)")
-    parser.add_argument("--states", type=int, default=2048, help="states per RWR iteration (default 2048)")
-    parser.add_argument("--actions", type=int, default=8, help="sampled commands per state (default 8)")
-    parser.add_argument("--models", type=int, default=20, help="local linear models (k-means centres, default 20)")
+    parser.add_argument("--states", type=positive_int, default=2048, help="states per RWR iteration (default 2048)")
+    parser.add_argument("--actions", type=positive_int, default=8, help="sampled commands per state (default 8)")
+    parser.add_argument("--models", type=positive_int, default=20, help="local linear models (k-means centres, default 20)")
     parser.add_argument("--figures", type=Path, default=None, help="also copy the two PNGs into this directory")
     return parser.parse_args(argv)
 

@@ -37,8 +37,8 @@ from mpskills.policies import DMPPolicy, GaussianSearch
 from mpskills.primitives import DMP
 from mpskills.robots import Robot
 from mpskills.sim import make_env
-from train.common import (Run, dmp_exploration_std, learner_state, make_parser, print_summary, seed_everything,
-                          torch_threads)
+from train.common import (Run, claim_logdir, dmp_exploration_std, learner_state, make_parser, positive_float,
+                          positive_int, print_summary, seed_everything, torch_threads)
 
 METHODS = {
     "fd": lambda search, kl: FiniteDifference(search, kl_bound=kl, ridge=1e-6),
@@ -55,13 +55,15 @@ def build_parser():
     parser = make_parser("primitives", __doc__, episodes=600)
     parser.add_argument("--methods", nargs="+", choices=sorted(METHODS), default=list(METHODS),
                         help="methods to compare (default all)")
-    parser.add_argument("--batch", type=int, default=20, help="episodes per iteration (default 20)")
-    parser.add_argument("--n-basis", type=int, default=5, help="basis functions per joint (default 5)")
-    parser.add_argument("--sigma-q", type=float, default=0.05,
+    parser.add_argument("--batch", type=positive_int, default=20, help="episodes per iteration (default 20)")
+    parser.add_argument("--n-basis", type=positive_int, default=5, help="basis functions per joint (default 5)")
+    parser.add_argument("--sigma-q", type=positive_float, default=0.05,
                         help="exploration scale in joint radians per basis function (default 0.05)")
-    parser.add_argument("--kl-bound", type=float, default=1.0, help="KL bound of the gradient methods (default 1.0)")
-    parser.add_argument("--horizon", type=int, default=100, help="control steps per episode (default 100)")
-    parser.add_argument("--tolerance", type=float, default=0.05, help="via-point/goal tolerance in m (default 0.05)")
+    parser.add_argument("--kl-bound", type=positive_float, default=1.0,
+                        help="KL bound of the gradient methods (default 1.0)")
+    parser.add_argument("--horizon", type=positive_int, default=100, help="control steps per episode (default 100)")
+    parser.add_argument("--tolerance", type=positive_float, default=0.05,
+                        help="via-point/goal tolerance in m (default 0.05)")
     return parser
 
 
@@ -87,6 +89,7 @@ def train_method(method: str, args, robot) -> dict:
     method_args = copy.copy(args)
     method_args.logdir = args.logdir / method
     method_args.resume = None if args.resume is None else args.resume / method
+    method_args.overwrite = False  # _main has claimed (and with --overwrite emptied) the top directory
     seed_everything(args.seed)
     env = make_env("via_point", robot=robot, num_envs=args.batch, seed=args.seed, horizon=args.horizon)
     eval_env = make_env("via_point", robot=robot, num_envs=1, seed=args.seed, horizon=args.horizon)
@@ -117,9 +120,9 @@ def train_method(method: str, args, robot) -> dict:
         run.logger.log_histograms({"mean": search.mean, "std": search.stddev}, iteration, prefix="search")
     final = evaluate(eval_env, policy)
     success = final["via_error"] <= args.tolerance and final["goal_error"] <= args.tolerance
-    run.finish({**final, "success": success, "episodes": iterations * args.batch}, echo=False)
-    return {"history": run.history, "final": final, "success": success, "wall_s": run.elapsed(),
-            "episodes": iterations * args.batch}
+    summary = run.finish({**final, "success": success, "episodes": iterations * args.batch}, echo=False)
+    return {"history": run.history, "final": {key: summary[key] for key in final}, "success": summary["success"],
+            "wall_s": summary["wall_s"], "episodes": summary["episodes"]}
 
 
 def plot_curves(results: dict, batch: int, path: Path):
@@ -148,8 +151,10 @@ def main(argv=None) -> dict:
 
 
 def _main(args) -> dict:
-    if args.logdir is None:
-        args.logdir = args.resume if args.resume is not None else Run.default_logdir("primitives")
+    if args.resume is not None:
+        args.logdir = args.resume
+    else:
+        args.logdir = claim_logdir(args.logdir, "primitives", overwrite=args.overwrite)
     robot = Robot.load("planar3")
     results = {method: train_method(method, args, robot) for method in args.methods}
     png = args.logdir / "learning_curves.png"

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import importlib.metadata
 import sys
+import xml.etree.ElementTree as ElementTree
 from collections.abc import Iterable
 from pathlib import Path
 
@@ -118,6 +119,38 @@ def _resolve(name_or_path: str | Path) -> Path:
     return path
 
 
+def _parse_urdf(path: Path) -> yourdfpy.URDF:
+    """The URDF at `path` parsed by yourdfpy; ValueError naming the file if it is empty, not XML or not a URDF.
+
+    The file is checked as XML first, so a broken file is reported here and not deep inside yourdfpy,
+    whose lenient fallback parser would otherwise turn it into an unrelated error later.
+    """
+    text = path.read_bytes()
+    if not text.strip():
+        raise ValueError(f"urdf_path: {str(path)!r} is empty; expected a URDF (an XML file with a <robot> root)")
+    try:
+        root = ElementTree.fromstring(text)
+    except ElementTree.ParseError as error:
+        raise ValueError(f"urdf_path: {str(path)!r} is not well-formed XML ({error})") from None
+    if root.tag != "robot":
+        raise ValueError(f"urdf_path: {str(path)!r} has root element <{root.tag}>; expected <robot>")
+    links = {link.get("name") for link in root.findall("link")}
+    for joint in root.findall("joint"):
+        name = joint.get("name")
+        if joint.get("type") is None:
+            raise ValueError(f"urdf_path: {str(path)!r}: joint {name!r} has no type attribute")
+        for end in ("parent", "child"):
+            element = joint.find(end)
+            link = None if element is None else element.get("link")
+            if link not in links:
+                raise ValueError(f"urdf_path: {str(path)!r}: joint {name!r} names {end} link {link!r}, which is "
+                                 f"not a <link> of the file")
+    try:
+        return yourdfpy.URDF.load(str(path), load_meshes=False, build_scene_graph=True)
+    except Exception as error:
+        raise ValueError(f"urdf_path: {str(path)!r} is not a valid URDF ({type(error).__name__}: {error})") from None
+
+
 def _leaf_link(urdf: yourdfpy.URDF) -> str:
     """The only link that is no joint's parent (the default end effector)."""
     parents = {joint.parent for joint in urdf.robot.joints}
@@ -164,7 +197,7 @@ class Robot:
         if not path.is_file():
             raise FileNotFoundError(f"urdf_path: URDF file {str(path)!r} does not exist")
         self.urdf_path = path
-        self.urdf = yourdfpy.URDF.load(str(path), load_meshes=False, build_scene_graph=True)
+        self.urdf = _parse_urdf(path)
         self.ee_link = _leaf_link(self.urdf) if ee_link is None else ee_link
         if self.ee_link not in self.urdf.link_map:
             raise ValueError(f"ee_link: expected one of the URDF's links {list(self.urdf.link_map)}, got {self.ee_link!r}")
@@ -172,6 +205,9 @@ class Robot:
         joints = [joint for joint in chain if joint.type != "fixed"]
         self.joint_names: list[str] = [joint.name for joint in joints]
         self.n_dofs = len(self.joint_names)
+        if self.n_dofs == 0:
+            raise ValueError(f"urdf_path: {str(path)!r} has no movable joint ({', '.join(_MOVABLE)}) between "
+                             f"{self.urdf.base_link!r} and ee_link {self.ee_link!r}; expected a serial arm")
         self._check_joints(joints)
         self.moving_links = [joint.child for joint in joints]
         self._chain_joints_all = chain
@@ -236,6 +272,9 @@ class Robot:
             if joint.type not in _MOVABLE:
                 raise ValueError(f"urdf_path: joint {joint.name!r} has type {joint.type!r}; expected one of "
                                  f"{sorted(_MOVABLE)}")
+            if joint.type != "continuous" and joint.limit is None:
+                raise ValueError(f"urdf_path: {str(self.urdf_path)!r}: {joint.type} joint {joint.name!r} has no "
+                                 f"<limit>; URDF requires one (lower, upper, effort, velocity)")
         off_chain = sorted(set(self.urdf.actuated_joint_names) - set(self.joint_names))
         if off_chain:
             raise ValueError(f"ee_link: movable joints {off_chain} are not on the chain from "
@@ -247,11 +286,14 @@ class Robot:
         MuJoCo filters parent-child contacts only when the parent moves; a first link whose parent is welded to
         the world (the base) would otherwise collide with it at every configuration.
         """
-        spec = mujoco.MjSpec.from_file(str(self.urdf_path))
-        for joint in self.urdf.robot.joints:
-            exclude = spec.add_exclude()
-            exclude.bodyname1, exclude.bodyname2 = joint.parent, joint.child
-        model = spec.compile()
+        try:
+            spec = mujoco.MjSpec.from_file(str(self.urdf_path))
+            for joint in self.urdf.robot.joints:
+                exclude = spec.add_exclude()
+                exclude.bodyname1, exclude.bodyname2 = joint.parent, joint.child
+            model = spec.compile()
+        except ValueError as error:
+            raise ValueError(f"urdf_path: MuJoCo cannot compile {str(self.urdf_path)!r} ({error})") from None
         if mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, self.ee_link) < 0:
             raise ValueError(f"urdf_path: MuJoCo fused the fixed link {self.ee_link!r} away; add "
                              '<mujoco><compiler fusestatic="false"/></mujoco> to the URDF')
@@ -409,7 +451,13 @@ class Robot:
         return u.reshape(q.shape)
 
     def forward_dynamics(self, q: torch.Tensor, qd: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
-        """Joint accelerations ``q'' = M(q)^-1 (u - h(q, q'))`` (Cholesky solve). ``[*batch, n]``."""
+        """Joint accelerations ``q'' = M(q)^-1 (u - h(q, q'))`` (Cholesky solve). ``[*batch, n]``.
+
+        Row by row: a state whose ``M`` has no Cholesky factor (NaN/inf in ``q``, ``q'`` or ``u``) gives NaN
+        accelerations in its own row only, as the other functions do.
+        """
         self._flat_pair(q, u, "u")
         mass, bias = self.mass_matrix_and_bias_forces(q, qd)
-        return torch.cholesky_solve((u - bias).unsqueeze(-1), torch.linalg.cholesky(mass)).squeeze(-1)
+        factor, info = torch.linalg.cholesky_ex(mass)
+        qdd = torch.cholesky_solve((u - bias).unsqueeze(-1), factor).squeeze(-1)
+        return torch.where((info == 0).unsqueeze(-1), qdd, torch.nan)

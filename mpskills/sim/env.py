@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+import math
 
 import mujoco
 import numpy as np
@@ -23,6 +24,30 @@ _DIVERGENCE_WARNINGS = [
         mujoco.mjtWarning.mjWARN_BADCTRL,
     )
 ]
+
+
+def _check_number(name: str, value, *, low: float = -math.inf, strict: bool = False, finite: bool = True) -> float:
+    """`value` as a float, else ValueError naming `name`: not NaN, finite if `finite`, `> low` if `strict` else `>= low`."""
+    try:
+        number = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a real number, got {value!r}") from None
+    if math.isnan(number) or (finite and math.isinf(number)) or number < low or (strict and number == low):
+        bound = [] if low == -math.inf else [f"{'>' if strict else '>='} {low:g}"]
+        raise ValueError(f"{name} must be {' and '.join(bound + ['finite' if finite else 'not NaN'])}, got {value!r}")
+    return number
+
+
+def _check_count(name: str, value) -> int:
+    """`value` if it is a positive int, else ValueError naming `name`."""
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        raise ValueError(f"{name} must be a positive int, got {value!r}")
+    return value
+
+
+def _robot_name(robot) -> str:
+    """The robot's name: its ``name`` attribute, else the model name MuJoCo took from the URDF's ``<robot name>``."""
+    return getattr(robot, "name", None) or robot.mj_model.names[: robot.mj_model.names.index(b"\0")].decode()
 
 
 class BatchedMujocoEnv(EnvBase):
@@ -109,10 +134,9 @@ class BatchedMujocoEnv(EnvBase):
         seed: int | None = None,
     ):
         for name, value in (("num_envs", num_envs), ("horizon", horizon), ("frame_skip", frame_skip)):
-            if not isinstance(value, int) or value < 1:
-                raise ValueError(f"{name} must be a positive int, got {value!r}")
-        if init_noise < 0:
-            raise ValueError(f"init_noise must be >= 0, got {init_noise}")
+            _check_count(name, value)
+        init_noise = _check_number("init_noise", init_noise, low=0.0)
+        unstable_reward = _check_number("unstable_reward", unstable_reward, finite=False)
         super().__init__(device=torch.device("cpu") if device is None else device, batch_size=[num_envs])
         self.robot = robot
         self.num_envs, self.horizon, self.frame_skip = num_envs, horizon, frame_skip
@@ -120,9 +144,7 @@ class BatchedMujocoEnv(EnvBase):
         self.dynamics_observations = dynamics_observations
         self.model = self._build_model()
         if timestep is not None:
-            if timestep <= 0:
-                raise ValueError(f"timestep must be > 0 seconds, got {timestep}")
-            self.model.opt.timestep = timestep
+            self.model.opt.timestep = _check_number("timestep", timestep, low=0.0, strict=True)
         self.dt = frame_skip * self.model.opt.timestep
         self._index_robot()
         self.q0 = self._default_q0(q0)
@@ -324,6 +346,10 @@ class BatchedMujocoEnv(EnvBase):
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         action = tensordict.get("action")
+        if tuple(action.shape) != (self.num_envs, self.n_dofs):
+            raise ValueError(f"action: expected joint torques of shape [num_envs, n_dofs] = [{self.num_envs}, "
+                             f"{self.n_dofs}] ({self.n_dofs} joints of {_robot_name(self.robot)}), got "
+                             f"{list(action.shape)}")
         u = np.clip(action.detach().to("cpu", torch.float64).numpy(), -self._effort, self._effort)
         self._qfrc[:, self._dof] = u
         frozen = self._unstable.copy()

@@ -4,13 +4,18 @@ from __future__ import annotations
 
 import os
 
-from mpskills.sim.env import BatchedMujocoEnv
+from mpskills.sim.env import BatchedMujocoEnv, _robot_name
 
 _TASKS: dict[str, type] = {}
+_ROBOTS: dict[str, tuple[str, ...]] = {}
 
 
-def register_task(name: str, cls: type) -> type:
-    """Make the ``BatchedMujocoEnv`` subclass ``cls`` available as ``make_env(name, ...)``; returns ``cls``."""
+def register_task(name: str, cls: type, *, robots: tuple[str, ...] | None = None) -> type:
+    """Make the ``BatchedMujocoEnv`` subclass ``cls`` available as ``make_env(name, ...)``; returns ``cls``.
+
+    ``robots``: the names of the robots the task is defined for (its scene, start configuration or
+    demonstration belong to them); ``None``: any robot.
+    """
     if not isinstance(name, str) or not name:
         raise ValueError(f"name must be a non-empty str, got {name!r}")
     if not (isinstance(cls, type) and issubclass(cls, BatchedMujocoEnv)):
@@ -18,6 +23,8 @@ def register_task(name: str, cls: type) -> type:
     if _TASKS.get(name, cls) is not cls:
         raise ValueError(f"task {name!r} is already registered to {_TASKS[name].__name__}")
     _TASKS[name] = cls
+    if robots is not None:
+        _ROBOTS[name] = tuple(robots)
     return cls
 
 
@@ -38,4 +45,7 @@ def make_env(task: str, robot="planar3", num_envs: int = 1, device=None, **task_
         from mpskills.robots import Robot
 
         robot = Robot.load(robot)
+    supported = _ROBOTS.get(task)
+    if supported is not None and _robot_name(robot) not in supported:
+        raise ValueError(f"robot: task {task!r} supports the robots {list(supported)}, got {_robot_name(robot)!r}")
     return _TASKS[task](robot, num_envs=num_envs, device=device, **task_kwargs)

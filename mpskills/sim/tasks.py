@@ -8,7 +8,7 @@ import torch
 from tensordict import TensorDictBase
 from torchrl.data import Unbounded
 
-from mpskills.sim.env import BatchedMujocoEnv
+from mpskills.sim.env import BatchedMujocoEnv, _check_count, _check_number, _robot_name
 
 # a comfortable, non-singular start configuration per robot (joint order of the URDF)
 HOME_CONFIGURATIONS = {
@@ -20,8 +20,7 @@ _AXES = {"x": 0, "y": 1, "z": 2}
 
 def home_configuration(robot) -> torch.Tensor | None:
     """The robot's start configuration from ``HOME_CONFIGURATIONS`` (by the URDF's robot name), or None."""
-    name = getattr(robot, "name", None) or robot.mj_model.names[: robot.mj_model.names.index(b"\0")].decode()
-    home = HOME_CONFIGURATIONS.get(name)
+    home = HOME_CONFIGURATIONS.get(_robot_name(robot))
     return None if home is None else torch.tensor(home, dtype=torch.float64)
 
 
@@ -72,11 +71,13 @@ class ViaPointTask(BatchedMujocoEnv):
     ):
         if effort not in ("torque", "acceleration"):
             raise ValueError(f"effort must be 'torque' or 'acceleration', got {effort!r}")
-        self.effort, self.c_u, self.c_p, self.c_g, self.c_v = effort, c_u, c_p, c_g, c_v
+        self.effort = effort
+        self.c_u, self.c_p, self.c_g, self.c_v = (_check_number(name, value, low=0.0) for name, value in
+                                                  (("c_u", c_u), ("c_p", c_p), ("c_g", c_g), ("c_v", c_v)))
         self._via_point, self._goal = via_point, goal
         q0 = home_configuration(robot) if q0 is None else q0
         super().__init__(robot, num_envs, horizon=horizon, q0=q0, **kwargs)
-        self.via_time = 0.5 * horizon * self.dt if via_time is None else via_time
+        self.via_time = 0.5 * horizon * self.dt if via_time is None else _check_number("via_time", via_time)
         self.via_step = round(self.via_time / self.dt)
         if not 1 <= self.via_step <= horizon:
             raise ValueError(f"via_time must lie in (0, {horizon * self.dt}] s, got {self.via_time}")
@@ -143,16 +144,18 @@ class Figure8Task(BatchedMujocoEnv):
         q0=None,
         **kwargs,
     ):
-        if amplitude <= 0 or period <= 0:
-            raise ValueError(f"amplitude and period must be > 0, got {amplitude} and {period}")
+        self.amplitude = _check_number("amplitude", amplitude, low=0.0, strict=True)
+        self.period = _check_number("period", period, low=0.0, strict=True)
+        self.c_x, self.c_u = _check_number("c_x", c_x, low=0.0), _check_number("c_u", c_u, low=0.0)
         if len(plane) != 2 or set(plane) - set(_AXES) or plane[0] == plane[1]:
             raise ValueError(f"plane must be two different axes of 'x', 'y', 'z', got {plane!r}")
-        self.amplitude, self.period, self.c_x, self.c_u = amplitude, period, c_x, c_u
         self._plane = [_AXES[a] for a in plane]
         q0 = home_configuration(robot) if q0 is None else q0
         if horizon is None:
-            timestep = kwargs.get("timestep") or robot.mj_model.opt.timestep
-            horizon = max(1, round(period / (frame_skip * timestep)))
+            timestep = kwargs.get("timestep")
+            timestep = robot.mj_model.opt.timestep if timestep is None else _check_number(
+                "timestep", timestep, low=0.0, strict=True)
+            horizon = max(1, round(self.period / (_check_count("frame_skip", frame_skip) * timestep)))
         super().__init__(robot, num_envs, horizon=horizon, frame_skip=frame_skip, q0=q0, **kwargs)
 
     def reference(self, t: torch.Tensor):
