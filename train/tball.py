@@ -36,7 +36,8 @@ from mpskills.policies import DMPPolicy, GaussianSearch
 from mpskills.primitives import DMP
 from mpskills.robots import Robot
 from mpskills.sim import load_swing_demo, make_env
-from train.common import Run, dmp_exploration_std, learner_state, make_parser, seed_everything, torch_threads
+from train.common import (Run, dmp_exploration_std, learner_state, make_parser, positive_float, positive_int,
+                          seed_everything, torch_threads)
 
 # method -> (learner built from the search distribution and args, its step setting, that setting's default)
 METHODS = {
@@ -54,19 +55,19 @@ def build_parser():
     parser = make_parser("tball", __doc__, episodes=500)
     parser.add_argument("--method", "--algo", dest="algo", choices=sorted(METHODS), default="enac",
                         metavar="METHOD", help=f"learner: {', '.join(METHODS)} (default enac)")
-    parser.add_argument("--batch", type=int, default=50, help="episodes per iteration, one batched env (default 50)")
-    parser.add_argument("--eval-episodes", type=int, default=50,
+    parser.add_argument("--batch", type=positive_int, default=50, help="episodes per iteration, one batched env (default 50)")
+    parser.add_argument("--eval-episodes", type=positive_int, default=50,
                         help="start perturbations the deterministic policy is evaluated on (default 50)")
-    parser.add_argument("--eval-every", type=int, default=2, help="evaluate every N iterations and at the end")
-    parser.add_argument("--n-basis", type=int, default=8, help="basis functions per joint (default 8)")
-    parser.add_argument("--sigma-q", type=float, default=0.05,
+    parser.add_argument("--eval-every", type=positive_int, default=2, help="evaluate every N iterations and at the end")
+    parser.add_argument("--n-basis", type=positive_int, default=8, help="basis functions per joint (default 8)")
+    parser.add_argument("--sigma-q", type=positive_float, default=0.05,
                         help="exploration scale in joint radians per basis function (default 0.05)")
-    parser.add_argument("--horizon", type=int, default=120,
+    parser.add_argument("--horizon", type=positive_int, default=120,
                         help="control steps of 10 ms per episode (default 120: the swing and the hit)")
     for setting, text in (("kl_bound", "KL bound of the gradient steps"),
                           ("ess_fraction", "effective sample size over --batch that sets the EM temperature")):
         defaults = ", ".join(f"{method} {value}" for method, (_, name, value) in METHODS.items() if name == setting)
-        parser.add_argument(f"--{setting.replace('_', '-')}", type=float, default=None,
+        parser.add_argument(f"--{setting.replace('_', '-')}", type=positive_float, default=None,
                             help=f"{text} (default per method: {defaults})")
     return parser
 
@@ -145,8 +146,9 @@ def _main(args) -> dict:
                          "algo": args.algo})
     if not args.json:
         print(f"T-ball success rate of the deterministic policy over {args.eval_episodes} tee positions: "
-              f"imitation {before['success_rate']:.0%} -> after {result['episodes']} {args.algo} episodes "
-              f"{latest['success_rate']:.0%} (mean flight {before['distance']:.2f} m -> {latest['distance']:.2f} m)")
+              f"imitation {result['imitation_success_rate']:.0%} -> after {result['episodes']} {args.algo} episodes "
+              f"{result['success_rate']:.0%} (mean flight {result['imitation_distance']:.2f} m -> "
+              f"{result['distance']:.2f} m)")
     return result
 
 
