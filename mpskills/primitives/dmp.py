@@ -222,6 +222,11 @@ class _DiscretePrimitive(FlatParameters, nn.Module):
         return torch.arange(n_steps, dtype=dtype, device=self._tau.device) * dt
 
     # ------------------------------------------------------------------ imitation
+    def _forcing_target(self, error: torch.Tensor, vel: torch.Tensor, acc: torch.Tensor, tau) -> torch.Tensor:
+        """The transformation system solved for the forcing along a demonstration,
+        `f_target = tau^2 acc - alpha_z (beta_z error - tau vel)` (`error = g - y`, or `2 log(g * conj(q))`)."""
+        return tau**2 * acc - self.alpha_z * (self.beta_z * error - tau * vel)
+
     def _fit_forcing(self, projected: torch.Tensor, features: torch.Tensor, span: torch.Tensor,
                      extent: torch.Tensor, ridge: float) -> None:
         """Set the weights to the ridge least-squares fit of the forcing target along the demonstrations.
@@ -526,7 +531,7 @@ class DMP(_DiscretePrimitive):
         else:
             vel = self._derivative(pos, dt) if vel is None else check_derivative(vel, pos, "vel")
             acc = self._derivative(vel, dt) if acc is None else check_derivative(acc, pos, "acc")
-            target = tau.to(pos.dtype) ** 2 * acc - self.alpha_z * (self.beta_z * (g[..., None, :] - pos) - tau.to(pos.dtype) * vel)
+            target = self._forcing_target(g[..., None, :] - pos, vel, acc, tau.to(pos.dtype))
             projected = features.T.to(pos.dtype) @ target
             yd0 = vel[..., 0, :]
         self.yd0 = yd0.clone()
