@@ -7,7 +7,7 @@ from mpskills.sim.tball import TBallTask, build_tball_model, landing_point, load
 
 register_task("via_point", ViaPointTask)
 register_task("figure8", Figure8Task)
-register_task("tball", TBallTask)
+register_task("tball", TBallTask, robots=("arm7",))  # the swing demonstration is arm7's
 
 __all__ = [
     "BatchedMujocoEnv",
