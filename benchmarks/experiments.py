@@ -35,15 +35,15 @@ def run_seed(script: Path, seed: int, args: list[str], logdir: Path) -> dict:
 
 
 def main(argv=None) -> dict:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], epilog="arguments after -- go to every run")
     parser.add_argument("name", help="result file stem: benchmarks/results/NAME.json")
     parser.add_argument("--script", type=Path, required=True, help="the training script, e.g. train/osc.py")
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
-    parser.add_argument("args", nargs=argparse.REMAINDER, help="after --: passed to every run")
-    args = parser.parse_args(argv)
+    argv = list(sys.argv[1:] if argv is None else argv)
+    split = argv.index("--") if "--" in argv else len(argv)
+    args, extra = parser.parse_args(argv[:split]), argv[split + 1:]
     if not (ROOT / args.script).is_file():
         parser.error(f"--script: no file {args.script}")
-    extra = args.args[1:] if args.args[:1] == ["--"] else args.args
     start, began = machine_info(), time.perf_counter()
     with tempfile.TemporaryDirectory() as tmp:
         runs = []
