@@ -28,7 +28,7 @@ test: venv
 	@$(WITH_GL) $(BIN)/python -m pytest -q
 
 train: venv
-	@logdir=runs/tball/$$(date +%Y%m%d-%H%M%S); \
+	@logdir=runs/tball/$$(date +%Y%m%d-%H%M%S)-$$$$; \
 	echo "== T-ball on arm7: imitation of the shipped swing, then eNAC (train/tball.py, default budget)"; \
 	echo "   TensorBoard logs and checkpoints: $$logdir"; \
 	echo "   watch them with:  $(BIN)/tensorboard --logdir runs"; \

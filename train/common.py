@@ -101,26 +101,19 @@ class RunParser(argparse.ArgumentParser):
             if args.logdir is not None and args.logdir.resolve() != run_directory.resolve():
                 self.error(f"argument --logdir: a resumed run logs into its own directory {run_directory}; "
                            f"got {args.logdir} (omit --logdir)")
-        elif args.logdir is not None and args.logdir.exists():
-            if not args.logdir.is_dir():
-                self.error(f"argument --logdir: {args.logdir} is a file, not a directory")
-            if any(args.logdir.iterdir()) and not args.overwrite:
-                self.error(f"argument --logdir: {args.logdir} is not empty"
-                           f"{' (it holds a run)' if _holds_run(args.logdir) else ''}; continue that run with "
-                           f"--resume {args.logdir}, replace it with --overwrite, or choose another directory")
-            if args.overwrite and any(args.logdir.iterdir()) and not _holds_run(args.logdir):
-                self.error(f"argument --overwrite: {args.logdir} holds no run ({CHECKPOINT_NAME}, {SUMMARY_NAME} or "
-                           f"TensorBoard events); refusing to delete its files")
+        elif args.logdir is not None:
+            problem = _logdir_problem(args.logdir, args.overwrite)
+            if problem is not None:
+                self.error(f"argument {problem}")
 
     def _check_budget(self, args: argparse.Namespace) -> None:
         batch = getattr(args, "batch", None)
         if args.iterations is not None or args.episodes is None or not isinstance(batch, int) or batch < 1:
             return
-        if args.episodes < batch or args.episodes % batch:
-            lower, upper = batch * max(1, args.episodes // batch), batch * (args.episodes // batch + 1)
+        if args.episodes % batch:
+            below, above = batch * (args.episodes // batch), batch * (args.episodes // batch + 1)
             self.error(f"argument --episodes: {args.episodes} is not a multiple of --batch {batch} (episodes per "
-                       f"iteration); use e.g. --episodes {lower if args.episodes >= batch else upper}"
-                       f"{f' or {upper}' if args.episodes >= batch else ''}")
+                       f"iteration); use e.g. --episodes {f'{below} or {above}' if below else above}")
 
 
 def make_parser(experiment: str, description: str | None, *, iterations: int | None = None,
@@ -336,22 +329,39 @@ def new_run_directory(experiment: str, root: str | os.PathLike = "runs") -> Path
     """
     base = Path(root) / experiment / datetime.now().strftime("%Y%m%d-%H%M%S")
     base.parent.mkdir(parents=True, exist_ok=True)
-    for suffix in range(1, 10_000):
-        candidate = base if suffix == 1 else base.with_name(f"{base.name}-{suffix}")
+    candidate, suffix = base, 1
+    while True:
         try:
             candidate.mkdir()
             return candidate
         except FileExistsError:
-            continue
-    raise RuntimeError(f"new_run_directory: no free directory name left for {base}")
+            suffix += 1
+            candidate = base.with_name(f"{base.name}-{suffix}")
 
 
 def _holds_run(directory: Path, *names: str) -> bool:
     """Whether `directory` or a directory right below it (one run per method) holds a run's file: one of
     `names` (default: checkpoint, summary, TensorBoard events)."""
+    if not directory.is_dir():
+        return False
     patterns = names or (CHECKPOINT_NAME, SUMMARY_NAME, "events.out.tfevents.*")
-    folders = [directory, *(child for child in directory.iterdir() if child.is_dir())] if directory.is_dir() else []
+    folders = [directory, *(child for child in directory.iterdir() if child.is_dir())]
     return any(any(folder.glob(pattern)) for folder in folders for pattern in patterns)
+
+
+def _logdir_problem(logdir: Path, overwrite: bool) -> str | None:
+    """Why `logdir` cannot take a new run (`"--flag: reason"`), or None."""
+    if logdir.exists() and not logdir.is_dir():
+        return f"--logdir: {logdir} is a file, not a directory"
+    if not logdir.exists() or not any(logdir.iterdir()):
+        return None
+    if not overwrite:
+        return (f"--logdir: {logdir} is not empty; continue its run with --resume {logdir}, replace it with "
+                f"--overwrite, or choose another directory")
+    if not _holds_run(logdir):
+        return (f"--overwrite: {logdir} holds no run ({CHECKPOINT_NAME}, {SUMMARY_NAME} or TensorBoard events); "
+                f"refusing to delete its files")
+    return None
 
 
 def claim_logdir(logdir: str | os.PathLike | None, experiment: str, *, overwrite: bool = False) -> Path:
@@ -363,12 +373,10 @@ def claim_logdir(logdir: str | os.PathLike | None, experiment: str, *, overwrite
     if logdir is None:
         return new_run_directory(experiment)
     logdir = Path(logdir)
-    if logdir.is_dir() and any(logdir.iterdir()):
-        if not overwrite:
-            raise ValueError(f"--logdir: {logdir} is not empty; continue its run with --resume {logdir}, replace "
-                             f"it with --overwrite, or choose another directory")
-        if not _holds_run(logdir):
-            raise ValueError(f"--overwrite: {logdir} holds no run; refusing to delete its files")
+    problem = _logdir_problem(logdir, overwrite)
+    if problem is not None:
+        raise ValueError(problem)
+    if overwrite and logdir.is_dir():
         shutil.rmtree(logdir)
     logdir.mkdir(parents=True, exist_ok=True)
     return logdir
