@@ -52,7 +52,8 @@ class QuaternionDMP(_DiscretePrimitive):
     `eta*_k = u_k / alpha_z`, and the orientation by the exponential map with the step's mean angular velocity,
     `q_{k+1} = exp(dt / 2 * omega_k) * q_k`, `omega_k = (1 / dt) int eta / tau dt` over the step, so every
     sample is a unit quaternion up to round-off. The state is carried as the error quaternion
-    `g * conj(q_k)` (one product per step); `omega_dot[k]` is the angular acceleration at the start of step k.
+    `g * conj(q_k)` (one product per step); `omega_dot[k]` is the system's angular acceleration at the sample,
+    `(alpha_z (beta_z e_k - eta_k) + f(x(t_k)) + C_k) / tau^2`.
 
     Parameters (`nn.Parameter`): `weights [*batch, 3, n_basis]`, `goal [*batch, 4]`, `y0 [*batch, 4]`; buffers:
     `omega0 [*batch, 3]` (initial angular velocity), `tau []`, `amplitude_scaled [*batch, 3]`, `goal_origin`.
@@ -145,29 +146,34 @@ class QuaternionDMP(_DiscretePrimitive):
         overrides = self._resolve(goal, y0, weights, omega0)
         tau = self._resolve_tau(tau)
         coupling = None if coupling is None else self._check_override(coupling, "coupling", (n_steps, 3))
-        return self._integrate(self.forcing_features(n_steps, dt, tau), dt, tau, *overrides, coupling)
+        return self._integrate(self, n_steps, dt, tau, *overrides, coupling)
 
-    def _resolve(self, goal, y0, weights, omega0) -> tuple:
-        """The rollout's `(weights, goal, y0, omega0)`: the module's own, or the checked overrides."""
+    def _resolve(self, goal, y0, weights, omega0, names=("goal", "y0")) -> tuple:
+        """The rollout's `(weights, goal, y0, omega0)`: the module's own, or the checked overrides (errors name
+        the goal and start by `names`)."""
         return (self.weights if weights is None else self._check_override(weights, "weights", (3, self.n_basis)),
-                self.goal if goal is None else self._check_quat_override(goal, "goal"),
-                self.y0 if y0 is None else self._check_quat_override(y0, "y0"),
+                self.goal if goal is None else self._check_quat_override(goal, names[0]),
+                self.y0 if y0 is None else self._check_quat_override(y0, names[1]),
                 self.omega0 if omega0 is None else self._check_override(omega0, "omega0", (3,)))
 
-    def _integrate(self, features, dt, tau, w, g, q0, omega0, coupling) -> OrientationTrajectory:
-        """Step the discrete system of the class docstring with the forcing features `[T, n_basis]`."""
+    def _integrate(self, canonical, n_steps, dt, tau, w, g, q0, omega0, coupling) -> OrientationTrajectory:
+        """Step the discrete system of the class docstring, on the phase and kernels of `canonical` (this module,
+        or the position DMP of a `PoseDMP`)."""
         dtype = w.dtype
         tau = tau.to(dtype)
-        n_steps = features.shape[0]
         span = 2 * quat_log(quat_multiply(g, quat_conjugate(q0)))  # 2 log(g * conj(q0)): [*batch, 3]
         effective = w * self.amplitude(span)[..., None]
         batch = torch.broadcast_shapes(effective.shape[:-2], g.shape[:-1], q0.shape[:-1], omega0.shape[:-1],
                                        () if coupling is None else coupling.shape[:-2])
         shape = (*batch, 3)
-        forcing = features @ effective.expand(*shape, self.n_basis).reshape(-1, self.n_basis).T  # f_k: [T, batch*3]
-        inputs = forcing.view(n_steps, *shape)
+        times = canonical._sample_times(n_steps, dt, tau.dtype)
+        features = torch.cat([canonical.forcing_features(n_steps, dt, tau),  # midpoints, for the steps
+                              canonical._features_at(times, tau).to(dtype)])  # samples, for omega_dot
+        forcing = features @ effective.expand(*shape, self.n_basis).reshape(-1, self.n_basis).T  # [2T, batch * 3]
+        inputs, at_samples = forcing.view(2, n_steps, *shape).unbind(0)  # f_k, time-major [T, *batch, 3]
         if coupling is not None:
-            inputs = inputs + coupling.expand(*batch, n_steps, 3).movedim(-2, 0)
+            coupling = coupling.expand(*batch, n_steps, 3).movedim(-2, 0)
+            inputs, at_samples = inputs + coupling, at_samples + coupling
         decay = torch.exp(-self.alpha_z * dt / tau)  # exp(-alpha_z dt / tau)
         mean = (1 - decay) * tau / (self.alpha_z * dt)  # (1 / dt) int_0^dt exp(-alpha_z t / tau) dt
         held = inputs / self.alpha_z
@@ -177,8 +183,8 @@ class QuaternionDMP(_DiscretePrimitive):
         for k in range(n_steps):
             errors.append(error)
             etas.append(eta)
-            logs.append(2 * quat_log(error))
-            attractor = 1.5 * logs[-1] - 0.5 * logs[max(k - 1, 0)]  # e(t_k + dt / 2), extrapolated
+            logs.append(2 * quat_log(error))  # e_k
+            attractor = 1.5 * logs[-1] - 0.5 * logs[-2] if k else logs[-1]  # e(t_k + dt / 2), extrapolated
             fixed = self.beta_z * attractor + held[k]  # eta*_k = u_k / alpha_z
             rotation = fixed + (eta - fixed) * mean  # mean eta over the step: int omega dt = dt rotation / tau
             eta = fixed + (eta - fixed) * decay
@@ -186,7 +192,7 @@ class QuaternionDMP(_DiscretePrimitive):
         errors, etas, logs = torch.stack(errors), torch.stack(etas), torch.stack(logs)  # time-major [T, *batch, .]
         quat = quat_multiply(quat_conjugate(errors), g)
         quat = quat / torch.linalg.vector_norm(quat, dim=-1, keepdim=True)
-        omega_dot = (self.alpha_z * (self.beta_z * logs - etas) + inputs) / tau**2
+        omega_dot = (self.alpha_z * (self.beta_z * logs - etas) + at_samples) / tau**2
         return OrientationTrajectory(quat.movedim(0, -2), (etas / tau).movedim(0, -2), omega_dot.movedim(0, -2))
 
     # ------------------------------------------------------------------ imitation

@@ -30,7 +30,7 @@ class PoseDMP(FlatParameters, nn.Module):
     ICRA 2014, Sect. IV: the two systems share `tau x' = -alpha_x x`), for any leading batch shape.
 
     The canonical system -- `tau`, `alpha_x`, the kernels -- is the position DMP's: a rollout computes the
-    forcing features once, from `position`, and drives the orientation part with the same ones, so the two
+    forcing features from `position` and drives the orientation part with the same ones, so the two
     parts can never drift apart in time (`tau` overrides and temporal scaling included). Assigning `pose.tau`
     sets both parts' `tau`, so that each part rolled out on its own agrees with the pose.
 
@@ -116,7 +116,7 @@ class PoseDMP(FlatParameters, nn.Module):
         """Roll the pose out for `n_steps` samples `t_k = k dt` on one phase; overrides broadcast against the batch.
 
         The position part is `DMP.rollout` (one matrix product without coupling), the orientation part
-        `QuaternionDMP`'s integration with the position's forcing features.
+        `QuaternionDMP`'s integration on the position's phase and kernels.
 
         Shapes: `goal_pos, y0_pos, yd0_pos, omega0 [*batch, 3]`, `goal_quat, y0_quat [*batch, 4]`,
         `weights [*batch, 6, n_basis]`, `coupling [*batch, T, 6]`, `tau []` -> `PoseTrajectory`.
@@ -129,12 +129,13 @@ class PoseDMP(FlatParameters, nn.Module):
         if coupling is not None:
             coupling = self.position._check_override(coupling, "coupling", (n_steps, 6))
             c_pos, c_rot = coupling[..., :3], coupling[..., 3:]
+        goal_pos, y0_pos, yd0_pos = (None if v is None else self.position._check_override(v, name, (3,))
+                                     for v, name in ((goal_pos, "goal_pos"), (y0_pos, "y0_pos"), (yd0_pos, "yd0_pos")))
         tau = self.position._resolve_tau(tau)
         pos = self.position.rollout(n_steps, dt, goal=goal_pos, y0=y0_pos, tau=tau, weights=w_pos, coupling=c_pos,
                                     yd0=yd0_pos)
-        features = self.position.forcing_features(n_steps, dt, tau)  # the one phase, shared
-        rot = self.orientation._integrate(features, dt, tau, *self.orientation._resolve(goal_quat, y0_quat, w_rot, omega0),
-                                          c_rot)
+        orientation = self.orientation._resolve(goal_quat, y0_quat, w_rot, omega0, names=("goal_quat", "y0_quat"))
+        rot = self.orientation._integrate(self.position, n_steps, dt, tau, *orientation, c_rot)  # the one phase
         return PoseTrajectory(*pos, *rot)
 
     # ------------------------------------------------------------------ imitation
