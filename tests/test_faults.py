@@ -260,7 +260,7 @@ def test_resuming_a_finished_run_reports_its_summary_unchanged(tmp_path):
 # -------------------------------------------------------------------------------- kill -9 and resume
 
 _DRIVER = r"""
-import json, os, signal, sys
+import json, os, signal, sys, traceback
 from pathlib import Path
 
 import train.common as common
@@ -296,24 +296,27 @@ def kill_on_call(owner, name, count, *, before, when=lambda *a, **k: True):
 
 FAULTS = {  # where each interrupted run is killed
     "checkpoint_write": lambda: kill_on_call(common.os, "replace", 1, before=True,
-                                             when=lambda src, dst: Path(dst).name == "checkpoint.pt"),
+                                             when=lambda *args, **kwargs: Path(args[1]).name == "checkpoint.pt"),
     "after_iteration": lambda: kill_on_call(common.Run, "record", 1, before=False),
     "final_video": lambda: kill_on_call(tball, "render_frames", 1, before=True),
     "before_summary": lambda: kill_on_call(common, "_write_atomic", 1, before=True,
-                                           when=lambda path, *a, **k: path.name == "summary.json"),
+                                           when=lambda *args, **kwargs: Path(args[0]).name == "summary.json"),
 }
 
 
 def child(argv, fault):
     pid = os.fork()
     if pid == 0:
+        code = 0
         try:
             if fault:
                 FAULTS[fault]()
             tball.main(ARGS + argv)
-        finally:
-            sys.stdout.flush()
-            os._exit(0)
+        except BaseException:
+            traceback.print_exc()
+            code = 1
+        sys.stdout.flush()
+        os._exit(code)
     _, status = os.waitpid(pid, 0)
     state = {"fault": fault, "killed": os.WIFSIGNALED(status) and os.WTERMSIG(status) == signal.SIGKILL,
              "exit": os.WEXITSTATUS(status) if os.WIFEXITED(status) else None}
@@ -350,7 +353,7 @@ def test_kill_9_at_any_point_then_resume_gives_the_uninterrupted_run(tmp_path):
                          text=True, timeout=300)
     assert out.returncode == 0, out.stderr[-3000:]
     steps = json.loads(next(line for line in out.stdout.splitlines() if line.startswith("STEPS "))[6:])
-    assert [s["killed"] for s in steps] == [False, True, True, True, True, False, False]
+    assert [s["killed"] for s in steps] == [False, True, True, True, True, False, False], (steps, out.stderr[-3000:])
     assert steps[0]["exit"] == steps[5]["exit"] == steps[6]["exit"] == 0
     # the checkpoint each kill left: [fault] -> (iteration, stale temporaries, summary.json)
     left = [(s["checkpoint_iteration"], s["temporaries"], s["summary_json"]) for s in steps[1:]]
@@ -373,3 +376,19 @@ def test_kill_9_at_any_point_then_resume_gives_the_uninterrupted_run(tmp_path):
     assert final[0]["history"] == final[1]["history"] and final[1]["iteration"] == 3
     for key, value in final[0]["state"]["search"].items():
         assert torch.equal(value, final[1]["state"]["search"][key]), key
+
+
+def test_primitives_resume_runs_the_methods_an_interrupted_run_had_not_reached(tmp_path):
+    """train/primitives.py stopped after its first method (as by a kill), resumed: the second method runs and the
+    result equals an uninterrupted run's; the first method is not re-run."""
+    from train import primitives
+
+    tiny = ["--episodes", "4", "--batch", "4", "--horizon", "10", "--no-progress"]
+    full = primitives.main(tiny + ["--methods", "fd", "rwr", "--logdir", str(tmp_path / "full")])
+    primitives.main(tiny + ["--methods", "fd", "--logdir", str(tmp_path / "cut")])
+    first = (tmp_path / "cut" / "fd" / "summary.json").read_text()
+    resumed = primitives.main(tiny + ["--methods", "fd", "rwr", "--resume", str(tmp_path / "cut")])
+    for key in ("returns", "via_errors", "goal_errors", "success_rate", "episodes"):
+        assert resumed[key] == full[key], key
+    assert (tmp_path / "cut" / "fd" / "summary.json").read_text() == first
+    assert load_checkpoint(tmp_path / "cut" / "rwr")["iteration"] == 1

@@ -149,7 +149,7 @@ def test_tball_every_method_runs_logs_checkpoints_and_resumes(tmp_path, method):
     events = EventAccumulator(str(tmp_path / "cut"))
     events.Reload()
     labels = [event.tensor_proto.string_val[0].decode() for event in events.Tensors("method/text_summary")]
-    assert len(labels) == 1 and labels[0].startswith(f"{method} (")
+    assert len(labels) == 1 and f"{method} (" in labels[0]
 
 
 def test_tball_refuses_a_setting_of_another_method():

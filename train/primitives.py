@@ -13,7 +13,8 @@ eNAC, reward-weighted regression (RWR) and PoWER.
 Each method gets its own TensorBoard run (`<logdir>/<method>`: return of the exploring episodes, return
 and via-point/goal errors of the deterministic policy, learner statistics) and checkpoints; the
 combined learning curves (deterministic return against episodes) are written to
-`<logdir>/learning_curves.png`. `--resume <logdir>` resumes every method where its checkpoint left it.
+`<logdir>/learning_curves.png`. `--resume <logdir>` resumes every method where its checkpoint left it,
+and runs those an interrupted run had not reached.
 Success of a method = its final deterministic policy passes the via point and stops at the goal
 within `--tolerance` metres; `success_rate` is the fraction of methods that succeed.
 """
@@ -37,8 +38,8 @@ from mpskills.policies import DMPPolicy, GaussianSearch
 from mpskills.primitives import DMP
 from mpskills.robots import Robot
 from mpskills.sim import make_env
-from train.common import (Run, claim_logdir, dmp_exploration_std, learner_state, make_parser, positive_float,
-                          positive_int, print_summary, seed_everything, torch_threads)
+from train.common import (CHECKPOINT_NAME, Run, claim_logdir, dmp_exploration_std, learner_state, make_parser,
+                          positive_float, positive_int, print_summary, seed_everything, torch_threads)
 
 METHODS = {
     "fd": lambda search, kl: FiniteDifference(search, kl_bound=kl, ridge=1e-6),
@@ -88,7 +89,8 @@ def train_method(method: str, args, robot) -> dict:
     """One method's learning run in its own log directory; returns its history and final evaluation."""
     method_args = copy.copy(args)
     method_args.logdir = args.logdir / method
-    method_args.resume = None if args.resume is None else args.resume / method
+    started = args.resume is not None and (args.resume / method / CHECKPOINT_NAME).is_file()
+    method_args.resume = args.resume / method if started else None  # a method a killed run never reached starts
     method_args.overwrite = False  # _main has claimed (and with --overwrite emptied) the top directory
     seed_everything(args.seed)
     env = make_env("via_point", robot=robot, num_envs=args.batch, seed=args.seed, horizon=args.horizon)
@@ -158,7 +160,7 @@ def _main(args) -> dict:
     robot = Robot.load("planar3")
     results = {method: train_method(method, args, robot) for method in args.methods}
     png = args.logdir / "learning_curves.png"
-    with TensorBoardLogger(args.logdir) as logger:
+    with TensorBoardLogger(args.logdir, purge_step=0) as logger:  # a resumed run's figure replaces the last one
         logger.log_figure("learning_curves", plot_curves(results, args.batch, png), 0)
     result = {
         "success_rate": sum(r["success"] for r in results.values()) / len(results),
