@@ -270,8 +270,8 @@ class Robot:
         """Every movable joint lies on the chain to ee_link and is revolute, continuous or prismatic."""
         for joint in joints:
             if joint.type not in _MOVABLE:
-                raise ValueError(f"urdf_path: joint {joint.name!r} has type {joint.type!r}; expected one of "
-                                 f"{sorted(_MOVABLE)}")
+                raise ValueError(f"urdf_path: {str(self.urdf_path)!r}: joint {joint.name!r} has type {joint.type!r}; "
+                                 f"expected one of {sorted(_MOVABLE)}")
             if joint.type != "continuous" and joint.limit is None:
                 raise ValueError(f"urdf_path: {str(self.urdf_path)!r}: {joint.type} joint {joint.name!r} has no "
                                  f"<limit>; URDF requires one (lower, upper, effort, velocity)")
@@ -295,11 +295,12 @@ class Robot:
         except ValueError as error:
             raise ValueError(f"urdf_path: MuJoCo cannot compile {str(self.urdf_path)!r} ({error})") from None
         if mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, self.ee_link) < 0:
-            raise ValueError(f"urdf_path: MuJoCo fused the fixed link {self.ee_link!r} away; add "
-                             '<mujoco><compiler fusestatic="false"/></mujoco> to the URDF')
+            raise ValueError(f"urdf_path: {str(self.urdf_path)!r}: MuJoCo fused the fixed link {self.ee_link!r} away; "
+                             'add <mujoco><compiler fusestatic="false"/></mujoco> to the URDF')
         mj_joints = [model.joint(i).name for i in range(model.njnt)]
         if mj_joints != self.joint_names:
-            raise ValueError(f"urdf_path: MuJoCo's joints {mj_joints} differ from the chain's {self.joint_names}")
+            raise ValueError(f"urdf_path: {str(self.urdf_path)!r}: MuJoCo's joints {mj_joints} differ from the chain's "
+                             f"{self.joint_names}")
         return model
 
     def _link_inertials(self, joints: list) -> LinkInertials:
@@ -320,8 +321,8 @@ class Robot:
         merged = []
         for name in self.moving_links:
             if not bodies[name] or sum(m for m, _, _ in bodies[name]) <= 0.0:
-                raise ValueError(f"urdf_path: moving link {name!r} has no <inertial> with positive mass; "
-                                 "expected mass and inertia on every link a joint moves")
+                raise ValueError(f"urdf_path: {str(self.urdf_path)!r}: moving link {name!r} has no <inertial> with "
+                                 "positive mass; expected mass and inertia on every link a joint moves")
             mass, com, inertia = (np.stack(x) for x in zip(*bodies[name]))
             merged.append(combine_inertials(mass.astype(np.float64), com, inertia))
         return LinkInertials(*(torch.as_tensor(np.stack(x), dtype=torch.float64) for x in zip(*merged)))
