@@ -13,12 +13,18 @@ Workload: 7-DoF, 50-basis, 1000-step DMPs (dt = 1 ms) at batch 1, 64, 1024 and 4
   with the rollouts.
 - imitation: `DMP.from_demonstration` on the whole batch (one ridge solve) vs movement_primitives `imitate`
   and pydmps `imitate_path` per demonstration (scaled per demonstration); mp_pytorch's DMP has no imitation.
+  Its floor, timed in the same process: the shared-basis least-squares projection `X^T Y` as one GEMM
+  (`[n_basis + 1, T] @ [T, batch * n_dofs]`, ~0.7 GFLOP at batch 1024) plus one copy of the demonstrations
+  (a memory pass over them); `imitation_time_over_floor` is mpskills' time over that sum.
+- pose: `PoseDMP.rollout` (position DMP + unit-quaternion DMP on one phase, 6 x 50 weights) at batch 1024 vs
+  movement_primitives' `CartesianDMP.open_loop` (Cython, one trajectory at a time, time x batch).
 All torch contestants run under `torch.no_grad()`. Every repetition times each contestant once, in turn, so
 load from other processes hits all of them alike; the tables report medians. glibc is asked to keep freed
 large blocks (mallopt) so that no contestant pays page faults for fresh output buffers, as with a caching
 allocator on GPU.
 
-`python benchmarks/dmp.py --json` ends with one JSON line (speedups and floor ratio at batch 1024).
+`python benchmarks/dmp.py --json` writes `benchmarks/results/dmp.json` (`write_result`, the figures at batch 1024
+on top) and ends with one JSON line of them.
 """
 
 from __future__ import annotations
@@ -30,13 +36,15 @@ import os
 import statistics
 import sys
 import time
+import warnings
 from pathlib import Path
 
 import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from mpskills.primitives import DMP  # noqa: E402
+from benchmarks.results import machine_info, write_result  # noqa: E402
+from mpskills.primitives import DMP, PoseDMP, quat_exp  # noqa: E402
 
 N_DOFS, N_BASIS, N_STEPS, DT = 7, 50, 1000, 0.001
 
@@ -97,10 +105,34 @@ def _mp_pytorch_rollout(batch: int, generator: torch.Generator):
     return run
 
 
+def _pose_demo(demo: np.ndarray) -> np.ndarray:
+    """A pose demonstration `[T, 7]` (position, quaternion w, x, y, z) from a 7-DoF one: its first three DoFs
+    as the position, the next three as a rotation vector."""
+    quat = quat_exp(torch.as_tensor(demo[:, 3:6]) / 2).numpy()
+    return np.concatenate([demo[:, :3], quat], axis=1)
+
+
+def _pose_dmp(batch: int, generator: torch.Generator) -> PoseDMP:
+    return PoseDMP(N_BASIS, weights=100 * torch.randn(batch, 6, N_BASIS, generator=generator),
+                   goal_pos=torch.randn(batch, 3, generator=generator), y0_pos=torch.randn(batch, 3, generator=generator),
+                   goal_quat=quat_exp(torch.randn(batch, 3, generator=generator) / 2),
+                   y0_quat=quat_exp(torch.randn(batch, 3, generator=generator) / 2), tau=(N_STEPS - 1) * DT)
+
+
+def _imitation_floor(demos: torch.Tensor) -> dict:
+    """The floor's two parts as callables: the projection GEMM `[n_basis + 1, T] @ [T, batch * n_dofs]` and one
+    copy of the demonstrations into a preallocated buffer."""
+    projection = torch.rand(N_BASIS + 1, N_STEPS)
+    matrix = demos.movedim(-2, 0).reshape(N_STEPS, -1).contiguous()  # the GEMM's operand, laid out for it
+    target = torch.empty_like(demos)
+    return {"floor: projection GEMM": lambda: projection @ matrix, "floor: copy of the demos": lambda: target.copy_(demos)}
+
+
 def _per_trajectory_peers(n_traj: int, demos: np.ndarray, repeats: int) -> dict:
     """Seconds per trajectory of movement_primitives and pydmps, rollout and imitation (medians)."""
     import pydmps
     from movement_primitives.dmp import DMP as MPDMP
+    from movement_primitives.dmp import CartesianDMP
 
     t = np.arange(N_STEPS) * DT
     mp_dmps = []
@@ -111,7 +143,13 @@ def _per_trajectory_peers(n_traj: int, demos: np.ndarray, repeats: int) -> dict:
     py_dmps = [pydmps.DMPs_discrete(n_dmps=N_DOFS, n_bfs=N_BASIS, dt=DT) for _ in range(n_traj)]
     for dmp, demo in zip(py_dmps, demos):
         dmp.imitate_path(demo.T)
+    cartesian = []
+    for i in range(n_traj):
+        dmp = CartesianDMP(execution_time=t[-1], dt=DT, n_weights_per_dim=N_BASIS, int_dt=DT)
+        dmp.imitate(t, _pose_demo(demos[i]))
+        cartesian.append(dmp)
     contestants = {
+        "movement_primitives pose rollout": lambda: [dmp.open_loop() for dmp in cartesian],
         "movement_primitives rollout": lambda: [dmp.open_loop() for dmp in mp_dmps],
         "pydmps rollout": lambda: [dmp.rollout() for dmp in py_dmps],
         "movement_primitives imitation": lambda: [dmp.imitate(t, demo) for dmp, demo in zip(mp_dmps, demos)],
@@ -135,17 +173,22 @@ def run(batches: list[int], repeats: int, peer_trajectories: int, seed: int) -> 
         target = torch.empty_like(source)
         build_s = _timed(lambda: dmp.trajectory_basis(N_STEPS, DT))
         mp_pytorch = _mp_pytorch_rollout(batch, generator)
+        pose = _pose_dmp(batch, generator)
         contestants = {
             "mpskills rollout": lambda: dmp.rollout(N_STEPS, DT),
             "copy (bandwidth)": lambda: target.copy_(source),
             "mpskills imitation": lambda: DMP.from_demonstration(demos[:batch], DT, N_BASIS),
+            **_imitation_floor(demos[:batch]),
         }
         slow = {"mp_pytorch rollout": mp_pytorch, "mpskills coupled rollout (ZOH stepping)":
-                lambda: dmp.rollout(N_STEPS, DT, coupling=coupling)}
-        with torch.no_grad():
+                lambda: dmp.rollout(N_STEPS, DT, coupling=coupling),
+                "mpskills pose rollout": lambda: pose.rollout(N_STEPS, DT)}
+        with torch.no_grad(), warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # the few random demos whose goal lies close to their start
             medians = _interleaved_medians(contestants, repeats)
             medians.update(_interleaved_medians(slow, max(3, repeats // 3)))
         floor_s = medians.pop("copy (bandwidth)")  # bytes written / copy bandwidth for that many bytes
+        imitation_floor_s = medians.pop("floor: projection GEMM") + medians.pop("floor: copy of the demos")
         bandwidth = source.numel() * source.element_size() / floor_s
         ours = medians["mpskills rollout"]
         results["batches"][batch] = {
@@ -160,6 +203,10 @@ def run(batches: list[int], repeats: int, peer_trajectories: int, seed: int) -> 
             "imitation_speedup_vs_movement_primitives":
                 per_traj["movement_primitives imitation"] * batch / medians["mpskills imitation"],
             "imitation_speedup_vs_pydmps": per_traj["pydmps imitation"] * batch / medians["mpskills imitation"],
+            "imitation_floor_s": imitation_floor_s,
+            "imitation_time_over_floor": medians["mpskills imitation"] / imitation_floor_s,
+            "pose_rollout_speedup_vs_movement_primitives":
+                per_traj["movement_primitives pose rollout"] * batch / medians["mpskills pose rollout"],
         }
     return results
 
@@ -185,12 +232,20 @@ def print_tables(results: dict, peer_trajectories: int) -> None:
               f"{_ms(per_traj['pydmps rollout'] * batch)} ({r['rollout_speedup_vs_pydmps']:.3g}x) | "
               f"{_ms(r['floor_s'])} | {r['rollout_time_over_floor']:.2f} |")
     print("\nImitation (fit weights, goal, start from demonstrations; mp_pytorch's DMP has none):\n")
-    print("| batch | mpskills | movement_primitives* | pydmps* |")
-    print("|---:|---:|---:|---:|")
+    print("| batch | mpskills | floor | mpskills / floor | movement_primitives* | pydmps* |")
+    print("|---:|---:|---:|---:|---:|---:|")
     for batch, r in results["batches"].items():
-        print(f"| {batch} | {_ms(r['mpskills imitation_s'])} | "
+        print(f"| {batch} | {_ms(r['mpskills imitation_s'])} | {_ms(r['imitation_floor_s'])} | "
+              f"{r['imitation_time_over_floor']:.2f} | "
               f"{_ms(per_traj['movement_primitives imitation'] * batch)} ({r['imitation_speedup_vs_movement_primitives']:.3g}x) | "
               f"{_ms(per_traj['pydmps imitation'] * batch)} ({r['imitation_speedup_vs_pydmps']:.3g}x) |")
+    print("\nPose rollout (PoseDMP: position + quaternion DMP on one phase; CartesianDMP one at a time):\n")
+    print("| batch | mpskills | movement_primitives CartesianDMP* |")
+    print("|---:|---:|---:|")
+    for batch, r in results["batches"].items():
+        print(f"| {batch} | {_ms(r['mpskills pose rollout_s'])} | "
+              f"{_ms(per_traj['movement_primitives pose rollout'] * batch)} "
+              f"({r['pose_rollout_speedup_vs_movement_primitives']:.3g}x) |")
     bw = [r["copy_bandwidth_GBps"] for r in results["batches"].values()]
     first = next(iter(results["batches"].values()))
     print(f"\ncopy bandwidth {min(bw):.1f}-{max(bw):.1f} GB/s; trajectory basis built once in {_ms(first['basis_build_s'])} ms.")
@@ -208,12 +263,15 @@ def main(argv=None) -> dict:
     args = parser.parse_args(argv)
     if args.threads is not None:
         torch.set_num_threads(args.threads)
+    start = machine_info()
     results = run(args.batches, args.repeats, args.peer_trajectories, args.seed)
     print_tables(results, args.peer_trajectories)
     if args.json:
         key = 1024 if 1024 in results["batches"] else max(results["batches"])
         headline = {k: v for k, v in results["batches"][key].items() if "speedup" in k or "floor" in k}
-        print(json.dumps({"benchmark": "dmp", "batch": key, **headline, "results": results}))
+        figures = {"batch": key, **headline, **results}
+        write_result("dmp", figures, start=start)
+        print(json.dumps({"benchmark": "dmp", **figures}))
     return results
 
 

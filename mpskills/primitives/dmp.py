@@ -505,19 +505,21 @@ class DMP(_DiscretePrimitive):
         `weights [*batch, n_dofs, n_basis]`. Extra keyword arguments go to the constructor.
         """
         demo = check_demonstration(demo, "demo", finite=False)
-        low, high = torch.aminmax(demo, dim=-2)  # the range of every DoF, and a finiteness check in one pass
-        if not bool(torch.isfinite(high - low).all()):
-            check_demonstration(demo, "demo")  # raises, naming the batch index
         n_steps, dt = cls._check_steps(demo.shape[-2], dt)
+        time_major = demo.movedim(-2, 0).reshape(n_steps, -1)  # one pass: [T, batch * n_dofs], as a GEMM reads it
+        extent = time_major.amax(0) - time_major.amin(0)  # the range of every DoF, and a finiteness check
+        if not bool(torch.isfinite(extent).all()):
+            check_demonstration(demo, "demo")  # raises, naming the batch index
         tau = cls._demonstration_tau(n_steps, dt) if tau is None else tau
         dmp = cls(demo.shape[-1], n_basis, goal=cls._demonstration_goal(demo), y0=demo[..., 0, :], tau=tau,
                   dtype=demo.dtype, device=demo.device, **kwargs)
-        dmp._imitate(demo, vel, acc, dt, ridge, high - low)
+        dmp._imitate(demo, time_major, vel, acc, dt, ridge, extent.view(demo.shape[:-2] + demo.shape[-1:]))
         return dmp
 
-    def _imitate(self, pos: torch.Tensor, vel, acc, dt: float, ridge: float, extent: torch.Tensor) -> None:
-        """Set `yd0` and the weights from demonstrations `pos [*batch, T, n_dofs]` with ranges
-        `extent [*batch, n_dofs]` (see `from_demonstration`)."""
+    def _imitate(self, pos: torch.Tensor, time_major: torch.Tensor, vel, acc, dt: float, ridge: float,
+                 extent: torch.Tensor) -> None:
+        """Set `yd0` and the weights from demonstrations `pos [*batch, T, n_dofs]` (also laid out time-major,
+        `[T, batch * n_dofs]`) with ranges `extent [*batch, n_dofs]` (see `from_demonstration`)."""
         work = _work_dtype(pos.device, pos.dtype)
         tau, n_steps = self.tau.to(work), pos.shape[-2]
         g, y0 = self.goal.detach(), self.y0.detach()
@@ -525,7 +527,7 @@ class DMP(_DiscretePrimitive):
         ab = self.alpha_z * self.beta_z
         if vel is None and acc is None:
             adjoint = self._target_adjoint(features, dt, tau).to(pos.dtype)  # [T, n_basis + 1]
-            out = adjoint.T @ pos  # (X^T L y, y'_0): [*batch, n_basis + 1, n_dofs]
+            out = (adjoint.T @ time_major).view(-1, *extent.shape).movedim(0, -2)  # (X^T L y, y'_0): one GEMM
             projected = out[..., :-1, :] - ab * features.sum(0).to(pos.dtype)[:, None] * g[..., None, :]
             yd0 = out[..., -1, :]
         else:

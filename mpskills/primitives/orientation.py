@@ -177,19 +177,21 @@ class QuaternionDMP(_DiscretePrimitive):
         decay = torch.exp(-self.alpha_z * dt / tau)  # exp(-alpha_z dt / tau)
         mean = (1 - decay) * tau / (self.alpha_z * dt)  # (1 / dt) int_0^dt exp(-alpha_z t / tau) dt
         held = inputs / self.alpha_z
+        half_step = -dt / (2 * tau)
         error = quat_multiply(g, quat_conjugate(q0)).expand(*batch, 4)  # g * conj(q_k)
         eta = (tau * omega0).expand(shape)
-        errors, etas, logs = [], [], []
+        errors, etas, logs = [], [], []  # logs: log(g * conj(q_k)) = e_k / 2
         for k in range(n_steps):
             errors.append(error)
             etas.append(eta)
-            logs.append(2 * quat_log(error))  # e_k
-            attractor = 1.5 * logs[-1] - 0.5 * logs[-2] if k else logs[-1]  # e(t_k + dt / 2), extrapolated
-            fixed = self.beta_z * attractor + held[k]  # eta*_k = u_k / alpha_z
-            rotation = fixed + (eta - fixed) * mean  # mean eta over the step: int omega dt = dt rotation / tau
-            eta = fixed + (eta - fixed) * decay
-            error = quat_multiply(error, quat_exp(-dt / (2 * tau) * rotation))  # g conj(q_{k+1}) = g conj(q_k) exp(-.)
-        errors, etas, logs = torch.stack(errors), torch.stack(etas), torch.stack(logs)  # time-major [T, *batch, .]
+            logs.append(quat_log(error))
+            attractor = torch.lerp(logs[-2], logs[-1], 1.5) if k else logs[-1]  # e(t_k + dt / 2) / 2, extrapolated
+            fixed = torch.add(held[k], attractor, alpha=2 * self.beta_z)  # eta*_k = u_k / alpha_z
+            gap = eta - fixed
+            rotation = torch.addcmul(fixed, gap, mean)  # the step's mean eta: int omega dt = dt rotation / tau
+            eta = torch.addcmul(fixed, gap, decay)
+            error = quat_multiply(error, quat_exp(half_step * rotation))  # g conj(q_{k+1}) = g conj(q_k) exp(-.)
+        errors, etas, logs = torch.stack(errors), torch.stack(etas), 2 * torch.stack(logs)  # time-major [T, *batch, .]
         quat = quat_multiply(quat_conjugate(errors), g)
         quat = quat / torch.linalg.vector_norm(quat, dim=-1, keepdim=True)
         omega_dot = (self.alpha_z * (self.beta_z * logs - etas) + at_samples) / tau**2

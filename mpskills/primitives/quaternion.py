@@ -27,9 +27,10 @@ def quat_conjugate(q: torch.Tensor) -> torch.Tensor:
     return q * torch.tensor([1.0, -1.0, -1.0, -1.0], dtype=q.dtype, device=q.device)
 
 
-def _small(squared_norm: torch.Tensor) -> torch.Tensor:
-    """Where a norm is small enough for the second-order Taylor branch (error below the dtype's round-off)."""
-    return squared_norm < torch.finfo(squared_norm.dtype).eps
+def _safe_norm(squared: torch.Tensor) -> torch.Tensor:
+    """`sqrt(max(|v|^2, tiny))`: the norm, kept off zero so that `sin(n) / n`, `atan2(n, w) / n` and their
+    gradients stay finite at the identity (where the clamp's zero gradient is also the true one)."""
+    return torch.sqrt(squared.clamp_min(torch.finfo(squared.dtype).tiny))
 
 
 def quat_exp(r: torch.Tensor) -> torch.Tensor:
@@ -39,12 +40,8 @@ def quat_exp(r: torch.Tensor) -> torch.Tensor:
 
     Shapes: `r [*, 3]` -> `[*, 4]`.
     """
-    n2 = (r * r).sum(-1, keepdim=True)
-    small = _small(n2)
-    n = torch.sqrt(torch.where(small, torch.ones_like(n2), n2))
-    cos = torch.where(small, 1 - n2 / 2, torch.cos(n))
-    sinc = torch.where(small, 1 - n2 / 6, torch.sin(n) / n)
-    return torch.cat([cos, sinc * r], dim=-1)
+    n = _safe_norm((r * r).sum(-1, keepdim=True))
+    return torch.cat([torch.cos(n), torch.sin(n) / n * r], dim=-1)
 
 
 def quat_log(q: torch.Tensor) -> torch.Tensor:
@@ -56,11 +53,8 @@ def quat_log(q: torch.Tensor) -> torch.Tensor:
     Shapes: `q [*, 4]` -> `[*, 3]`.
     """
     w, v = q[..., :1], q[..., 1:]
-    n2 = (v * v).sum(-1, keepdim=True)
-    small = _small(n2)
-    n = torch.sqrt(torch.where(small, torch.ones_like(n2), n2))
-    factor = torch.where(small, (1 - n2 / (3 * w * w)) / w, torch.atan2(n, w) / n)
-    return factor * v
+    n = _safe_norm((v * v).sum(-1, keepdim=True))
+    return torch.atan2(n, w) / n * v
 
 
 def quat_continuous(q: torch.Tensor, dim: int = -2) -> torch.Tensor:
