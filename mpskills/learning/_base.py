@@ -15,9 +15,12 @@ from .episodes import EpisodeBatch, read_episodes
 from .fisher import fisher_operator
 from .functional import PolicyFunction
 
-#: Default KL bound per trainable parameter: the KL of moving the mean by 1/2 std along every parameter of a
-#: Gaussian (``|d|^2 / 2`` with ``d = 1/2`` std per dimension), so ``kl_bound = P / 8``.
-KL_PER_PARAMETER = 0.125
+#: Largest default KL bound per trainable parameter: the KL of moving a Gaussian's mean by sqrt(2) std along
+#: every parameter (``|d|^2 / 2`` with ``d = sqrt(2)`` per dimension), reached when the returns are all signal.
+KL_PER_PARAMETER = 1.0
+
+#: Signal fraction assumed when the batch is too small (``B < P + 2``) to estimate it.
+_DEFAULT_SIGNAL = 0.25
 
 #: Returns whose spread is below this many machine epsilons of their magnitude carry no signal (round-off).
 _ROUND_OFF = 64
@@ -47,10 +50,22 @@ class Learner:
     Step size (gradient learners): with ``lr`` the fixed step ``theta += lr * d`` where ``d`` is computed from
     *standardised* returns ``(R - mean R) / std R`` (so ``lr`` does not depend on the return scale); otherwise
     the step that moves the trajectory distribution by ``KL ~= kl_bound``, ``alpha = sqrt(2 eps / d^T F d)``
-    (invariant to the return scale and, through ``F``, to the parameter scale). Default ``kl_bound = None``:
-    ``eps = P / 8`` (``KL_PER_PARAMETER``), the KL of moving a Gaussian's mean by half a standard deviation
-    along each of its ``P`` parameters (a total step of ``sqrt(P) / 2`` std: inside the cloud of samples the
-    gradient was estimated from, which lies about ``sqrt(P)`` std from the mean).
+    (invariant to the return scale and, through ``F``, to the parameter scale).
+
+    Default ``kl_bound = None``: ``eps = P rho^2`` with ``rho`` the batch's *signal fraction*, the adjusted
+    ``R^2`` of the regression of the returns on the compatible features and a constant (ENAC's regression),
+    ``rho = 1 - (1 - R^2)(B - 1)/(B - P - 1)`` clipped to ``[1e-3, 1]``. ``P`` (``KL_PER_PARAMETER = 1``) is the
+    KL of moving a Gaussian's mean by ``sqrt(2)`` std along each of its ``P`` parameters: the step taken when
+    the returns are linear in ``theta`` within the sampled cloud (far from an optimum). Near an optimum the
+    linear part of the returns' variance falls (for ``R = -|x|^2`` at distance ``delta`` std,
+    ``rho ~ 2 delta^2 / P``) and the step with it (to ``~2.8 delta^2 / sqrt(P)`` std), so the mean settles
+    instead of jumping across the optimum; squaring ``rho`` keeps its sampling noise (about +-0.3 at
+    ``B = 2P``) from driving large steps there. A gradient that explains no more than chance moves the mean by
+    ``~1e-3`` std per parameter. With ``B < P + 2`` episodes ``rho`` cannot be estimated and ``0.25`` is used
+    (``eps = P / 16``). Chosen on ``testing.default_problems`` (parameter scales 1e-2..1e3, return scales
+    1e-3..1e3, ill-conditioning, Rosenbrock, DMP tasks): against the best fixed KL bound of a grid searched on
+    other seeds, ``eps = P rho^2`` reached 0.87-1.0 of its improvement (``P rho``: 0.82-1.0; ``P / 2 rho``:
+    0.70-1.0; fixed ``P / 8``: 0.5-1.0).
 
     Refusals: an update is refused (parameters unchanged, one ``RuntimeWarning``, ``refused = 1`` in the
     statistics and the reason in ``last_refusal``) when the returns or rewards are not finite, their
@@ -158,7 +173,9 @@ class Learner:
                 natural_norm = direction @ fisher_operator(function, batch.inputs)(direction)
             if not bool(natural_norm > 0) or not bool(torch.isfinite(natural_norm)):
                 raise _RefusedUpdate(f"d^T F d = {float(natural_norm):.3g} is not positive and finite")
-            kl_bound = KL_PER_PARAMETER * self.n_params if self.kl_bound is None else self.kl_bound
+            kl_bound = self.kl_bound
+            if kl_bound is None:
+                kl_bound = KL_PER_PARAMETER * self.n_params * self._signal_fraction(batch) ** 2
             alpha = (2.0 * kl_bound / natural_norm).sqrt()
         old = [t.detach().clone() for t in function.distribution_parameters(function.detached_params(), batch.inputs)]
         delta = alpha * direction
@@ -168,6 +185,21 @@ class Learner:
         new = function.distribution_parameters(function.detached_params(), batch.inputs)
         kl = function.mean_kl(tuple(old), new, batch.inputs)
         return {"step_size": float(alpha), "direction_norm": direction.norm().item(), "kl": kl.item()}
+
+    def _signal_fraction(self, batch: EpisodeBatch) -> float:
+        r"""Adjusted ``R^2`` of ``R_i ~ psi_i^T w + J`` in ``[1e-3, 1]`` (``_DEFAULT_SIGNAL`` when ``B < P + 2``)."""
+        psi = self.function.compatible_features(batch.inputs)
+        n, p = psi.shape
+        if n < p + 2:
+            return _DEFAULT_SIGNAL
+        try:
+            w, offset = _regression_with_offset(psi, batch.returns, 1e-10, type(self).__name__)
+        except _RefusedUpdate:
+            return _DEFAULT_SIGNAL
+        centred = batch.returns - batch.returns.mean()
+        r2 = 1.0 - (batch.returns - psi @ w - offset).square().sum() / centred.square().sum()
+        adjusted = 1.0 - (1.0 - r2) * (n - 1) / (n - p - 1)
+        return float(adjusted.clamp(1e-3, 1.0))
 
     # -- black-box interface --------------------------------------------------------------------------
     def ask(self, n: int, generator: torch.Generator | None = None) -> torch.Tensor:

@@ -81,24 +81,30 @@ def effective_sample_size(weights: torch.Tensor) -> torch.Tensor:
     return weights.sum(-1).square() / weights.square().sum(-1)
 
 
-def temperature_for_ess(rewards: torch.Tensor, ess_fraction: float, iterations: int = 60) -> torch.Tensor:
+def temperature_for_ess(rewards: torch.Tensor, ess_fraction: float, rounds: int = 6, points: int = 32) -> torch.Tensor:
     r"""The temperature ``T`` at which ``reward_weights(rewards, T)`` has ``ESS = ess_fraction * N``.
 
     The ESS grows monotonically from 1 (``T -> 0``, all weight on the best episode) to ``N``
-    (``T -> inf``), so bisection on ``log T`` finds it; batched over leading dimensions.
+    (``T -> inf``). Each of ``rounds`` evaluates it at ``points`` log-spaced temperatures at once and keeps
+    the bracket around the target (from ``[1e-6, 1e6]`` times the rewards' spread; after 6 rounds of 32
+    points ``log T`` is known to ``3e-8``); batched over leading dimensions, no host synchronisation.
 
     Shapes: ``rewards`` ``[*, N]`` -> ``[*, 1]`` (ready to broadcast back into ``reward_weights``).
     """
     if not 0.0 < ess_fraction < 1.0:
         raise ValueError(f"ess_fraction must be in (0, 1), got {ess_fraction}")
     _check_finite("rewards", rewards)
-    spread = (rewards.amax(-1, keepdim=True) - rewards.amin(-1, keepdim=True)).clamp_min(torch.finfo(rewards.dtype).tiny)
+    shifted = rewards - rewards.amax(-1, keepdim=True)
+    spread = (-shifted.amin(-1, keepdim=True)).clamp_min(torch.finfo(rewards.dtype).tiny)
     low, high = (spread * 1e-6).log(), (spread * 1e6).log()
     target = ess_fraction * rewards.shape[-1]
-    for _ in range(iterations):
-        middle = 0.5 * (low + high)
-        too_peaked = effective_sample_size(reward_weights(rewards, middle.exp()))[..., None] < target
-        low, high = torch.where(too_peaked, middle, low), torch.where(too_peaked, high, middle)
+    steps = torch.linspace(0.0, 1.0, points, dtype=rewards.dtype, device=rewards.device)
+    for _ in range(rounds):
+        grid = low + (high - low) * steps  # [*, points] log-temperatures
+        ess = effective_sample_size((shifted[..., None, :] / grid.exp()[..., None]).exp())
+        below = (ess < target).sum(-1, keepdim=True)  # grid points whose ESS is still under the target
+        low = grid.gather(-1, (below - 1).clamp(0, points - 1))
+        high = grid.gather(-1, below.clamp(0, points - 1))
     return (0.5 * (low + high)).exp()
 
 

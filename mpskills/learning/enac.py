@@ -14,7 +14,7 @@ class ENAC(Learner):
     ``R_i = (sum_t grad log pi(a_t|s_t))^T w + J``, solved by least squares;
     ``w`` is the natural gradient ``F^-1 g`` and ``J`` the value of the start state (the baseline).
     The step is ``theta += alpha w``, ``alpha = lr`` or ``sqrt(2 eps / w^T F w)`` (one Fisher-vector product;
-    default ``eps = P / 8``, see ``Learner``). The returns are standardised before the regression (``w`` is
+    default: adaptive, see ``Learner``). The returns are standardised before the regression (``w`` is
     then in units of the returns' std; the KL-bounded step does not depend on it).
 
     The regression solves its normal equations by Cholesky (bitwise reproducible) and needs ``B >= P + 1``

@@ -16,7 +16,7 @@ class FiniteDifference(Learner):
     solve ``R_i = J_ref + Delta_i^T g`` by least squares *with* the constant ``J_ref``
     (``[g; J_ref] = (Delta^T Delta)^-1 Delta^T R`` with ``Delta`` augmented by a column of ones).
     Only the mean ``theta = mu`` moves: ``mu += alpha g``, ``alpha = lr`` or the KL-bounded step on the
-    search distribution (``alpha = sqrt(2 eps / g^T Sigma^-1 g)``, default ``eps = P / 8``, see ``Learner``).
+    search distribution (``alpha = sqrt(2 eps / g^T Sigma^-1 g)``, default: adaptive, see ``Learner``).
     The returns are standardised before the regression, which solves its normal equations by Cholesky
     (bitwise reproducible; see ``ENAC`` for ``ridge``).
 

@@ -62,7 +62,7 @@ class Reinforce(_LikelihoodRatio):
     ``g_h = 1/B sum_i psi_ih (R_i - b_h)``, ``psi_i = grad log p_theta(tau_i) = sum_t grad log pi(a_t|s_t)``,
     ``b_h = E[psi_h^2 R] / E[psi_h^2]`` (Peters & Schaal, Neural Networks 2008, eqs. 7-9): the gradient
     of the reward-weighted bound at ``theta' = theta`` with weights ``w_i = R_i - b``. ``update`` uses
-    standardised returns and the KL-bounded step (default ``eps = P / 8``, see ``Learner``).
+    standardised returns and the KL-bounded step (default: adaptive, see ``Learner``).
 
     Args:
         policy: a ``GaussianSearch`` or a step-based policy (see ``Learner``).

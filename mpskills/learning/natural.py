@@ -18,7 +18,7 @@ class NaturalPG(Learner):
     ``w_i = R_i - mean R`` (episodic) or ``w_{i,t} = Q_{i,t} - mean_i Q_{i,t}`` (step-based, ``Q`` the reward
     to go), in one backward pass; ``F v`` by ``torch.func`` in Gauss-Newton form
     (``mpskills.learning.fisher``), ``(F + lambda I) x = g`` by conjugate gradient; the step size
-    makes the second-order KL of the step equal ``kl_bound`` (default ``P / 8``, see ``Learner``). Works for
+    makes the second-order KL of the step equal ``kl_bound`` (default: adaptive, see ``Learner``). Works for
     any policy module with thousands of parameters: memory and time are a few forward/backward passes per CG
     iteration. ``update`` uses standardised returns.
 

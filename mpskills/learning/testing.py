@@ -6,6 +6,9 @@ Public so that the tests, ``benchmarks/learning.py`` and the notebook use the sa
   quadratic, for PoWER) reward; expected return, gradient and Fisher in closed form.
 - ``LinearGaussianQuadratic``: step-based linear-Gaussian policy ``a_t ~ N(K s_t, sigma^2)`` with the
   reward ``r_t = -||a_t - K* s_t||^2``; expected return, gradient and Fisher in closed form.
+- ``EpisodicProblem`` / ``default_problems()``: black-box episodic problems with parameter scales 1e-2 to 1e3,
+  return scales 1e-3 to 1e3, negative and positive returns, ill-conditioning, a Rosenbrock valley and the DMP
+  tasks, on which the learners' defaults were chosen (``run_search``).
 - ``DMPTask``: the motor-primitive tasks of Peters & Schaal (Neural Networks 2008, sec. 4.3): a DMP's
   kinematic rollout is the outcome (no physics); reach a goal with minimal squared acceleration, or
   pass a via point. Episodic (``returns(theta)``) and step-based (``episodes(policy, n)``) forms.
@@ -15,6 +18,10 @@ These live in ``learning`` (not ``sim``) because they are pure torch and only us
 """
 
 from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Callable
 
 import torch
 from tensordict import TensorDict
@@ -276,3 +283,92 @@ def via_point_task(n_basis: int = 10, dtype: torch.dtype = torch.float64, device
         dmp, n_steps=50, dt=0.02, acc_weight=1e-5, goal_weight=10.0,
         via_point=torch.tensor([0.2, 0.8], **factory), via_time=0.25, via_weight=10.0,
     )
+
+
+@dataclass
+class EpisodicProblem:
+    r"""A black-box episodic problem: ``R = returns(theta)`` for ``theta`` ``[B, P]`` -> ``[B]``, started at
+    ``N(mean, diag(std^2))``; ``best`` is the optimum's return (None when unknown)."""
+
+    returns: Callable[[torch.Tensor], torch.Tensor]
+    mean: torch.Tensor
+    std: torch.Tensor
+    best: float | None = None
+
+    @property
+    def n_params(self) -> int:
+        return self.mean.shape[0]
+
+
+def _rotation(p: int, generator: torch.Generator, dtype) -> torch.Tensor:
+    return torch.linalg.qr(torch.randn(p, p, generator=generator, dtype=dtype))[0]
+
+
+def default_problems(dtype: torch.dtype = torch.float64) -> dict[str, EpisodicProblem]:
+    r"""The problems the learners' defaults were chosen on (not the defaults benchmark's, which nobody tuned on).
+
+    ``R = offset - scale * (theta - theta*)^T Q (theta - theta*) / s^2`` with the parameter scale ``s``:
+
+    - ``small_scale``: ``P = 8``, ``s = 1e-2``, return scale 1e3, ``Q = I``, start ``~6`` std from ``theta*``;
+    - ``large_scale_negative``: ``P = 8``, ``s = 1e3``, return scale 1e-3, offset -5 (all returns negative);
+    - ``ill_conditioned``: ``P = 10``, eigenvalues of ``Q`` from 1 to 1e3 in a random basis;
+    - ``positive``: ``exp(-(theta - theta*)^T Q (theta - theta*) / 20)``, ``P = 6`` (PoWER's published setting, R > 0);
+    - ``rosenbrock``: ``-sum_i 100 (x_{i+1} - x_i^2)^2 + (1 - x_i)^2``, ``P = 6``, started at 0 (a curved valley);
+    - ``dmp_reach``, ``dmp_via_point``: the DMP tasks (non-quadratic returns), ``P = 10`` and ``20``.
+    """
+    gen = torch.Generator().manual_seed(1234)
+
+    def quadratic(p, scale, return_scale, offset, hessian, distance):
+        target = scale * distance * torch.randn(p, generator=gen, dtype=dtype) / math.sqrt(p)
+
+        def returns(theta):
+            d = (theta - target) / scale
+            return offset - return_scale * ((d @ hessian) * d).sum(-1)
+
+        return EpisodicProblem(returns, torch.zeros(p, dtype=dtype), torch.full((p,), scale, dtype=dtype), offset)
+
+    eye8 = torch.eye(8, dtype=dtype)
+    basis = _rotation(10, gen, dtype)
+    ill = basis @ torch.diag(torch.logspace(0, 3, 10, dtype=dtype)) @ basis.T / 1e3
+    problems = {
+        "small_scale": quadratic(8, 1e-2, 1e3, 0.0, eye8, 6.0),
+        "large_scale_negative": quadratic(8, 1e3, 1e-3, -5.0, eye8, 6.0),
+        "ill_conditioned": quadratic(10, 1.0, 1.0, 0.0, ill, 30.0),
+    }
+    target = 3.0 * torch.randn(6, generator=gen, dtype=dtype) / math.sqrt(6)
+    problems["positive"] = EpisodicProblem(lambda theta: (-(theta - target).square().sum(-1) / 20).exp(),
+                                           torch.zeros(6, dtype=dtype), torch.full((6,), 0.5, dtype=dtype), 1.0)
+
+    def rosenbrock(theta):
+        x, y = theta[..., :-1], theta[..., 1:]
+        return -(100 * (y - x.square()).square() + (1 - x).square()).sum(-1)
+
+    problems["rosenbrock"] = EpisodicProblem(rosenbrock, torch.zeros(6, dtype=dtype), torch.full((6,), 0.02, dtype=dtype), 0.0)
+    for name, task, std in (("dmp_reach", reach_task(dtype=dtype), 20.0), ("dmp_via_point", via_point_task(dtype=dtype), 20.0)):
+        mean = task.dmp.weights.detach().reshape(-1).clone()
+        problems[name] = EpisodicProblem(task.returns, mean, torch.full_like(mean, std))
+    return problems
+
+
+def run_search(problem: EpisodicProblem, make_learner, *, episodes: int, batch: int, seed: int) -> dict:
+    r"""Run ``make_learner(search)`` on ``problem`` by ``ask(batch)``/``tell`` for ``episodes`` episodes.
+
+    Returns ``{"start", "final"}`` (the return of the search mean before and after), ``"curve"`` (the mean's
+    return after each update), ``"min_std_ratio"`` (smallest ``std / std_0`` reached) and ``"refused"``.
+    """
+    import warnings
+
+    search = GaussianSearch(problem.mean.clone(), problem.std.clone())
+    learner = make_learner(search)
+    generator = torch.Generator().manual_seed(seed)
+    start = float(problem.returns(search.mean.detach()[None])[0])
+    curve, min_ratio, refused, used = [], 1.0, 0, 0
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        while used < episodes:
+            thetas = learner.ask(min(batch, episodes - used), generator)
+            used += thetas.shape[0]
+            refused += int(learner.tell(thetas, problem.returns(thetas))["refused"])
+            curve.append(float(problem.returns(search.mean.detach()[None])[0]))
+            min_ratio = min(min_ratio, float((search.stddev / problem.std).min()))
+    return {"start": start, "final": curve[-1], "curve": curve, "min_std_ratio": min_ratio, "refused": refused}

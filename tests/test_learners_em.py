@@ -1,0 +1,121 @@
+"""PoWER (Kober & Peters) against a hand-computed two-batch example, REPS's dual against the Gaussian closed form."""
+
+import math
+import warnings
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from mpskills.learning import PoWER, REPS, reps_temperature
+from mpskills.policies import GaussianSearch
+
+D64 = torch.float64
+
+
+def test_power_two_batches_by_hand():
+    """Mean pool n_best = 2, variance pool 3, returns as weights (transform=None), per-sample W = 1/sigma^2."""
+    search = GaussianSearch(torch.zeros(2, dtype=D64), torch.tensor([1.0, 2.0], dtype=D64))
+    learner = PoWER(search, n_best=2, n_best_variance=3, transform=None)
+    first = learner.ask(2, torch.Generator().manual_seed(0))
+    assert torch.equal(first[0], torch.zeros(2, dtype=D64))  # the unperturbed mean is evaluated first
+    # batch 1: the mean (R = 1) and theta = (1, 2) (R = 3), both drawn with std (1, 2)
+    learner.tell(torch.tensor([[0.0, 0.0], [1.0, 2.0]], dtype=D64), torch.tensor([1.0, 3.0], dtype=D64))
+    # mu' = (3 (1, 2) + 1 (0, 0)) / 4; sigma'^2 = (3 (1, 4) + 0) / 4 about the old mean 0
+    torch.testing.assert_close(search.mean.detach(), torch.tensor([0.75, 1.5], dtype=D64), rtol=0, atol=1e-14)
+    torch.testing.assert_close(search.stddev.square(), torch.tensor([0.75, 3.0], dtype=D64), rtol=0, atol=1e-14)
+    assert learner.ask(1)[0].ne(search.mean.detach()).all()  # from now on only samples
+    # batch 2, drawn with std (sqrt .75, sqrt 3): (2, 0) with R = 2 and (0.75, 4) with R = 0.5 (falls out of the pool)
+    stats = learner.tell(torch.tensor([[2.0, 0.0], [0.75, 4.0]], dtype=D64), torch.tensor([2.0, 0.5], dtype=D64))
+    torch.testing.assert_close(learner.kept_return, torch.tensor([3.0, 2.0, 1.0], dtype=D64))
+    # mean pool: (1, 2) with u W = 3 (1, 1/4), d = (.25, .5); (2, 0) with u W = 2 (4/3, 1/3), d = (1.25, -1.5)
+    mean = torch.tensor([0.75 + (0.75 + 2 * 4 / 3 * 1.25) / (3 + 2 * 4 / 3),
+                         1.5 + (3 * 0.25 * 0.5 - 2 / 3 * 1.5) / (0.75 + 2 / 3)], dtype=D64)
+    torch.testing.assert_close(search.mean.detach(), mean, rtol=0, atol=1e-14)
+    torch.testing.assert_close(mean, torch.tensor([1.4705882352941178, 1.0588235294117647], dtype=D64))
+    # variance pool (3 best, R = 3, 2, 1) about the old mean (.75, 1.5)
+    variance = torch.tensor([(3 * 0.0625 + 2 * 1.5625 + 0.5625) / 6, (3 * 0.25 + 2 * 2.25 + 2.25) / 6], dtype=D64)
+    torch.testing.assert_close(search.stddev.square(), variance, rtol=0, atol=1e-14)
+    assert stats["refused"] == 0.0 and stats["pool_size"] == 3.0
+
+
+def test_power_variance_stays_within_its_bounds_of_the_initial_variance():
+    search = GaussianSearch(torch.zeros(2, dtype=D64), torch.tensor([1.0, 2.0], dtype=D64))
+    learner = PoWER(search, transform=None)
+    # all mass at two nearly equal points: the fitted variance would be ~1e-8, the bound keeps 0.1 sigma_0^2
+    learner.tell(torch.tensor([[1e-4, 0.0], [0.0, 1e-4]], dtype=D64), torch.tensor([1.0, 1.0 + 1e-3], dtype=D64))
+    torch.testing.assert_close(search.stddev.square(), torch.tensor([0.1, 0.4], dtype=D64), rtol=1e-12, atol=0)
+    far = PoWER(GaussianSearch(torch.zeros(2, dtype=D64), 1.0), transform=None)
+    far.tell(torch.tensor([[0.0, 0.0], [100.0, -100.0]], dtype=D64), torch.tensor([1.0, 2.0], dtype=D64))
+    torch.testing.assert_close(far.policy.stddev.square(), torch.full((2,), 10.0, dtype=D64), rtol=1e-12, atol=0)
+
+
+def test_power_one_episode_per_update_is_clean_and_learns():
+    target = torch.tensor([1.0, -2.0, 0.5], dtype=D64)
+    search = GaussianSearch(torch.zeros(3, dtype=D64), 1.0)
+    learner = PoWER(search)
+    gen = torch.Generator().manual_seed(0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no dof warning, no refusal
+        for _ in range(300):
+            theta = learner.ask(1, gen)
+            stats = learner.tell(theta, -1e3 * (theta - target).square().sum(-1) - 50.0)  # negative, large scale
+            assert stats["return_std"] == 0.0 and stats["refused"] == 0.0
+    assert float((search.mean.detach() - target).norm()) < 0.3  # from 2.3 (std 1); measured 0.08
+    assert float(search.stddev.min()) >= math.sqrt(0.1) - 1e-12
+
+
+def test_power_state_dict_round_trip():
+    search = GaussianSearch(torch.zeros(2, dtype=D64), 1.0)
+    learner = PoWER(search)
+    learner.tell(learner.ask(3, torch.Generator().manual_seed(0)), torch.tensor([1.0, 2.0, 0.5], dtype=D64))
+    state = learner.state_dict()
+    other = PoWER(GaussianSearch(torch.zeros(2, dtype=D64), 1.0))
+    other.load_state_dict(state)
+    assert torch.equal(other.kept_theta, learner.kept_theta) and torch.equal(other.kept_std, learner.kept_std)
+    assert other.mean_pending is False
+
+
+def _gaussian_returns(n, scale, offset):
+    """Returns at the n quantiles of N(offset, scale^2): a deterministic sample of Gaussian returns."""
+    quantiles = (torch.arange(n, dtype=D64) + 0.5) / n
+    return offset + scale * math.sqrt(2.0) * torch.erfinv(2 * quantiles - 1)
+
+
+@pytest.mark.parametrize("epsilon", [0.1, 0.5, 1.0])
+def test_reps_dual_matches_the_gaussian_closed_form(epsilon):
+    r"""For R ~ N(m, s^2), exp(R / eta) tilts the returns' law to N(m + s^2 / eta, s^2): KL = s^2 / (2 eta^2) = eps."""
+    scale = 3.0
+    returns = _gaussian_returns(20_000, scale, -7.0)
+    eta, dual = reps_temperature(returns, epsilon)
+    assert float(eta) == pytest.approx(scale / math.sqrt(2 * epsilon), rel=2e-2)
+    weights = torch.softmax(returns / eta, 0)
+    kl = float((weights * (weights * returns.shape[0]).log()).sum())
+    assert kl == pytest.approx(epsilon, rel=1e-8)  # g'(eta) = eps - KL(w || uniform) = 0 at the minimiser
+
+    def g(e):
+        return e * epsilon + e * (torch.logsumexp(returns / e, 0) - math.log(returns.shape[0]))
+
+    assert float(dual) == pytest.approx(float(g(eta)), rel=1e-12)
+    assert float(g(eta)) < min(float(g(eta * 1.01)), float(g(eta / 1.01)))
+    # closed form of the dual itself: g(eta) = eta eps + m + s^2 / (2 eta), minimal at eta* with g = m + s sqrt(2 eps)
+    assert float(dual) == pytest.approx(-7.0 + scale * math.sqrt(2 * epsilon), rel=1e-2)
+
+
+def test_reps_is_scale_and_offset_free_and_deterministic():
+    search = GaussianSearch(torch.zeros(3, dtype=D64), 1.0)
+    thetas = search.sample(30, torch.Generator().manual_seed(0))
+    returns = -(thetas - 1).square().sum(-1)
+    means = []
+    for scale, offset in ((1.0, 0.0), (1e-3, 5.0), (1e3, -1e4)):
+        copy = GaussianSearch(torch.zeros(3, dtype=D64), 1.0)
+        stats = REPS(copy).tell(thetas, scale * returns + offset)
+        means.append(copy.mean.detach())
+        assert stats["refused"] == 0.0
+    torch.testing.assert_close(means[1], means[0], rtol=1e-9, atol=1e-12)
+    torch.testing.assert_close(means[2], means[0], rtol=1e-9, atol=1e-12)
+    assert torch.equal(reps_temperature(returns, 0.5)[0], reps_temperature(returns.clone(), 0.5)[0])
+    with pytest.raises(ValueError, match="epsilon"):
+        REPS(search, epsilon=0.0)
+    episodes = TensorDict({"theta": thetas, "return": returns}, batch_size=[30])
+    assert REPS(GaussianSearch(torch.zeros(3, dtype=D64), 1.0), epsilon=10.0).update(episodes)["ess"] == pytest.approx(1.0)
