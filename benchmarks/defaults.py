@@ -25,7 +25,8 @@ RWR, PoWER, REPS, CMA-ES) runs through ``ask``/``tell`` on ``GaussianSearch(mean
 arguments at their defaults): (a) at its own defaults; (b) at the setting of ``GRIDS`` (the one or two arguments
 that set its step; the default value is always one of the grid's points) with the best mean final return on
 the grid seeds 100-101. Both then run on seeds 0-4 (a seed sets the one ``torch.Generator`` of the run: samples
-and return noise). The score of a run is the noise-free return of the search's mean after the last update.
+and return noise; CMA-ES, which draws from pycma's generator, gets ``seed + 1`` as its ``seed``). The score of
+a run is the noise-free return of the search's mean after the last update.
 
 ``defaults_over_tuned[problem][learner] = (J_default - J_0) / (J_tuned - J_0)`` with ``J`` the seed-mean final
 score and ``J_0`` the initial mean's return: the defaults' improvement as a fraction of the tuned setting's
@@ -33,7 +34,9 @@ score and ``J_0`` the initial mean's return: the defaults' improvement as a frac
 improvement is below ``NO_PROGRESS`` (1 %) of the best improvement any learner reached on that problem, the
 ratio is undefined (null, listed in ``undefined``): the learner fails there whatever its setting, which is not
 a question of its defaults. Ratios are clipped below at -1 (worse than the start by the tuned improvement or
-more; the raw value is in ``details``). ``defaults_over_tuned_median`` (target >= 0.95) and
+more; the raw values are in ``defaults_over_tuned_raw``). Where the optimum ``J*`` is known,
+``remaining_gap_default_over_tuned = (J* - J_default) / (J* - J_tuned)`` says how much farther from it the
+defaults end (the ratio above forgives a default that stalls at 90 % of the way with a 10x larger gap). ``defaults_over_tuned_median`` (target >= 0.95) and
 ``defaults_over_tuned_min`` (target >= 0.8) are over the defined ratios. A run that raises stops there (its
 score is the return reached so far); ``default_errors`` lists the learners whose defaults raised.
 
@@ -88,10 +91,11 @@ GRIDS = {  # learner -> {argument: values}; the grid is their product, plus the 
     "NaturalPG": {"kl_bound": KL_GRID},
     "ENAC": {"kl_bound": KL_GRID},
     "RWR": {"ess_fraction": [0.05, 0.1, 0.2, 0.3, 0.5, 0.7]},
-    "PoWER": {"n_best": ["B/2", "B", "2B", "4B", "10B"]},
+    "PoWER": {"n_best": ["B/2", "B", "2B", "4B", "10B"], "ess_fraction": [0.1, 0.25, 0.5, 0.75]},
     "REPS": {"epsilon": [0.1, 0.2, 0.5, 1.0, 2.0]},
     "CMAES": {"std_scale": [0.1, 0.3, 1.0, 3.0]},  # sigma0 = std_scale * the problem's std (pycma's own step rule)
 }
+OWN_SEED = {"CMAES": "seed"}  # learners with their own random generator get the run's seed (+ 1) through this argument
 CLASSES = {"FD": "FiniteDifference", "REINFORCE": "Reinforce", "GPOMDP": "GPOMDP", "NaturalPG": "NaturalPG",
            "ENAC": "ENAC", "RWR": "RWR", "PoWER": "PoWER", "REPS": "REPS", "CMAES": "CMAES"}
 
@@ -218,6 +222,8 @@ def run(problem: Problem, name: str, setting: dict, seed: int) -> dict:
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         try:
+            if name in OWN_SEED:
+                setting[OWN_SEED[name]] = seed + 1
             learner = _learner_class(name)(search, **setting)
             for _ in range(problem.updates):
                 thetas = learner.ask(problem.batch, generator)
@@ -280,11 +286,15 @@ def compare(problem: Problem, name: str, grid_seeds, eval_seeds, limit: int | No
             "grid_note": note}
 
 
-def summarise(all_results: dict, starts: dict) -> dict:
-    """Ratios, their median/min, the undefined ones and the collapsed default runs."""
-    ratios, undefined, collapsed, raw, errors = {}, [], [], {}, []
+def summarise(all_results: dict, starts: dict, optima: dict) -> dict:
+    """Ratios, their median/min, the undefined ones, the collapsed default runs, and where the optimum is known
+    the remaining gaps ``(J* - J_default) / (J* - J_tuned)``."""
+    ratios, undefined, collapsed, raw, errors, gaps = {}, [], [], {}, [], {}
     for problem, results in all_results.items():
-        start = starts[problem]
+        start, optimum = starts[problem], optima[problem]
+        if optimum is not None:
+            gaps[problem] = {name: (optimum - r["default"]["final_mean"]) / max(optimum - r["tuned"]["final_mean"], 1e-300)
+                             for name, r in results.items()}
         best_improvement = max(max(r["default"]["final_mean"], r["tuned"]["final_mean"]) for r in results.values()) - start
         ratios[problem], raw[problem] = {}, {}
         for name, r in results.items():
@@ -314,6 +324,7 @@ def summarise(all_results: dict, starts: dict) -> dict:
         "undefined": undefined,
         "collapsed": collapsed,
         "default_errors": errors,
+        "remaining_gap_default_over_tuned": gaps,
     }
 
 
@@ -364,7 +375,7 @@ def main(argv=None) -> dict:
         all_results[problem.name] = {
             n: compare(problem, n, grid_seeds, eval_seeds, limit)
             for n in names if n not in skipped and (problem.learners is None or n in problem.learners)}
-    summary = summarise(all_results, starts)
+    summary = summarise(all_results, starts, {p.name: p.optimum for p in suite})
     figures = {
         "benchmark": "defaults",
         **summary,
