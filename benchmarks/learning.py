@@ -11,13 +11,15 @@ same data) and the same initial DMP:
   gradients): REINFORCE and GPOMDP (optimal baselines), eNAC (plain least squares with the constant),
   NaturalPG (CG, 10 iterations); `sigma` is chosen per method from `STD_GRID`, jointly with the step;
 - parameter perturbations / search distributions `N(w, 20^2 I)`: finite differences (regression with
-  the constant), RWR and PoWER (episodic EM, exponential transform, std kept >= 0.5), and CMA-ES (`cma` package,
-  sigma0 = 20, popsize = B) as an outside reference.
+  the constant), RWR, PoWER and REPS (episodic EM: exponential transform, std kept >= 0.5 and within each
+  learner's default `variance_bounds`, for PoWER [0.32, 3.2] x 20), and CMA-ES (`cma` package, sigma0 = 20,
+  popsize = B) as an outside reference.
 Step rules, as in the paper: FD, REINFORCE, GPOMDP and eNAC follow their own gradient estimate with a fixed
-learning rate, `theta += alpha g`, `alpha` from one common log grid (`LR_GRID`); NaturalPG keeps the issue's
+learning rate, `theta += alpha g` (`g` from standardised returns, `mpskills.learning.Learner`), `alpha` from one
+common log grid (`LR_GRID`); NaturalPG keeps the issue's
 KL-bounded step `alpha = sqrt(2 eps / g^T F^-1 g)` with `eps` from `KL_GRID`, and so does the row `eNAC-KL`
 (eNAC with that step and ridge 1e-4, for contrast); RWR and PoWER have no step size and take their
-temperature (target effective sample size) from `ESS_GRID`. A setting is chosen by the mean return over the
+temperature (target effective sample size) from `ESS_GRID`, REPS its KL bound `epsilon` from `EPS_GRID`. A setting is chosen by the mean return over the
 learning curve on `--grid-seeds` held-out seeds (`GRID_SEED0 + k`, never among the reported ones); for each
 exploration std the step grid is walked upwards and left once a value diverges on every held-out seed (larger
 steps only diverge sooner) or scores below the best so far twice in a row (past the peak). The chosen setting
@@ -29,8 +31,12 @@ initial return to the best seed-mean return of any method, CMA-ES included (the 
 never within the budget); `episodes_to_95pct_excluding_cmaes` uses the best of the issue's learners instead.
 Also timed: one `NaturalPG` update for a 2,084-parameter MLP Gaussian policy on 256 episodes x 50 steps.
 
-`python benchmarks/learning.py --json` saves the figure (PNG), logs the curves to TensorBoard and ends with
-one JSON line. Seeds, grids and budgets are flags; the default run takes about 18 minutes on the 2-core machine.
+`python benchmarks/learning.py --json` saves the figure (PNG), logs the curves to TensorBoard, writes
+`benchmarks/results/learning.json` (`write_result`) and ends with one JSON line. Seeds, grids and budgets are
+flags; the default run takes about 18 minutes on one thread of the 2-core machine. To keep each command short,
+`--tasks reach` and `--tasks via_point` run one task each (`learning_<task>.json`, `.png`, `.curves.pt`) and
+`--combine` then draws `learning.png` from their curves and merges their results into `learning.json` (with
+each part's command, date and load under `parts`).
 """
 
 from __future__ import annotations
@@ -49,7 +55,8 @@ import torch
 from tensordict import TensorDict
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from mpskills.learning import ENAC, GPOMDP, RWR, FiniteDifference, NaturalPG, PoWER, Reinforce  # noqa: E402
+from benchmarks.results import RESULTS_DIR, machine_info, read_result, write_result  # noqa: E402
+from mpskills.learning import ENAC, GPOMDP, REPS, RWR, FiniteDifference, NaturalPG, PoWER, Reinforce  # noqa: E402
 from mpskills.learning.testing import reach_task, via_point_task  # noqa: E402
 from mpskills.policies import GaussianPolicy  # noqa: E402
 
@@ -57,9 +64,10 @@ TASKS = {"reach": reach_task, "via_point": via_point_task}
 BATCH_PER_PARAM = 4  # B = 4P episodes per update, for every method
 STD_GRID = [0.01, 0.03, 0.1, 0.3, 1.0]  # per-step exploration std of the forcing term (step-based methods)
 SEARCH_STD, MIN_STD = 20.0, 0.5
-LR_GRID = [10.0 ** (k / 2) for k in range(0, 21)]  # 1 ... 1e10, half decades: fixed learning rates
+LR_GRID = [10.0 ** (k / 2) for k in range(-4, 21)]  # 1e-2 ... 1e10, half decades: fixed learning rates
 KL_GRID = [10.0 ** (k / 2) for k in range(0, 15)]  # 1 ... 1e7: KL bounds per update (KL scales as 1 / sigma^2)
 ESS_GRID = [0.1, 0.2, 0.3, 0.5]  # target effective sample size fractions (RWR, PoWER)
+EPS_GRID = [0.1, 0.2, 0.5, 1.0, 2.0]  # KL bounds per update (REPS)
 GRID_SEED0 = 1000  # held-out seeds for the grid search
 DIVERGED = 10.0  # a grid run below 10x the initial return has diverged
 STEP_BASED = {
@@ -74,11 +82,12 @@ EPISODIC = {
     "RWR": lambda search, ess, batch: RWR(search, ess_fraction=ess, min_std=MIN_STD),
     "PoWER": lambda search, ess, batch: PoWER(search, transform="exponential", ess_fraction=ess, n_best=batch,
                                               min_std=MIN_STD),
+    "REPS": lambda search, epsilon, batch: REPS(search, epsilon=epsilon, min_std=MIN_STD),
 }
-METHODS = ["FD", "Reinforce", "GPOMDP", "eNAC", "eNAC-KL", "NaturalPG", "RWR", "PoWER", "CMA-ES"]
+METHODS = ["FD", "Reinforce", "GPOMDP", "eNAC", "eNAC-KL", "NaturalPG", "RWR", "PoWER", "REPS", "CMA-ES"]
 STEP_RULE = {"FD": "lr", "Reinforce": "lr", "GPOMDP": "lr", "eNAC": "lr", "eNAC-KL": "kl", "NaturalPG": "kl", "RWR": "ess",
-             "PoWER": "ess", "CMA-ES": "own"}
-GRIDS = {"lr": LR_GRID, "kl": KL_GRID, "ess": ESS_GRID, "own": [None]}
+             "PoWER": "ess", "REPS": "epsilon", "CMA-ES": "own"}
+GRIDS = {"lr": LR_GRID, "kl": KL_GRID, "ess": ESS_GRID, "epsilon": EPS_GRID, "own": [None]}
 FRACTIONS = (0.5, 0.8, 0.95)
 
 
@@ -300,12 +309,36 @@ def plot(all_results: dict, batches: dict, initial: dict, path: Path):
     return figure
 
 
+def combine(names: list[str], figure_path: Path) -> dict:
+    """Merge the per-task results ``learning_<task>.json`` (and their saved curves) into ``learning.json`` and
+    ``learning.png``: per-task entries side by side, the rest from the first part, each part's provenance kept."""
+    records = [read_result(name) for name in names]
+    saved = [torch.load(RESULTS_DIR / f"{name}.curves.pt") for name in names]
+    merged = {}
+    for key, value in records[0]["results"].items():
+        if isinstance(value, dict) and set(value) <= set(TASKS):
+            merged[key] = {t: v for r in records for t, v in r["results"][key].items()}
+        else:
+            merged[key] = value
+    merged["wall_s"] = sum(r["results"]["wall_s"] for r in records)
+    merged["parts"] = [{k: r[k] for k in ("name", "command", "date", "machine")} for r in records]
+    results = {t: res for part in saved for t, res in part["results"].items()}
+    batches = {t: b for part in saved for t, b in part["batches"].items()}
+    initial = {t: v for part in saved for t, v in part["initial"].items()}
+    plot(results, batches, initial, figure_path)
+    write_result("learning", merged)
+    return merged
+
+
 def main(argv=None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--seeds", type=int, default=10)
     parser.add_argument("--grid-seeds", type=int, default=3)
     parser.add_argument("--iterations", type=int, default=100, help="updates per run (episodes = 4P per update)")
-    parser.add_argument("--figure", type=Path, default=Path(__file__).resolve().parent / "results" / "learning.png")
+    parser.add_argument("--tasks", default=",".join(TASKS), help="comma-separated subset of " + ",".join(TASKS))
+    parser.add_argument("--combine", action="store_true",
+                        help="merge the results of earlier one-task runs (learning_<task>.json) into learning.json/.png")
+    parser.add_argument("--figure", type=Path, default=None, help="PNG path (default: results/<result name>.png)")
     parser.add_argument("--logdir", type=Path, default=Path("runs") / "learning_benchmark")
     parser.add_argument("--threads", type=int, default=1,
                         help="torch intra-op threads (1: these tensors are tiny and a shared machine's thread "
@@ -315,15 +348,25 @@ def main(argv=None) -> dict:
     args = parser.parse_args(argv)
     if args.grid_seeds < 1 or args.seeds < 1:
         parser.error("need --seeds >= 1 and --grid-seeds >= 1")
-    methods = args.methods.split(",")
+    methods, tasks = args.methods.split(","), args.tasks.split(",")
     if not set(methods) <= set(METHODS):
         parser.error(f"--methods must be a comma-separated subset of {','.join(METHODS)}, got {args.methods}")
+    if not set(tasks) <= set(TASKS):
+        parser.error(f"--tasks must be a comma-separated subset of {','.join(TASKS)}, got {args.tasks}")
+    tasks = [t for t in TASKS if t in tasks]
+    name = "learning" if tasks == list(TASKS) else "_".join(["learning", *tasks])
+    figure_path = args.figure or RESULTS_DIR / f"{name}.png"
+    if args.combine:
+        summary = combine([f"learning_{t}" for t in tasks], args.figure or RESULTS_DIR / "learning.png")
+        if args.json:
+            print(json.dumps(summary))
+        return summary
     warnings.simplefilter("ignore", RuntimeWarning)  # refused updates are counted in the curves, not printed
     torch.set_num_threads(args.threads)
-    start = time.perf_counter()
+    machine, start = machine_info(), time.perf_counter()
     all_results, batches, fractions, fractions_excl, initial = {}, {}, {}, {}, {}
-    for task_name, make in TASKS.items():
-        task = make()
+    for task_name in tasks:
+        task = TASKS[task_name]()
         batches[task_name] = BATCH_PER_PARAM * task.n_params
         initial[task_name] = task.expected_return_of_mean().item()
         results = all_results[task_name] = compare(task_name, methods, args.seeds, args.grid_seeds, args.iterations,
@@ -333,14 +376,15 @@ def main(argv=None) -> dict:
                                 for f in FRACTIONS}
         fractions_excl[task_name] = {f: episodes_to_fraction(results, initial[task_name], batches[task_name], f, learners)
                                      for f in FRACTIONS}
-    counts = {t: fractions[t][0.95] for t in TASKS}
-    counts_excl = {t: fractions_excl[t][0.95] for t in TASKS}
-    args.figure.parent.mkdir(parents=True, exist_ok=True)
-    torch.save({t: {m: r["curves"] for m, r in res.items()} for t, res in all_results.items()},
-               args.figure.with_suffix(".curves.pt"))
-    exact = {t: exact_gradient_updates(make()) for t, make in TASKS.items()}
+    counts = {t: fractions[t][0.95] for t in tasks}
+    counts_excl = {t: fractions_excl[t][0.95] for t in tasks}
+    figure_path.parent.mkdir(parents=True, exist_ok=True)
+    saved = {t: {m: {k: r[k] for k in ("curves", "std", "step", "rule")} for m, r in res.items()}
+             for t, res in all_results.items()}
+    torch.save({"results": saved, "batches": batches, "initial": initial}, figure_path.with_suffix(".curves.pt"))
+    exact = {t: exact_gradient_updates(TASKS[t]()) for t in tasks}
     timing = time_natural_pg()
-    figure = plot(all_results, batches, initial, args.figure)
+    figure = plot(all_results, batches, initial, figure_path)
 
     from mpskills.logging import TensorBoardLogger
 
@@ -353,17 +397,17 @@ def main(argv=None) -> dict:
         logger.log_figure("learning_curves", figure, 0)
 
     print(f"\nepisodes until the seed-mean return is X of the way from the initial to the best return "
-          f"(budget {args.iterations} updates = {', '.join(f'{t} {args.iterations * batches[t]}' for t in TASKS)})")
+          f"(budget {args.iterations} updates = {', '.join(f'{t} {args.iterations * batches[t]}' for t in tasks)})")
     print("(in brackets: 95% of the way to the best return excluding CMA-ES)")
-    print(f"{'method':10s}{'std':>12s} {'step':>21s}" + "".join(f"{t + ' ' + format(f, '.0%'):>16s}" for t in TASKS for f in FRACTIONS)
-          + "".join(f"{'(' + t + ' 95%)':>18s}" for t in TASKS) + "".join(f"{'final ' + t:>18s}" for t in TASKS))
+    print(f"{'method':10s}{'std':>12s} {'step':>21s}" + "".join(f"{t + ' ' + format(f, '.0%'):>16s}" for t in tasks for f in FRACTIONS)
+          + "".join(f"{'(' + t + ' 95%)':>18s}" for t in tasks) + "".join(f"{'final ' + t:>18s}" for t in tasks))
     for method in methods:
-        steps = "/".join(f"{all_results[t][method]['step']:.3g}" if all_results[t][method]["step"] else "-" for t in TASKS)
-        stds = "/".join(f"{all_results[t][method]['std']:g}" if all_results[t][method]["std"] else "-" for t in TASKS)
+        steps = "/".join(f"{all_results[t][method]['step']:.3g}" if all_results[t][method]["step"] else "-" for t in tasks)
+        stds = "/".join(f"{all_results[t][method]['std']:g}" if all_results[t][method]["std"] else "-" for t in tasks)
         print(f"{method:10s}{stds:>12s} {STEP_RULE[method] + ' ' + steps:>21s}"
-              + "".join(f"{str(fractions[t][f][method]):>16s}" for t in TASKS for f in FRACTIONS)
-              + "".join(f"{'(' + str(counts_excl[t][method]) + ')':>18s}" for t in TASKS)
-              + "".join(f"{all_results[t][method]['curves'][:, -1].mean().item():>18.4f}" for t in TASKS))
+              + "".join(f"{str(fractions[t][f][method]):>16s}" for t in tasks for f in FRACTIONS)
+              + "".join(f"{'(' + str(counts_excl[t][method]) + ')':>18s}" for t in tasks)
+              + "".join(f"{all_results[t][method]['curves'][:, -1].mean().item():>18.4f}" for t in tasks))
     for t, e in exact.items():
         print(f"{t}: noise-free gradient ascent to 95% of the optimum {e['optimum']:.4f}, best lr of the grid: vanilla "
               f"{e['vanilla']['updates']} updates (lr {e['vanilla']['lr']:.3g}), natural {e['natural']['updates']} "
@@ -371,7 +415,7 @@ def main(argv=None) -> dict:
     print(f"NaturalPG update, {timing['n_params']} parameters, {timing['n_episodes']} episodes x {timing['horizon']} "
           f"steps, {args.threads} thread(s): {timing['update_ms_median_full']:.1f} ms median with the Fisher on all "
           f"episodes, {timing['update_ms_median_fisher_fraction_0.2']:.1f} ms on every 5th (target < 50 ms)")
-    budgets = {t: args.iterations * batches[t] for t in TASKS}
+    budgets = {t: args.iterations * batches[t] for t in tasks}
     ratios, targets = enac_ratios(counts, budgets)
     ratios_excl, targets_excl = enac_ratios(counts_excl, budgets)
     print(f"eNAC target (>= 3x fewer episodes than REINFORCE and GPOMDP, fewer than FD): {targets}; "
@@ -398,6 +442,7 @@ def main(argv=None) -> dict:
         "iterations": args.iterations,
         "wall_s": time.perf_counter() - start,
     }
+    write_result(name, summary, start=machine)
     if args.json:
         print(json.dumps(summary))
     return summary
