@@ -2,17 +2,13 @@ r"""Episodic relative entropy policy search: the KL-bounded member of the EM fam
 
 from __future__ import annotations
 
-import math
-
 import torch
 
-from ._base import _RefusedUpdate, _SearchEM
 from .bound import reps_temperature, reward_weights
-from .episodes import EpisodeBatch
-from .rwr import _weighted_fit
+from .rwr import _WeightedFit
 
 
-class REPS(_SearchEM):
+class REPS(_WeightedFit):
     r"""Episodic REPS (Peters, Muelling & Altun, AAAI 2010; Deisenroth, Neumann & Peters 2013, sec. 2.4.2).
 
     Maximise the expected return of the new search distribution ``q`` subject to ``KL(q || p) <= epsilon``
@@ -27,9 +23,9 @@ class REPS(_SearchEM):
     covariance and ``variance_bounds``). Invariant to the returns' scale and offset.
 
     Default ``epsilon = 0.5``: for Gaussian-distributed returns the weights then keep an effective sample size
-    of ``exp(-2 epsilon) = 37 %`` of the batch (``eta = std(R) / sqrt(2 epsilon)``), the setting of
-    Deisenroth et al. (2013) for episodic REPS; a batch of ``N <= exp(epsilon)`` episodes puts all weight on
-    the best.
+    of ``exp(-2 epsilon) = 37 %`` of the batch (``eta = std(R) / sqrt(2 epsilon)``), close to RWR's default
+    (``1 + 0.25 (B - 1)``); on ``testing.default_problems`` the best of ``epsilon`` in 0.1 .. 2 searched on other
+    seeds did at most 4 % better. A batch of ``N <= exp(epsilon)`` episodes puts all weight on the best.
 
     Args:
         search: the ``GaussianSearch`` to improve.
@@ -38,28 +34,12 @@ class REPS(_SearchEM):
         theta_key, return_key, reward_key: episode keys (see ``Learner``).
     """
 
-    def __init__(
-        self,
-        search,
-        *,
-        epsilon: float = 0.5,
-        update_covariance: bool = True,
-        unbiased: bool = True,
-        variance_bounds: tuple[float, float] = (1e-4, 1.0),
-        min_std: float = 0.0,
-        max_std: float = math.inf,
-        **keys,
-    ):
-        super().__init__(search, variance_bounds=variance_bounds, min_std=min_std, max_std=max_std, **keys)
+    def __init__(self, search, *, epsilon: float = 0.5, **fit):
+        super().__init__(search, **fit)
         if not epsilon > 0:
             raise ValueError(f"epsilon must be > 0, got {epsilon}")
-        self.epsilon, self.update_covariance, self.unbiased = epsilon, update_covariance, unbiased
+        self.epsilon = epsilon
 
-    def _update(self, batch: EpisodeBatch) -> dict[str, float]:
-        eta, dual = reps_temperature(batch.returns, self.epsilon)
-        weights = reward_weights(batch.returns, eta)
-        if not bool(torch.isfinite(weights).all()):
-            raise _RefusedUpdate("the weights are not finite")
-        mean, covariance = _weighted_fit(batch.inputs, weights, self.unbiased)
-        stats = self._set(mean, covariance if self.update_covariance else None, weights)
-        return {"temperature": eta.item(), "dual": dual.item(), **stats}
+    def _weights(self, returns: torch.Tensor) -> tuple[torch.Tensor, dict[str, float]]:
+        eta, dual = reps_temperature(returns, self.epsilon)
+        return reward_weights(returns, eta), {"temperature": eta.item(), "dual": dual.item()}

@@ -33,7 +33,31 @@ def _weighted_fit(theta: torch.Tensor, weights: torch.Tensor, unbiased: bool):
     return mean, (covariance / shrink if bool(shrink > 1e-6) else None)
 
 
-class RWR(_SearchEM):
+class _WeightedFit(_SearchEM):
+    r"""An EM learner whose new search distribution is the weighted ML fit of the batch (RWR, REPS).
+
+    Subclasses give the weights ``u_i >= 0`` (``_weights(returns) -> (u, statistics)``); the fit is
+    ``_weighted_fit`` (optionally ``unbiased``), the scale kept within ``variance_bounds`` of its start.
+    """
+
+    def __init__(self, search, *, update_covariance: bool = True, unbiased: bool = True,
+                 variance_bounds: tuple[float, float] = (1e-4, 1.0), min_std: float = 0.0, max_std: float = math.inf,
+                 **keys):
+        super().__init__(search, variance_bounds=variance_bounds, min_std=min_std, max_std=max_std, **keys)
+        self.update_covariance, self.unbiased = update_covariance, unbiased
+
+    def _weights(self, returns: torch.Tensor) -> tuple[torch.Tensor, dict[str, float]]:
+        raise NotImplementedError
+
+    def _update(self, batch: EpisodeBatch) -> dict[str, float]:
+        weights, stats = self._weights(batch.returns)
+        if not bool(torch.isfinite(weights).all()) or not bool(weights.sum() > 0):
+            raise _RefusedUpdate("the weights are not finite")
+        mean, covariance = _weighted_fit(batch.inputs, weights, self.unbiased)
+        return {**stats, **self._set(mean, covariance if self.update_covariance else None, weights)}
+
+
+class RWR(_WeightedFit):
     r"""Episodic reward-weighted regression (Peters & Schaal, ICML 2007; ICONIP 2007, sec. 3.2, eq. 14).
 
     Term 3 of the bound: with ``u_i = exp((R_i - max R) / T)`` the maximiser of
@@ -54,38 +78,21 @@ class RWR(_SearchEM):
         search: the ``GaussianSearch`` to improve.
         temperature: fixed ``T``; None adapts it from ``ess_fraction``.
         ess_fraction: target effective sample size, ``1 + ess_fraction (B - 1)``.
-        update_covariance: also refit ``Sigma`` (else only ``mu`` moves).
-        unbiased: divide the fitted covariance by ``1 - 1/ESS``.
-        variance_bounds: ``(lo, hi)``: each variance kept in ``[lo, hi]`` times its initial value.
-        min_std, max_std: absolute bounds on the standard deviations after the update.
+        update_covariance: also refit ``Sigma`` (else only ``mu`` moves); default True.
+        unbiased: divide the fitted covariance by ``1 - 1/ESS``; default True.
+        variance_bounds: ``(lo, hi)``: each variance kept in ``[lo, hi]`` times its initial value; default (1e-4, 1).
+        min_std, max_std: absolute bounds on the standard deviations after the update; default 0 and inf.
         theta_key, return_key, reward_key: episode keys (see ``Learner``).
     """
 
-    def __init__(
-        self,
-        search,
-        *,
-        temperature: float | None = None,
-        ess_fraction: float = 0.25,
-        update_covariance: bool = True,
-        unbiased: bool = True,
-        variance_bounds: tuple[float, float] = (1e-4, 1.0),
-        min_std: float = 0.0,
-        max_std: float = math.inf,
-        **keys,
-    ):
-        super().__init__(search, variance_bounds=variance_bounds, min_std=min_std, max_std=max_std, **keys)
+    def __init__(self, search, *, temperature: float | None = None, ess_fraction: float = 0.25, **fit):
+        super().__init__(search, **fit)
         if temperature is not None and not temperature > 0:
             raise ValueError(f"temperature must be > 0 or None, got {temperature}")
         if not 0.0 < ess_fraction < 1.0:
             raise ValueError(f"ess_fraction must be in (0, 1), got {ess_fraction}")
         self.temperature, self.ess_fraction = temperature, ess_fraction
-        self.update_covariance, self.unbiased = update_covariance, unbiased
 
-    def _update(self, batch: EpisodeBatch) -> dict[str, float]:
-        weights, temperature = _ess_weights(batch.returns, self.temperature, self.ess_fraction)
-        if not bool(torch.isfinite(weights).all()) or not bool(weights.sum() > 0):
-            raise _RefusedUpdate("the weights are not finite")
-        mean, covariance = _weighted_fit(batch.inputs, weights, self.unbiased)
-        stats = self._set(mean, covariance if self.update_covariance else None, weights)
-        return {"temperature": temperature.item(), **stats}
+    def _weights(self, returns: torch.Tensor) -> tuple[torch.Tensor, dict[str, float]]:
+        weights, temperature = _ess_weights(returns, self.temperature, self.ess_fraction)
+        return weights, {"temperature": temperature.item()}
