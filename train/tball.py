@@ -1,14 +1,23 @@
-"""T-ball on arm7 (Peters & Schaal, ICONIP 2007, Fig. 3): imitate the shipped swing, then improve it with eNAC.
+"""T-ball on arm7 (Peters & Schaal, ICONIP 2007, Figs. 1 and 3): imitate the shipped swing, then improve it with eNAC.
 
-1. Imitation: `DMP.from_demonstration` fits one discrete DMP per joint to the swing demonstration
-   (`mpskills/sim/data/tball_swing.npz`); a computed-torque controller executes its reference.
+1. Imitation of the swing demonstration (`mpskills/sim/data/tball_swing.npz`), in one of two spaces:
+   - `--space joint` (default): one discrete DMP per joint, executed by a computed-torque controller;
+   - `--space task`: a `PoseDMP` of the flange (the bat's mount) along the demonstration, its poses from the
+     robot's forward kinematics, executed by operational-space control (pose task, Khatib metric `N = M^-1`,
+     null-space posture tracking the joint demonstration): `--controller analytic` (the point-wise optimal law)
+     or `--controller learned` (a `LearnedOSC`, trained by immediate-reward RWR on states around the imitated
+     swing before learning starts and refitted on the states every batch visits).
+   Both executors use the simulator's model of the arm WITH the bat (`M`, `h` of the scene as the env's
+   observations `mass_matrix`, `bias_forces`; the learned controller samples the scene's own dynamics).
 2. Evaluation of the deterministic policy: the success rate is the fraction of hits that land in the
    target sector over `--eval-episodes` start perturbations (the tee and the ball on it moved uniformly
-   by up to `tee_noise` = 1 cm per axis), so one deterministic swing has a rate, not a 0/1 outcome.
-3. Episodic exploration over the DMP weights: `theta ~ N(mu, Sigma)` (`GaussianSearch`, diagonal,
-   fixed scale) with the per-joint standard deviation `sigma_q alpha_z beta_z / |g - y0|`, i.e. about
-   `sigma_q` radians of joint displacement per basis function whatever the joint's amplitude; each
-   iteration runs `--batch` episodes in ONE batched environment and hands `(theta_i, R_i)` to the
+   by up to `tee_noise` = 1 cm per axis), so one deterministic swing has a rate, not a 0/1 outcome. The
+   tracking error of the imitation (executed vs reference, up to the ball contact) is reported too.
+3. Episodic exploration over the primitive's weights (its flat parameters): `theta ~ N(mu, Sigma)`
+   (`GaussianSearch`, diagonal, fixed scale). Joint space: the per-joint std `sigma_q alpha_z beta_z / |g - y0|`,
+   about `sigma_q` radians of joint displacement per basis function; task space: each weight's std gives a peak
+   displacement of the rolled-out reference of `sigma_x` metres and `sigma_r` radians (`rollout_sensitivity_std`).
+   Each iteration runs `--batch` episodes in ONE batched environment and hands `(theta_i, R_i)` to the
    learner (`tell`). `--method` (alias `--algo`) picks eNAC (default) or another learner of the episodic
    interface: `natural_pg`, `reinforce`, `fd` (KL-bounded steps, `--kl-bound`) or the EM learners `rwr`,
    `power` (ESS-matched temperature, `--ess-fraction`; they also refit the exploration variance). Each
@@ -20,20 +29,23 @@ The episode budget `--episodes` counts learning episodes; evaluation rollouts ar
 
 from __future__ import annotations
 
+import copy
 import sys
 from pathlib import Path
 
 if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+import mujoco
 import torch
+from pytorch_kinematics.transforms import matrix_to_quaternion, quaternion_to_matrix
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-from mpskills.control import ComputedTorqueController
+from mpskills.control import ComputedTorqueController, LearnedOSC, MujocoForwardDynamics, OperationalSpaceController
 from mpskills.learning import ENAC, RWR, FiniteDifference, NaturalPG, PoWER, Reinforce
 from mpskills.logging import render_frames
-from mpskills.policies import DMPPolicy, GaussianSearch
-from mpskills.primitives import DMP
+from mpskills.policies import DMPPolicy, GaussianSearch, TaskSpaceDMPPolicy
+from mpskills.primitives import DMP, PoseDMP, finite_difference
 from mpskills.robots import Robot
 from mpskills.sim import load_swing_demo, make_env
 from train.common import (Run, dmp_exploration_std, learner_state, make_parser, positive_float, positive_int,
@@ -49,27 +61,179 @@ METHODS = {
     "power": (lambda search, args: PoWER(search, transform="exponential", ess_fraction=args.ess_fraction),
               "ess_fraction", 0.5),
 }
+N_BASIS = {"joint": 8, "task": 15}  # pose imitation error of the swing: 83 mm with 8 basis functions, 3 mm with 15
+# the swing passes within sigma_min / sigma_max = 0.004 of arm7's wrist and elbow singularities (q4, q6 ~ 0): task
+# directions weaker than this fraction of sigma_max are damped, and the joint-demonstration posture takes them over
+SINGULAR_THRESHOLD = 0.1
 
 
 def build_parser():
     parser = make_parser("tball", __doc__, episodes=500)
+    parser.add_argument("--space", choices=("joint", "task"), default="joint",
+                        help="primitive space: joint DMP + computed torque, or flange PoseDMP + OSC (default joint)")
+    parser.add_argument("--controller", choices=("analytic", "learned"), default="analytic",
+                        help="task space: the analytical OSC or the RWR-learned LearnedOSC (default analytic)")
     parser.add_argument("--method", "--algo", dest="algo", choices=sorted(METHODS), default="enac",
                         metavar="METHOD", help=f"learner: {', '.join(METHODS)} (default enac)")
     parser.add_argument("--batch", type=positive_int, default=50, help="episodes per iteration, one batched env (default 50)")
     parser.add_argument("--eval-episodes", type=positive_int, default=50,
                         help="start perturbations the deterministic policy is evaluated on (default 50)")
     parser.add_argument("--eval-every", type=positive_int, default=2, help="evaluate every N iterations and at the end")
-    parser.add_argument("--n-basis", type=positive_int, default=8, help="basis functions per joint (default 8)")
-    parser.add_argument("--sigma-q", type=positive_float, default=0.05,
-                        help="exploration scale in joint radians per basis function (default 0.05)")
+    parser.add_argument("--n-basis", type=positive_int, default=None,
+                        help=f"basis functions per DoF (default {N_BASIS['joint']} joint, {N_BASIS['task']} task space)")
+    parser.add_argument("--sigma-q", type=positive_float, default=0.08,
+                        help="joint space: exploration in joint radians per basis function (default 0.08)")
+    parser.add_argument("--sigma-x", type=positive_float, default=0.01,
+                        help="task space: peak flange displacement per weight in metres (default 0.01)")
+    parser.add_argument("--sigma-r", type=positive_float, default=0.02,
+                        help="task space: peak flange rotation per weight in radians (default 0.02)")
     parser.add_argument("--horizon", type=positive_int, default=120,
                         help="control steps of 10 ms per episode (default 120: the swing and the hit)")
+    parser.add_argument("--osc-states", type=positive_int, default=2048,
+                        help="learned OSC: states per RWR fit (default 2048)")
+    parser.add_argument("--osc-actions", type=positive_int, default=8,
+                        help="learned OSC: sampled commands per state (default 8)")
+    parser.add_argument("--osc-models", type=positive_int, default=20,
+                        help="learned OSC: local linear models (k-means centres of the swing, default 20)")
+    parser.add_argument("--osc-pretrain", type=positive_int, default=10,
+                        help="learned OSC: RWR fits around the imitated swing before learning (default 10)")
     for setting, text in (("kl_bound", "KL bound of the gradient steps"),
                           ("ess_fraction", "effective sample size over --batch that sets the EM temperature")):
         defaults = ", ".join(f"{method} {value}" for method, (_, name, value) in METHODS.items() if name == setting)
         parser.add_argument(f"--{setting.replace('_', '-')}", type=positive_float, default=None,
                             help=f"{text} (default per method: {defaults})")
     return parser
+
+
+def rollout_sensitivity_std(primitive, n_steps: int, dt: float, sigma_x: float, sigma_r: float) -> torch.Tensor:
+    """Std ``[P]`` of a search over a pose primitive's flat parameters: each gives a peak reference change ``~1``.
+
+    With ``d pos_t / d theta_i`` and ``d quat_t / d theta_i`` of the rollout (finite differences, one batched
+    rollout of ``P + 1`` parameter vectors; the rotation angle is ``2 |d quat|``),
+    ``std_i = 1 / max_t sqrt(|d pos_t / d theta_i|^2 / sigma_x^2 + |2 d quat_t / d theta_i|^2 / sigma_r^2)``.
+    """
+    theta = primitive.get_parameters()
+    step = 1e-3 * theta.abs().max().clamp_min(1.0)
+    thetas = torch.cat([theta[None], theta + step * torch.eye(theta.shape[0], dtype=theta.dtype, device=theta.device)])
+    with torch.no_grad():
+        out = primitive.rollout(n_steps, dt, **primitive.unflatten(thetas))
+    d_pos = (out.pos[1:] - out.pos[:1]) / step  # [P, T, 3]
+    d_rot = 2 * (out.quat[1:] - out.quat[:1]) / step
+    peak = (d_pos.square().sum(-1) / sigma_x**2 + d_rot.square().sum(-1) / sigma_r**2).sqrt().amax(-1)
+    return 1.0 / peak.clamp_min(torch.finfo(peak.dtype).tiny)
+
+
+def _flange_pose(robot, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Flange position ``[*, T, 3]`` and unit quaternion ``[*, T, 4]`` (w, x, y, z) along joint paths ``q``."""
+    pos, rot = robot.forward_kinematics(q)
+    return pos, matrix_to_quaternion(rot)
+
+
+class Skill:
+    """The T-ball skill of one space: primitive, controller, exploration std, the policy and its learned-OSC updates."""
+
+    def __init__(self, args, robot, env, demo, generator):
+        self.args, self.robot, self.env = args, robot, env
+        self.space, self.learned = args.space, None
+        q, dt, n_basis = demo["q"].to(args.device), demo["dt"], args.n_basis
+        if args.space == "joint":
+            self.primitive = DMP.from_demonstration(q, dt, n_basis=n_basis)
+            self.controller = ComputedTorqueController(robot, kp=400.0, kd=40.0).to(args.device)
+            self.std = dmp_exploration_std(self.primitive, args.sigma_q)
+            self.posture = None
+        else:
+            self.primitive = PoseDMP.from_demonstration(*_flange_pose(robot, q), dt, n_basis=n_basis)
+            qd = finite_difference(q, dt)
+            self.posture = (q, qd, finite_difference(qd, dt))  # the joint demonstration the null space tracks
+            self.osc = OperationalSpaceController(robot, "inertia", "pose", null_space="posture", q_rest=q[0],
+                                                  singular_threshold=SINGULAR_THRESHOLD).to(args.device)
+            self.std = rollout_sensitivity_std(self.primitive, env.horizon, env.dt, args.sigma_x, args.sigma_r)
+            self.controller = self.osc
+            if args.controller == "learned":
+                self.learned = LearnedOSC.from_states(self.osc, q, args.osc_models, generator=generator,
+                                                      posture_input=True)
+                self.dynamics = MujocoForwardDynamics(robot, _contact_free(env.model))
+                self.controller = self.learned
+        self.generator = generator
+
+    def policy(self, search=None, generator=None) -> DMPPolicy | TaskSpaceDMPPolicy:
+        """The deterministic imitation (``search=None``) or the exploring policy; models from the simulator."""
+        common = dict(search=search, generator=generator)
+        if self.space == "joint":
+            return DMPPolicy(self.primitive, self.controller, self.env.dt, self.env.horizon, dynamics="sim", **common)
+        dynamics = "robot" if self.learned is not None else "sim"  # a learned controller takes no model inputs
+        return TaskSpaceDMPPolicy(self.primitive, self.controller, self.env.dt, self.env.horizon, dynamics=dynamics,
+                                  posture=self.posture, **common)
+
+    # ------------------------------------------------------------------ learned operational-space control
+    def _osc_state(self, q, qd, k, reference):
+        """Commanded task accelerations ``x''_cmd`` ``[S, 6]`` and null-space accelerations ``q''_0`` ``[S, n]`` of
+        states ``q, qd`` ``[S, n]`` at steps ``k`` ``[S]`` of pose references ``[S, ...]`` (one row per state)."""
+        pos, vel, acc, quat, omega, omega_dot = reference
+        kin = self.osc.kinematics(q, qd)
+        xdd_cmd = self.osc.desired_acceleration(kin, pos, torch.cat([vel, omega], -1), torch.cat([acc, omega_dot], -1),
+                                                quaternion_to_matrix(quat))
+        posture = tuple(p[k.clamp_max(p.shape[0] - 1)] for p in self.posture)
+        return xdd_cmd, self.osc.null_space_acceleration(q, qd, posture)
+
+    def _fit(self, q, qd, k, reference) -> dict:
+        xdd_cmd, qdd0 = self._osc_state(q, qd, k, reference)
+        samples = self.learned.collect(q, qd, xdd_cmd, self.dynamics, self.args.osc_actions, generator=self.generator,
+                                       qdd0=qdd0)
+        return self.learned.fit(samples)
+
+    def pretrain(self) -> dict:
+        """RWR fits on states around the imitated swing: joint-demonstration states perturbed by 0.05 rad and 10 %
+        of the velocities' RMS, with the imitation's reference at their step (its feedback included)."""
+        q, qd, _ = self.posture
+        T = min(self.env.horizon, q.shape[0])
+        reference = self.primitive.rollout(self.env.horizon, self.env.dt)
+        qd_scale = 0.1 * qd.square().mean(0).sqrt()
+        stats = {}
+        for _ in range(self.args.osc_pretrain):
+            k = torch.randint(0, T, (self.args.osc_states,), generator=self.generator, device=q.device)
+            noise = torch.randn(2, *q[k].shape, generator=self.generator, dtype=q.dtype, device=q.device)
+            stats = self._fit(q[k] + 0.05 * noise[0], qd[k] + qd_scale * noise[1], k, tuple(r[k] for r in reference))
+        return stats
+
+    def improve(self, episodes, policy) -> dict:
+        """One RWR fit of the learned controller on ``--osc-states`` states the batch visited (the paper's
+        improvement during execution); {} for an analytical controller."""
+        if self.learned is None:
+            return {}
+        q, qd = episodes["q"], episodes["qd"]  # [B, T, n]
+        B, T = q.shape[:2]
+        pick = torch.randint(0, B * T, (self.args.osc_states,), generator=self.generator, device=q.device)
+        b, k = pick // T, pick % T
+        reference = tuple(r[b, k] for r in policy.episode_reference)
+        return self._fit(q[b, k], qd[b, k], k, reference)
+
+
+def _contact_free(model: mujoco.MjModel) -> mujoco.MjModel:
+    """A copy of the scene without contacts: the learned controller models the arm and its bat, not the ball."""
+    model = copy.copy(model)
+    model.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_CONTACT
+    return model
+
+
+def tracking_error(skill: Skill, episodes) -> dict:
+    """Max tracking error of the deterministic episodes up to the ball contact (the ball moved by 1 mm) and overall.
+
+    Joint space: ``|q - q_ref|`` per joint (rad); task space: ``|x - x_ref|`` (m) and the rotation angle
+    ``2 acos |<quat, quat_ref>|`` (rad) of the flange.
+    """
+    ball = episodes["next", "ball_pos"]
+    before = ((ball - episodes["ball_pos"][:, :1]).norm(dim=-1) > 1e-3).cumsum(1) == 0  # [N, T]
+    if skill.space == "joint":
+        error = (episodes["q"] - episodes["q_ref"]).abs()
+        return {"joint_error_rad_before_contact": [round(float(e), 4) for e in error[before].amax(0)],
+                "joint_error_rad": [round(float(e), 4) for e in error.amax((0, 1))]}
+    pos_error = (episodes["ee_pos"] - episodes["x_ref"]).norm(dim=-1)
+    quat = _flange_pose(skill.robot, episodes["q"])[1]
+    rot_error = 2 * (quat * episodes["quat_ref"]).sum(-1).abs().clamp(max=1.0).acos()
+    return {"position_error_m_before_contact": round(float(pos_error[before].max()), 5),
+            "rotation_error_rad_before_contact": round(float(rot_error[before].max()), 5),
+            "position_error_m": round(float(pos_error.max()), 5), "rotation_error_rad": round(float(rot_error.max()), 5)}
 
 
 def evaluate(env, policy) -> dict:
@@ -90,6 +254,9 @@ def main(argv=None) -> dict:
             parser.error(f"--{name.replace('_', '-')} does not apply to --method {args.algo}")
     if getattr(args, setting) is None:
         setattr(args, setting, default)
+    if args.space == "joint" and args.controller != "analytic":
+        parser.error("--controller learned needs --space task (the joint space runs computed torque)")
+    args.n_basis = args.n_basis or N_BASIS[args.space]
     with torch_threads(args.threads):
         return _main(args)
 
@@ -99,75 +266,105 @@ def _main(args) -> dict:
     device = args.device
     demo = load_swing_demo()
     robot = Robot.load("arm7")
-    env = make_env("tball", robot=robot, num_envs=args.batch, device=device, seed=args.seed, horizon=args.horizon)
+    env = make_env("tball", robot=robot, num_envs=args.batch, device=device, seed=args.seed, horizon=args.horizon,
+                   dynamics_observations=True)
     eval_env = make_env("tball", robot=robot, num_envs=args.eval_episodes, device=device, seed=args.seed + 1,
-                        horizon=args.horizon)
-    dmp = DMP.from_demonstration(demo["q"].to(device), demo["dt"], n_basis=args.n_basis)
-    controller = ComputedTorqueController(env.robot, kp=400.0, kd=40.0).to(device)
+                        horizon=args.horizon, dynamics_observations=True)
     generator = torch.Generator(device=device).manual_seed(args.seed)
-    imitation = DMPPolicy(dmp, controller, env.dt, env.horizon)
-    search = GaussianSearch(imitation.mean_theta(), dmp_exploration_std(dmp, args.sigma_q), learn_std=False)
-    policy = DMPPolicy(dmp, controller, env.dt, env.horizon, search=search, generator=generator)
+    osc_generator = torch.Generator(device=device).manual_seed(args.seed + 10_000)
+    skill = Skill(args, robot, env, demo, osc_generator)
+    search = GaussianSearch(skill.primitive.get_parameters(), skill.std, learn_std=False)
+    imitation, policy = skill.policy(), skill.policy(search, generator)
     make_learner, setting, _ = METHODS[args.algo]
     learner = make_learner(search, args)
     iterations = args.iterations if args.iterations is not None else max(1, args.episodes // args.batch)
     stateful = {"search": search, **learner_state(learner)}
-    run = Run(args, "tball", stateful=stateful, generators={"exploration": generator, "starts": env._generator},
-              config={"algo": args.algo, "batch": args.batch, "n_basis": args.n_basis, "sigma_q": args.sigma_q,
-                      setting: getattr(args, setting), "eval_episodes": args.eval_episodes,
-                      "horizon": args.horizon})
+    if skill.learned is not None:
+        stateful["learned_osc"] = skill.learned
+    config = {"algo": args.algo, "batch": args.batch, "n_basis": args.n_basis, "sigma_q": args.sigma_q,
+              setting: getattr(args, setting), "eval_episodes": args.eval_episodes, "horizon": args.horizon,
+              "space": args.space, "controller": args.controller}
+    if args.space == "task":
+        config.update(sigma_x=args.sigma_x, sigma_r=args.sigma_r)
+    if skill.learned is not None:
+        config.update(osc_states=args.osc_states, osc_actions=args.osc_actions, osc_models=args.osc_models,
+                      osc_pretrain=args.osc_pretrain)
+    run = Run(args, "tball", stateful=stateful, config=config,
+              generators={"exploration": generator, "starts": env._generator, "osc": osc_generator})
     if run.start == 0:  # label the run in TensorBoard (Text tab) with its method and step setting
-        run.logger.writer.add_text("method", f"{args.algo} ({setting} {getattr(args, setting)})", 0)
+        run.logger.writer.add_text("method", f"{args.space} space, {args.controller} controller, {args.algo} "
+                                             f"({setting} {getattr(args, setting)})", 0)
+        if skill.learned is not None:
+            stats = skill.pretrain()
+            run.logger.writer.add_text("learned_osc", f"pre-trained: {stats}", 0)
 
     before = evaluate(eval_env, imitation)
     eval_env.set_seed(args.seed + 1)  # every evaluation sees the same start perturbations
+    imitation_tracking = tracking_error(skill, before["episodes"])
     latest = before
     for iteration in run.iterations(iterations):
         with torch.no_grad():
             episodes = env.rollout(env.horizon, policy, break_when_any_done=False)
         returns = episodes["next", "reward"].sum((1, 2))
         stats = learner.tell(episodes["theta"][:, 0], returns)
+        osc_stats = skill.improve(episodes, policy)
         scalars = {"return/mean": returns.mean(), "return/std": returns.std(),
                    "exploration/success_rate": episodes["next", "success"][:, -1].float().mean(),
                    "exploration/distance": episodes["next", "distance"][:, -1].mean(),
                    "exploration/scale": search.stddev.mean(), "episodes": (iteration + 1) * args.batch,
-                   **{f"learner/{k}": v for k, v in stats.items() if k not in ("return_mean", "return_std")}}
+                   **{f"learner/{k}": v for k, v in stats.items() if k not in ("return_mean", "return_std")},
+                   **{f"learned_osc/{k}": v for k, v in osc_stats.items()}}
         if (iteration + 1) % args.eval_every == 0 or iteration + 1 == iterations:
             latest = evaluate(eval_env, policy)
             eval_env.set_seed(args.seed + 1)
             scalars.update({"eval/success_rate": latest["success_rate"], "eval/distance": latest["distance"]})
         run.record(iteration, scalars)
         if run.wants_video(iteration, iterations):
-            _log_swing(run, eval_env, latest["episodes"], iteration)
+            _log_swing(run, eval_env, skill, demo, latest["episodes"], iteration)
         run.logger.log_histograms({"mean": search.mean}, iteration, prefix="search")
     result = run.finish({"success_rate": latest["success_rate"], "imitation_success_rate": before["success_rate"],
                          "distance": latest["distance"], "imitation_distance": before["distance"],
                          "episodes": iterations * args.batch, "eval_episodes": args.eval_episodes,
-                         "algo": args.algo})
+                         "algo": args.algo, "space": args.space, "controller": args.controller,
+                         "imitation_tracking": imitation_tracking, "tracking": tracking_error(skill, latest["episodes"])})
     if not args.json:
-        print(f"T-ball success rate of the deterministic policy over {args.eval_episodes} tee positions: "
-              f"imitation {result['imitation_success_rate']:.0%} -> after {result['episodes']} {args.algo} episodes "
-              f"{result['success_rate']:.0%} (mean flight {result['imitation_distance']:.2f} m -> "
-              f"{result['distance']:.2f} m)")
+        print(f"T-ball ({args.space} space, {args.controller} controller) success rate of the deterministic policy "
+              f"over {args.eval_episodes} tee positions: imitation {result['imitation_success_rate']:.0%} -> after "
+              f"{result['episodes']} {args.algo} episodes {result['success_rate']:.0%} (mean flight "
+              f"{result['imitation_distance']:.2f} m -> {result['distance']:.2f} m)")
     return result
 
 
-def _log_swing(run: Run, env, episodes, iteration: int) -> None:
-    """Joint-trajectory figure and a video of the first evaluation episode of the deterministic policy."""
+def _log_swing(run: Run, env, skill: Skill, demo, episodes, iteration: int) -> None:
+    """Figures (flange path in 3-D beside the demonstration's; joint space: the joints over their reference) and a
+    video of the first evaluation episode of the deterministic policy."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    q, q_ref = episodes["q"][0].cpu(), episodes["q_ref"][0].cpu()
-    t = torch.arange(q.shape[0]) * env.dt
-    figure, axes = plt.subplots(figsize=(6, 3.5))
-    for j in range(q.shape[1]):
-        axes.plot(t, q[:, j], color=f"C{j}", label=env.robot.joint_names[j])
-        axes.plot(t, q_ref[:, j], color=f"C{j}", linestyle=":")
-    axes.set(xlabel="t [s]", ylabel="q [rad]", title=f"swing after iteration {iteration} (dotted: DMP reference)")
-    axes.legend(fontsize=6, ncol=2)
-    run.logger.log_figure("swing/joints", figure, iteration)
+    demo_path = skill.robot.forward_kinematics(demo["q"])[0]
+    path = episodes["ee_pos"][0].cpu()
+    figure = plt.figure(figsize=(5, 4.5))
+    axes = figure.add_subplot(projection="3d")
+    axes.plot(*demo_path.T, "k--", label="demonstration")
+    if skill.space == "task":
+        axes.plot(*episodes["x_ref"][0].cpu().T, "C1:", label="PoseDMP reference")
+    axes.plot(*path.T, "C0", label="executed")
+    axes.scatter(*episodes["ball_pos"][0, 0].cpu(), color="C3", label="ball")
+    axes.set(xlabel="x [m]", ylabel="y [m]", zlabel="z [m]", title=f"flange path, iteration {iteration}")
+    axes.legend(fontsize=7)
+    run.logger.log_figure("swing/flange_path", figure, iteration)
+    if skill.space == "joint":
+        q, q_ref = episodes["q"][0].cpu(), episodes["q_ref"][0].cpu()
+        t = torch.arange(q.shape[0]) * env.dt
+        figure, axes = plt.subplots(figsize=(6, 3.5))
+        for j in range(q.shape[1]):
+            axes.plot(t, q[:, j], color=f"C{j}", label=env.robot.joint_names[j])
+            axes.plot(t, q_ref[:, j], color=f"C{j}", linestyle=":")
+        axes.set(xlabel="t [s]", ylabel="q [rad]", title=f"swing after iteration {iteration} (dotted: DMP reference)")
+        axes.legend(fontsize=6, ncol=2)
+        run.logger.log_figure("swing/joints", figure, iteration)
     qpos = env.scene_qpos(episodes["q"][0], episodes["ball_pos"][0])
     frames = render_frames(env.model, qpos, width=320, height=240, camera="side", every=2)
     if frames is not None:

@@ -32,7 +32,7 @@ class _JointExecutor(nn.Module):
     def coupling_width(self, primitive) -> int:
         return primitive.n_dofs
 
-    def start(self, q: torch.Tensor, qd: torch.Tensor) -> dict:
+    def start(self, q: torch.Tensor, qd: torch.Tensor, primitive) -> dict:
         return {"y0": q, "yd0": qd}
 
     def forward(self, q, qd, reference, k, model: dict):
@@ -81,7 +81,7 @@ class _SkillExecution(nn.Module):
         theta = theta.to(like)
         overrides = self.primitive.unflatten(theta)
         if self.start_from_state:
-            overrides.update(self.executor.start(q.to(like), qd.to(like)))
+            overrides.update(self.executor.start(q.to(like), qd.to(like), self.primitive))
         coupling = None
         if self.coupling_std is not None:
             noise = torch.randn(n, T, self.coupling_std.shape[0], generator=self.generator, dtype=like.dtype,
@@ -167,6 +167,12 @@ class _SkillPolicy(TensorDictModule):
     @property
     def search(self):
         return self.module.search
+
+    @property
+    def episode_reference(self) -> tuple | None:
+        """The primitive's rollout of the episodes last run (a ``Trajectory``-like tuple of ``[N, T, ...]`` tensors,
+        e.g. ``(pos, vel, acc)``), None before the first step."""
+        return None if self.module._reference is None else tuple(self.module._reference)
 
     def unflatten(self, theta: torch.Tensor) -> dict:
         """``theta [*batch, P]`` -> the primitive's rollout overrides, e.g. ``{"weights": [*batch, n_dofs, n_basis]}``."""

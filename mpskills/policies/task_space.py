@@ -6,6 +6,8 @@ import torch
 from pytorch_kinematics.transforms import matrix_to_quaternion, quaternion_to_matrix
 from torch import nn
 
+from mpskills.primitives import DMP, PoseDMP
+
 from .dmp_policy import _SkillPolicy
 
 
@@ -40,12 +42,18 @@ class _TaskExecutor(nn.Module):
     def coupling_width(self, primitive) -> int:
         return 6 if self.pose else 3
 
-    def start(self, q: torch.Tensor, qd: torch.Tensor) -> dict:
-        """The primitive's start at the measured state: the end-effector pose (and, position task, its velocity)."""
+    def start(self, q: torch.Tensor, qd: torch.Tensor, primitive) -> dict:
+        """The primitive's start at the measured state: the end-effector pose and velocity ``(v, w) = J q'``.
+
+        The start quaternion takes the sign of the primitive's own ``y0`` (``q`` and ``-q`` are one orientation).
+        """
         pos, rot = self.robot.forward_kinematics(q)
-        if self.pose:
-            return {"y0_pos": pos, "y0_quat": matrix_to_quaternion(rot)}
-        return {"y0": pos, "yd0": (self.robot.jacobian(q)[..., :3, :] @ qd.unsqueeze(-1)).squeeze(-1)}
+        twist = (self.robot.jacobian(q) @ qd.unsqueeze(-1)).squeeze(-1)
+        if not self.pose:
+            return {"y0": pos, "yd0": twist[..., :3]}
+        quat = matrix_to_quaternion(rot)
+        quat = torch.where((quat * primitive.orientation.y0.detach()).sum(-1, keepdim=True) < 0, -quat, quat)
+        return {"y0_pos": pos, "y0_quat": quat, "yd0_pos": twist[..., :3], "omega0": twist[..., 3:]}
 
     def forward(self, q, qd, reference, k, model: dict):
         if self.posture is not None:
@@ -72,8 +80,8 @@ class TaskSpaceDMPPolicy(_SkillPolicy):
     (the same code path); ``"x_ref"`` ``[N, 3]`` (and ``"quat_ref"`` ``[N, 4]``, pose) is the reference written at
     each step. ``posture``, a joint path ``(q_p, q'_p, q''_p)`` ``[T, n_dofs]`` each (e.g. a ``Trajectory`` of a
     joint-space demonstration), makes sample ``k`` (the last one after its end) the null-space posture reference of
-    step ``k``: ``q''_0 = q''_p + kp_null (q_p - q) + kd_null (q'_p - q')``; it needs an analytical controller made
-    with ``null_space="posture"``.
+    step ``k``: ``q''_0 = q''_p + kp_null (q_p - q) + kd_null (q'_p - q')``; it needs a controller whose task has
+    ``null_space="posture"`` (a ``LearnedOSC`` made with ``posture_input=True``).
 
     Args:
         primitive: a 3-DoF ``mpskills.primitives.DMP`` or a ``PoseDMP``, no batch shape.
@@ -89,14 +97,14 @@ class TaskSpaceDMPPolicy(_SkillPolicy):
                  dynamics: str = "robot", posture=None):
         task = _task_of(controller)
         pose = task.task == "pose"
-        if pose == (getattr(primitive, "n_dofs", None) == 3):
+        if not (isinstance(primitive, PoseDMP) if pose else isinstance(primitive, DMP) and primitive.n_dofs == 3):
             raise ValueError(f"primitive: a {task.task} task needs a {'PoseDMP' if pose else '3-DoF position DMP'}, "
                              f"got {type(primitive).__name__}")
         if task.axes != tuple(range(6 if pose else 3)):
             raise ValueError(f"controller: the primitive gives every task row, the controller selects {task.axes}")
         if posture is not None:
-            if controller is not task or task.null_space != "posture":
-                raise ValueError("posture: needs an OperationalSpaceController made with null_space='posture'")
+            if task.null_space != "posture" or not (controller is task or controller.posture_input):
+                raise ValueError("posture: needs a controller with null_space='posture' (a LearnedOSC: posture_input=True)")
             shapes = {tuple(torch.as_tensor(p).shape) for p in posture}
             if len(posture) != 3 or len(shapes) != 1 or len(shapes.pop()) != 2 or posture[0].shape[-1] != task.robot.n_dofs:
                 raise ValueError(f"posture: expected a joint path (q, q', q'') of [T, {task.robot.n_dofs}] each")
