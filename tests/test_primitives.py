@@ -10,7 +10,7 @@ import pytest
 import torch
 from scipy.integrate import solve_ivp
 
-from mpskills.primitives import DMP, RhythmicDMP, Trajectory, finite_difference
+from mpskills.primitives import DMP, PoseDMP, QuaternionDMP, RhythmicDMP, Trajectory, finite_difference
 
 F64 = torch.float64
 
@@ -293,10 +293,16 @@ def _flat_parameter_primitives():
     """(primitive, parameter_names) pairs exercising every block of the flat-parameter interface."""
     rhythmic = RhythmicDMP(2, 8, weights=torch.randn(2, 8, generator=torch.Generator().manual_seed(1), dtype=F64),
                            goal=torch.tensor([0.3, -0.2], dtype=F64))
-    return [(_random_dmp(), ("weights",)), (_random_dmp(), ("goal", "weights")), (rhythmic, ("weights", "goal"))]
+    gen = torch.Generator().manual_seed(3)
+    quaternion = QuaternionDMP(6, weights=torch.randn(3, 6, generator=gen, dtype=F64),
+                               goal=torch.tensor([0.8, 0.0, 0.6, 0.0], dtype=F64))
+    pose = PoseDMP(6, weights=torch.randn(6, 6, generator=gen, dtype=F64), goal_pos=torch.ones(3, dtype=F64),
+                   goal_quat=torch.tensor([0.0, 1.0, 0.0, 0.0], dtype=F64))
+    return [(_random_dmp(), ("weights",)), (_random_dmp(), ("goal", "weights")), (rhythmic, ("weights", "goal")),
+            (quaternion, ("weights", "goal")), (pose, ("goal", "weights"))]
 
 
-@pytest.mark.parametrize("index", range(3))
+@pytest.mark.parametrize("index", range(5))
 def test_flat_parameters_round_trip_and_drive_rollout(index):
     """theta = get_parameters() reproduces the rollout through unflatten; set_parameters(theta) = rollout(**unflatten(theta))."""
     primitive, names = _flat_parameter_primitives()[index]

@@ -14,6 +14,7 @@ from mpskills.primitives import (
     quat_conjugate,
     quat_continuous,
     quat_exp,
+    quat_left_matrix,
     quat_log,
     quat_multiply,
 )
@@ -57,6 +58,7 @@ def test_quaternion_algebra_matches_pytransform3d():
         axis_angle = pr.compact_axis_angle_from_quaternion(p[i].numpy())  # angle in [0, pi], for either sign
         np.testing.assert_allclose(_angle(torch.tensor([1.0, 0, 0, 0], dtype=F64), p[i]).numpy(), np.linalg.norm(axis_angle), atol=1e-12)
     torch.testing.assert_close(quat_log(quat_exp(r / 2)), r / 2, rtol=0, atol=1e-13)
+    torch.testing.assert_close((quat_left_matrix(p) @ q[..., None])[..., 0], quat_multiply(p, q), rtol=0, atol=1e-15)
     # exactly at the identity: values and finite gradients
     zero = torch.zeros(3, dtype=F64, requires_grad=True)
     quat_exp(zero).sum().backward()

@@ -7,7 +7,15 @@ from .imitation import check_demonstration, finite_difference, periodic_finite_d
 from .orientation import OrientationTrajectory, QuaternionDMP
 from .parameters import FlatParameters
 from .pose import PoseDMP, PoseTrajectory
-from .quaternion import quat_conjugate, quat_continuous, quat_exp, quat_log, quat_multiply, quat_normalise
+from .quaternion import (
+    quat_conjugate,
+    quat_continuous,
+    quat_exp,
+    quat_left_matrix,
+    quat_log,
+    quat_multiply,
+    quat_normalise,
+)
 from .rhythmic import RhythmicDMP
 
 __all__ = [
@@ -28,6 +36,7 @@ __all__ = [
     "quat_conjugate",
     "quat_continuous",
     "quat_exp",
+    "quat_left_matrix",
     "quat_log",
     "quat_multiply",
     "quat_normalise",

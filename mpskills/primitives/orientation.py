@@ -11,7 +11,15 @@ from torch import nn
 from .dmp import _DiscretePrimitive, _factory, _work_dtype
 from .imitation import check_demonstration, finite_difference
 from .parameters import _copy_into
-from .quaternion import quat_conjugate, quat_continuous, quat_exp, quat_log, quat_multiply, quat_normalise
+from .quaternion import (
+    quat_conjugate,
+    quat_continuous,
+    quat_exp,
+    quat_left_matrix,
+    quat_log,
+    quat_multiply,
+    quat_normalise,
+)
 
 
 class OrientationTrajectory(NamedTuple):
@@ -190,7 +198,8 @@ class QuaternionDMP(_DiscretePrimitive):
             gap = eta - fixed
             rotation = torch.addcmul(fixed, gap, mean)  # the step's mean eta: int omega dt = dt rotation / tau
             eta = torch.addcmul(fixed, gap, decay)
-            error = quat_multiply(error, quat_exp(half_step * rotation))  # g conj(q_{k+1}) = g conj(q_k) exp(-.)
+            step = quat_exp(half_step * rotation)[..., None]
+            error = (quat_left_matrix(error) @ step)[..., 0]  # g conj(q_{k+1}) = g conj(q_k) * exp(-dt / 2 omega_k)
         errors, etas, logs = torch.stack(errors), torch.stack(etas), 2 * torch.stack(logs)  # time-major [T, *batch, .]
         quat = quat_multiply(quat_conjugate(errors), g)
         quat = quat / torch.linalg.vector_norm(quat, dim=-1, keepdim=True)

@@ -7,7 +7,7 @@ from typing import NamedTuple
 import torch
 from torch import nn
 
-from .dmp import DMP, _check_shape
+from .dmp import DMP, _check_count, _check_shape
 from .imitation import check_demonstration
 from .orientation import QuaternionDMP
 from .parameters import FlatParameters
@@ -55,7 +55,7 @@ class PoseDMP(FlatParameters, nn.Module):
                  yd0_pos=None, omega0=None, tau=1.0, **kwargs):
         super().__init__()
         if weights is not None:
-            weights = _check_shape(torch.as_tensor(weights), "weights", (6, int(n_basis)))
+            weights = _check_shape(torch.as_tensor(weights), "weights", (6, _check_count(n_basis, "n_basis")))
         parts = (None, None) if weights is None else (weights[..., :3, :], weights[..., 3:, :])
         self.position = DMP(3, n_basis, weights=parts[0], goal=goal_pos, y0=y0_pos, yd0=yd0_pos, tau=tau, **kwargs)
         kwargs.setdefault("dtype", self.position.weights.dtype)
@@ -80,8 +80,9 @@ class PoseDMP(FlatParameters, nn.Module):
     @property
     def weights(self) -> torch.Tensor:
         """Position then orientation weights, `[*batch, 6, n_basis]` (a new tensor; the parameters are the parts')."""
-        w_pos, w_rot = torch.broadcast_tensors(self.position.weights, self.orientation.weights)  # batch only
-        return torch.cat([self.position.weights.expand(*w_pos.shape), self.orientation.weights.expand(*w_rot.shape)], -2)
+        w_pos, w_rot = self.position.weights, self.orientation.weights
+        batch = torch.broadcast_shapes(w_pos.shape[:-2], w_rot.shape[:-2])
+        return torch.cat([w_pos.expand(*batch, 3, self.n_basis), w_rot.expand(*batch, 3, self.n_basis)], -2)
 
     @property
     def batch_shape(self) -> torch.Size:

@@ -22,6 +22,25 @@ def quat_multiply(p: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
     return torch.cat([w, v], dim=-1)
 
 
+# L(p) = w I + x A_x + y A_y + z A_z: the left-multiplication matrices' coefficients, row j = A_j flattened
+_LEFT = (
+    (1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1),
+    (0, -1, 0, 0, 1, 0, 0, 0, 0, 0, 0, -1, 0, 0, 1, 0),
+    (0, 0, -1, 0, 0, 0, 0, 1, 1, 0, 0, 0, 0, -1, 0, 0),
+    (0, 0, 0, -1, 0, 0, -1, 0, 0, 1, 0, 0, 1, 0, 0, 0),
+)
+
+
+def quat_left_matrix(p: torch.Tensor) -> torch.Tensor:
+    """The matrix `L(p)` of left multiplication, `p * q = L(p) q`:
+    `L(p) = [[w, -x, -y, -z], [x, w, -z, y], [y, z, w, -x], [z, -y, x, w]]` (one matrix product with constant
+    coefficients: the cheapest product on small batches, as in a time-stepping loop).
+
+    Shapes: `p [*, 4]` -> `[*, 4, 4]`.
+    """
+    return (p @ torch.tensor(_LEFT, dtype=p.dtype, device=p.device)).view(*p.shape[:-1], 4, 4)
+
+
 def quat_conjugate(q: torch.Tensor) -> torch.Tensor:
     """Conjugate `conj(q) = (w, -x, -y, -z)`, the inverse of a unit quaternion. Shapes: `[*, 4] -> [*, 4]`."""
     return q * torch.tensor([1.0, -1.0, -1.0, -1.0], dtype=q.dtype, device=q.device)
