@@ -130,3 +130,50 @@ def test_bad_arguments_are_rejected(arm7, tmp_path):
         load_swing_demo(tmp_path / "missing.npz")
     demo = load_swing_demo()
     assert demo["q"].shape == (121, 7) and demo["dt"] == 0.01
+
+
+def _scalars(logdir, tag):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    accumulator = EventAccumulator(str(logdir), size_guidance={"scalars": 0, "images": 0})
+    accumulator.Reload()
+    return accumulator, {event.step: event.value for event in accumulator.Scalars(tag)}
+
+
+@pytest.mark.parametrize("controller", ["analytic", "learned"])
+def test_task_space_script_logs_checkpoints_and_resumes(tmp_path, controller):
+    """`train/tball.py --space task` on a tiny budget: summary keys, the flange-path figure, the learned controller
+    in the checkpoint, and a run cut after one iteration and resumed gives the uninterrupted curve."""
+    from train import tball
+    from train.common import load_checkpoint
+
+    tiny = ["--space", "task", "--controller", controller, "--batch", "3", "--eval-episodes", "2", "--eval-every",
+            "1", "--n-basis", "4", "--no-progress", "--checkpoint-every", "1", "--horizon", "8",
+            "--osc-states", "512", "--osc-models", "1", "--osc-actions", "4", "--osc-pretrain", "2"]
+    with torch_threads(1):
+        full = tball.main(tiny + ["--episodes", "6", "--logdir", str(tmp_path / "full"), "--json"])
+        tball.main(tiny + ["--episodes", "3", "--logdir", str(tmp_path / "cut"), "--video-every", "-1"])
+        resumed = tball.main(tiny + ["--episodes", "6", "--resume", str(tmp_path / "cut"), "--video-every", "-1"])
+    assert full["space"] == "task" and full["controller"] == controller and full["episodes"] == 6
+    assert set(full["imitation_tracking"]) == {"position_error_m_before_contact", "rotation_error_rad_before_contact",
+                                               "position_error_m", "rotation_error_rad"}
+    assert resumed["success_rate"] == full["success_rate"] and resumed["tracking"] == full["tracking"]
+    events, full_curve = _scalars(tmp_path / "full", "return/mean")
+    assert _scalars(tmp_path / "cut", "return/mean")[1] == full_curve and sorted(full_curve) == [0, 1]
+    assert "swing/flange_path" in events.Tags()["images"]
+    checkpoint = load_checkpoint(tmp_path / "full")
+    assert checkpoint["config"]["space"] == "task" and ("learned_osc" in checkpoint["state"]) == (controller == "learned")
+
+
+def test_joint_space_run_uses_the_simulators_model_and_rejects_a_learned_controller(arm7):
+    """The joint-space skill feeds computed torque MuJoCo's M, h of the arm with the bat (the bare arm's model
+    misses the wrist reference by ~0.4 rad: see docs/experiments/tball.md)."""
+    from train import tball
+
+    args = tball.build_parser().parse_args([])
+    args.n_basis = 8
+    env = make_env("tball", robot=arm7, num_envs=2, horizon=5, dynamics_observations=True)
+    skill = tball.Skill(args, arm7, env, load_swing_demo(), torch.Generator())
+    assert skill.policy().in_keys == ["q", "qd", "time", "mass_matrix", "bias_forces"]
+    with pytest.raises(SystemExit):
+        tball.main(["--controller", "learned"])

@@ -202,8 +202,12 @@ class Skill:
         if self.learned is None:
             return {}
         q, qd = episodes["q"], episodes["qd"]  # [B, T, n]
-        B, T = q.shape[:2]
-        pick = torch.randint(0, B * T, (self.args.osc_states,), generator=self.generator, device=q.device)
+        T = q.shape[1]
+        stable = (episodes["next", "unstable"].squeeze(-1).cumsum(1) == 0).reshape(-1)  # steps before any instability
+        if not stable.any():
+            return {}
+        rows = stable.nonzero().squeeze(-1)
+        pick = rows[torch.randint(0, len(rows), (self.args.osc_states,), generator=self.generator, device=q.device)]
         b, k = pick // T, pick % T
         reference = tuple(r[b, k] for r in policy.episode_reference)
         return self._fit(q[b, k], qd[b, k], k, reference)

@@ -266,7 +266,8 @@ class LearnedOSC(nn.Module):
     def collect(self, q: Tensor, qd: Tensor, xdd_cmd: Tensor, dynamics: MujocoForwardDynamics, n_actions: int,
                 generator: torch.Generator | None = None, qdd0: Tensor | None = None) -> Samples:
         """Sample ``A`` commands per state around ``mu(q, q', x''_cmd[, q''_0])``, simulate one step, relabel and cost
-        them (the cost with the scene's model, ``dynamics.mass_matrix_and_bias_forces``).
+        them (the cost with the scene's model, ``dynamics.mass_matrix_and_bias_forces``); states with a non-finite
+        command, acceleration or cost are left out.
 
         Shapes: ``q, qd`` ``[S, n]``, ``xdd_cmd`` ``[S, k]``, ``qdd0`` ``[S, n]`` -> :class:`Samples`.
         """
@@ -278,7 +279,10 @@ class LearnedOSC(nn.Module):
         qdd = dynamics(q_all, qd_all, u.reshape(-1, n)).reshape(S, n_actions, n)
         kin = self.task.kinematics(q, qd)
         xdd = (kin.J.unsqueeze(1) @ qdd.unsqueeze(-1)).squeeze(-1) + kin.dJqd.unsqueeze(1)
-        return Samples(q, qd, u, xdd, self.cost(q, qd, u, qdd0, dynamics.mass_matrix_and_bias_forces(q, qd)), qdd0)
+        cost = self.cost(q, qd, u, qdd0, dynamics.mass_matrix_and_bias_forces(q, qd))
+        # a state whose commands overflow (a model extrapolated far from its data) teaches nothing: dropped
+        keep = torch.isfinite(cost).all(-1) & torch.isfinite(xdd).flatten(1).all(-1) & torch.isfinite(u).flatten(1).all(-1)
+        return Samples(q[keep], qd[keep], u[keep], xdd[keep], cost[keep], None if qdd0 is None else qdd0[keep])
 
     @torch.no_grad()
     def fit(self, samples: Samples) -> dict[str, float]:
@@ -287,9 +291,12 @@ class LearnedOSC(nn.Module):
         ``w_i = exp(-(c_i - min_A c) / T)`` per state; global fit ``theta_g = argmin sum_i w_i ||u_i - theta^T phi_i||^2``;
         local fits ``theta_k = theta_g + argmin_D sum_i w_i a_k(q_i) ||u_i - (theta_g + D)^T phi_i||^2 / Z_k
         + ridge ||D||^2`` (``Z_k`` the field's total weight); ``Sigma_k`` the field-weighted residual covariance.
+        Without samples (``S = 0``) the models are kept and ``{"refused": 1.0}`` is returned.
         """
         q, qd, u, xdd, cost, qdd0 = samples
         S, A, n = u.shape
+        if S == 0:  # every state was left out by collect: no update
+            return {"refused": 1.0}
         temperature = temperature_for_ess(-cost, self.ess_fraction)  # [S, 1]
         weights = (reward_weights(-cost, temperature) / A).reshape(-1)  # [S A]
         phi = self.features(q.repeat_interleave(A, 0), qd.repeat_interleave(A, 0), xdd.reshape(S * A, -1),
