@@ -123,6 +123,9 @@ def test_reproduces_demo_converges_and_generalises():
     moved = dmp.rollout(301, dt, goal=new_goal)
     assert float(_angle(moved.quat[-1], new_goal)) <= 1e-3
     assert float(_angle(moved.quat[0], demo[0])) <= 1e-12
+    # q and -q are one orientation: overrides of either sign give the same rollout
+    flipped = dmp.rollout(301, dt, goal=-new_goal, y0=-demo[0])
+    torch.testing.assert_close(flipped.quat, moved.quat, rtol=0, atol=1e-12)
 
 
 def test_angular_velocity_and_acceleration_are_the_derivatives():

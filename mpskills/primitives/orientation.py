@@ -117,9 +117,12 @@ class QuaternionDMP(_DiscretePrimitive):
             return _identity(factory)
         return quat_normalise(torch.as_tensor(value).detach().to(**factory), name).clone()
 
-    def _check_quat_override(self, value, name: str) -> torch.Tensor:
+    def _check_quat_override(self, value, name: str, own: torch.Tensor) -> torch.Tensor:
+        """A unit-quaternion override, its sign that of the module's own value `own` (`q` and `-q` are one
+        orientation, but `2 log(g * conj(q))` turns the short or the long way round depending on the sign)."""
         like = self._parameter_like()
-        return quat_normalise(torch.as_tensor(value, dtype=like.dtype, device=like.device), name)
+        value = quat_normalise(torch.as_tensor(value, dtype=like.dtype, device=like.device), name)
+        return torch.where((value * own.detach()).sum(-1, keepdim=True) < 0, -value, value)
 
     # flat parameters: weights as they are, the goal as a rotation vector at goal_origin
     def _block_shape(self, name: str) -> tuple:
@@ -144,7 +147,9 @@ class QuaternionDMP(_DiscretePrimitive):
         """Roll the quaternion DMP out for `n_steps` samples `t_k = k dt`; overrides broadcast against the batch.
 
         Differentiable w.r.t. weights, goal, y0 and a `tau` tensor that requires grad (the time loop is
-        sequential: the attractor `2 log(g * conj(q))` is nonlinear in `q`).
+        sequential: the attractor `2 log(g * conj(q))` is nonlinear in `q`). A `goal` or `y0` override is taken
+        with the sign of the module's own (`q` and `-q` are one orientation: a measured start may come with
+        either sign, and the attractor would otherwise turn the long way round).
 
         Shapes: `goal, y0 [*batch, 4]`, `weights [*batch, 3, n_basis]`, `omega0 [*batch, 3]`,
         `coupling [*batch, T, 3]`, `tau []` -> `OrientationTrajectory` of `[*batch, T, 4 | 3]` tensors
@@ -160,8 +165,8 @@ class QuaternionDMP(_DiscretePrimitive):
         """The rollout's `(weights, goal, y0, omega0)`: the module's own, or the checked overrides (errors name
         the goal and start by `names`)."""
         return (self.weights if weights is None else self._check_override(weights, "weights", (3, self.n_basis)),
-                self.goal if goal is None else self._check_quat_override(goal, names[0]),
-                self.y0 if y0 is None else self._check_quat_override(y0, names[1]),
+                self.goal if goal is None else self._check_quat_override(goal, names[0], self.goal),
+                self.y0 if y0 is None else self._check_quat_override(y0, names[1], self.y0),
                 self.omega0 if omega0 is None else self._check_override(omega0, "omega0", (3,)))
 
     def _integrate(self, canonical, n_steps, dt, tau, w, g, q0, omega0, coupling) -> OrientationTrajectory:
