@@ -4,7 +4,7 @@
 
 Everything after `--` goes to `train/tball.py` unchanged (its defaults otherwise). Each seed logs to
 `<logdir>/seed<k>` (default `runs/tball/seeds-<space>-<controller>-<timestamp>`); the result is
-`benchmarks/results/tball_<space>_<controller>.json` (`benchmarks.results.write_result`: command, machine and
+`benchmarks/results/tball_<space>_<controller>[_robot].json` (`benchmarks.results.write_result`: command, machine and
 load, versions, date) with every seed's summary (success rates, flight distances, tracking errors, wall time).
 """
 
@@ -34,13 +34,14 @@ def main(argv=None) -> dict:
     settings = tball.build_parser().parse_args(passed)
     if settings.seed != 0 or settings.logdir is not None or settings.resume is not None:
         parser.error("--seed, --logdir and --resume of train/tball.py are set per seed here")
-    name = f"tball_{settings.space}_{settings.controller}"
+    name = f"tball_{settings.space}_{settings.controller}" + ("" if settings.dynamics == "sim" else f"_{settings.dynamics}")
     root = args.logdir or Path("runs") / "tball" / f"seeds-{settings.space}-{settings.controller}-" \
         f"{datetime.now().strftime('%Y%m%d-%H%M%S')}"
     start = machine_info()
     runs = [tball.main([*passed, "--seed", str(seed), "--json", "--no-progress", "--video-every", "-1",
                         "--logdir", str(root / f"seed{seed}")]) for seed in args.seeds]
-    figures = {"space": settings.space, "controller": settings.controller, "method": settings.algo,
+    figures = {"space": settings.space, "controller": settings.controller, "dynamics": settings.dynamics,
+               "method": settings.algo,
                "seeds": args.seeds, "train_args": passed,
                "success_rate": [run["success_rate"] for run in runs],
                "imitation_success_rate": [run["imitation_success_rate"] for run in runs],

@@ -133,3 +133,29 @@ def test_train_script_writes_figures_and_json(tmp_path, capsys):
     assert summary["analytic_rms_m"] < 1e-3
     for name in ("fig2b_figure8.png", "fig2d_torques.png"):
         assert (tmp_path / name).stat().st_size > 0 and (tmp_path / "docs" / name).exists()
+
+
+def test_posture_input_puts_the_null_space_acceleration_in_the_state(setup):
+    """posture_input: q''_0 joins the features, the cost's u0 = M q''_0 + h is the one of that q''_0 (zero cost at
+    u = u0), and forward takes the posture reference the analytical controller takes."""
+    osc, path, robot = setup["osc"], setup["path"], setup["robot"]
+    plain = LearnedOSC(osc, path["q"][:3])
+    learner = LearnedOSC(osc, path["q"][:3], posture_input=True)
+    assert learner.n_features == plain.n_features + robot.n_dofs
+    q, qd, xdd = path["q"][:4], path["qd"][:4], path["xdd"][:4]
+    qdd0 = torch.randn(4, robot.n_dofs, generator=torch.Generator().manual_seed(1), dtype=DT)
+    torch.testing.assert_close(learner.features(q, qd, xdd, qdd0)[..., -robot.n_dofs:], qdd0)
+    M, h = MujocoForwardDynamics(robot).mass_matrix_and_bias_forces(q, qd)
+    torch.testing.assert_close(M, robot.mass_matrix(q), atol=1e-9, rtol=0)  # the scene's model: the bare arm here
+    u0 = (M @ qdd0.unsqueeze(-1)).squeeze(-1) + h
+    assert learner.cost(q, qd, u0.unsqueeze(1), qdd0, (M, h)).abs().max() < 1e-9
+    assert learner.cost(q, qd, u0.unsqueeze(1) + 1.0, qdd0, (M, h)).min() > 0
+    posture = (q + 0.1, torch.zeros_like(q), torch.zeros_like(q))
+    x, v = osc.kinematics(q, qd).pos, torch.zeros(4, 3, dtype=DT)
+    assert learner(q, qd, x, v, v, posture=posture).shape == q.shape
+    with pytest.raises(ValueError, match="qdd0"):
+        learner.features(q, qd, xdd)
+    with pytest.raises(ValueError, match="posture: a posture reference needs"):
+        plain(q, qd, x, v, v, posture=posture)
+    with pytest.raises(ValueError, match="posture_input: the task has no null-space term"):
+        LearnedOSC(OperationalSpaceController(robot, axes=(0, 2)), path["q"][:3], posture_input=True)

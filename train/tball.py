@@ -8,7 +8,8 @@
      or `--controller learned` (a `LearnedOSC`, trained by immediate-reward RWR on states around the imitated
      swing before learning starts and refitted on the states every batch visits).
    Both executors use the simulator's model of the arm WITH the bat (`M`, `h` of the scene as the env's
-   observations `mass_matrix`, `bias_forces`; the learned controller samples the scene's own dynamics).
+   observations `mass_matrix`, `bias_forces`; the learned controller samples the scene's own dynamics);
+   `--dynamics robot` gives the analytical ones the `Robot`'s torch model of the bare arm instead (for comparison).
 2. Evaluation of the deterministic policy: the success rate is the fraction of hits that land in the
    target sector over `--eval-episodes` start perturbations (the tee and the ball on it moved uniformly
    by up to `tee_noise` = 1 cm per axis), so one deterministic swing has a rate, not a 0/1 outcome. The
@@ -73,6 +74,9 @@ def build_parser():
                         help="primitive space: joint DMP + computed torque, or flange PoseDMP + OSC (default joint)")
     parser.add_argument("--controller", choices=("analytic", "learned"), default="analytic",
                         help="task space: the analytical OSC or the RWR-learned LearnedOSC (default analytic)")
+    parser.add_argument("--dynamics", choices=("sim", "robot"), default="sim",
+                        help="model of the analytical executors: the simulator's arm with the bat (the env's mass_matrix,"
+                             " bias_forces), or the Robot's torch model of the bare arm (default sim)")
     parser.add_argument("--method", "--algo", dest="algo", choices=sorted(METHODS), default="enac",
                         metavar="METHOD", help=f"learner: {', '.join(METHODS)} (default enac)")
     parser.add_argument("--batch", type=positive_int, default=50, help="episodes per iteration, one batched env (default 50)")
@@ -157,11 +161,12 @@ class Skill:
         self.generator = generator
 
     def policy(self, search=None, generator=None) -> DMPPolicy | TaskSpaceDMPPolicy:
-        """The deterministic imitation (``search=None``) or the exploring policy; models from the simulator."""
+        """The deterministic imitation (``search=None``) or the exploring policy; models from ``--dynamics``."""
         common = dict(search=search, generator=generator)
         if self.space == "joint":
-            return DMPPolicy(self.primitive, self.controller, self.env.dt, self.env.horizon, dynamics="sim", **common)
-        dynamics = "robot" if self.learned is not None else "sim"  # a learned controller takes no model inputs
+            return DMPPolicy(self.primitive, self.controller, self.env.dt, self.env.horizon, dynamics=self.args.dynamics,
+                             **common)
+        dynamics = "robot" if self.learned is not None else self.args.dynamics  # a learned one takes no model inputs
         return TaskSpaceDMPPolicy(self.primitive, self.controller, self.env.dt, self.env.horizon, dynamics=dynamics,
                                   posture=self.posture, **common)
 
@@ -260,6 +265,8 @@ def main(argv=None) -> dict:
         setattr(args, setting, default)
     if args.space == "joint" and args.controller != "analytic":
         parser.error("--controller learned needs --space task (the joint space runs computed torque)")
+    if args.controller == "learned" and args.dynamics != "sim":
+        parser.error("--dynamics applies to the analytical executors (the learned controller learns the scene's own)")
     args.n_basis = args.n_basis or N_BASIS[args.space]
     with torch_threads(args.threads):
         return _main(args)
@@ -287,7 +294,7 @@ def _main(args) -> dict:
         stateful["learned_osc"] = skill.learned
     config = {"algo": args.algo, "batch": args.batch, "n_basis": args.n_basis, "sigma_q": args.sigma_q,
               setting: getattr(args, setting), "eval_episodes": args.eval_episodes, "horizon": args.horizon,
-              "space": args.space, "controller": args.controller}
+              "space": args.space, "controller": args.controller, "dynamics": args.dynamics}
     if args.space == "task":
         config.update(sigma_x=args.sigma_x, sigma_r=args.sigma_r)
     if skill.learned is not None:
@@ -329,7 +336,7 @@ def _main(args) -> dict:
     result = run.finish({"success_rate": latest["success_rate"], "imitation_success_rate": before["success_rate"],
                          "distance": latest["distance"], "imitation_distance": before["distance"],
                          "episodes": iterations * args.batch, "eval_episodes": args.eval_episodes,
-                         "algo": args.algo, "space": args.space, "controller": args.controller,
+                         "algo": args.algo, "space": args.space, "controller": args.controller, "dynamics": args.dynamics,
                          "imitation_tracking": imitation_tracking, "tracking": tracking_error(skill, latest["episodes"])})
     if not args.json:
         print(f"T-ball ({args.space} space, {args.controller} controller) success rate of the deterministic policy "
