@@ -123,6 +123,20 @@ def test_imitation_with_given_derivatives_matches_the_analytic_ones():
     assert torch.allclose(exact.rollout(401, 0.0025).pos, estimated.rollout(401, 0.0025).pos, atol=1e-4)
 
 
+@pytest.mark.parametrize("cls", [DMP, RhythmicDMP])
+def test_one_gemm_imitation_equals_the_explicit_forcing_target(cls):
+    """The default path projects the demos once through the target's adjoint; passing the same finite-difference
+    derivatives explicitly takes the textbook path (target f_target, then X^T f): the same fit."""
+    gen = torch.Generator().manual_seed(4)
+    t = torch.arange(300, dtype=F64) / 300
+    demos = torch.sin(2 * math.pi * t[:, None] + torch.randn(3, 1, 2, generator=gen, dtype=F64)) + 0.3 * torch.cos(4 * math.pi * t)[:, None]
+    adjoint = cls.from_demonstration(demos, 1 / 300, 20)
+    vel = cls._derivative(demos, 1 / 300)
+    explicit = cls.from_demonstration(demos, 1 / 300, 20, vel=vel, acc=cls._derivative(vel, 1 / 300))
+    torch.testing.assert_close(adjoint.weights, explicit.weights, rtol=1e-9, atol=1e-9 * float(explicit.weights.abs().max()))
+    torch.testing.assert_close(adjoint.yd0, explicit.yd0, rtol=0, atol=1e-10)
+
+
 def test_batch_fit_equals_individual_fits():
     gen = torch.Generator().manual_seed(3)
     t = torch.linspace(0, 1, 301, dtype=F64)
