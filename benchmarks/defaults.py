@@ -211,14 +211,15 @@ def grid(name: str, batch: int, limit: int | None = None) -> tuple[list[dict], s
 
 
 def run(problem: Problem, name: str, setting: dict, seed: int) -> dict:
-    """One learning run through ask/tell; the noise-free return of the mean after each update and the std's path."""
+    """One learning run through ask/tell: the noise-free return of the mean after each update, the smallest
+    exploration reached, and each update's KL (the learner's ``kl`` statistic)."""
     setting = dict(setting)
     std = problem.std * setting.pop("std_scale", 1.0)
     search = GaussianSearch(problem.mean.clone(), torch.tensor(std, dtype=DTYPE))
     generator = torch.Generator().manual_seed(seed)
     start_std = search.stddev.detach().clone()
     curve = [problem.value(search.mean.detach()[None])[0].item()]
-    fraction, coordinate, refused, error = 1.0, 1.0, 0, None
+    fraction, coordinate, refused, error, kls = 1.0, 1.0, 0, None, []
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         try:
@@ -229,6 +230,7 @@ def run(problem: Problem, name: str, setting: dict, seed: int) -> dict:
                 thetas = learner.ask(problem.batch, generator)
                 stats = learner.tell(thetas, problem.returns(thetas, generator))
                 refused += int(stats.get("refused", 0.0) > 0)
+                kls.append(stats.get("kl", math.nan))
                 value = problem.value(search.mean.detach()[None])[0].item()
                 if not math.isfinite(value):
                     raise FloatingPointError(f"the mean's return is {value}")
@@ -240,7 +242,7 @@ def run(problem: Problem, name: str, setting: dict, seed: int) -> dict:
             error = f"{type(exc).__name__}: {exc}"[:300]
     curve += [curve[-1]] * (problem.updates + 1 - len(curve))
     messages = sorted({str(w.message)[:160] for w in caught})
-    return {"curve": curve, "final": curve[-1], "std_fraction_min": fraction, "std_coordinate_min": coordinate,
+    return {"curve": curve, "final": curve[-1], "kl": kls + [math.nan] * (problem.updates - len(kls)), "std_fraction_min": fraction, "std_coordinate_min": coordinate,
             "refused": refused, "warnings": len(caught), "warning_messages": messages[:3], "error": error}
 
 
@@ -259,6 +261,7 @@ def evaluate(problem: Problem, name: str, setting: dict, seeds) -> dict:
         "error_runs": sum(r["error"] is not None for r in runs),
         "first_error": next((r["error"] for r in runs if r["error"]), None),
         "curve_mean": [statistics.fmean(c) for c in zip(*(r["curve"] for r in runs))],
+        "kl_per_update_mean": [statistics.fmean(k) for k in zip(*(r["kl"] for r in runs))],
     }
 
 
