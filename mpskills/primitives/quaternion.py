@@ -6,6 +6,8 @@ All functions are batched over leading dimensions and differentiable, including 
 
 from __future__ import annotations
 
+import functools
+
 import torch
 
 
@@ -31,6 +33,14 @@ _LEFT = (
 )
 
 
+@functools.lru_cache(maxsize=None)
+def _left_coefficients(dtype: torch.dtype, device: torch.device) -> torch.Tensor:
+    """`_LEFT` as a `[4, 16]` tensor, made once per dtype and device (no host-to-device copy per call), outside
+    inference mode so that autograd may save it later."""
+    with torch.inference_mode(False):
+        return torch.tensor(_LEFT, dtype=dtype, device=device)
+
+
 def quat_left_matrix(p: torch.Tensor) -> torch.Tensor:
     """The matrix `L(p)` of left multiplication, `p * q = L(p) q`:
     `L(p) = [[w, -x, -y, -z], [x, w, -z, y], [y, z, w, -x], [z, -y, x, w]]` (one matrix product with constant
@@ -38,12 +48,12 @@ def quat_left_matrix(p: torch.Tensor) -> torch.Tensor:
 
     Shapes: `p [*, 4]` -> `[*, 4, 4]`.
     """
-    return (p @ torch.tensor(_LEFT, dtype=p.dtype, device=p.device)).view(*p.shape[:-1], 4, 4)
+    return (p @ _left_coefficients(p.dtype, p.device)).view(*p.shape[:-1], 4, 4)
 
 
 def quat_conjugate(q: torch.Tensor) -> torch.Tensor:
     """Conjugate `conj(q) = (w, -x, -y, -z)`, the inverse of a unit quaternion. Shapes: `[*, 4] -> [*, 4]`."""
-    return q * torch.tensor([1.0, -1.0, -1.0, -1.0], dtype=q.dtype, device=q.device)
+    return torch.cat([q[..., :1], -q[..., 1:]], dim=-1)
 
 
 def _safe_norm(squared: torch.Tensor) -> torch.Tensor:
