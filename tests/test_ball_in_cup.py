@@ -1,0 +1,181 @@
+"""The ball-in-a-cup task: scene, string limit, rim-crossing reward against a hand computation, success, batching, training."""
+
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+from torchrl.envs.utils import check_env_specs
+
+from mpskills.control import ComputedTorqueController
+from mpskills.policies import DMPPolicy
+from mpskills.primitives import DMP
+from mpskills.robots import Robot
+from mpskills.sim import BallInCupTask, build_ball_in_cup_model, load_ball_in_cup_demo, make_env, rim_crossing
+from train.common import torch_threads
+
+
+@pytest.fixture(scope="module")
+def arm7():
+    return Robot.load("arm7")
+
+
+@pytest.fixture(scope="module")
+def controller(arm7):
+    return ComputedTorqueController(arm7, kp=400.0, kd=40.0)
+
+
+def _imitation(env, controller, q=None):
+    demo = load_ball_in_cup_demo()
+    dmp = DMP.from_demonstration(demo["q"] if q is None else q, demo["dt"], n_basis=15, amplitude_scaling=False)
+    return DMPPolicy(dmp, controller, env.dt, env.horizon, dynamics="sim")
+
+
+def test_scene_sizes_and_only_ball_cup_contacts(arm7):
+    model = build_ball_in_cup_model(arm7)
+    assert model.body(int(model.body("cup/cup").parentid[0])).name == arm7.ee_link
+    assert model.geom_size[model.geom("ball").id, 0] == pytest.approx(0.02)
+    assert model.tendon_range[model.tendon("string").id].tolist() == [0.0, 0.4]
+    assert model.site_size[model.site("cup/rim").id, 0] == pytest.approx(0.04)
+    names = [model.geom(i).name for i in range(model.ngeom)]
+    pairs = {frozenset((names[a], names[b])) for a in range(model.ngeom) for b in range(a + 1, model.ngeom)
+             if (model.geom_contype[a] & model.geom_conaffinity[b]) or (model.geom_contype[b] & model.geom_conaffinity[a])}
+    cup = {n for n in names if n.startswith("cup/")}
+    assert len(cup) == 17 and pairs == {frozenset(("ball", n)) for n in cup}
+
+
+def test_string_is_slack_or_taut_never_stretched_under_wild_swings(arm7, controller):
+    """The imitated swing under large exploration (0.1 rad per basis function) from wide starts: no instability,
+    the ball never farther than 40 cm + 2.5 mm from the anchor, and closer at times (slack)."""
+    from mpskills.policies import GaussianSearch
+    from train.common import dmp_exploration_std
+
+    env = make_env("ball_in_cup", robot=arm7, num_envs=12, seed=0, angle_noise=0.3, rate_noise=3.0,
+                   dynamics_observations=True)
+    imitation = _imitation(env, controller)
+    dmp = imitation.dmp
+    search = GaussianSearch(imitation.mean_theta(), dmp_exploration_std(dmp, 0.1))
+    policy = DMPPolicy(dmp, controller, env.dt, env.horizon, search=search, dynamics="sim",
+                       generator=torch.Generator().manual_seed(0))
+    anchor, ball = env.model.site("cup/anchor").id, env.model.site("ball").id
+    site_xpos = env.batch.bind("site_xpos")
+    td = env.reset()
+    distances, speeds = [], []
+    with torch.no_grad(), torch_threads(1):
+        for _ in range(env.horizon):
+            td = env.step(policy(td))["next"]
+            distances.append(np.linalg.norm(site_xpos[:, ball] - site_xpos[:, anchor], axis=-1))
+            speeds.append(td["ball_vel"].norm(dim=-1).max().item())
+    distances = np.stack(distances)
+    assert not td["unstable"].any() and torch.isfinite(td["ball_pos"]).all()
+    assert max(speeds) > 5.0  # the swings are wild: the ball flies at several m/s
+    assert distances.max() <= env.string_length + 2.5e-3
+    assert distances.min() < env.string_length - 0.05  # slack at times: it is a string, not a rod
+
+
+def test_rim_crossing_by_hand():
+    before = np.array([[0.1, 0.0, 0.02], [0.0, 0.0, -0.01], [0.03, 0.04, 0.01]])
+    after = np.array([[0.1, 0.04, -0.02], [0.0, 0.0, 0.02], [0.03, 0.04, 0.0]])
+    crossed, d = rim_crossing(before, after)
+    assert crossed.tolist() == [True, False, True]  # upward crossings do not count; reaching the plane does
+    np.testing.assert_allclose(d, [math.hypot(0.1, 0.02), 0.0, 0.05], rtol=1e-12)
+
+
+def test_dropped_ball_earns_the_catch_reward_once_and_success_inside_only(arm7, controller):
+    """Drop the ball onto the held cup from 5 cm above the rim, 1.5 cm and 12 cm off its axis: the crossing
+    step's reward is exp(-alpha d^2) minus the effort, once; only the ball that lands in the cup succeeds."""
+    env = BallInCupTask(arm7, num_envs=2, seed=0, c_u=0.0, dynamics_observations=True)
+    td = env.reset()
+    assert not td["success"].any() and not td["crossed"].any()
+    offsets = np.array([[0.015, 0.0, 0.05], [0.0, -0.12, 0.05]])
+    rim = env.model.site("cup/rim").id
+    start = env._site_xpos[:, rim] + np.einsum("nij,nj->ni", env._site_xmat[:, rim].reshape(-1, 3, 3), offsets)
+    env._qpos[:, env._ball_q:env._ball_q + 3] = start
+    env._qvel[:, env._ball_v:env._ball_v + 6] = 0.0
+    env.batch.forward()
+    env._ball_rim[:] = env._rim_frame(start)
+    q0 = env.q0.expand(2, 7)
+    rewards = []
+    for _ in range(60):
+        td["action"] = controller(td["q"], td["qd"], q0, 0 * q0, 0 * q0, td["mass_matrix"], td["bias_forces"])
+        td = env.step(td)["next"]
+        rewards.append(td["reward"][:, 0])
+    rewards = torch.stack(rewards)
+    d = np.linalg.norm(offsets[:, :2], axis=-1)
+    expected = torch.tensor(np.exp(-env.alpha * d**2))
+    torch.testing.assert_close(rewards.sum(0), expected, atol=2e-3, rtol=0)  # the cup stays put within a mm
+    assert ((rewards > 0).sum(0) == 1).all()
+    assert td["success"][:, 0].tolist() == [True, False]
+    torch.testing.assert_close(td["catch"][:, 0], rewards.sum(0))
+
+
+def test_reset_is_a_swing_perturbation_on_the_taut_string_and_batch_equals_alone(arm7, controller):
+    env = make_env("ball_in_cup", robot=arm7, num_envs=3, seed=5, horizon=40, dynamics_observations=True)
+    td = env.reset()
+    anchor = env._site_xpos[:, env._anchor]
+    offset = td["ball_pos"].numpy() - anchor
+    np.testing.assert_allclose(np.linalg.norm(offset, axis=-1), env.string_length, atol=1e-12)
+    assert (np.abs(np.arcsin(offset[:, :2] / env.string_length)) <= env.angle_noise + 1e-12).all()
+    np.testing.assert_allclose((offset * td["ball_vel"].numpy()).sum(-1), 0.0, atol=1e-12)  # tangential
+    check_env_specs(BallInCupTask(arm7, num_envs=2, seed=0, horizon=3))
+    # each simulation of the batch, run alone from the same start state, steps to the same trajectory
+    qpos, qvel = env._qpos.copy(), env._qvel.copy()
+    policy = _imitation(env, controller)
+    batch = _run(env, policy, qpos, qvel)
+    alone_env = make_env("ball_in_cup", robot=arm7, num_envs=1, seed=0, horizon=40, dynamics_observations=True)
+    for i in range(3):
+        alone = _run(alone_env, policy, qpos[i:i + 1], qvel[i:i + 1])
+        for key in ("q", "ball_pos", "ball_rim", "reward"):
+            torch.testing.assert_close(batch[key][:, i], alone[key][:, 0], atol=1e-12, rtol=0)
+
+
+def _run(env, policy, qpos, qvel) -> dict:
+    """Step `policy` on `env` from the full MuJoCo state `qpos`, `qvel` `[N, nq/nv]` for the horizon; `[T, N, ...]` each."""
+    env.reset()
+    env._qpos[:], env._qvel[:] = qpos, qvel
+    env.batch.forward()
+    env._ball_rim[:] = -1.0
+    td = env._observe()
+    out = {key: [] for key in ("q", "ball_pos", "ball_rim", "reward")}
+    with torch.no_grad(), torch_threads(1):
+        for _ in range(env.horizon):
+            td = env.step(policy(td))["next"]
+            for key in out:
+                out[key].append(td[key].clone())
+    return {key: torch.stack(values) for key, values in out.items()}
+
+
+def test_demonstration_comes_close_but_fails(arm7, controller):
+    """Imitated, the shipped swing throws the ball across the rim plane but catches on < 20 % of 50 starts."""
+    env = make_env("ball_in_cup", robot=arm7, num_envs=50, seed=1, dynamics_observations=True)
+    with torch.no_grad(), torch_threads(1):
+        episodes = env.rollout(env.horizon, _imitation(env, controller), break_when_any_done=False)
+    last = episodes["next"][:, -1]
+    assert last["success"].float().mean() < 0.2
+    assert last["crossed"].float().mean() > 0.9 and last["catch"].mean() > 0.1  # close: over the rim, near the cup
+
+
+def test_bad_arguments_are_rejected(arm7, tmp_path):
+    with pytest.raises(ValueError, match="alpha"):
+        BallInCupTask(arm7, alpha=0.0)
+    with pytest.raises(ValueError, match="angle_noise"):
+        BallInCupTask(arm7, angle_noise=-0.1)
+    with pytest.raises(FileNotFoundError, match="scene"):
+        build_ball_in_cup_model(arm7, tmp_path / "missing.xml")
+    with pytest.raises(FileNotFoundError, match="demonstration"):
+        load_ball_in_cup_demo(tmp_path / "missing.npz")
+    with pytest.raises(ValueError, match="robot"):
+        make_env("ball_in_cup", robot="planar3")
+
+
+@pytest.mark.parametrize("method", ["power", "cmaes"])
+def test_train_tiny_budget(tmp_path, capsys, method):
+    from train.ball_in_cup import main
+
+    batch = ["--batch", "2"] if method == "cmaes" else []
+    result = main(["--method", method, *batch, "--episodes", "2", "--eval-episodes", "2", "--eval-every", "1",
+                   "--logdir", str(tmp_path / method), "--video-every", "-1", "--no-progress", "--json"])
+    printed = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert printed["episodes"] == 2 and printed["method"] == method
+    assert 0.0 <= result["success_rate"] <= 1.0 and (tmp_path / method / "checkpoint.pt").is_file()
