@@ -152,7 +152,7 @@ def sim_table() -> str:
     """Env-steps per second from the bare physics to the collectors, per robot."""
     record = read_result("sim")
     res = record["results"]
-    robots = sorted({k.rsplit("_", 3)[-3] for k in res if k.startswith("raw_") and k.endswith("_steps_per_s")})
+    robots = sorted(k.removeprefix("raw_").removesuffix("_steps_per_s") for k in res if k.startswith("raw_") and k.endswith("_steps_per_s"))
     rows = []
     for robot in robots:
         def rate(name):
@@ -185,6 +185,93 @@ def osc_table() -> str:
     if not rows:
         raise FileNotFoundError("benchmarks/results/osc_arm7.json")
     header = ["robot", "seed", "analytic RMS (mm)", "learned RMS (mm)", "learned / analytic", "command_rel_err", "wall (s)"]
+    return table(header, rows) + "\n" + provenance(*names)
+
+
+def figures(name: str, rows: list[tuple[str, str, str]]) -> str:
+    """A ``figure | measured | target`` table of the keys ``rows = [(key, label, target)]`` of one result file."""
+    results = read_result(name)["results"]
+    return table(["figure", "measured", "target"], [[label, lookup(results, key), target] for key, label, target in rows])
+
+
+@register("dmp")
+def dmp_table() -> str:
+    """DMP rollout and imitation times per batch against the peers, then the headline ratios at batch 1024."""
+    record = read_result("dmp")
+    res = record["results"]
+    rows = []
+    for batch, b in res["batches"].items():
+        def ms(key):
+            value = b.get(f"{key}_s")
+            return None if value is None else 1e3 * value
+        rows.append([batch, ms("mpskills rollout"), ms("mpskills coupled rollout (ZOH stepping)"), ms("mp_pytorch rollout"),
+                     1e3 * res["per_trajectory_s"]["movement_primitives rollout"] * int(batch), ms("floor"),
+                     ms("mpskills pose rollout"),
+                     1e3 * res["per_trajectory_s"]["movement_primitives pose rollout"] * int(batch),
+                     ms("mpskills imitation"), 1e3 * res["per_trajectory_s"]["movement_primitives imitation"] * int(batch)])
+    header = ["batch", "rollout", "coupled (ZOH)", "mp_pytorch", "movement_primitives*", "copy floor", "pose rollout",
+              "CartesianDMP*", "imitation", "movement_primitives imitation*"]
+    per_batch = table(header, rows)
+    headline = figures("dmp", [
+        ("rollout_speedup_vs_mp_pytorch", "rollout vs mp_pytorch", ">= 10"),
+        ("rollout_speedup_vs_movement_primitives", "rollout vs movement_primitives", ">= 300"),
+        ("rollout_time_over_floor", "rollout time / copy floor", "<= 3"),
+        ("pose_rollout_speedup_vs_movement_primitives", "pose rollout vs CartesianDMP", ">= 100"),
+        ("imitation_speedup_vs_movement_primitives", "imitation vs movement_primitives", ">= 100"),
+        ("imitation_time_over_floor", "imitation time / its floor", "<= 3"),
+    ])
+    return ("Times in ms; * one trajectory at a time, scaled by the batch.\n\n" + per_batch
+            + f"\nAt batch {res['batch']}:\n\n" + headline + "\n" + provenance("dmp"))
+
+
+@register("defaults")
+def defaults_table() -> str:
+    """Each learner's defaults as a fraction of its tuned improvement, per problem; median and worst."""
+    res = read_result("defaults")["results"]
+    scores = res["defaults_over_tuned"]
+    learners = list(dict.fromkeys(name for per in scores.values() for name in per))
+    rows = [[problem, *[per.get(name) for name in learners]] for problem, per in scores.items()]
+    summary = figures("defaults", [("defaults_over_tuned_median", "median over problems and learners", ">= 0.95"),
+                                   ("defaults_over_tuned_min", "worst", ">= 0.8")])
+    return table(["problem", *learners], rows) + "\n" + summary + "\n" + provenance("defaults")
+
+
+@register("learning")
+def learning_table() -> str:
+    """Episodes until the mean policy is 95 % of the way to the best return, per task and method; eNAC's ratios."""
+    res = read_result("learning")["results"]
+    reached = res["episodes_to_95pct"]
+    methods = list(dict.fromkeys(name for per in reached.values() for name in per))
+    rows = [[method, *[reached[task].get(method) if reached[task].get(method) is not None else "not reached"
+                       for task in reached]] for method in methods]
+    ratios = [[task, *[res["ratio_to_enac"][task].get(m) for m in ("Reinforce", "GPOMDP", "FD")],
+               res["enac_target_met"][task]] for task in res["ratio_to_enac"]]
+    return (table(["method", *[f"{task}: episodes to 95 %" for task in reached]], rows) + "\n"
+            + table(["task", "REINFORCE / eNAC", "GPOMDP / eNAC", "FD / eNAC", "eNAC target met"], ratios)
+            + "\n" + provenance("learning"))
+
+
+def _tball_rows(name: str) -> list[list]:
+    res = read_result(name)["results"]
+    rows = []
+    for seed, run in zip(res["seeds"], res["runs"]):
+        errors = run.get("tracking", {}).get("joint_error_rad_before_contact")
+        rows.append([f"{run['space']}, {run['controller']}" + (f", {res['dynamics']}" if "dynamics" in res else ""),
+                     run.get("algo", res.get("method")), seed, f"{100 * run['imitation_success_rate']:.0f} %",
+                     f"{100 * run['success_rate']:.0f} %", run["episodes"], run["wall_s"],
+                     "n/a" if errors is None else fmt(max(errors))])
+    return rows
+
+
+@register("tball")
+def tball_table() -> str:
+    """T-ball success of the deterministic policy before and after learning, per space, controller and seed."""
+    names = [p.stem for p in sorted(RESULTS_DIR.glob("tball_*.json"))]
+    if not names:
+        raise FileNotFoundError("benchmarks/results/tball_*.json")
+    rows = [row for name in names for row in _tball_rows(name)]
+    header = ["run", "method", "seed", "imitation", "after learning", "episodes", "wall (s)",
+              "max joint tracking error before contact (rad)"]
     return table(header, rows) + "\n" + provenance(*names)
 
 
