@@ -63,9 +63,6 @@ METHODS = {
               "ess_fraction", 0.5),
 }
 N_BASIS = {"joint": 8, "task": 15}  # pose imitation error of the swing: 83 mm with 8 basis functions, 3 mm with 15
-# the swing passes within sigma_min / sigma_max = 0.004 of arm7's wrist and elbow singularities (q4, q6 ~ 0): task
-# directions weaker than this fraction of sigma_max are damped, and the joint-demonstration posture takes them over
-SINGULAR_THRESHOLD = 0.1
 
 
 def build_parser():
@@ -93,6 +90,10 @@ def build_parser():
                         help="task space: peak flange rotation per weight in radians (default 0.02)")
     parser.add_argument("--horizon", type=positive_int, default=120,
                         help="control steps of 10 ms per episode (default 120: the swing and the hit)")
+    parser.add_argument("--singular-threshold", type=positive_float, default=0.1,
+                        help="task space: the OSC damps task directions weaker than this fraction of sigma_max (default "
+                             "0.1: the swing passes within sigma_min / sigma_max = 0.004 of arm7's wrist and elbow "
+                             "singularities, q4, q6 ~ 0, where the joint-demonstration posture takes over)")
     parser.add_argument("--osc-states", type=positive_int, default=2048,
                         help="learned OSC: states per RWR fit (default 2048)")
     parser.add_argument("--osc-actions", type=positive_int, default=8,
@@ -150,7 +151,7 @@ class Skill:
             qd = finite_difference(q, dt)
             self.posture = (q, qd, finite_difference(qd, dt))  # the joint demonstration the null space tracks
             self.osc = OperationalSpaceController(robot, "inertia", "pose", null_space="posture", q_rest=q[0],
-                                                  singular_threshold=SINGULAR_THRESHOLD).to(args.device)
+                                                  singular_threshold=args.singular_threshold).to(args.device)
             self.std = rollout_sensitivity_std(self.primitive, env.horizon, env.dt, args.sigma_x, args.sigma_r)
             self.controller = self.osc
             if args.controller == "learned":
@@ -200,6 +201,29 @@ class Skill:
             noise = torch.randn(2, *q[k].shape, generator=self.generator, dtype=q.dtype, device=q.device)
             stats = self._fit(q[k] + 0.05 * noise[0], qd[k] + qd_scale * noise[1], k, tuple(r[k] for r in reference))
         return stats
+
+    def diagnose(self) -> dict:
+        """The learned controller on the imitated swing (joint demonstration states, the imitation's reference):
+        task-acceleration error ``|J q''(mu) + J' q' - x''_cmd|`` relative to ``|x''_cmd|`` (MuJoCo's dynamics of the
+        scene), and the relative distance of its commands to the analytical law's, damped (``--singular-threshold``)
+        and undamped (1e-6, the law the relabelled regression converges to)."""
+        q, qd, _ = self.posture
+        T = min(self.env.horizon, q.shape[0])
+        q, qd, k = q[:T], qd[:T], torch.arange(T, device=q.device)
+        reference = tuple(r[:T] for r in self.primitive.rollout(self.env.horizon, self.env.dt))
+        xdd_cmd, qdd0 = self._osc_state(q, qd, k, reference)
+        error = self.learned.task_error(q, qd, xdd_cmd, self.dynamics, qdd0).mean() / xdd_cmd.norm(dim=-1).mean()
+        u = self.learned.mean(q, qd, xdd_cmd, qdd0)
+        M, h = self.dynamics.mass_matrix_and_bias_forces(q, qd)
+        out = {"path_task_error_rel": round(float(error), 4)}
+        for name, threshold in (("damped", self.osc.singular_threshold), ("undamped", 1e-6)):
+            osc = copy.copy(self.osc)
+            osc.singular_threshold = threshold
+            kin, (M_, F) = osc.kinematics(q, qd), osc.dynamics(q, qd, M, h)
+            posture = tuple(p[:T] for p in self.posture)
+            analytic = osc.optimal_command(q, kin.J, xdd_cmd - kin.dJqd, M_, F, osc.null_space_torque(q, qd, M_, F, posture))
+            out[f"command_rel_error_{name}"] = round(float((u - analytic).norm() / analytic.norm()), 4)
+        return out
 
     def improve(self, episodes, policy) -> dict:
         """One RWR fit of the learned controller on ``--osc-states`` states the batch visited (the paper's
@@ -296,7 +320,7 @@ def _main(args) -> dict:
               setting: getattr(args, setting), "eval_episodes": args.eval_episodes, "horizon": args.horizon,
               "space": args.space, "controller": args.controller, "dynamics": args.dynamics}
     if args.space == "task":
-        config.update(sigma_x=args.sigma_x, sigma_r=args.sigma_r)
+        config.update(sigma_x=args.sigma_x, sigma_r=args.sigma_r, singular_threshold=args.singular_threshold)
     if skill.learned is not None:
         config.update(osc_states=args.osc_states, osc_actions=args.osc_actions, osc_models=args.osc_models,
                       osc_pretrain=args.osc_pretrain)
@@ -307,7 +331,7 @@ def _main(args) -> dict:
                                              f"({setting} {getattr(args, setting)})", 0)
         if skill.learned is not None:
             stats = skill.pretrain()
-            run.logger.writer.add_text("learned_osc", f"pre-trained: {stats}", 0)
+            run.logger.writer.add_text("learned_osc", f"pre-trained: {stats}, on the swing: {skill.diagnose()}", 0)
 
     before = evaluate(eval_env, imitation)
     eval_env.set_seed(args.seed + 1)  # every evaluation sees the same start perturbations
@@ -337,7 +361,8 @@ def _main(args) -> dict:
                          "distance": latest["distance"], "imitation_distance": before["distance"],
                          "episodes": iterations * args.batch, "eval_episodes": args.eval_episodes,
                          "algo": args.algo, "space": args.space, "controller": args.controller, "dynamics": args.dynamics,
-                         "imitation_tracking": imitation_tracking, "tracking": tracking_error(skill, latest["episodes"])})
+                         "imitation_tracking": imitation_tracking, "tracking": tracking_error(skill, latest["episodes"]),
+                         **({"learned_osc": skill.diagnose()} if skill.learned is not None else {})})
     if not args.json:
         print(f"T-ball ({args.space} space, {args.controller} controller) success rate of the deterministic policy "
               f"over {args.eval_episodes} tee positions: imitation {result['imitation_success_rate']:.0%} -> after "

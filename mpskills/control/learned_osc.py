@@ -267,13 +267,15 @@ class LearnedOSC(nn.Module):
                 generator: torch.Generator | None = None, qdd0: Tensor | None = None) -> Samples:
         """Sample ``A`` commands per state around ``mu(q, q', x''_cmd[, q''_0])``, simulate one step, relabel and cost
         them (the cost with the scene's model, ``dynamics.mass_matrix_and_bias_forces``); states with a non-finite
-        command, acceleration or cost are left out.
+        command, acceleration or cost, or an exploration covariance that is not numerically positive definite, are
+        left out.
 
         Shapes: ``q, qd`` ``[S, n]``, ``xdd_cmd`` ``[S, k]``, ``qdd0`` ``[S, n]`` -> :class:`Samples`.
         """
         S, n = q.shape
         noise = torch.randn(S, n_actions, n, generator=generator, dtype=q.dtype, device=q.device)
-        noise = (torch.linalg.cholesky(self.exploration(q)).unsqueeze(1) @ noise.unsqueeze(-1)).squeeze(-1)
+        root, failed = torch.linalg.cholesky_ex(self.exploration(q))  # an overflowing covariance fails: dropped below
+        noise = (root.unsqueeze(1) @ noise.unsqueeze(-1)).squeeze(-1)
         u = self.mean(q, qd, xdd_cmd, qdd0).unsqueeze(1) + noise
         q_all, qd_all = q.repeat_interleave(n_actions, 0), qd.repeat_interleave(n_actions, 0)
         qdd = dynamics(q_all, qd_all, u.reshape(-1, n)).reshape(S, n_actions, n)
@@ -281,7 +283,8 @@ class LearnedOSC(nn.Module):
         xdd = (kin.J.unsqueeze(1) @ qdd.unsqueeze(-1)).squeeze(-1) + kin.dJqd.unsqueeze(1)
         cost = self.cost(q, qd, u, qdd0, dynamics.mass_matrix_and_bias_forces(q, qd))
         # a state whose commands overflow (a model extrapolated far from its data) teaches nothing: dropped
-        keep = torch.isfinite(cost).all(-1) & torch.isfinite(xdd).flatten(1).all(-1) & torch.isfinite(u).flatten(1).all(-1)
+        keep = (torch.isfinite(cost).all(-1) & torch.isfinite(xdd).flatten(1).all(-1) & torch.isfinite(u).flatten(1).all(-1)
+                & (failed == 0))
         return Samples(q[keep], qd[keep], u[keep], xdd[keep], cost[keep], None if qdd0 is None else qdd0[keep])
 
     @torch.no_grad()
