@@ -15,12 +15,12 @@ from .episodes import EpisodeBatch, read_episodes
 from .fisher import fisher_operator
 from .functional import PolicyFunction
 
-#: Largest default KL bound per trainable parameter: the KL of moving a Gaussian's mean by sqrt(2) std along
-#: every parameter (``|d|^2 / 2`` with ``d = sqrt(2)`` per dimension), reached when the returns are all signal.
+#: Default KL bound per trainable parameter at the start (the KL of moving a Gaussian's mean by sqrt(2) std
+#: along every parameter), and its range while it adapts: ``[1e-6, 2] P``.
 KL_PER_PARAMETER = 1.0
-
-#: Signal fraction assumed when the batch is too small (``B < P + 2``) to estimate it.
-_DEFAULT_SIGNAL = 0.25
+_KL_RANGE = (1e-6, 2.0)
+#: Evolution path of the adapted KL bound: memory ``1 / c`` updates, gain of ``log eps`` per unit of ``|p|^2 - 1``.
+_PATH_RATE, _PATH_GAIN = 0.3, 0.25
 
 #: Returns whose spread is below this many machine epsilons of their magnitude carry no signal (round-off).
 _ROUND_OFF = 64
@@ -52,20 +52,19 @@ class Learner:
     the step that moves the trajectory distribution by ``KL ~= kl_bound``, ``alpha = sqrt(2 eps / d^T F d)``
     (invariant to the return scale and, through ``F``, to the parameter scale).
 
-    Default ``kl_bound = None``: ``eps = P rho^2`` with ``rho`` the batch's *signal fraction*, the adjusted
-    ``R^2`` of the regression of the returns on the compatible features and a constant (ENAC's regression),
-    ``rho = 1 - (1 - R^2)(B - 1)/(B - P - 1)`` clipped to ``[1e-3, 1]``. ``P`` (``KL_PER_PARAMETER = 1``) is the
-    KL of moving a Gaussian's mean by ``sqrt(2)`` std along each of its ``P`` parameters: the step taken when
-    the returns are linear in ``theta`` within the sampled cloud (far from an optimum). Near an optimum the
-    linear part of the returns' variance falls (for ``R = -|x|^2`` at distance ``delta`` std,
-    ``rho ~ 2 delta^2 / P``) and the step with it (to ``~2.8 delta^2 / sqrt(P)`` std), so the mean settles
-    instead of jumping across the optimum; squaring ``rho`` keeps its sampling noise (about +-0.3 at
-    ``B = 2P``) from driving large steps there. A gradient that explains no more than chance moves the mean by
-    ``~1e-3`` std per parameter. With ``B < P + 2`` episodes ``rho`` cannot be estimated and ``0.25`` is used
-    (``eps = P / 16``). Chosen on ``testing.default_problems`` (parameter scales 1e-2..1e3, return scales
-    1e-3..1e3, ill-conditioning, Rosenbrock, DMP tasks): against the best fixed KL bound of a grid searched on
-    other seeds, ``eps = P rho^2`` reached 0.87-1.0 of its improvement (``P rho``: 0.82-1.0; ``P / 2 rho``:
-    0.70-1.0; fixed ``P / 8``: 0.5-1.0).
+    Default ``kl_bound = None``: the bound adapts, as CMA-ES adapts its step size (cumulative step-size
+    adaptation, Hansen & Ostermeier 2001), on the Fisher-whitened step directions ``u_t = d_t / sqrt(d_t^T F d_t)``:
+    the evolution path ``p <- (1 - c) p + sqrt(c (2 - c)) u_t`` has ``E|p|_F^2 = 1`` when successive directions
+    are unrelated; ``log eps <- log eps + k (|p|_F^2 - 1)`` grows the step while the directions agree (far from an
+    optimum), shrinks it when they alternate (a step across the optimum or along a narrow valley) and leaves it
+    where it is on noise. It starts at ``eps = P`` (``KL_PER_PARAMETER``: the mean moves ``sqrt(2)`` std along each
+    of the ``P`` parameters) and stays in ``[1e-6, 2] P``; ``c = 0.3``, ``k = 0.25``. Everything in it is invariant
+    to the scale and offset of the returns and to the parameter scale (the Fisher whitens it). The state
+    (``p``, ``eps``) is in ``state_dict()``. Chosen on ``testing.default_problems`` (parameter scales 1e-2..1e3,
+    return scales 1e-3..1e3, ill-conditioning, Rosenbrock, DMP tasks) against the best fixed bound of a grid
+    searched on other seeds: eNAC reached 0.91-1.0 of that improvement (starting at ``P / 8``: 0.63-1.0; with
+    ``k = 0.1``: 0.93-0.99 but 0.91 on Rosenbrock; a stateless rule scaling ``eps`` with the regression's adjusted
+    ``R^2`` failed where ``B = 2P`` is small, its ``R^2`` too noisy).
 
     Refusals: an update is refused (parameters unchanged, one ``RuntimeWarning``, ``refused = 1`` in the
     statistics and the reason in ``last_refusal``) when the returns or rewards are not finite, their
@@ -92,6 +91,7 @@ class Learner:
         self.lr, self.kl_bound = lr, kl_bound
         self.keys = {"theta_key": theta_key, "return_key": return_key, "reward_key": reward_key}
         self.last_refusal: str | None = None
+        self._path, self._log_kl = torch.zeros(0), math.nan  # the adapted KL bound's state (see _adapted_kl)
 
     @property
     def n_params(self) -> int:
@@ -157,11 +157,10 @@ class Learner:
         return EpisodeBatch(batch.inputs, (batch.returns - batch.returns.mean()) / scale, rewards)
 
     # -- the step ------------------------------------------------------------------------------------
-    def _step(self, batch: EpisodeBatch, direction: torch.Tensor, natural_norm: torch.Tensor | None = None) -> dict:
+    def _step(self, batch: EpisodeBatch, direction: torch.Tensor) -> dict:
         r"""Apply ``theta += alpha d`` with ``alpha = lr`` or ``alpha = sqrt(2 eps / d^T F d)``; returns statistics.
 
-        ``natural_norm`` is ``g^T F^-1 g`` when ``d`` is a natural gradient already solved for (NaturalPG);
-        otherwise ``d^T F d`` comes from one Fisher-vector product.
+        ``d^T F d`` comes from one Fisher-vector product (one more for the adapted bound's path).
         """
         function = self.function
         if not bool(torch.isfinite(direction).all()):
@@ -169,13 +168,14 @@ class Learner:
         if self.lr is not None:
             alpha = torch.as_tensor(self.lr, dtype=direction.dtype)
         else:
-            if natural_norm is None:
-                natural_norm = direction @ fisher_operator(function, batch.inputs)(direction)
+            fisher = fisher_operator(function, batch.inputs)
+            f_direction = fisher(direction)
+            natural_norm = direction @ f_direction
             if not bool(natural_norm > 0) or not bool(torch.isfinite(natural_norm)):
                 raise _RefusedUpdate(f"d^T F d = {float(natural_norm):.3g} is not positive and finite")
             kl_bound = self.kl_bound
             if kl_bound is None:
-                kl_bound = KL_PER_PARAMETER * self.n_params * self._signal_fraction(batch) ** 2
+                kl_bound = self._adapted_kl(direction / natural_norm.sqrt(), f_direction / natural_norm.sqrt(), fisher)
             alpha = (2.0 * kl_bound / natural_norm).sqrt()
         old = [t.detach().clone() for t in function.distribution_parameters(function.detached_params(), batch.inputs)]
         delta = alpha * direction
@@ -186,20 +186,23 @@ class Learner:
         kl = function.mean_kl(tuple(old), new, batch.inputs)
         return {"step_size": float(alpha), "direction_norm": direction.norm().item(), "kl": kl.item()}
 
-    def _signal_fraction(self, batch: EpisodeBatch) -> float:
-        r"""Adjusted ``R^2`` of ``R_i ~ psi_i^T w + J`` in ``[1e-3, 1]`` (``_DEFAULT_SIGNAL`` when ``B < P + 2``)."""
-        psi = self.function.compatible_features(batch.inputs)
-        n, p = psi.shape
-        if n < p + 2:
-            return _DEFAULT_SIGNAL
-        try:
-            w, offset = _regression_with_offset(psi, batch.returns, 1e-10, type(self).__name__)
-        except _RefusedUpdate:
-            return _DEFAULT_SIGNAL
-        centred = batch.returns - batch.returns.mean()
-        r2 = 1.0 - (batch.returns - psi @ w - offset).square().sum() / centred.square().sum()
-        adjusted = 1.0 - (1.0 - r2) * (n - 1) / (n - p - 1)
-        return float(adjusted.clamp(1e-3, 1.0))
+    def _adapted_kl(self, unit: torch.Tensor, f_unit: torch.Tensor, fisher) -> float:
+        r"""Update the evolution path with the whitened direction ``u`` (and ``F u``); return the new ``eps``."""
+        low, high = (math.log(bound * self.n_params) for bound in _KL_RANGE)
+        if self._path.numel() == 0:
+            self._path, self._log_kl = torch.zeros_like(unit), math.log(KL_PER_PARAMETER * self.n_params)
+        c = _PATH_RATE
+        f_path = (1.0 - c) * fisher(self._path) + math.sqrt(c * (2.0 - c)) * f_unit
+        self._path = (1.0 - c) * self._path + math.sqrt(c * (2.0 - c)) * unit
+        self._log_kl = min(max(self._log_kl + _PATH_GAIN * (float(self._path @ f_path) - 1.0), low), high)
+        return math.exp(self._log_kl)
+
+    def state_dict(self) -> dict:
+        """The adapted KL bound's state: evolution path ``[P]`` (empty before the first step) and ``log eps``."""
+        return {"kl_path": self._path, "log_kl_bound": self._log_kl}
+
+    def load_state_dict(self, state) -> None:
+        self._path, self._log_kl = state["kl_path"], float(state["log_kl_bound"])
 
     # -- black-box interface --------------------------------------------------------------------------
     def ask(self, n: int, generator: torch.Generator | None = None) -> torch.Tensor:

@@ -80,5 +80,5 @@ class NaturalPG(Learner):
 
     def _update(self, batch: EpisodeBatch) -> dict[str, float]:
         natural, g, cg_stats = self._solve(self._standardised(batch))
-        step = self._step(batch, natural, natural_norm=g @ natural)
+        step = self._step(batch, natural)
         return {"grad_norm": g.norm().item(), "natural_grad_norm": natural.norm().item(), **cg_stats, **step}

@@ -41,7 +41,7 @@ class _WeightedFit(_SearchEM):
     """
 
     def __init__(self, search, *, update_covariance: bool = True, unbiased: bool = True,
-                 variance_bounds: tuple[float, float] = (1e-4, 1.0), min_std: float = 0.0, max_std: float = math.inf,
+                 variance_bounds: tuple[float, float] = (0.1, 10.0), min_std: float = 0.0, max_std: float = math.inf,
                  **keys):
         super().__init__(search, variance_bounds=variance_bounds, min_std=min_std, max_std=max_std, **keys)
         self.update_covariance, self.unbiased = update_covariance, unbiased
@@ -70,9 +70,11 @@ class RWR(_WeightedFit):
 
     Exploration: the weighted scatter about its own mean underestimates the covariance by ``1 - 1/ESS``
     (with ``ESS = 1`` it is zero: the collapse of the plain fit), so with ``unbiased`` (default) ``Sigma'`` is
-    divided by it; and each std stays within ``sqrt(variance_bounds)`` times its initial value, default
-    ``[0.01, 1]``: exploration may shrink 100-fold (a search that resolves the optimum 100x finer than the
-    scale the user started it with) but never below, and never grows beyond the user's initial scale.
+    divided by it; and each variance stays within ``variance_bounds`` times its initial value, default
+    ``[0.1, 10]``, the bounds of Kober & Peters' PoWER code, shared by all EM learners here: measured on
+    ``testing.default_problems``, the floor of ``[1e-4, 1]`` (std down to 1 %) let RWR collapse onto
+    ``-3481`` from ``-62000`` on the small-scale quadratic (``[0.1, 10]``: ``-149``) and to 0.82 on the positive
+    one (0.997).
 
     Args:
         search: the ``GaussianSearch`` to improve.
@@ -80,7 +82,7 @@ class RWR(_WeightedFit):
         ess_fraction: target effective sample size, ``1 + ess_fraction (B - 1)``.
         update_covariance: also refit ``Sigma`` (else only ``mu`` moves); default True.
         unbiased: divide the fitted covariance by ``1 - 1/ESS``; default True.
-        variance_bounds: ``(lo, hi)``: each variance kept in ``[lo, hi]`` times its initial value; default (1e-4, 1).
+        variance_bounds: ``(lo, hi)``: each variance kept in ``[lo, hi]`` times its initial value; default (0.1, 10).
         min_std, max_std: absolute bounds on the standard deviations after the update; default 0 and inf.
         theta_key, return_key, reward_key: episode keys (see ``Learner``).
     """
