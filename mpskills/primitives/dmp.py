@@ -111,7 +111,8 @@ class _DiscretePrimitive(FlatParameters, nn.Module):
 
     Amplitude scaling multiplies the forcing of axis `i` by its span `s_i` (`g - y0` for a DMP,
     `2 log(g * conj(q0))` for a quaternion DMP). An imitated primitive scales only the axes whose span is at
-    least `min_relative_amplitude` (0.1) times the demonstration's range along that axis (max - min over time):
+    least `min_relative_amplitude` (0.1) times the demonstration's range along that axis (max - min over time,
+    `DMP` reads it off ~64 samples):
     dividing the forcing target by a span much smaller than the movement itself (a loop, a stroke that
     returns) gives huge weights that a new goal then multiplies into a huge movement. The other axes are
     left unscaled (factor 1, with one warning), so such a demonstration generalises to a new goal by its
@@ -507,12 +508,12 @@ class DMP(_DiscretePrimitive):
         demo = check_demonstration(demo, "demo", finite=False)
         n_steps, dt = cls._check_steps(demo.shape[-2], dt)
         time_major = demo.movedim(-2, 0).reshape(n_steps, -1)  # one pass: [T, batch * n_dofs], as a GEMM reads it
-        extent = time_major.amax(0) - time_major.amin(0)  # the range of every DoF, and a finiteness check
-        if not bool(torch.isfinite(extent).all()):
-            check_demonstration(demo, "demo")  # raises, naming the batch index
+        extent, goal = _range(time_major), cls._demonstration_goal(demo)
+        if not (bool(torch.isfinite(extent).all()) and bool(torch.isfinite(goal).all())):
+            check_demonstration(demo, "demo")  # raises, naming the batch index (the fit checks the other samples)
         tau = cls._demonstration_tau(n_steps, dt) if tau is None else tau
-        dmp = cls(demo.shape[-1], n_basis, goal=cls._demonstration_goal(demo), y0=demo[..., 0, :], tau=tau,
-                  dtype=demo.dtype, device=demo.device, **kwargs)
+        dmp = cls(demo.shape[-1], n_basis, goal=goal, y0=demo[..., 0, :], tau=tau, dtype=demo.dtype,
+                  device=demo.device, **kwargs)
         dmp._imitate(demo, time_major, vel, acc, dt, ridge, extent.view(demo.shape[:-2] + demo.shape[-1:]))
         return dmp
 
@@ -523,10 +524,10 @@ class DMP(_DiscretePrimitive):
         work = _work_dtype(pos.device, pos.dtype)
         tau, n_steps = self.tau.to(work), pos.shape[-2]
         g, y0 = self.goal.detach(), self.y0.detach()
-        features = self._features_at(self._sample_times(n_steps, dt, work), tau)  # X: [T, n_basis]
+        features, adjoint = self._imitation_operators(n_steps, dt, tau)  # X [T, n_basis], [L^T X, D^T e_0]
         ab = self.alpha_z * self.beta_z
         if vel is None and acc is None:
-            adjoint = self._target_adjoint(features, dt, tau).to(pos.dtype)  # [T, n_basis + 1]
+            adjoint = adjoint.to(pos.dtype)
             out = (adjoint.T @ time_major).view(-1, *extent.shape).movedim(0, -2)  # (X^T L y, y'_0): one GEMM
             projected = out[..., :-1, :] - ab * features.sum(0).to(pos.dtype)[:, None] * g[..., None, :]
             yd0 = out[..., -1, :]
@@ -536,8 +537,25 @@ class DMP(_DiscretePrimitive):
             target = self._forcing_target(g[..., None, :] - pos, vel, acc, tau.to(pos.dtype))
             projected = features.T.to(pos.dtype) @ target
             yd0 = vel[..., 0, :]
+        if not bool(torch.isfinite(projected).all()):  # a NaN or inf sample reaches every projection of its DoF
+            check_demonstration(pos, "demo")  # raises, naming the batch index
         self.yd0 = yd0.clone()
         self._fit_forcing(projected, features, g - y0, extent, ridge)
+
+    def _imitation_operators(self, n_steps: int, dt: float, tau: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The features `X [T, n_basis]` at the sample times and the adjoint `[L^T X, D^T e_0] [T, n_basis + 1]`,
+        cached per (class, T, dt, tau, dtype, device, gains and kernels) for every DMP: imitating many batches
+        of demonstrations of one length builds them once."""
+        key = (type(self), n_steps, dt, float(tau), tau.dtype, tau.device, self._basis_settings())
+        if key in _OPERATORS:
+            _OPERATORS.move_to_end(key)
+            return _OPERATORS[key]
+        with torch.inference_mode(False), torch.no_grad():  # cached tensors must serve autograd later on too
+            features = self._features_at(self._sample_times(n_steps, dt, tau.dtype), tau)
+            _OPERATORS[key] = features, self._target_adjoint(features, dt, tau)
+        if len(_OPERATORS) > 8:
+            _OPERATORS.popitem(last=False)
+        return _OPERATORS[key]
 
     def _target_adjoint(self, features: torch.Tensor, dt: float, tau: torch.Tensor) -> torch.Tensor:
         """`[L^T X, D^T e_0] [T, n_basis + 1]`: the adjoints of the forcing target's linear part
@@ -550,6 +568,17 @@ class DMP(_DiscretePrimitive):
             linear = tau**2 * self._derivative(vel, dt) + self.alpha_z * tau * vel + self.alpha_z * self.beta_z * y
             (adjoint,) = torch.autograd.grad((linear[:, :-1] * features).sum() + vel[0, -1], y)
         return adjoint
+
+
+_OPERATORS: OrderedDict = OrderedDict()  # imitation operators, see DMP._imitation_operators
+
+
+def _range(time_major: torch.Tensor) -> torch.Tensor:
+    """Range (max - min over time) of every column of `[T, n]`, read off every `(T // 64)`-th sample and the
+    last one: the amplitude rule's measure of how far a demonstration moves, at a small part of a pass."""
+    stride = max(1, time_major.shape[0] // 64)
+    samples = torch.cat([time_major[::stride], time_major[-1:]])
+    return samples.amax(0) - samples.amin(0)
 
 
 def _rollout_method(method, coupling) -> str:
