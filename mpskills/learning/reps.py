@@ -22,10 +22,11 @@ class REPS(_WeightedFit):
     weighted maximum-likelihood fit shared with RWR (``bound.weighted_gaussian_fit``, same ``unbiased``
     covariance and ``variance_bounds``). Invariant to the returns' scale and offset.
 
-    Default ``epsilon = 0.5``: for Gaussian-distributed returns the weights then keep an effective sample size
-    of ``exp(-2 epsilon) = 37 %`` of the batch (``eta = std(R) / sqrt(2 epsilon)``), close to RWR's default
-    (``1 + 0.25 (B - 1)``); on ``testing.default_problems`` the best of ``epsilon`` in 0.1 .. 2 searched on other
-    seeds did at most 4 % better. A batch of ``N <= exp(epsilon)`` episodes puts all weight on the best.
+    Default ``epsilon = 1``: for Gaussian-distributed returns the weights then keep an effective sample size of
+    ``exp(-2 epsilon) = 14 %`` of the batch (``eta = std(R) / sqrt(2 epsilon)``), as RWR's default (10 %); on
+    ``testing.default_problems``, searched on seeds the report did not use, ``epsilon`` = 1 or 2 was the best of
+    0.1 / 0.25 / 0.5 / 1 / 2 on 6 of 7 problems. A batch of ``N <= exp(epsilon)`` episodes puts all weight on
+    the best.
 
     Args:
         search: the ``GaussianSearch`` to improve.
@@ -34,7 +35,7 @@ class REPS(_WeightedFit):
         theta_key, return_key, reward_key: episode keys (see ``Learner``).
     """
 
-    def __init__(self, search, *, epsilon: float = 0.5, **fit):
+    def __init__(self, search, *, epsilon: float = 1.0, **fit):
         super().__init__(search, **fit)
         if not epsilon > 0:
             raise ValueError(f"epsilon must be > 0, got {epsilon}")

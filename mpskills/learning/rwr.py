@@ -79,7 +79,9 @@ class RWR(_WeightedFit):
     Args:
         search: the ``GaussianSearch`` to improve.
         temperature: fixed ``T``; None adapts it from ``ess_fraction``.
-        ess_fraction: target effective sample size, ``1 + ess_fraction (B - 1)``.
+        ess_fraction: target effective sample size, ``1 + ess_fraction (B - 1)``; default 0.1 (the best of
+            0.1 / 0.25 / 0.5 / 0.75 on 6 of the 7 ``testing.default_problems``, searched on seeds the report did
+            not use, once the variance floor keeps the exploration from collapsing).
         update_covariance: also refit ``Sigma`` (else only ``mu`` moves); default True.
         unbiased: divide the fitted covariance by ``1 - 1/ESS``; default True.
         variance_bounds: ``(lo, hi)``: each variance kept in ``[lo, hi]`` times its initial value; default (0.1, 10).
@@ -87,7 +89,7 @@ class RWR(_WeightedFit):
         theta_key, return_key, reward_key: episode keys (see ``Learner``).
     """
 
-    def __init__(self, search, *, temperature: float | None = None, ess_fraction: float = 0.25, **fit):
+    def __init__(self, search, *, temperature: float | None = None, ess_fraction: float = 0.1, **fit):
         super().__init__(search, **fit)
         if temperature is not None and not temperature > 0:
             raise ValueError(f"temperature must be > 0 or None, got {temperature}")
