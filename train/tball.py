@@ -326,12 +326,13 @@ def _main(args) -> dict:
                       osc_pretrain=args.osc_pretrain)
     run = Run(args, "tball", stateful=stateful, config=config,
               generators={"exploration": generator, "starts": env._generator, "osc": osc_generator})
+    pretrained = None  # the learned controller's diagnosis after its pre-training (a resumed run skips it)
     if run.start == 0:  # label the run in TensorBoard (Text tab) with its method and step setting
         run.logger.writer.add_text("method", f"{args.space} space, {args.controller} controller, {args.algo} "
                                              f"({setting} {getattr(args, setting)})", 0)
         if skill.learned is not None:
-            stats = skill.pretrain()
-            run.logger.writer.add_text("learned_osc", f"pre-trained: {stats}, on the swing: {skill.diagnose()}", 0)
+            stats, pretrained = skill.pretrain(), skill.diagnose()
+            run.logger.writer.add_text("learned_osc", f"pre-trained: {stats}, on the swing: {pretrained}", 0)
 
     before = evaluate(eval_env, imitation)
     eval_env.set_seed(args.seed + 1)  # every evaluation sees the same start perturbations
@@ -362,7 +363,8 @@ def _main(args) -> dict:
                          "episodes": iterations * args.batch, "eval_episodes": args.eval_episodes,
                          "algo": args.algo, "space": args.space, "controller": args.controller, "dynamics": args.dynamics,
                          "imitation_tracking": imitation_tracking, "tracking": tracking_error(skill, latest["episodes"]),
-                         **({"learned_osc": skill.diagnose()} if skill.learned is not None else {})})
+                         **({"learned_osc": skill.diagnose(), "learned_osc_pretrained": pretrained}
+                            if skill.learned is not None else {})})
     if not args.json:
         print(f"T-ball ({args.space} space, {args.controller} controller) success rate of the deterministic policy "
               f"over {args.eval_episodes} tee positions: imitation {result['imitation_success_rate']:.0%} -> after "
