@@ -65,8 +65,7 @@ def test_pose_reference_is_tracked_on_arm7_and_starts_at_the_measured_pose(arm7)
     torch.testing.assert_close(out["x_ref"][:, 0], pos[:, 0])  # the reference starts at each episode's start
     assert (out["ee_pos"] - out["x_ref"]).norm(dim=-1).max() < 2e-3
     assert _rotation_angle(matrix_to_quaternion(rot), out["quat_ref"]).max() < 1.5e-2
-    start = matrix_to_quaternion(rot[:, 0])
-    start = torch.where((start * primitive.orientation.y0).sum(-1, keepdim=True) < 0, -start, start)
+    start = -matrix_to_quaternion(rot[:, 0])  # either sign: the primitive takes its own y0's
     rest = torch.zeros_like(pos[:, 0])  # the episodes start at rest: the measured velocities are zero
     expected = primitive.rollout(env.horizon, env.dt, y0_pos=pos[:, 0], y0_quat=start, yd0_pos=rest, omega0=rest)
     torch.testing.assert_close(out["quat_ref"], expected.quat.detach(), atol=1e-9, rtol=0)

@@ -43,21 +43,18 @@ class _TaskExecutor(nn.Module):
         return 6 if self.pose else 3
 
     def start(self, q: torch.Tensor, qd: torch.Tensor, primitive) -> dict:
-        """The primitive's start at the measured state: the end-effector pose and velocity ``(v, w) = J q'``.
-
-        The start quaternion takes the sign of the primitive's own ``y0`` (``q`` and ``-q`` are one orientation).
-        """
+        """The primitive's start at the measured state: the end-effector pose and velocity ``(v, w) = J q'``
+        (a start quaternion of either sign: the ``QuaternionDMP`` takes its own ``y0``'s)."""
         pos, rot = self.robot.forward_kinematics(q)
         twist = (self.robot.jacobian(q) @ qd.unsqueeze(-1)).squeeze(-1)
         if not self.pose:
             return {"y0": pos, "yd0": twist[..., :3]}
-        quat = matrix_to_quaternion(rot)
-        quat = torch.where((quat * primitive.orientation.y0.detach()).sum(-1, keepdim=True) < 0, -quat, quat)
-        return {"y0_pos": pos, "y0_quat": quat, "yd0_pos": twist[..., :3], "omega0": twist[..., 3:]}
+        return {"y0_pos": pos, "y0_quat": matrix_to_quaternion(rot), "yd0_pos": twist[..., :3], "omega0": twist[..., 3:]}
 
     def forward(self, q, qd, reference, k, model: dict):
         if self.posture is not None:
-            model = {**model, "posture": self.posture[:, k.clamp_max(self.posture.shape[1] - 1)].to(q).unbind(0)}
+            k = k.to(self.posture.device).clamp_max(self.posture.shape[1] - 1)  # the buffer may live with the primitive
+            model = {**model, "posture": self.posture[:, k].to(q).unbind(0)}
         if not self.pose:
             pos, vel, acc = reference
             return self.controller(q, qd, pos, vel, acc, **model), pos
