@@ -15,7 +15,7 @@
    pycma's candidates for CMA-ES) and hands `(theta_i, R_i)` back (`learner.tell`).
    `--method` picks the learner: `power` (default; Kober & Peters' protocol: one rollout per update,
    importance sampling over the 10 best rollouts so far, exponential return transform), `enac`,
-   `reps`, `cmaes`, `rwr`, each with its own default batch and step setting (chosen on seeds 100-101,
+   `reps`, `cmaes`, `rwr` (10 episodes per update by default, each learner's own default step;
    docs/experiments/ball_in_cup.md).
 
 The episode budget `--episodes` counts learning rollouts (default 200); evaluation rollouts are reported
@@ -47,14 +47,26 @@ from mpskills.sim import load_ball_in_cup_demo, make_env
 from train.common import (Run, dmp_exploration_std, learner_state, make_parser, positive_float, positive_int,
                           seed_everything, torch_threads)
 
-# method -> (learner from the search and args, default batch, its step setting, that setting's default)
+# method -> (learner class, its fixed arguments, default batch, the keyword --step sets); without --step the
+# learner's own default step is used (cmaes: --step scales the initial exploration)
 METHODS = {
-    "power": (lambda search, args: PoWER(search, ess_fraction=args.step), 1, "ess_fraction", 0.5),
-    "enac": (lambda search, args: ENAC(search, kl_bound=args.step, ridge=1e-6), 10, "kl_bound", 1.0),
-    "reps": (lambda search, args: REPS(search, epsilon=args.step), 10, "epsilon", 0.5),
-    "cmaes": (lambda search, args: CMAES(search, popsize=args.batch, seed=args.seed + 1), 10, "sigma_scale", 1.0),
-    "rwr": (lambda search, args: RWR(search, ess_fraction=args.step), 10, "ess_fraction", 0.25),
+    "power": (PoWER, {}, 1, "ess_fraction"),
+    "enac": (ENAC, {"ridge": 1e-6}, 10, "kl_bound"),  # ridge: fewer episodes per update than parameters
+    "reps": (REPS, {}, 10, "epsilon"),
+    "cmaes": (CMAES, {}, 10, None),
+    "rwr": (RWR, {}, 10, "ess_fraction"),
 }
+
+
+def make_learner(method: str, search: GaussianSearch, args):
+    """The learner of `method` on `search`, with `--step` (if given) as its step setting."""
+    cls, fixed, _, keyword = METHODS[method]
+    kwargs = dict(fixed)
+    if keyword is not None and args.step is not None:
+        kwargs[keyword] = args.step
+    if method == "cmaes":
+        kwargs.update(popsize=args.batch, seed=args.seed + 1)
+    return cls(search, **kwargs)
 
 
 class _Asked:
@@ -77,18 +89,19 @@ def build_parser():
                         help=f"learner: {', '.join(METHODS)} (default power)")
     parser.add_argument("--batch", type=positive_int, default=None,
                         help="episodes per update (default per method: "
-                             + ", ".join(f"{m} {b}" for m, (_, b, _, _) in METHODS.items()) + ")")
+                             + ", ".join(f"{m} {b}" for m, (_, _, b, _) in METHODS.items()) + ")")
     parser.add_argument("--step", type=positive_float, default=None,
-                        help="the method's step setting (default per method: "
-                             + ", ".join(f"{m} {s} {v}" for m, (_, _, s, v) in METHODS.items())
-                             + "; cmaes: a factor on the initial exploration)")
+                        help="the method's step setting: " + ", ".join(f"{m} {k}" for m, (_, _, _, k) in METHODS.items()
+                                                                       if k is not None)
+                             + ", cmaes a factor on the initial exploration (default: the learner's own)")
     parser.add_argument("--eval-episodes", type=positive_int, default=50,
                         help="perturbed starts the deterministic policy is evaluated on (default 50)")
     parser.add_argument("--eval-every", type=positive_int, default=20,
                         help="evaluate every N learning episodes (rounded up to whole updates) and at the end (default 20)")
     parser.add_argument("--n-basis", type=positive_int, default=15, help="basis functions per joint (default 15)")
-    parser.add_argument("--sigma-q", type=positive_float, default=0.02,
-                        help="exploration scale in joint radians per basis function (default 0.02)")
+    parser.add_argument("--sigma-q", type=positive_float, default=0.2,
+                        help="exploration scale in joint radians per basis function (default 0.2, chosen on seeds "
+                             "100-101: docs/experiments/ball_in_cup.md)")
     return parser
 
 
@@ -105,9 +118,7 @@ def evaluate(env, policy, seed: int) -> dict:
 def main(argv=None) -> dict:
     parser = build_parser()
     args = parser.parse_args(argv)
-    _, batch, _, step = METHODS[args.method]
-    args.batch = batch if args.batch is None else args.batch
-    args.step = step if args.step is None else args.step
+    args.batch = METHODS[args.method][2] if args.batch is None else args.batch
     if args.method == "cmaes" and args.batch < 2:
         parser.error("argument --batch: cmaes needs a population of at least 2")
     if args.iterations is None and args.episodes % args.batch:
@@ -128,10 +139,9 @@ def _main(args) -> dict:
     controller = ComputedTorqueController(env.robot, kp=400.0, kd=40.0).to(device)
     generator = torch.Generator(device=device).manual_seed(args.seed)
     imitation = DMPPolicy(dmp, controller, env.dt, env.horizon, dynamics="sim")
-    scale = args.step if args.method == "cmaes" else 1.0
+    scale = args.step if args.method == "cmaes" and args.step is not None else 1.0
     search = GaussianSearch(imitation.mean_theta(), scale * dmp_exploration_std(dmp, args.sigma_q))
-    make_learner, _, setting, _ = METHODS[args.method]
-    learner = make_learner(search, args)
+    learner = make_learner(args.method, search, args)
     policy = DMPPolicy(dmp, controller, env.dt, env.horizon, search=_Asked(learner, search), generator=generator,
                        dynamics="sim")
     deterministic = DMPPolicy(dmp, controller, env.dt, env.horizon, search=search, dynamics="sim")
@@ -139,10 +149,10 @@ def _main(args) -> dict:
     eval_every = -(-args.eval_every // args.batch)
     run = Run(args, "ball_in_cup", stateful={"search": search, **learner_state(learner)},
               generators={"exploration": generator, "starts": env._generator},
-              config={"method": args.method, "batch": args.batch, setting: args.step, "n_basis": args.n_basis,
+              config={"method": args.method, "batch": args.batch, "step": args.step, "n_basis": args.n_basis,
                       "sigma_q": args.sigma_q, "eval_episodes": args.eval_episodes, "eval_every": eval_every})
     if run.start == 0:  # label the run in TensorBoard (Text tab) with its method and step setting
-        run.logger.writer.add_text("method", f"{args.method} (batch {args.batch}, {setting} {args.step})", 0)
+        run.logger.writer.add_text("method", f"{args.method} (batch {args.batch}, step {args.step})", 0)
 
     before = evaluate(eval_env, imitation, args.seed + 1)
     latest = before
@@ -171,7 +181,7 @@ def _main(args) -> dict:
         "catch_reward": latest["catch"], "imitation_catch_reward": before["catch"],
         "first_catch_episode": first_catch, "episodes_to_90": _episodes_to(run.history, 0.9),
         "episodes": iterations * args.batch, "eval_episodes": args.eval_episodes, "method": args.method,
-        "batch": args.batch, setting: args.step, "sigma_q": args.sigma_q, "n_basis": args.n_basis})
+        "batch": args.batch, "step": args.step, "sigma_q": args.sigma_q, "n_basis": args.n_basis})
     if not args.json:
         print(f"ball-in-a-cup success rate of the deterministic policy over {args.eval_episodes} starts: imitation "
               f"{before['success_rate']:.0%} -> after {result['episodes']} {args.method} rollouts "
