@@ -7,7 +7,8 @@ Workload: 7-DoF, 50-basis, 1000-step DMPs (dt = 1 ms) at batch 1, 64, 1024 and 4
   The ZOH stepping path (rollout with a coupling term) is timed as well.
 - mp_pytorch: its batched torch DMP (`MPFactory.init_mp("dmp")`, Euler loop over time), pos and vel.
 - movement_primitives (`DMP.open_loop`, Cython RK4) and pydmps (`DMPs_discrete.rollout`, Python loop) roll out
-  one trajectory at a time: a few trajectories are timed and the time per trajectory is multiplied by the batch.
+  one trajectory at a time: a few trajectories are timed (in turn with the batch's slow contestants) and the time
+  per trajectory is multiplied by the batch.
 - floor: the bytes of pos/vel/acc the rollout writes divided by this machine's copy bandwidth, i.e. the time
   of a tensor copy of that many bytes into a preallocated buffer, timed in the same process and interleaved
   with the rollouts.
@@ -128,8 +129,8 @@ def _imitation_floor(demos: torch.Tensor) -> dict:
     return {"floor: projection GEMM": lambda: projection @ matrix, "floor: copy of the demos": lambda: target.copy_(demos)}
 
 
-def _per_trajectory_peers(n_traj: int, demos: np.ndarray, repeats: int) -> dict:
-    """Seconds per trajectory of movement_primitives and pydmps, rollout and imitation (medians)."""
+def _per_trajectory_peers(n_traj: int, demos: np.ndarray) -> dict:
+    """movement_primitives and pydmps, rollout and imitation, as callables over `n_traj` trajectories one by one."""
     import pydmps
     from movement_primitives.dmp import DMP as MPDMP
     from movement_primitives.dmp import CartesianDMP
@@ -155,15 +156,15 @@ def _per_trajectory_peers(n_traj: int, demos: np.ndarray, repeats: int) -> dict:
         "movement_primitives imitation": lambda: [dmp.imitate(t, demo) for dmp, demo in zip(mp_dmps, demos)],
         "pydmps imitation": lambda: [dmp.imitate_path(demo.T) for dmp, demo in zip(py_dmps, demos)],
     }
-    return {name: seconds / n_traj for name, seconds in _interleaved_medians(contestants, repeats).items()}
+    return contestants
 
 
 def run(batches: list[int], repeats: int, peer_trajectories: int, seed: int) -> dict:
     _keep_freed_memory()
     generator = torch.Generator().manual_seed(seed)
     demos = _demonstrations(max(batches), generator)
-    per_traj = _per_trajectory_peers(peer_trajectories, demos[:peer_trajectories].double().numpy(), max(3, repeats // 5))
-    results = {"per_trajectory_s": per_traj, "batches": {}}
+    peers = _per_trajectory_peers(peer_trajectories, demos[:peer_trajectories].double().numpy())
+    results = {"batches": {}}
     for batch in batches:
         dmp = DMP(N_DOFS, N_BASIS, weights=100 * torch.randn(batch, N_DOFS, N_BASIS, generator=generator),
                   goal=torch.randn(batch, N_DOFS, generator=generator), y0=torch.randn(batch, N_DOFS, generator=generator),
@@ -182,17 +183,19 @@ def run(batches: list[int], repeats: int, peer_trajectories: int, seed: int) -> 
         }
         slow = {"mp_pytorch rollout": mp_pytorch, "mpskills coupled rollout (ZOH stepping)":
                 lambda: dmp.rollout(N_STEPS, DT, coupling=coupling),
-                "mpskills pose rollout": lambda: pose.rollout(N_STEPS, DT)}
+                "mpskills pose rollout": lambda: pose.rollout(N_STEPS, DT), **peers}  # peers timed in turn with ours
         with torch.no_grad(), warnings.catch_warnings():
             warnings.simplefilter("ignore")  # the few random demos whose goal lies close to their start
             medians = _interleaved_medians(contestants, repeats)
             medians.update(_interleaved_medians(slow, max(3, repeats // 3)))
+        per_traj = {name: medians.pop(name) / peer_trajectories for name in peers}
         floor_s = medians.pop("copy (bandwidth)")  # bytes written / copy bandwidth for that many bytes
         imitation_floor_s = medians.pop("floor: projection GEMM") + medians.pop("floor: copy of the demos")
         bandwidth = source.numel() * source.element_size() / floor_s
         ours = medians["mpskills rollout"]
         results["batches"][batch] = {
             **{f"{name}_s": s for name, s in medians.items()},
+            "per_trajectory_s": per_traj,
             "basis_build_s": build_s,
             "copy_bandwidth_GBps": bandwidth / 1e9,
             "floor_s": floor_s,
@@ -216,7 +219,6 @@ def _ms(seconds: float) -> str:
 
 
 def print_tables(results: dict, peer_trajectories: int) -> None:
-    per_traj = results["per_trajectory_s"]
     load = ", ".join(f"{v:.1f}" for v in os.getloadavg())
     print(f"7 DoF, 50 basis, 1000 steps, float32, torch threads = {torch.get_num_threads()}, "
           f"{os.cpu_count()} CPUs, load average {load}; times in ms (medians).")
@@ -225,7 +227,7 @@ def print_tables(results: dict, peer_trajectories: int) -> None:
     print("| batch | mpskills | coupled (ZOH) | mp_pytorch | movement_primitives* | pydmps* | floor | mpskills / floor |")
     print("|---:|---:|---:|---:|---:|---:|---:|---:|")
     for batch, r in results["batches"].items():
-        ours = r["mpskills rollout_s"]
+        ours, per_traj = r["mpskills rollout_s"], r["per_trajectory_s"]
         print(f"| {batch} | {_ms(ours)} | {_ms(r['mpskills coupled rollout (ZOH stepping)_s'])} | "
               f"{_ms(r['mp_pytorch rollout_s'])} ({r['rollout_speedup_vs_mp_pytorch']:.3g}x) | "
               f"{_ms(per_traj['movement_primitives rollout'] * batch)} ({r['rollout_speedup_vs_movement_primitives']:.3g}x) | "
@@ -235,6 +237,7 @@ def print_tables(results: dict, peer_trajectories: int) -> None:
     print("| batch | mpskills | floor | mpskills / floor | movement_primitives* | pydmps* |")
     print("|---:|---:|---:|---:|---:|---:|")
     for batch, r in results["batches"].items():
+        per_traj = r["per_trajectory_s"]
         print(f"| {batch} | {_ms(r['mpskills imitation_s'])} | {_ms(r['imitation_floor_s'])} | "
               f"{r['imitation_time_over_floor']:.2f} | "
               f"{_ms(per_traj['movement_primitives imitation'] * batch)} ({r['imitation_speedup_vs_movement_primitives']:.3g}x) | "
@@ -243,6 +246,7 @@ def print_tables(results: dict, peer_trajectories: int) -> None:
     print("| batch | mpskills | movement_primitives CartesianDMP* |")
     print("|---:|---:|---:|")
     for batch, r in results["batches"].items():
+        per_traj = r["per_trajectory_s"]
         print(f"| {batch} | {_ms(r['mpskills pose rollout_s'])} | "
               f"{_ms(per_traj['movement_primitives pose rollout'] * batch)} "
               f"({r['pose_rollout_speedup_vs_movement_primitives']:.3g}x) |")
