@@ -211,6 +211,8 @@ def run(batches: list[int], repeats: int, peer_trajectories: int, seed: int) -> 
             "pose_rollout_speedup_vs_movement_primitives":
                 per_traj["movement_primitives pose rollout"] * batch / medians["mpskills pose rollout"],
         }
+    per_batch = [r["per_trajectory_s"] for r in results["batches"].values()]
+    results["per_trajectory_s"] = {name: statistics.median(p[name] for p in per_batch) for name in peers}  # all batches
     return results
 
 
