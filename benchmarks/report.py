@@ -276,7 +276,7 @@ def tball_table() -> str:
 
 
 def _ball_in_cup_rows(runs: list[dict]) -> list[list]:
-    return [[run["method"], run["seed"], run["sigma_q"], f"{100 * run['imitation_success_rate']:.0f} %",
+    return [[f"{run['method']} ({run['batch']} per update)", run["seed"], run["sigma_q"], f"{100 * run['imitation_success_rate']:.0f} %",
              f"{100 * run['success_rate']:.0f} %", run.get("first_catch_episode") or "none",
              run.get("episodes_to_90") or "not reached", run["episodes"], run["wall_s"]] for run in runs]
 
