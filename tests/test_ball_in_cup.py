@@ -179,3 +179,15 @@ def test_train_tiny_budget(tmp_path, capsys, method):
     printed = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert printed["episodes"] == 2 and printed["method"] == method
     assert 0.0 <= result["success_rate"] <= 1.0 and (tmp_path / method / "checkpoint.pt").is_file()
+
+
+def test_train_resumed_power_run_equals_the_uninterrupted_one(tmp_path):
+    """One rollout per update: a run cut after 2 rollouts and resumed to 4 ends where the 4-rollout run ends."""
+    from train.ball_in_cup import main
+
+    tiny = ["--eval-episodes", "2", "--eval-every", "2", "--video-every", "-1", "--no-progress", "--checkpoint-every", "1"]
+    full = main(tiny + ["--episodes", "4", "--logdir", str(tmp_path / "full")])
+    main(tiny + ["--episodes", "2", "--logdir", str(tmp_path / "cut")])
+    resumed = main(tiny + ["--episodes", "4", "--resume", str(tmp_path / "cut")])
+    for key in ("success_rate", "catch_reward", "first_catch_episode", "episodes"):
+        assert resumed[key] == full[key]

@@ -7,7 +7,7 @@
      The cup is an open cylinder of primitive geoms: a bottom disc and 16 wall boxes replicated around its axis.
      The string is a spatial tendon from the site "anchor" under the cup to the ball's centre with a length limit:
      a unilateral constraint, so the string is slack (no force) while shorter than 40 cm and taut when it pulls
-     (stretching by about 2 mm at most with the ball at 9 m/s: the constraint's 2 ms time constant, which the 1 ms
+     (stretching by about 2.5 mm at most with the ball at 9 m/s: the constraint's 2 ms time constant, which the 1 ms
      timestep allows). It has no mass and does not collide (a real
      string of a few grams against a ball of 20 g; it passes through the cup's rim and bottom, which only matters
      once the ball is inside the cup, where the string is slack).

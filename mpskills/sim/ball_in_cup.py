@@ -5,12 +5,12 @@ Scene: `urdf/ball_in_cup.xml` (ground, ball, string, cup, light, camera) assembl
 opening along the flange's z axis). Sizes of the toy in Kober's experiments: ball radius 2 cm, string 40 cm,
 cup inner radius 4 cm (inner depth 8 cm, the scene's choice). The string is a spatial tendon from the site
 `cup/anchor` under the cup to the ball's centre with the length limit `0 <= l <= 0.4 m`: a unilateral
-constraint, slack while the ball is closer, taut when it pulls, stretching by at most about 2 mm (0.5 %) with the
-ball at 9 m/s (the softness of the constraint, time constant 2 ms at the scene's 1 ms step). A chain of capsules would add a dozen free bodies of stiff,
-small-mass links for a string whose mass (grams) is negligible against the ball's; the tendon gives the same
-slack/taut behaviour with one constraint row. Contacts exist only between the ball and the cup.
+constraint, slack while the ball is closer, taut when it pulls, stretching by at most about 2.5 mm (0.6 %) with
+the ball at 9 m/s (the softness of the constraint, time constant 2 ms at the scene's 1 ms step). A chain of
+capsules would add a dozen free bodies of stiff, small-mass links for a string whose mass (grams) is negligible
+against the ball's; the tendon gives the same slack/taut behaviour with one constraint row. Contacts exist only between the ball and the cup.
 
-Reward (Kober & Peters 2008, sec. 4.2, with a small effort term). In the rim frame (origin the centre of the
+Reward (of the form of Kober & Peters 2008, with a small effort term). In the rim frame (origin the centre of the
 rim, z the cup's axis) let `b_k` be the ball's centre after control step `k`. The ball crosses the rim plane
 downward in step `k` when `b_{k-1,z} > 0 >= b_{k,z}`; the crossing point is interpolated linearly,
 `c = b_{k-1} + s (b_k - b_{k-1})`, `s = b_{k-1,z} / (b_{k-1,z} - b_{k,z})`, and `d = ||(c_x, c_y)||` is its
@@ -185,8 +185,10 @@ class BallInCupTask(BatchedMujocoEnv):
     def _task_observations(self) -> dict:
         pos = self._qpos[:, self._ball_q:self._ball_q + 3].copy()
         rim = self._rim_now[:] = self._rim_frame(pos)
-        inside = (rim[:, 2] < 0) & (rim[:, 2] > -self.cup_depth) & (np.linalg.norm(rim[:, :2], axis=-1) < self.cup_radius)
-        return {"ball_pos": self._tensor(pos), "ball_vel": self._tensor(self._qvel[:, self._ball_v:self._ball_v + 3].copy()),
+        radial = np.linalg.norm(rim[:, :2], axis=-1)
+        inside = (rim[:, 2] < 0) & (rim[:, 2] > -self.cup_depth) & (radial < self.cup_radius)
+        velocity = self._qvel[:, self._ball_v:self._ball_v + 3].copy()
+        return {"ball_pos": self._tensor(pos), "ball_vel": self._tensor(velocity),
                 "ball_rim": self._tensor(rim), "catch": self._tensor(self._catch[:, None].copy()),
                 "crossed": self._as_mask(self._crossed[:, None].copy()),
                 "success": self._as_mask((inside & ~self._unstable)[:, None])}
