@@ -251,55 +251,94 @@ def learning_table() -> str:
             + "\n" + provenance("learning"))
 
 
-def _tball_rows(name: str) -> list[list]:
-    res = read_result(name)["results"]
-    rows = []
-    for seed, run in zip(res["seeds"], res["runs"]):
-        errors = run.get("tracking", {}).get("joint_error_rad_before_contact")
-        rows.append([f"{run['space']}, {run['controller']}" + (f", {res['dynamics']}" if "dynamics" in res else ""),
-                     run.get("algo", res.get("method")), seed, f"{100 * run['imitation_success_rate']:.0f} %",
-                     f"{100 * run['success_rate']:.0f} %", run["episodes"], run["wall_s"],
-                     "n/a" if errors is None else fmt(max(errors))])
-    return rows
+def _tball_runs() -> dict[str, dict]:
+    """The T-ball result files ``tball_*.json`` by name (written by ``benchmarks/experiments.py``)."""
+    names = [p.stem for p in sorted(RESULTS_DIR.glob("tball_*.json"))]
+    if not names:
+        raise FileNotFoundError("benchmarks/results/tball_*.json")
+    return {name: read_result(name)["results"] for name in names}
+
+
+def _tball_setting(res: dict) -> tuple[str, str, str]:
+    """(space, executor, model) of a T-ball result, from its runs and arguments."""
+    run = res["runs"][0]
+    if run["space"] == "joint":
+        executor = "computed torque"
+    elif run["controller"] == "learned":
+        executor = "learned OSC (RWR)"
+    else:
+        executor = "analytic OSC" + (", undamped (`--singular-threshold 1e-6`)" if "1e-6" in res["args"] else "")
+    model = "learned from the scene" if run["controller"] == "learned" else (
+        "simulator (arm + bat)" if run["dynamics"] == "sim" else "bare arm (`--dynamics robot`)")
+    return ("joint" if run["space"] == "joint" else "task (PoseDMP)"), executor, model
+
+
+def _per_seed(res: dict, key: str, form: str) -> str:
+    return " / ".join(form.format(run[key]) for run in res["runs"])
 
 
 @register("tball")
 def tball_table() -> str:
-    """T-ball success of the deterministic policy before and after learning, per space, controller and seed."""
-    names = [p.stem for p in sorted(RESULTS_DIR.glob("tball_*.json"))]
-    if not names:
-        raise FileNotFoundError("benchmarks/results/tball_*.json")
-    rows = [row for name in names for row in _tball_rows(name)]
-    header = ["run", "method", "seed", "imitation", "after learning", "episodes", "wall (s)",
-              "max joint tracking error before contact (rad)"]
-    return table(header, rows) + "\n" + provenance(*names)
+    """T-ball success of the deterministic policy before and after learning, per setting, seeds side by side."""
+    rows = []
+    for name, res in _tball_runs().items():
+        flights = " / ".join(f"{run['imitation_distance']:.2f} -> {run['distance']:.2f}" for run in res["runs"])
+        rows.append([*_tball_setting(res), ", ".join(map(str, res["seeds"])),
+                     _per_seed(res, "imitation_success_rate", "{:.0%}"), _per_seed(res, "success_rate", "{:.0%}"),
+                     flights, _per_seed(res, "wall_s", "{:.0f}"), f"`{name}.json`"])
+    header = ["space", "executor", "model", "seeds", "imitation success", "success after learning",
+              "mean flight (m), imitation -> after", "wall (s)", "result file"]
+    return table(header, rows) + "\n" + provenance(*_tball_runs())
 
 
-def _ball_in_cup_rows(runs: list[dict]) -> list[list]:
-    return [[f"{run['method']} ({run['batch']} per update)", run["seed"], run["sigma_q"], f"{100 * run['imitation_success_rate']:.0f} %",
-             f"{100 * run['success_rate']:.0f} %", run.get("first_catch_episode") or "none",
-             run.get("episodes_to_90") or "not reached", run["episodes"], run["wall_s"]] for run in runs]
+@register("tball_joint_tracking")
+def tball_joint_tracking() -> str:
+    """Max joint tracking error of the imitation (seed 0), up to the ball contact and over the whole episode."""
+    rows = []
+    for name, res in _tball_runs().items():
+        run = res["runs"][0]
+        if run["space"] != "joint":
+            continue
+        model = _tball_setting(res)[2]
+        for window, key in (("up to contact", "joint_error_rad_before_contact"), ("whole episode", "joint_error_rad")):
+            rows.append([f"{model}, {window}", *run["imitation_tracking"][key]])
+    n = len(rows[0]) - 1 if rows else 7
+    return table(["model", *[f"q{i + 1}" for i in range(n)]], rows)
 
 
-_BALL_IN_CUP_HEADER = ["method", "seed", "sigma_q", "imitation", "after learning", "first catch (rollout)",
-                       "rollouts to 90 %", "rollouts", "wall (s)"]
+@register("tball_task_tracking")
+def tball_task_tracking() -> str:
+    """Flange tracking of the task-space runs: imitation and learned swing, position (mm) and rotation (rad)."""
+    rows = []
+    for name, res in _tball_runs().items():
+        if res["runs"][0]["space"] != "task":
+            continue
+        _, executor, model = _tball_setting(res)
+
+        def seeds(part: str, key: str, scale: float = 1.0) -> str:
+            return " / ".join(fmt(scale * run[part][key]) for run in res["runs"])
+
+        rows.append([f"{executor}, {model}", seeds("imitation_tracking", "position_error_m_before_contact", 1e3),
+                     seeds("imitation_tracking", "position_error_m", 1e3),
+                     seeds("imitation_tracking", "rotation_error_rad_before_contact"),
+                     seeds("tracking", "position_error_m_before_contact", 1e3),
+                     seeds("tracking", "rotation_error_rad_before_contact")])
+    header = ["executor, model (seeds 0 / 1 / 2)", "imitation position (mm), to contact", "imitation position (mm), whole",
+              "imitation rotation (rad), to contact", "learned swing position (mm), to contact",
+              "learned swing rotation (rad), to contact"]
+    return table(header, rows)
 
 
-@register("ball_in_cup")
-def ball_in_cup_table() -> str:
-    """Ball-in-a-cup success of the deterministic policy before and after learning, per method and seed."""
-    names = [p.stem for p in sorted(RESULTS_DIR.glob("ball_in_cup_*.json")) if p.stem != "ball_in_cup_selection"]
-    if not names:
-        raise FileNotFoundError("benchmarks/results/ball_in_cup_*.json")
-    rows = [row for name in names for row in _ball_in_cup_rows(read_result(name)["results"]["runs"])]
-    return table(_BALL_IN_CUP_HEADER, rows) + "\n" + provenance(*names)
-
-
-@register("ball_in_cup_selection")
-def ball_in_cup_selection_table() -> str:
-    """The PoWER runs on seeds 100-101 that chose sigma_q for ball-in-a-cup."""
-    runs = read_result("ball_in_cup_selection")["results"]["runs"]
-    return table(_BALL_IN_CUP_HEADER, _ball_in_cup_rows(runs)) + "\n" + provenance("ball_in_cup_selection")
+@register("tball_learned_osc")
+def tball_learned_osc() -> str:
+    """The learned controller on the demonstrated swing after pre-training, per seed."""
+    res = read_result("tball_task_learned")["results"]
+    rows = [[run["seed"], run["learned_osc_pretrained"]["path_task_error_rel"],
+             run["learned_osc_pretrained"]["command_rel_error_damped"],
+             run["learned_osc_pretrained"]["command_rel_error_undamped"]] for run in res["runs"]]
+    header = ["seed", "task-acceleration error / commanded", "command distance to the damped analytical law",
+              "to the undamped law"]
+    return table(header, rows)
 
 
 def render(text: str) -> str:
