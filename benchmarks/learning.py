@@ -33,7 +33,8 @@ Also timed: one `NaturalPG` update for a 2,084-parameter MLP Gaussian policy on 
 
 `python benchmarks/learning.py --json` saves the figure (PNG), logs the curves to TensorBoard, writes
 `benchmarks/results/learning.json` (`write_result`) and ends with one JSON line. Seeds, grids and budgets are
-flags; the default run takes about 18 minutes on one thread of the 2-core machine. To keep each command short,
+flags; with REPS and the LR grid from 1e-2, one task at `--seeds 5 --grid-seeds 2` took 14 (reach) and 24
+(via point) minutes on one thread of the shared 2-core machine at load 7-13. To keep each command short,
 `--tasks reach` and `--tasks via_point` run one task each (`learning_<task>.json`, `.png`, `.curves.pt`) and
 `--combine` then draws `learning.png` from their curves and merges their results into `learning.json` (with
 each part's command, date and load under `parts`).
