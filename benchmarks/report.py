@@ -341,6 +341,33 @@ def tball_learned_osc() -> str:
     return table(header, rows)
 
 
+def _ball_in_cup_rows(runs: list[dict]) -> list[list]:
+    return [[f"{run['method']} ({run['batch']} per update)", run["seed"], run["sigma_q"], f"{100 * run['imitation_success_rate']:.0f} %",
+             f"{100 * run['success_rate']:.0f} %", run.get("first_catch_episode") or "none",
+             run.get("episodes_to_90") or "not reached", run["episodes"], run["wall_s"]] for run in runs]
+
+
+_BALL_IN_CUP_HEADER = ["method", "seed", "sigma_q", "imitation", "after learning", "first catch (rollout)",
+                       "rollouts to 90 %", "rollouts", "wall (s)"]
+
+
+@register("ball_in_cup")
+def ball_in_cup_table() -> str:
+    """Ball-in-a-cup success of the deterministic policy before and after learning, per method and seed."""
+    names = [p.stem for p in sorted(RESULTS_DIR.glob("ball_in_cup_*.json")) if p.stem != "ball_in_cup_selection"]
+    if not names:
+        raise FileNotFoundError("benchmarks/results/ball_in_cup_*.json")
+    rows = [row for name in names for row in _ball_in_cup_rows(read_result(name)["results"]["runs"])]
+    return table(_BALL_IN_CUP_HEADER, rows) + "\n" + provenance(*names)
+
+
+@register("ball_in_cup_selection")
+def ball_in_cup_selection_table() -> str:
+    """The PoWER runs on seeds 100-101 that chose sigma_q for ball-in-a-cup."""
+    runs = read_result("ball_in_cup_selection")["results"]["runs"]
+    return table(_BALL_IN_CUP_HEADER, _ball_in_cup_rows(runs)) + "\n" + provenance("ball_in_cup_selection")
+
+
 def render(text: str) -> str:
     """``text`` with every ``report:NAME`` block regenerated (unknown names raise a ValueError)."""
 

@@ -45,7 +45,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from mpskills.control import ComputedTorqueController, LearnedOSC, MujocoForwardDynamics, OperationalSpaceController
 from mpskills.learning import ENAC, RWR, FiniteDifference, NaturalPG, PoWER, Reinforce
 from mpskills.logging import render_frames
-from mpskills.policies import DMPPolicy, GaussianSearch, TaskSpaceDMPPolicy
+from mpskills.policies import DMPPolicy, GaussianSearch, TaskSpaceDMPPolicy, rollout_sensitivity_std
 from mpskills.primitives import DMP, PoseDMP, finite_difference
 from mpskills.robots import Robot
 from mpskills.sim import load_swing_demo, make_env
@@ -108,24 +108,6 @@ def build_parser():
         parser.add_argument(f"--{setting.replace('_', '-')}", type=positive_float, default=None,
                             help=f"{text} (default per method: {defaults})")
     return parser
-
-
-def rollout_sensitivity_std(primitive, n_steps: int, dt: float, sigma_x: float, sigma_r: float) -> torch.Tensor:
-    """Std ``[P]`` of a search over a pose primitive's flat parameters: each gives a peak reference change ``~1``.
-
-    With ``d pos_t / d theta_i`` and ``d quat_t / d theta_i`` of the rollout (finite differences, one batched
-    rollout of ``P + 1`` parameter vectors; the rotation angle is ``2 |d quat|``),
-    ``std_i = 1 / max_t sqrt(|d pos_t / d theta_i|^2 / sigma_x^2 + |2 d quat_t / d theta_i|^2 / sigma_r^2)``.
-    """
-    theta = primitive.get_parameters()
-    step = 1e-3 * theta.abs().max().clamp_min(1.0)
-    thetas = torch.cat([theta[None], theta + step * torch.eye(theta.shape[0], dtype=theta.dtype, device=theta.device)])
-    with torch.no_grad():
-        out = primitive.rollout(n_steps, dt, **primitive.unflatten(thetas))
-    d_pos = (out.pos[1:] - out.pos[:1]) / step  # [P, T, 3]
-    d_rot = 2 * (out.quat[1:] - out.quat[:1]) / step
-    peak = (d_pos.square().sum(-1) / sigma_x**2 + d_rot.square().sum(-1) / sigma_r**2).sqrt().amax(-1)
-    return 1.0 / peak.clamp_min(torch.finfo(peak.dtype).tiny)
 
 
 def _flange_pose(robot, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

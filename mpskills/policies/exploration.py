@@ -1,0 +1,43 @@
+"""Exploration scales in the units of a primitive's output, for a search over its flat parameters."""
+
+from __future__ import annotations
+
+import torch
+
+
+def rollout_sensitivity_std(primitive, n_steps: int, dt: float, scale: float, rotation_scale: float | None = None
+                            ) -> torch.Tensor:
+    r"""Std ``[P]`` of a search over ``primitive``'s flat parameters such that each moves its rollout by ``~scale``.
+
+    For parameter ``theta_i`` of ``primitive.get_parameters()`` and the rollout's path ``y_t`` (``pos`` of a ``DMP`` or
+    ``PoseDMP``; the rotation angle of ``quat``, ``2 |d quat|``, of a ``QuaternionDMP`` or ``PoseDMP``), by one
+    batched rollout of ``P + 1`` parameter vectors (finite differences: exact for the weights and goal of a DMP,
+    whose rollout is affine in them),
+    ``std_i = 1 / max_t sqrt(|d y_t / d theta_i|^2 / scale^2 + |2 d quat_t / d theta_i|^2 / rotation_scale^2)``,
+    i.e. one standard deviation of ``theta_i`` changes the reference by at most ``scale`` (output units: rad of a
+    joint, m of a position) and ``rotation_scale`` (rad; defaults to ``scale``). This is the "natural scale" of a
+    primitive's weights, which otherwise depends on the gains, the basis widths and the amplitude scaling.
+
+    Shapes: returns ``[P]`` with the primitive's dtype/device.
+    """
+    for name, value in (("n_steps", n_steps), ("dt", dt), ("scale", scale),
+                        ("rotation_scale", scale if rotation_scale is None else rotation_scale)):
+        if not (isinstance(value, (int, float)) and 0 < value < float("inf")) or isinstance(value, bool):
+            raise ValueError(f"{name}: expected a positive finite number, got {value!r}")
+    if not isinstance(n_steps, int):
+        raise ValueError(f"n_steps: expected a positive int, got {n_steps!r}")
+    rotation_scale = scale if rotation_scale is None else rotation_scale
+    theta = primitive.get_parameters()
+    if theta.ndim != 1:
+        raise ValueError(f"primitive: expected one primitive (parameters [P]), got parameters {tuple(theta.shape)}")
+    step = 1e-3 * theta.abs().max().clamp_min(1.0)
+    thetas = torch.cat([theta[None], theta + step * torch.eye(theta.shape[0], dtype=theta.dtype, device=theta.device)])
+    with torch.no_grad():
+        out = primitive.rollout(n_steps, dt, **primitive.unflatten(thetas))
+    squared = torch.zeros(theta.shape[0], n_steps, dtype=theta.dtype, device=theta.device)
+    if hasattr(out, "pos"):
+        squared += ((out.pos[1:] - out.pos[:1]) / step).square().sum(-1) / scale**2
+    if hasattr(out, "quat"):
+        squared += (2 * (out.quat[1:] - out.quat[:1]) / step).square().sum(-1) / rotation_scale**2
+    peak = squared.sqrt().amax(-1)
+    return 1.0 / peak.clamp_min(torch.finfo(peak.dtype).tiny)
