@@ -309,10 +309,11 @@ def test_regression_learners_need_enough_episodes_or_ridge():
     returns = -thetas.square().sum(-1)
     for learner_cls in (ENAC, FiniteDifference):
         with pytest.raises(ValueError, match="P \\+ 1 = 6"):
-            learner_cls(search).tell(thetas, returns)
-        with warnings.catch_warnings():
-            warnings.simplefilter("error")
-            assert learner_cls(search, ridge=1e-3).tell(thetas, returns)["refused"] == 0.0
+            learner_cls(search, ridge=0.0).tell(thetas, returns)
+        for ridge in ({}, {"ridge": 1e-3}):  # the default relative ridge 1e-6 solves an underdetermined batch
+            with warnings.catch_warnings():
+                warnings.simplefilter("error")
+                assert learner_cls(search, **ridge).tell(thetas, returns)["refused"] == 0.0
 
 
 def test_episode_validation_and_ask_on_step_policies():

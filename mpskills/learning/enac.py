@@ -17,18 +17,20 @@ class ENAC(Learner):
     default: adaptive, see ``Learner``). The returns are standardised before the regression (``w`` is
     then in units of the returns' std; the KL-bounded step does not depend on it).
 
-    The regression solves its normal equations by Cholesky (bitwise reproducible) and needs ``B >= P + 1``
-    episodes: with ``ridge = 0`` fewer raise a ValueError naming the minimum; with ``ridge > 0`` (relative to
-    ``tr(Psi^T Psi) / P``) the ridge-regularised solution (constant not shrunk) is used at any ``B``.
+    The regression solves its normal equations by Cholesky (bitwise reproducible). The ridge is relative to
+    ``tr(Psi^T Psi) / P`` (the constant is not shrunk): the default 1e-6 changes a well-determined regression
+    (``B >= P + 1``) only in its sixth digit and makes one with fewer episodes than unknowns (the paper's
+    T-ball: 50 episodes, 57 unknowns) solvable; ``ridge = 0`` is the plain least squares, which raises a
+    ValueError naming the minimum below ``B = P + 1``.
 
     Args:
         policy: a ``GaussianSearch`` or a step-based policy (see ``Learner``).
         lr, kl_bound: the step (see ``Learner``).
-        ridge: relative ridge penalty on ``w``.
+        ridge: relative ridge penalty on ``w`` (default 1e-6).
         theta_key, return_key, reward_key: episode keys (see ``Learner``).
     """
 
-    def __init__(self, policy, *, lr: float | None = None, kl_bound: float | None = None, ridge: float = 0.0, **keys):
+    def __init__(self, policy, *, lr: float | None = None, kl_bound: float | None = None, ridge: float = 1e-6, **keys):
         super().__init__(policy, lr=lr, kl_bound=kl_bound, **keys)
         if ridge < 0:
             raise ValueError(f"ridge must be >= 0, got {ridge}")

@@ -23,11 +23,11 @@ class FiniteDifference(Learner):
     Args:
         search: the ``GaussianSearch`` whose mean is ``theta`` and whose scale sets the perturbations.
         lr, kl_bound: the step (see ``Learner``).
-        ridge: relative ridge penalty on ``g`` (needed when ``B < P + 1``).
+        ridge: relative ridge penalty on ``g`` (default 1e-6, as ``ENAC``: solvable at any ``B``; 0 needs ``B >= P + 1``).
         theta_key, return_key, reward_key: episode keys (see ``Learner``).
     """
 
-    def __init__(self, search, *, lr: float | None = None, kl_bound: float | None = None, ridge: float = 0.0, **keys):
+    def __init__(self, search, *, lr: float | None = None, kl_bound: float | None = None, ridge: float = 1e-6, **keys):
         if not getattr(search, "episodic", False):
             raise ValueError(f"search must be an episodic search distribution (GaussianSearch), got {type(search).__name__}")
         super().__init__(search, lr=lr, kl_bound=kl_bound, **keys)
