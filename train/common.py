@@ -61,6 +61,7 @@ import torch
 from tqdm.auto import tqdm
 
 from mpskills.logging import TensorBoardLogger
+from mpskills.policies import steady_state_std
 
 __all__ = [
     "AttributeState", "CHECKPOINT_NAME", "Run", "RunParser", "SUMMARY_NAME", "capture_rng", "claim_logdir",
@@ -196,17 +197,7 @@ def positive_float(text: str) -> float:
 
 # ------------------------------------------------------------------------------------------ exploration
 
-def dmp_exploration_std(dmp, sigma_q: float) -> torch.Tensor:
-    """Std `[n_dofs * n_basis]` of a search over a DMP's weights giving about `sigma_q` of joint displacement each.
-
-    A weight `w_i` moves the DMP's steady state by `w_i a_d / (alpha_z beta_z)` with `a_d` the forcing
-    amplitude of its DoF (`g - y0`, or 1), so the std is `sigma_q alpha_z beta_z / |a_d|` per DoF,
-    flattened row-major like `DMPPolicy`'s `theta`.
-    """
-    if not (0 < sigma_q < float("inf")):
-        raise ValueError(f"sigma_q: expected a finite exploration scale > 0 (joint radians), got {sigma_q}")
-    per_dof = sigma_q * dmp.alpha_z * dmp.beta_z / dmp.amplitude(dmp.goal - dmp.y0).detach().abs()
-    return per_dof[:, None].expand(dmp.n_dofs, dmp.n_basis).reshape(-1)
+dmp_exploration_std = steady_state_std  # the scripts' --sigma-q: joint radians of steady-state shift per weight
 
 
 # ----------------------------------------------------------------------------------------------- RNG

@@ -4,4 +4,4 @@ from .gaussian import GaussianPolicy
 from .search import GaussianSearch
 from .dmp_policy import DMPPolicy
 from .task_space import TaskSpaceDMPPolicy
-from .exploration import rollout_sensitivity_std
+from .exploration import rollout_sensitivity_std, steady_state_std

@@ -41,3 +41,20 @@ def rollout_sensitivity_std(primitive, n_steps: int, dt: float, scale: float, ro
         squared += (2 * (out.quat[1:] - out.quat[:1]) / step).square().sum(-1) / rotation_scale**2
     peak = squared.sqrt().amax(-1)
     return 1.0 / peak.clamp_min(torch.finfo(peak.dtype).tiny)
+
+
+def steady_state_std(dmp, scale: float) -> torch.Tensor:
+    r"""Std ``[n_dofs * n_basis]`` of a search over a ``DMP``'s weights: each moves its attractor by ``~scale``.
+
+    A weight ``w_i`` held by the forcing term shifts the transformation system's steady state by
+    ``w_i a_d / (alpha_z beta_z)``, with ``a_d`` the forcing amplitude of its DoF (``g - y0`` where amplitude
+    scaling applies, else 1), so ``std = scale alpha_z beta_z / |a_d|`` for every weight of DoF ``d``, flattened
+    row-major as ``dmp.get_parameters()`` with ``parameter_names = ("weights",)``. Unlike
+    ``rollout_sensitivity_std`` it treats every basis function alike, whatever the horizon.
+
+    Shapes: returns ``[n_dofs * n_basis]`` with the DMP's dtype/device.
+    """
+    if not (isinstance(scale, (int, float)) and 0 < scale < float("inf")) or isinstance(scale, bool):
+        raise ValueError(f"scale: expected a positive finite number (the DMP's units), got {scale!r}")
+    per_dof = scale * dmp.alpha_z * dmp.beta_z / dmp.amplitude(dmp.goal - dmp.y0).detach().abs()
+    return per_dof[:, None].expand(dmp.n_dofs, dmp.n_basis).reshape(-1)
