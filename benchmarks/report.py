@@ -81,23 +81,41 @@ def lookup(results: dict, path: str):
 
 
 # -- the headline table (README) -------------------------------------------------------------------
-#: (what, result file, key in its "results", target, the doc page that explains it)
-HEADLINES: list[tuple[str, str, str, str, str]] = [
-    ("DMP rollout, batch 1024, vs movement_primitives", "dmp", "rollout_speedup_vs_movement_primitives", ">= 100x",
+def _min_over_runs(key: str) -> Callable[[dict], float]:
+    """The worst seed's ``key`` of an experiment result (``benchmarks/experiments.py``: ``results["runs"]``)."""
+    return lambda results: min(run[key] for run in results["runs"])
+
+
+def _worst_ratio(results: dict) -> float:
+    return max(run["learned_rms_m"] / run["analytic_rms_m"] for run in results["runs"])
+
+
+#: (what, result file, key in its "results" or a function of them, target, the doc page that explains it)
+HEADLINES: list[tuple[str, str, str | Callable[[dict], object], str, str]] = [
+    ("DMP rollout, batch 1024, vs movement_primitives", "dmp", "rollout_speedup_vs_movement_primitives", ">= 300x",
      "docs/benchmarks.md#motor-primitives"),
-    ("pose DMP rollout, batch 1024, vs movement_primitives", "dmp", "pose_rollout_speedup_vs_movement_primitives",
-     ">= 100x", "docs/benchmarks.md#motor-primitives"),
-    ("DMP imitation time / its floor", "dmp", "imitation_time_over_floor", "<= 3", "docs/benchmarks.md#motor-primitives"),
+    ("pose DMP rollout, batch 1024, vs movement_primitives' CartesianDMP", "dmp",
+     "pose_rollout_speedup_vs_movement_primitives", ">= 100x", "docs/benchmarks.md#motor-primitives"),
+    ("DMP imitation of 1024 demonstrations, time / its floor", "dmp", "imitation_time_over_floor", "<= 3",
+     "docs/benchmarks.md#motor-primitives"),
     ("arm7 M + h, batch 4096, vs MuJoCo (float64)", "robots_float64", "dynamics_speedup_vs_mujoco", ">= 1",
-     "docs/benchmarks.md#robot-models"),
-    ("arm7 J + J'q', batch 4096, vs MuJoCo (float64)", "robots_float64", "kinematics_speedup_vs_mujoco", ">= 0.33",
      "docs/benchmarks.md#robot-models"),
     ("local collector / raw mujoco.batch, arm7", "sim", "collector_over_raw_arm7", ">= 0.5",
      "docs/benchmarks.md#simulation"),
-    ("learners' defaults vs tuned, median", "defaults", "defaults_over_tuned_median", ">= 0.95",
+    ("learners' defaults / tuned setting, median over problems", "defaults", "defaults_over_tuned_median", ">= 0.95",
      "docs/benchmarks.md#learner-defaults"),
-    ("learners' defaults vs tuned, worst", "defaults", "defaults_over_tuned_min", ">= 0.8",
+    ("learners' defaults / tuned setting, worst", "defaults", "defaults_over_tuned_min", ">= 0.8",
      "docs/benchmarks.md#learner-defaults"),
+    ("Fig. 2 figure 8 on arm7: learned / analytic OSC RMS, worst seed", "osc_arm7", _worst_ratio, "<= 2",
+     "docs/experiments/osc_figure8.md"),
+    ("Fig. 3 T-ball, joint space: success after 500 eNAC episodes, worst seed", "tball_joint_analytic",
+     _min_over_runs("success_rate"), ">= 0.9", "docs/experiments/tball.md"),
+    ("Fig. 1 + 3 T-ball in task space (PoseDMP + analytic OSC), worst seed", "tball_task_analytic",
+     _min_over_runs("success_rate"), ">= 0.9", "docs/experiments/tball.md"),
+    ("T-ball in task space with the learned OSC, worst seed", "tball_task_learned", _min_over_runs("success_rate"),
+     ">= 0.8", "docs/experiments/tball.md"),
+    ("ball-in-a-cup, PoWER one rollout per update, 200 rollouts, worst seed", "ball_in_cup_power",
+     _min_over_runs("success_rate"), ">= 0.9", "docs/experiments/ball_in_cup.md"),
 ]
 
 
@@ -105,7 +123,8 @@ def headlines() -> str:
     rows = []
     for what, name, key, target, page in HEADLINES:
         try:
-            value = lookup(read_result(name)["results"], key)
+            results = read_result(name)["results"]
+            value = key(results) if callable(key) else lookup(results, key)
         except FileNotFoundError:
             value = None
         rows.append([what, fmt(value), target, f"[{page.split('#')[0].split('/')[-1]}]({page})"])
