@@ -35,7 +35,6 @@ if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import torch
-from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from mpskills.control import ComputedTorqueController
 from mpskills.learning import CMAES, ENAC, REPS, RWR, PoWER
@@ -44,7 +43,7 @@ from mpskills.policies import DMPPolicy, GaussianSearch
 from mpskills.primitives import DMP
 from mpskills.robots import Robot
 from mpskills.sim import load_ball_in_cup_demo, make_env
-from train.common import (Run, dmp_exploration_std, learner_state, make_parser, positive_float, positive_int,
+from train.common import (Run, dmp_exploration_std, evaluate, learner_state, make_parser, positive_float, positive_int,
                           seed_everything, torch_threads)
 
 # method -> (learner class, its fixed arguments, default batch, the keyword --step sets); without --step the
@@ -105,16 +104,6 @@ def build_parser():
     return parser
 
 
-def evaluate(env, policy, seed: int) -> dict:
-    """Success rate and mean catch reward of the deterministic policy over `env.num_envs` perturbed starts of `seed`."""
-    env.set_seed(seed)
-    with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
-        episodes = env.rollout(env.horizon, policy, break_when_any_done=False)
-    last = episodes["next"][:, -1]
-    return {"success_rate": last["success"].float().mean().item(), "catch": last["catch"].mean().item(),
-            "episodes": episodes}
-
-
 def main(argv=None) -> dict:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -154,7 +143,8 @@ def _main(args) -> dict:
     if run.start == 0:  # label the run in TensorBoard (Text tab) with its method and step setting
         run.logger.writer.add_text("method", f"{args.method} (batch {args.batch}, step {args.step})", 0)
 
-    before = evaluate(eval_env, imitation, args.seed + 1)
+    eval_env.set_seed(args.seed + 1)
+    before = evaluate(eval_env, imitation, "catch")
     latest = before
     for iteration in run.iterations(iterations):
         with torch.no_grad():
@@ -167,7 +157,8 @@ def _main(args) -> dict:
                    "exploration/scale": search.stddev.mean(), "episodes": (iteration + 1) * args.batch,
                    **{f"learner/{k}": v for k, v in stats.items() if k not in ("return_mean", "return_std")}}
         if (iteration + 1) % eval_every == 0 or iteration + 1 == iterations:
-            latest = evaluate(eval_env, deterministic, args.seed + 1)
+            eval_env.set_seed(args.seed + 1)
+            latest = evaluate(eval_env, deterministic, "catch")
             scalars.update({"eval/success_rate": latest["success_rate"], "eval/catch_reward": latest["catch"],
                             "eval/episodes": (iteration + 1) * args.batch})
         run.record(iteration, scalars)

@@ -58,6 +58,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from torchrl.envs.utils import ExplorationType, set_exploration_type
 from tqdm.auto import tqdm
 
 from mpskills.logging import TensorBoardLogger
@@ -65,7 +66,7 @@ from mpskills.policies import steady_state_std
 
 __all__ = [
     "AttributeState", "CHECKPOINT_NAME", "Run", "RunParser", "SUMMARY_NAME", "capture_rng", "claim_logdir",
-    "dmp_exploration_std", "learner_state", "load_checkpoint", "make_parser", "new_run_directory",
+    "dmp_exploration_std", "evaluate", "learner_state", "load_checkpoint", "make_parser", "new_run_directory",
     "positive_float", "positive_int", "print_summary", "restore_rng", "save_checkpoint", "seed_everything",
     "torch_threads",
 ]
@@ -198,6 +199,18 @@ def positive_float(text: str) -> float:
 # ------------------------------------------------------------------------------------------ exploration
 
 dmp_exploration_std = steady_state_std  # the scripts' --sigma-q: joint radians of steady-state shift per weight
+
+
+def evaluate(env, policy, metric: str) -> dict:
+    """The deterministic policy on the env's `num_envs` starts: `success_rate`, the mean final `metric`, `episodes`.
+
+    The task's `"success"` and `metric` observations `[N, 1]` are read at the last step of the episodes.
+    """
+    with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
+        episodes = env.rollout(env.horizon, policy, break_when_any_done=False)
+    last = episodes["next"][:, -1]
+    return {"success_rate": last["success"].float().mean().item(), metric: last[metric].mean().item(),
+            "episodes": episodes}
 
 
 # ----------------------------------------------------------------------------------------------- RNG
