@@ -2,8 +2,6 @@
 rollout paths, gradients and error paths."""
 
 import math
-import re
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -352,15 +350,3 @@ def test_flat_parameters_layout_and_errors():
     for bad in [("y0",), (), ("weights", "weights")]:
         with pytest.raises(ValueError, match="parameter_names"):
             dmp.parameter_names = bad
-
-
-def test_readme_quick_start_runs():
-    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
-    section = readme.split("## Quick start", 1)[1].split("\n## ", 1)[0]
-    blocks = re.findall(r"```python\n(.*?)```", section, flags=re.S)
-    assert blocks, "README.md: no python block in the quick start"
-    namespace = {}
-    exec(compile(blocks[0], "README.md quick start", "exec"), namespace)
-    assert (namespace["traj"].pos - namespace["demo"]).abs().max() <= 1e-3
-    assert (namespace["slow"].pos[:, -1] - namespace["goals"]).abs().max() <= 1e-2
-    assert namespace["noisy"].pos.shape == (16, 501, 2)

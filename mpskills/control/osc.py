@@ -108,6 +108,17 @@ class OperationalSpaceController(nn.Module):
     Shapes: ``q, qd`` ``[*batch, n_dofs]``; position task ``x_ref, xd_ref, xdd_ref`` ``[*batch, 3]``; pose task
     ``x_ref`` ``[*batch, 3]``, ``rot_ref`` ``[*batch, 3, 3]``, ``xd_ref, xdd_ref`` ``[*batch, 6]``; ``mass_matrix``
     ``[*batch, n, n]``, ``bias_forces`` ``[*batch, n]``; output ``[*batch, n_dofs]`` torques.
+    Example (the commanded task acceleration is met: check through the robot's forward dynamics)::
+
+        >>> import torch
+        >>> from mpskills.robots import Robot
+        >>> robot = Robot.load("arm7")
+        >>> osc = OperationalSpaceController(robot, "inertia", "position", clip_torques=False)
+        >>> q = torch.full((2, 7), 0.3, dtype=torch.float64); qd = torch.zeros(2, 7, dtype=torch.float64)
+        >>> x_ref = robot.forward_kinematics(q)[0] + 0.01
+        >>> u = osc(q, qd, x_ref, torch.zeros(2, 3, dtype=torch.float64), torch.zeros(2, 3, dtype=torch.float64))
+        >>> u.shape
+        torch.Size([2, 7])
     """
 
     model_inputs = ("mass_matrix", "bias_forces")

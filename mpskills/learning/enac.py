@@ -28,6 +28,18 @@ class ENAC(Learner):
         lr, kl_bound: the step (see ``Learner``).
         ridge: relative ridge penalty on ``w`` (default 1e-6).
         theta_key, return_key, reward_key: episode keys (see ``Learner``).
+    Example (ask/tell on a quadratic return, at the defaults)::
+
+        >>> import torch
+        >>> from mpskills.policies import GaussianSearch
+        >>> search = GaussianSearch(torch.zeros(2, dtype=torch.float64), 0.1)
+        >>> learner = ENAC(search)
+        >>> g = torch.Generator().manual_seed(0)
+        >>> for _ in range(20):
+        ...     thetas = learner.ask(8, generator=g)
+        ...     stats = learner.tell(thetas, -(thetas - 1.0).square().sum(-1))
+        >>> bool((search.mean - 1.0).abs().max() < 0.2)
+        True
     """
 
     def __init__(self, policy, *, lr: float | None = None, kl_bound: float | None = None, ridge: float = 1e-6, **keys):

@@ -52,6 +52,17 @@ class PoWER(_SearchEM):
         theta_key, return_key, reward_key: episode keys (see ``Learner``).
 
     State (``state_dict``): ``kept_theta`` ``[K, P]``, ``kept_return`` ``[K]`` (best first), ``kept_std`` ``[K, P]``.
+    Example (one rollout per update, Kober & Peters' protocol: the first ask is the mean itself)::
+
+        >>> import torch
+        >>> from mpskills.policies import GaussianSearch
+        >>> search = GaussianSearch(torch.zeros(2, dtype=torch.float64), 0.3)
+        >>> learner, g = PoWER(search), torch.Generator().manual_seed(0)
+        >>> for _ in range(200):
+        ...     theta = learner.ask(1, generator=g)
+        ...     stats = learner.tell(theta, torch.exp(-(theta - 0.5).square().sum(-1)))
+        >>> bool((search.mean - 0.5).abs().max() < 0.15)
+        True
     """
 
     _needs_two_samples = False

@@ -45,6 +45,13 @@ class GaussianSearch(nn.Module):
         learn_std: whether the scale is an ``nn.Parameter`` (default False: a buffer).
 
     Shapes: ``sample(n) -> [n, P]``, ``log_prob([*batch, P]) -> [*batch]``.
+    Example::
+
+        >>> import torch
+        >>> search = GaussianSearch(torch.zeros(3), 0.5)
+        >>> thetas = search.sample(10, generator=torch.Generator().manual_seed(0))
+        >>> thetas.shape, search.log_prob(thetas).shape
+        (torch.Size([10, 3]), torch.Size([10]))
     """
 
     episodic = True

@@ -239,11 +239,12 @@ class _DiscretePrimitive(FlatParameters, nn.Module):
         """
         if self.amplitude_scaling:
             scaled = (span.abs() >= self.min_relative_amplitude * extent) & (span.abs() > self.min_amplitude)
-            if not bool(scaled.all()):
+            moving = extent > self.min_amplitude  # an axis that never moves has no forcing to scale: no warning
+            if not bool((scaled | ~moving).all()):
                 warnings.warn(
-                    f"{int((~scaled).sum())} of {scaled.numel()} demonstrated axes have a span |goal - start| below "
-                    f"{self.min_relative_amplitude} x their range (or {self.min_amplitude}): their forcing is not "
-                    "amplitude-scaled", 
+                    f"{int((~scaled & moving).sum())} of {scaled.numel()} demonstrated axes move but have a span "
+                    f"|goal - start| below {self.min_relative_amplitude} x their range (or {self.min_amplitude}): "
+                    "their forcing is not amplitude-scaled",
                     stacklevel=4)
             self.amplitude_scaled = scaled
         projected = projected / self.amplitude(span)[..., None, :]
@@ -281,6 +282,16 @@ class DMP(_DiscretePrimitive):
     Flat parameters (`FlatParameters`): `parameter_names` from `("weights", "goal")` (default `("weights",)`),
     `theta = (weights row-major [n_dofs * n_basis], goal [n_dofs])`; `unflatten(theta [*batch, P])` gives
     `{"weights": [*batch, n_dofs, n_basis], "goal": [*batch, n_dofs]}` for `rollout`.
+    Example (imitate a reach, then roll it out to two new goals at once)::
+
+        >>> import torch
+        >>> s = torch.linspace(0, 1, 101, dtype=torch.float64)[:, None]
+        >>> demo = 0.5 * (10 * s**3 - 15 * s**4 + 6 * s**5)            # [T, 1], 1 s at dt = 0.01
+        >>> dmp = DMP.from_demonstration(demo, dt=0.01, n_basis=20)
+        >>> bool((dmp.rollout(101, 0.01).pos - demo).abs().max() < 1e-3)
+        True
+        >>> dmp.rollout(101, 0.01, goal=torch.tensor([[0.8], [0.2]], dtype=torch.float64)).pos.shape
+        torch.Size([2, 101, 1])
     """
 
     _parameter_choices = ("weights", "goal")

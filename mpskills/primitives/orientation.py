@@ -71,6 +71,17 @@ class QuaternionDMP(_DiscretePrimitive):
     `goal = exp(r / 2) * goal_origin`, so `get_parameters()` starts at `r = 0`, `set_parameters` round-trips
     for `|r| < pi` and no exploration of `r` ever leaves the unit sphere; `unflatten` gives
     `{"weights": [*batch, 3, n_basis], "goal": [*batch, 4]}`.
+    Example (a rotation about z imitated; every sample is a unit quaternion)::
+
+        >>> import math, torch
+        >>> angle = torch.linspace(0, math.pi / 2, 101, dtype=torch.float64)
+        >>> demo = torch.stack([torch.cos(angle / 2), 0 * angle, 0 * angle, torch.sin(angle / 2)], -1)  # [T, 4]
+        >>> dmp = QuaternionDMP.from_demonstration(demo, dt=0.01, n_basis=30)
+        >>> out = dmp.rollout(101, 0.01)
+        >>> out.quat.shape, out.omega.shape
+        (torch.Size([101, 4]), torch.Size([101, 3]))
+        >>> bool((out.quat.norm(dim=-1) - 1).abs().max() < 1e-9)
+        True
     """
 
     _parameter_choices = ("weights", "goal")

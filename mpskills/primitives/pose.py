@@ -47,6 +47,19 @@ class PoseDMP(FlatParameters, nn.Module):
 
     Submodules: `position` (`DMP`, 3 DoFs) and `orientation` (`QuaternionDMP`); extra keyword arguments
     (`alpha_z`, `beta_z`, `alpha_x`, `amplitude_scaling`, `dtype`, `device`) go to both.
+    Example (position and orientation imitated together, rolled out on one phase)::
+
+        >>> import math, torch
+        >>> s = torch.linspace(0, 1, 101, dtype=torch.float64)[:, None]
+        >>> pos = torch.cat([0.3 * s, 0.1 * s, 0.2 + 0 * s], -1)                 # [T, 3]
+        >>> half = math.pi / 4 * s[:, 0]
+        >>> quat = torch.stack([torch.cos(half), 0 * half, torch.sin(half), 0 * half], -1)  # [T, 4]
+        >>> pose = PoseDMP.from_demonstration(pos, quat, dt=0.01, n_basis=20)
+        >>> out = pose.rollout(101, 0.01)
+        >>> out.pos.shape, out.quat.shape
+        (torch.Size([101, 3]), torch.Size([101, 4]))
+        >>> bool((out.pos - pos).abs().max() < 1e-2)
+        True
     """
 
     _parameter_choices = ("weights", "goal")

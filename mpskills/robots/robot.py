@@ -187,6 +187,13 @@ class Robot:
     Every method takes ``q`` (and ``qd``) of shape ``[*batch, n_dofs]``, any leading shape, and returns
     tensors of q's dtype and device; all are differentiable with respect to ``q`` and ``qd``. Poses and
     Jacobians are in the base (root link) frame, which MuJoCo puts at the world origin.
+    Example (batched kinematics and dynamics of the 7-DoF arm)::
+
+        >>> import torch
+        >>> robot = Robot.load("arm7")
+        >>> q = torch.zeros(4, robot.n_dofs, dtype=torch.float64)
+        >>> robot.jacobian(q).shape, robot.mass_matrix(q).shape
+        (torch.Size([4, 6, 7]), torch.Size([4, 7, 7]))
     """
 
     def __init__(self, urdf_path: str | Path, ee_link: str | None = None, kinematics: str = "native"):

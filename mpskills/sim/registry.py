@@ -38,6 +38,13 @@ def make_env(task: str, robot="planar3", num_envs: int = 1, device=None, **task_
 
     ``task_kwargs`` go to the task's constructor (``horizon``, ``frame_skip``, ``init_noise``, ``seed``,
     the task's own targets and reward weights, ...). The TensorDicts live on ``device``.
+    Example (a batch of 8 via-point simulations of the planar arm, stepped with zero torque)::
+
+        >>> import torch
+        >>> env = make_env("via_point", robot="planar3", num_envs=8)
+        >>> episodes = env.rollout(5, lambda td: td.set("action", torch.zeros(8, 3, dtype=env.dtype)))
+        >>> episodes.batch_size
+        torch.Size([8, 5])
     """
     if task not in _TASKS:
         raise ValueError(f"task must be one of {available_tasks()}, got {task!r}")
