@@ -180,8 +180,8 @@ def test_dmp_exploration_std_refuses_a_zero_scale():
 
     dmp = DMP(2, 3, y0=torch.zeros(2, dtype=F64), goal=torch.ones(2, dtype=F64), tau=1.0, dtype=F64)
     for bad in (0.0, -1.0, float("nan"), float("inf")):
-        with pytest.raises(ValueError, match="sigma_q"):
-            dmp_exploration_std(dmp, bad)
+        with pytest.raises(ValueError, match="scale"):
+            dmp_exploration_std(dmp, bad)  # mpskills.policies.steady_state_std
 
 
 # --------------------------------------------------------------------------------- run directories

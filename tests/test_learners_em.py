@@ -119,3 +119,12 @@ def test_reps_is_scale_and_offset_free_and_deterministic():
         REPS(search, epsilon=0.0)
     episodes = TensorDict({"theta": thetas, "return": returns}, batch_size=[30])
     assert REPS(GaussianSearch(torch.zeros(3, dtype=D64), 1.0), epsilon=10.0).update(episodes)["ess"] == pytest.approx(1.0)
+
+
+def test_power_with_a_pool_of_one_updates_onto_its_best_episode():
+    search = GaussianSearch(torch.zeros(2, dtype=torch.float64), 1.0)
+    learner = PoWER(search, n_best=1, evaluate_mean=False)
+    thetas = torch.tensor([[1.0, 0.0], [0.0, 2.0]], dtype=torch.float64)
+    stats = learner.tell(thetas, torch.tensor([0.5, 0.1], dtype=torch.float64))
+    assert stats["refused"] == 0.0
+    torch.testing.assert_close(search.mean.detach(), thetas[0])  # the pool's only episode has all the weight

@@ -17,6 +17,8 @@ def _ess_weights(returns: torch.Tensor, temperature: float | None, ess_fraction:
     that the weighted covariance stays defined for any ``N >= 2``)."""
     if temperature is None:
         n = returns.shape[-1]
+        if n == 1:  # a single sample carries all the weight at any temperature
+            return torch.ones_like(returns), returns.new_tensor(float("inf"))
         temperature = temperature_for_ess(returns, (1.0 + ess_fraction * (n - 1)) / n)[..., 0]
     temperature = torch.as_tensor(temperature, dtype=returns.dtype, device=returns.device)
     return reward_weights(returns, temperature), temperature
