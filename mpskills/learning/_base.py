@@ -157,10 +157,12 @@ class Learner:
         return EpisodeBatch(batch.inputs, (batch.returns - batch.returns.mean()) / scale, rewards)
 
     # -- the step ------------------------------------------------------------------------------------
-    def _step(self, batch: EpisodeBatch, direction: torch.Tensor) -> dict:
+    def _step(self, batch: EpisodeBatch, direction: torch.Tensor, fisher=None, f_direction=None) -> dict:
         r"""Apply ``theta += alpha d`` with ``alpha = lr`` or ``alpha = sqrt(2 eps / d^T F d)``; returns statistics.
 
-        ``d^T F d`` comes from one Fisher-vector product (one more for the adapted bound's path).
+        ``d^T F d`` comes from one Fisher-vector product (one more for the adapted bound's path); a learner that
+        already has ``F`` as an operator (``fisher``) or ``F d`` (``f_direction``: NaturalPG's CG solution
+        satisfies ``F d ~= g``) passes them and saves those products.
         """
         function = self.function
         if not bool(torch.isfinite(direction).all()):
@@ -168,8 +170,10 @@ class Learner:
         if self.lr is not None:
             alpha = torch.as_tensor(self.lr, dtype=direction.dtype)
         else:
-            fisher = fisher_operator(function, batch.inputs)
-            f_direction = fisher(direction)
+            if fisher is None:
+                fisher = fisher_operator(function, batch.inputs)
+            if f_direction is None:
+                f_direction = fisher(direction)
             natural_norm = direction @ f_direction
             if not bool(natural_norm > 0) or not bool(torch.isfinite(natural_norm)):
                 raise _RefusedUpdate(f"d^T F d = {float(natural_norm):.3g} is not positive and finite")

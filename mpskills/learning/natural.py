@@ -61,7 +61,7 @@ class NaturalPG(Learner):
 
     def natural_gradient(self, episodes) -> tuple[torch.Tensor, torch.Tensor]:
         """``(x ~= (F + lambda I)^-1 g, g)``, both ``[P]``, for a batch of episodes (raw returns), without a step."""
-        x, g, _ = self._solve(self._read(episodes))
+        x, g = self._solve(self._read(episodes))[:2]
         return x, g
 
     def _solve(self, batch: EpisodeBatch):
@@ -76,9 +76,10 @@ class NaturalPG(Learner):
             return fisher(v) + damping * v
 
         natural, cg_stats = conjugate_gradient(operator, g, iterations=self.cg_iterations)
-        return natural, g, {**cg_stats, "damping": float(damping)}
+        return natural, g, {**cg_stats, "damping": float(damping)}, fisher, damping
 
     def _update(self, batch: EpisodeBatch) -> dict[str, float]:
-        natural, g, cg_stats = self._solve(self._standardised(batch))
-        step = self._step(batch, natural)
+        natural, g, cg_stats, fisher, damping = self._solve(self._standardised(batch))
+        # (F + lambda I) x = g by CG, so F x ~= g - lambda x: no further product for d^T F d
+        step = self._step(batch, natural, fisher=fisher, f_direction=g - damping * natural)
         return {"grad_norm": g.norm().item(), "natural_grad_norm": natural.norm().item(), **cg_stats, **step}
