@@ -159,3 +159,29 @@ def test_posture_input_puts_the_null_space_acceleration_in_the_state(setup):
         plain(q, qd, x, v, v, posture=posture)
     with pytest.raises(ValueError, match="posture_input: the task has no null-space term"):
         LearnedOSC(OperationalSpaceController(robot, axes=(0, 2)), path["q"][:3], posture_input=True)
+
+
+def test_damped_labels_make_damped_commands_solve_their_labels():
+    """arm7 near its wrist singularity: for the selectively damped command ``u_d`` of a task ``b``, relabelling the task
+    acceleration ``u_d`` achieves (robot model) gives a label for which the damped law commands ``u_d`` again (to
+    1e-6 relative); with the damping threshold far below the singular values the label is the achieved acceleration."""
+    robot = Robot.load("arm7")
+    g = torch.Generator().manual_seed(0)
+    q = 0.3 * torch.randn(16, 7, generator=g, dtype=DT)
+    q[:, 5] = 1e-3  # q6 ~ 0: the wrist singularity
+    qd = 0.5 * torch.randn(16, 7, generator=g, dtype=DT)
+    for threshold, damped in ((0.1, True), (1e-9, False)):
+        osc = OperationalSpaceController(robot, "inertia", "pose", null_space="posture", q_rest=q[0],
+                                         singular_threshold=threshold)
+        learner = LearnedOSC(osc, q[:2])
+        kin, (M, F) = osc.kinematics(q, qd), osc.dynamics(q, qd)
+        b = 5.0 * torch.randn(16, 6, generator=g, dtype=DT)
+        u0 = osc.null_space_torque(q, qd, M, F)
+        u = osc.optimal_command(q, kin.J, b, M, F, u0)
+        qdd = torch.linalg.solve(M, u + F)
+        xdd = ((kin.J @ qdd.unsqueeze(-1)).squeeze(-1) + kin.dJqd).unsqueeze(1)  # [S, 1, 6]
+        label = learner.damped_labels(q, qd, xdd)[:, 0]
+        again = osc.optimal_command(q, kin.J, label - kin.dJqd, M, F, u0)
+        assert (again - u).norm() <= 1e-6 * u.norm()  # round-off amplified by up to (eps / s)^2
+        relabelled = (label - xdd[:, 0]).norm() / xdd.norm()
+        assert relabelled > 1e-2 if damped else relabelled < 1e-9

@@ -40,7 +40,6 @@ if __package__ in (None, ""):
 import mujoco
 import torch
 from pytorch_kinematics.transforms import matrix_to_quaternion, quaternion_to_matrix
-from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from mpskills.control import ComputedTorqueController, LearnedOSC, MujocoForwardDynamics, OperationalSpaceController
 from mpskills.learning import ENAC, RWR, FiniteDifference, NaturalPG, PoWER, Reinforce
@@ -49,7 +48,7 @@ from mpskills.policies import DMPPolicy, GaussianSearch, TaskSpaceDMPPolicy, rol
 from mpskills.primitives import DMP, PoseDMP, finite_difference
 from mpskills.robots import Robot
 from mpskills.sim import load_swing_demo, make_env
-from train.common import (Run, dmp_exploration_std, learner_state, make_parser, positive_float, positive_int,
+from train.common import (Run, dmp_exploration_std, evaluate, learner_state, make_parser, positive_float, positive_int,
                           seed_everything, torch_threads)
 
 # method -> (learner built from the search distribution and args, its step setting, that setting's default)
@@ -102,6 +101,9 @@ def build_parser():
                         help="learned OSC: local linear models (k-means centres of the swing, default 20)")
     parser.add_argument("--osc-pretrain", type=positive_int, default=10,
                         help="learned OSC: RWR fits around the imitated swing before learning (default 10)")
+    parser.add_argument("--osc-tolerance", type=positive_float, default=0.05,
+                        help="learned OSC: fits take the states of a swing up to where its flange first leaves the "
+                             "reference by more than this, in metres (default 0.05)")
     for setting, text in (("kl_bound", "KL bound of the gradient steps"),
                           ("ess_fraction", "effective sample size over --batch that sets the EM temperature")):
         defaults = ", ".join(f"{method} {value}" for method, (_, name, value) in METHODS.items() if name == setting)
@@ -170,18 +172,34 @@ class Skill:
                                        qdd0=qdd0)
         return self.learned.fit(samples)
 
-    def pretrain(self) -> dict:
-        """RWR fits on states around the imitated swing: joint-demonstration states perturbed by 0.05 rad and 10 %
-        of the velocities' RMS, with the imitation's reference at their step (its feedback included)."""
+    def _fit_around_swing(self, executed=None) -> dict:
+        """One RWR fit on ``--osc-states`` states around the imitated swing, perturbed by 0.05 rad and 10 % of the joint
+        velocities' RMS (at least 10 % of their overall RMS, so that joints at rest move too), with the imitation's
+        reference at their step (its feedback included): states of the joint demonstration, half of them replaced by
+        ``executed`` states ``(q, q', k, reference)`` of swings the controller executed where given (:meth:`_on_swing`),
+        so that every fit covers both the demonstration and the states the controller itself visits."""
         q, qd, _ = self.posture
-        T = min(self.env.horizon, q.shape[0])
-        reference = self.primitive.rollout(self.env.horizon, self.env.dt)
-        qd_scale = 0.1 * qd.square().mean(0).sqrt()
+        T, n = min(self.env.horizon, q.shape[0]), self.args.osc_states
+        k = torch.randint(0, T, (n if executed is None else n - executed[0].shape[0],), generator=self.generator,
+                          device=q.device)
+        states = q[k], qd[k], k, tuple(r[k] for r in self.primitive.rollout(self.env.horizon, self.env.dt))
+        if executed is not None:
+            states = _cat(states, executed)
+        qd_scale = 0.1 * qd.square().mean(0).sqrt().clamp_min(qd.square().mean().sqrt())
+        noise = torch.randn(2, *states[0].shape, generator=self.generator, dtype=q.dtype, device=q.device)
+        return self._fit(states[0] + 0.05 * noise[0], states[1] + qd_scale * noise[1], *states[2:])
+
+    def pretrain(self) -> dict:
+        """``--osc-pretrain`` fits around the imitated swing (:meth:`_fit_around_swing`), the second half of them on
+        the swing the current controller executes too (one deterministic batch)."""
         stats = {}
-        for _ in range(self.args.osc_pretrain):
-            k = torch.randint(0, T, (self.args.osc_states,), generator=self.generator, device=q.device)
-            noise = torch.randn(2, *q[k].shape, generator=self.generator, dtype=q.dtype, device=q.device)
-            stats = self._fit(q[k] + 0.05 * noise[0], qd[k] + qd_scale * noise[1], k, tuple(r[k] for r in reference))
+        for fit in range(self.args.osc_pretrain):
+            executed = None
+            if fit >= self.args.osc_pretrain // 2:
+                policy = self.policy()
+                episodes = evaluate(self.env, policy, "distance")["episodes"]
+                executed = self._on_swing(episodes, policy, self.args.osc_states // 2)
+            stats = self._fit_around_swing(executed)
         return stats
 
     def diagnose(self) -> dict:
@@ -208,20 +226,35 @@ class Skill:
         return out
 
     def improve(self, episodes, policy) -> dict:
-        """One RWR fit of the learned controller on ``--osc-states`` states the batch visited (the paper's
-        improvement during execution); {} for an analytical controller."""
+        """One RWR fit of the learned controller around the swing, half of its states from the batch's episodes while
+        on the swing (the paper's improvement during execution, :meth:`_fit_around_swing`, :meth:`_on_swing`); {} for
+        an analytical controller or a lost batch."""
         if self.learned is None:
             return {}
+        executed = self._on_swing(episodes, policy, self.args.osc_states // 2)
+        return {} if executed is None else self._fit_around_swing(executed)
+
+    def _on_swing(self, episodes, policy, n: int):
+        """``n`` states ``(q, q', k, reference)`` drawn from the steps of ``episodes`` before the flange first leaves its
+        reference by more than ``--osc-tolerance``, a joint first moves faster than twice the demonstration's top
+        speed, or the simulation turns unstable (a lost swing's states lie outside the receptive fields, where a fit
+        only extrapolates); None if there is none."""
         q, qd = episodes["q"], episodes["qd"]  # [B, T, n]
         T = q.shape[1]
-        stable = (episodes["next", "unstable"].squeeze(-1).cumsum(1) == 0).reshape(-1)  # steps before any instability
-        if not stable.any():
-            return {}
-        rows = stable.nonzero().squeeze(-1)
-        pick = rows[torch.randint(0, len(rows), (self.args.osc_states,), generator=self.generator, device=q.device)]
+        on_track = ((episodes["ee_pos"] - episodes["x_ref"]).norm(dim=-1) <= self.args.osc_tolerance) & (
+            qd.abs().amax(-1) <= 2 * self.posture[1].abs().max())  # a swing's joint speeds, not a lost one's
+        on_swing = (on_track & ~episodes["next", "unstable"].squeeze(-1)).long().cumprod(1).bool().reshape(-1)
+        if not on_swing.any():
+            return None
+        rows = on_swing.nonzero().squeeze(-1)
+        pick = rows[torch.randint(0, len(rows), (n,), generator=self.generator, device=q.device)]
         b, k = pick // T, pick % T
-        reference = tuple(r[b, k] for r in policy.episode_reference)
-        return self._fit(q[b, k], qd[b, k], k, reference)
+        return q[b, k], qd[b, k], k, tuple(r[b, k] for r in policy.episode_reference)
+
+
+def _cat(a, b):
+    """Rows of ``a`` then ``b``: tensors, or tuples of tensors element by element."""
+    return tuple(map(_cat, a, b)) if isinstance(a, tuple) else torch.cat([a, b])
 
 
 def _contact_free(model: mujoco.MjModel) -> mujoco.MjModel:
@@ -249,15 +282,6 @@ def tracking_error(skill: Skill, episodes) -> dict:
     return {"position_error_m_before_contact": round(float(pos_error[before].max()), 5),
             "rotation_error_rad_before_contact": round(float(rot_error[before].max()), 5),
             "position_error_m": round(float(pos_error.max()), 5), "rotation_error_rad": round(float(rot_error.max()), 5)}
-
-
-def evaluate(env, policy) -> dict:
-    """Success rate and mean flight distance of the deterministic policy over `env.num_envs` perturbed starts."""
-    with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
-        episodes = env.rollout(env.horizon, policy, break_when_any_done=False)
-    last = episodes["next"][:, -1]
-    return {"success_rate": last["success"].float().mean().item(), "distance": last["distance"].mean().item(),
-            "episodes": episodes}
 
 
 def main(argv=None) -> dict:
@@ -305,7 +329,7 @@ def _main(args) -> dict:
         config.update(sigma_x=args.sigma_x, sigma_r=args.sigma_r, singular_threshold=args.singular_threshold)
     if skill.learned is not None:
         config.update(osc_states=args.osc_states, osc_actions=args.osc_actions, osc_models=args.osc_models,
-                      osc_pretrain=args.osc_pretrain)
+                      osc_pretrain=args.osc_pretrain, osc_tolerance=args.osc_tolerance)
     run = Run(args, "tball", stateful=stateful, config=config,
               generators={"exploration": generator, "starts": env._generator, "osc": osc_generator})
     pretrained = None  # the learned controller's diagnosis after its pre-training (a resumed run skips it)
@@ -316,7 +340,7 @@ def _main(args) -> dict:
             stats, pretrained = skill.pretrain(), skill.diagnose()
             run.logger.writer.add_text("learned_osc", f"pre-trained: {stats}, on the swing: {pretrained}", 0)
 
-    before = evaluate(eval_env, imitation)
+    before = evaluate(eval_env, imitation, "distance")
     eval_env.set_seed(args.seed + 1)  # every evaluation sees the same start perturbations
     imitation_tracking = tracking_error(skill, before["episodes"])
     latest = before
@@ -333,7 +357,7 @@ def _main(args) -> dict:
                    **{f"learner/{k}": v for k, v in stats.items() if k not in ("return_mean", "return_std")},
                    **{f"learned_osc/{k}": v for k, v in osc_stats.items()}}
         if (iteration + 1) % args.eval_every == 0 or iteration + 1 == iterations:
-            latest = evaluate(eval_env, policy)
+            latest = evaluate(eval_env, policy, "distance")
             eval_env.set_seed(args.seed + 1)
             scalars.update({"eval/success_rate": latest["success_rate"], "eval/distance": latest["distance"]})
         run.record(iteration, scalars)

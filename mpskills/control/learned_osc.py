@@ -115,7 +115,10 @@ class LearnedOSC(nn.Module):
     the achieved ``x''`` is ``argmin (u - mu)^T Sigma^-1 (u - mu) + (u - u0)^T N (u - u0) / T`` among the commands
     achieving ``x''``, whose fixed point ``mu = u*`` is the point-wise optimal law
     ``u* = u0 + N^-1/2 (J M^-1 N^-1/2)^+ (b - J M^-1 (u0 + F))`` (``N (u* - u0)`` is orthogonal to the null space of
-    ``J M^-1``). The temperature ``T``
+    ``J M^-1``). Near a singularity the task's selective damping (``singular_threshold``) is learned too: the label
+    is the task acceleration for which the damped law commands the sample's task part (:meth:`damped_labels`), so the
+    fixed point is the damped law the analytical controller executes, not the exact inverse with its ``1 / s`` gains.
+    The temperature ``T``
     adapts per state so that its ``A`` commands keep an effective sample size of ``ess_fraction * A``
     (``mpskills.learning.temperature_for_ess``). ``Sigma_k`` is the reward- and field-weighted covariance of the
     residuals (plus ``min_std^2 I``): the achieved task acceleration explains the task-space part of a command, so
@@ -245,6 +248,37 @@ class LearnedOSC(nn.Module):
         qdd0 = self.task.null_space_acceleration(q, qd, posture) if self.posture_input else None
         return self.task.clip(self.mean(q, qd, xdd_cmd, qdd0))
 
+    def _null_space_torque(self, q: Tensor, qd: Tensor, M: Tensor, F: Tensor, qdd0: Tensor | None) -> Tensor | None:
+        """``u0 = M q''_0 - F - D q'`` of the state's ``qdd0`` (``posture_input``) or the task's own null space."""
+        if qdd0 is None:
+            return self.task.null_space_torque(q, qd, M, F)
+        return (M @ qdd0.unsqueeze(-1)).squeeze(-1) - F - self.task.robot.joint_damping.to(qd) * qd
+
+    def damped_labels(self, q: Tensor, qd: Tensor, xdd: Tensor, qdd0: Tensor | None = None,
+                      model=None) -> Tensor:
+        """The task accelerations for which the task's damped law would command ``u``'s task part (relabelling).
+
+        With ``A = J M^-1 N^-1/2 = U diag(s) V^T`` and ``c = x'' - J' q' - J M^-1 (u0 + F)`` of an achieved ``x''``,
+        the selectively damped law (``OperationalSpaceController``, ``singular_threshold``, ``lambda(s)``) maps a
+        commanded ``c'`` to ``N^-1/2 V diag(s / (s^2 + lambda^2)) U^T c'``; it commands the sample's task part for
+        ``c' = c + U diag(lambda^2 / s^2) U^T c``. Regressing ``u`` on ``x'' + (c' - c)`` makes the fixed point of the
+        reward-weighted fit the damped law instead of the exact inverse, whose gains near a singularity grow as
+        ``1 / s``. Unchanged (``lambda = 0``) away from singularities.
+        Shapes: ``q, qd`` ``[S, n]``, ``xdd`` ``[S, A, k]`` -> ``[S, A, k]``.
+        """
+        M, F = self.task.dynamics(q, qd, *(model or ()))
+        u0 = self._null_space_torque(q, qd, M, F, qdd0)
+        kin = self.task.kinematics(q, qd)
+        Minv_JT = torch.cholesky_solve(kin.J.mT, torch.linalg.cholesky(M))  # M^-1 J^T [S, n, k]
+        A = Minv_JT.mT @ self.task.inverse_metric_root(q, M)
+        U, s, _ = torch.linalg.svd(A, full_matrices=False)
+        eps = self.task.singular_threshold * s.amax(-1, keepdim=True)
+        # lambda^2 / s^2 (s = 0: no task part to relabel, the bound only keeps it finite)
+        ratio = (eps.square() - s.square()).clamp_min(0.0) / s.square().clamp_min(1e-6 * eps.square())
+        drive = F if u0 is None else u0 + F
+        c = xdd - (kin.dJqd + (Minv_JT.mT @ drive.unsqueeze(-1)).squeeze(-1)).unsqueeze(1)  # [S, A, k]
+        return xdd + ((ratio.unsqueeze(1) * (c @ U)) @ U.mT)
+
     def cost(self, q: Tensor, qd: Tensor, u: Tensor, qdd0: Tensor | None = None, model=None) -> Tensor:
         """Effort cost ``(u - u0)^T N (u - u0)`` of the analytical controller's metric and null-space torque.
 
@@ -254,10 +288,7 @@ class LearnedOSC(nn.Module):
         """
         self._check_qdd0(qdd0)
         M, F = self.task.dynamics(q, qd, *(model or ()))
-        if qdd0 is None:
-            u0 = self.task.null_space_torque(q, qd, M, F)
-        else:
-            u0 = (M @ qdd0.unsqueeze(-1)).squeeze(-1) - F - self.task.robot.joint_damping.to(qd) * qd
+        u0 = self._null_space_torque(q, qd, M, F, qdd0)
         deviation = u if u0 is None else u - u0.unsqueeze(-2)
         expand = (*u.shape[:-1], q.shape[-1])
         return self.task.metric_norm(q.unsqueeze(-2).expand(expand), M.unsqueeze(-3).expand(*expand, q.shape[-1]),
@@ -265,10 +296,10 @@ class LearnedOSC(nn.Module):
 
     def collect(self, q: Tensor, qd: Tensor, xdd_cmd: Tensor, dynamics: MujocoForwardDynamics, n_actions: int,
                 generator: torch.Generator | None = None, qdd0: Tensor | None = None) -> Samples:
-        """Sample ``A`` commands per state around ``mu(q, q', x''_cmd[, q''_0])``, simulate one step, relabel and cost
-        them (the cost with the scene's model, ``dynamics.mass_matrix_and_bias_forces``); states with a non-finite
-        command, acceleration or cost, or an exploration covariance that is not numerically positive definite, are
-        left out.
+        """Sample ``A`` commands per state around ``mu(q, q', x''_cmd[, q''_0])``, simulate one step, relabel
+        (:meth:`damped_labels`) and cost them (both with the scene's model, ``dynamics.mass_matrix_and_bias_forces``);
+        states with a non-finite command, acceleration or cost, or an exploration covariance that is not numerically
+        positive definite, are left out.
 
         Shapes: ``q, qd`` ``[S, n]``, ``xdd_cmd`` ``[S, k]``, ``qdd0`` ``[S, n]`` -> :class:`Samples`.
         """
@@ -281,7 +312,9 @@ class LearnedOSC(nn.Module):
         qdd = dynamics(q_all, qd_all, u.reshape(-1, n)).reshape(S, n_actions, n)
         kin = self.task.kinematics(q, qd)
         xdd = (kin.J.unsqueeze(1) @ qdd.unsqueeze(-1)).squeeze(-1) + kin.dJqd.unsqueeze(1)
-        cost = self.cost(q, qd, u, qdd0, dynamics.mass_matrix_and_bias_forces(q, qd))
+        model = dynamics.mass_matrix_and_bias_forces(q, qd)
+        cost = self.cost(q, qd, u, qdd0, model)
+        xdd = self.damped_labels(q, qd, xdd, qdd0, model)
         # a state whose commands overflow (a model extrapolated far from its data) teaches nothing: dropped
         keep = (torch.isfinite(cost).all(-1) & torch.isfinite(xdd).flatten(1).all(-1) & torch.isfinite(u).flatten(1).all(-1)
                 & (failed == 0))
