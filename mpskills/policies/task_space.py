@@ -14,7 +14,7 @@ from .dmp_policy import _SkillPolicy
 def _task_of(controller):
     """The analytical controller that defines ``controller``'s task: itself, or a ``LearnedOSC``'s ``task``.
 
-    (By duck typing: ``mpskills.control`` imports ``mpskills.learning``, which imports this package.)
+    (By duck typing, so that the policies need not import `mpskills.control`.)
     """
     task = controller.task if isinstance(getattr(controller, "task", None), nn.Module) else controller
     if not (hasattr(task, "kinematics") and getattr(task, "task", None) in ("position", "pose")):
