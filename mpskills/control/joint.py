@@ -78,6 +78,17 @@ class ComputedTorqueController(_JointController):
     model: a tool on the flange (the T-ball bat) is then part of the model.
 
     Shapes: ``q, qd, q_ref, qd_ref, qdd_ref [*batch, n_dofs]`` -> ``u [*batch, n_dofs]``.
+    Example (the command realises the desired joint acceleration on the robot's own model)::
+
+        >>> import torch
+        >>> from mpskills.robots import Robot
+        >>> robot = Robot.load("planar3")
+        >>> controller = ComputedTorqueController(robot, kp=400.0, kd=40.0)
+        >>> q, qd = torch.full((2, 3), 0.2, dtype=torch.float64), torch.zeros(2, 3, dtype=torch.float64)
+        >>> qdd_ref = torch.ones(2, 3, dtype=torch.float64)
+        >>> u = controller(q, qd, q, qd, qdd_ref)
+        >>> torch.allclose(robot.forward_dynamics(q, qd, u), qdd_ref)
+        True
     """
 
     model_inputs = ("mass_matrix", "bias_forces")

@@ -25,6 +25,17 @@ class FiniteDifference(Learner):
         lr, kl_bound: the step (see ``Learner``).
         ridge: relative ridge penalty on ``g`` (default 1e-6, as ``ENAC``: solvable at any ``B``; 0 needs ``B >= P + 1``).
         theta_key, return_key, reward_key: episode keys (see ``Learner``).
+    Example (ask/tell on a quadratic return, at the defaults)::
+
+        >>> import torch
+        >>> from mpskills.policies import GaussianSearch
+        >>> search = GaussianSearch(torch.zeros(2, dtype=torch.float64), 0.1)
+        >>> learner, g = FiniteDifference(search), torch.Generator().manual_seed(0)
+        >>> for _ in range(30):
+        ...     thetas = learner.ask(10, generator=g)
+        ...     stats = learner.tell(thetas, -(thetas - 1.0).square().sum(-1))
+        >>> bool((search.mean - 1.0).abs().max() < 0.2)
+        True
     """
 
     def __init__(self, search, *, lr: float | None = None, kl_bound: float | None = None, ridge: float = 1e-6, **keys):

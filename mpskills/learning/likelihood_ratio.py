@@ -69,6 +69,17 @@ class Reinforce(_LikelihoodRatio):
         lr, kl_bound: the step (see ``Learner``).
         baseline: ``"optimal"`` (per component), ``"mean"`` (``b = mean R``) or ``"none"``.
         theta_key, return_key, reward_key: episode keys (see ``Learner``).
+    Example (ask/tell on a quadratic return, at the defaults)::
+
+        >>> import torch
+        >>> from mpskills.policies import GaussianSearch
+        >>> search = GaussianSearch(torch.zeros(2, dtype=torch.float64), 0.1)
+        >>> learner, g = Reinforce(search), torch.Generator().manual_seed(0)
+        >>> for _ in range(30):
+        ...     thetas = learner.ask(10, generator=g)
+        ...     stats = learner.tell(thetas, -(thetas - 1.0).square().sum(-1))
+        >>> bool((search.mean - 1.0).abs().max() < 0.2)
+        True
     """
 
     def _gradient(self, batch: EpisodeBatch) -> torch.Tensor:

@@ -33,6 +33,17 @@ class NaturalPG(Learner):
         fisher_fraction: fraction of the (step-based) episodes, every ``1/fraction``-th one, on which the
             Fisher-vector products are evaluated (Schulman et al. 2015 use 0.1); the gradient uses all.
         theta_key, return_key, reward_key: episode keys (see ``Learner``).
+    Example (ask/tell on a quadratic return, at the defaults)::
+
+        >>> import torch
+        >>> from mpskills.policies import GaussianSearch
+        >>> search = GaussianSearch(torch.zeros(2, dtype=torch.float64), 0.1)
+        >>> learner, g = NaturalPG(search), torch.Generator().manual_seed(0)
+        >>> for _ in range(30):
+        ...     thetas = learner.ask(10, generator=g)
+        ...     stats = learner.tell(thetas, -(thetas - 1.0).square().sum(-1))
+        >>> bool((search.mean - 1.0).abs().max() < 0.2)
+        True
     """
 
     def __init__(

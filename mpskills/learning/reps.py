@@ -33,6 +33,17 @@ class REPS(_WeightedFit):
         epsilon: the KL bound.
         update_covariance, unbiased, variance_bounds, min_std, max_std: as ``RWR``.
         theta_key, return_key, reward_key: episode keys (see ``Learner``).
+    Example (ask/tell on a quadratic return, at the defaults)::
+
+        >>> import torch
+        >>> from mpskills.policies import GaussianSearch
+        >>> search = GaussianSearch(torch.zeros(2, dtype=torch.float64), 0.3)
+        >>> learner, g = REPS(search), torch.Generator().manual_seed(0)
+        >>> for _ in range(30):
+        ...     thetas = learner.ask(10, generator=g)
+        ...     stats = learner.tell(thetas, -(thetas - 1.0).square().sum(-1))
+        >>> bool((search.mean - 1.0).abs().max() < 0.2)
+        True
     """
 
     def __init__(self, search, *, epsilon: float = 1.0, **fit):

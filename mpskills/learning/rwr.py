@@ -89,6 +89,17 @@ class RWR(_WeightedFit):
         variance_bounds: ``(lo, hi)``: each variance kept in ``[lo, hi]`` times its initial value; default (0.1, 10).
         min_std, max_std: absolute bounds on the standard deviations after the update; default 0 and inf.
         theta_key, return_key, reward_key: episode keys (see ``Learner``).
+    Example (ask/tell on a quadratic return, at the defaults)::
+
+        >>> import torch
+        >>> from mpskills.policies import GaussianSearch
+        >>> search = GaussianSearch(torch.zeros(2, dtype=torch.float64), 0.3)
+        >>> learner, g = RWR(search), torch.Generator().manual_seed(0)
+        >>> for _ in range(30):
+        ...     thetas = learner.ask(10, generator=g)
+        ...     stats = learner.tell(thetas, -(thetas - 1.0).square().sum(-1))
+        >>> bool((search.mean - 1.0).abs().max() < 0.2)
+        True
     """
 
     def __init__(self, search, *, temperature: float | None = None, ess_fraction: float = 0.1, **fit):
