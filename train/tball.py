@@ -101,6 +101,9 @@ def build_parser():
                         help="learned OSC: local linear models (k-means centres of the swing, default 20)")
     parser.add_argument("--osc-pretrain", type=positive_int, default=10,
                         help="learned OSC: RWR fits around the imitated swing before learning (default 10)")
+    parser.add_argument("--osc-overlap", type=positive_float, default=3.0,
+                        help="learned OSC: receptive-field width over the spacing of their centres (default 3: the "
+                             "executed swing's joints leave the demonstration's by up to 0.25 rad)")
     parser.add_argument("--osc-tolerance", type=positive_float, default=0.05,
                         help="learned OSC: fits take the states of a swing up to where its flange first leaves the "
                              "reference by more than this, in metres (default 0.05)")
@@ -140,7 +143,7 @@ class Skill:
             self.controller = self.osc
             if args.controller == "learned":
                 self.learned = LearnedOSC.from_states(self.osc, q, args.osc_models, generator=generator,
-                                                      posture_input=True)
+                                                      posture_input=True, overlap=args.osc_overlap)
                 self.dynamics = MujocoForwardDynamics(robot, _contact_free(env.model))
                 self.controller = self.learned
         self.generator = generator
@@ -329,7 +332,8 @@ def _main(args) -> dict:
         config.update(sigma_x=args.sigma_x, sigma_r=args.sigma_r, singular_threshold=args.singular_threshold)
     if skill.learned is not None:
         config.update(osc_states=args.osc_states, osc_actions=args.osc_actions, osc_models=args.osc_models,
-                      osc_pretrain=args.osc_pretrain, osc_tolerance=args.osc_tolerance)
+                      osc_pretrain=args.osc_pretrain, osc_overlap=args.osc_overlap,
+                      osc_tolerance=args.osc_tolerance)
     run = Run(args, "tball", stateful=stateful, config=config,
               generators={"exploration": generator, "starts": env._generator, "osc": osc_generator})
     pretrained = None  # the learned controller's diagnosis after its pre-training (a resumed run skips it)
