@@ -176,11 +176,12 @@ class Skill:
         return self.learned.fit(samples)
 
     def _fit_around_swing(self, executed=None) -> dict:
-        """One RWR fit on ``--osc-states`` states around the imitated swing, perturbed by 0.05 rad and 10 % of the joint
-        velocities' RMS (at least 10 % of their overall RMS, so that joints at rest move too), with the imitation's
-        reference at their step (its feedback included): states of the joint demonstration, half of them replaced by
-        ``executed`` states ``(q, q', k, reference)`` of swings the controller executed where given (:meth:`_on_swing`),
-        so that every fit covers both the demonstration and the states the controller itself visits."""
+        """One RWR fit on ``--osc-states`` states around the imitated swing, perturbed by 0.05 rad and 30 % of the joint
+        velocities' RMS (at least 30 % of their overall RMS, so that joints at rest move too: the ball's contact kicks
+        the wrist by ~3 rad/s; 10 % and 60 % gave 0 / 96 % and 100 / 0 % on seeds 100 / 101, 30 % 56 / 74 %), with the
+        imitation's reference at their step (its feedback included): states of the joint demonstration, half of them
+        replaced by ``executed`` states ``(q, q', k, reference)`` of swings the controller executed where given
+        (:meth:`_on_swing`), so that every fit covers both the demonstration and the states the controller visits."""
         q, qd, _ = self.posture
         T, n = min(self.env.horizon, q.shape[0]), self.args.osc_states
         k = torch.randint(0, T, (n if executed is None else n - executed[0].shape[0],), generator=self.generator,
@@ -188,7 +189,7 @@ class Skill:
         states = q[k], qd[k], k, tuple(r[k] for r in self.primitive.rollout(self.env.horizon, self.env.dt))
         if executed is not None:
             states = _cat(states, executed)
-        qd_scale = 0.1 * qd.square().mean(0).sqrt().clamp_min(qd.square().mean().sqrt())
+        qd_scale = 0.3 * qd.square().mean(0).sqrt().clamp_min(qd.square().mean().sqrt())
         noise = torch.randn(2, *states[0].shape, generator=self.generator, dtype=q.dtype, device=q.device)
         return self._fit(states[0] + 0.05 * noise[0], states[1] + qd_scale * noise[1], *states[2:])
 
