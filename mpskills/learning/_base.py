@@ -20,7 +20,7 @@ from .functional import PolicyFunction
 KL_PER_PARAMETER = 1.0
 _KL_RANGE = (1e-6, 2.0)
 #: Evolution path of the adapted KL bound: memory ``1 / c`` updates, gain of ``log eps`` per unit of ``|p|^2 - 1``.
-_PATH_RATE, _PATH_GAIN = 0.3, 0.25
+_PATH_RATE, _PATH_GAIN = 0.3, 0.5
 
 #: Returns whose spread is below this many machine epsilons of their magnitude carry no signal (round-off).
 _ROUND_OFF = 64
@@ -58,13 +58,16 @@ class Learner:
     are unrelated; ``log eps <- log eps + k (|p|_F^2 - 1)`` grows the step while the directions agree (far from an
     optimum), shrinks it when they alternate (a step across the optimum or along a narrow valley) and leaves it
     where it is on noise. It starts at ``eps = P`` (``KL_PER_PARAMETER``: the mean moves ``sqrt(2)`` std along each
-    of the ``P`` parameters) and stays in ``[1e-6, 2] P``; ``c = 0.3``, ``k = 0.25``. Everything in it is invariant
+    of the ``P`` parameters) and stays in ``[1e-6, 2] P``; ``c = 0.3``, ``k = 0.5``. Everything in it is invariant
     to the scale and offset of the returns and to the parameter scale (the Fisher whitens it). The state
     (``p``, ``eps``) is in ``state_dict()``. Chosen on ``testing.default_problems`` (parameter scales 1e-2..1e3,
     return scales 1e-3..1e3, ill-conditioning, Rosenbrock, DMP tasks) against the best fixed bound of a grid
-    searched on other seeds: eNAC reached 0.91-1.0 of that improvement (starting at ``P / 8``: 0.63-1.0; with
-    ``k = 0.1``: 0.93-0.99 but 0.91 on Rosenbrock; a stateless rule scaling ``eps`` with the regression's adjusted
-    ``R^2`` failed where ``B = 2P`` is small, its ``R^2`` too noisy).
+    searched on other seeds: eNAC reached 0.86-1.0 of that improvement (FD, REINFORCE, NaturalPG 0.86-1.1). With
+    ``k = 0.25`` those problems gave 0.91-1.0, but on the T-ball of ``train/tball.py`` (``P = 56``, 50 episodes per
+    update, an arm task none of them resembles) the bound then stayed at 25-50 for ten updates and the swing hit
+    on 4 % of the starts where a fixed bound of 4 gives 98 %; ``k = 0.5`` shrinks it within a few updates (98 %).
+    Starting at ``P / 8`` instead gave 0.63-1.0 on the problems; a stateless rule scaling ``eps`` with the
+    regression's adjusted ``R^2`` failed where ``B = 2P`` is small, its ``R^2`` too noisy.
 
     Refusals: an update is refused (parameters unchanged, one ``RuntimeWarning``, ``refused = 1`` in the
     statistics and the reason in ``last_refusal``) when the returns or rewards are not finite, their
