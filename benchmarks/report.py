@@ -299,15 +299,15 @@ def _per_seed(res: dict, key: str, form: str) -> str:
 @register("tball")
 def tball_table() -> str:
     """T-ball success of the deterministic policy before and after learning, per setting, seeds side by side."""
-    rows = []
-    for name, res in _tball_runs().items():
+    runs, rows = _tball_runs(), []
+    for name, res in runs.items():
         flights = " / ".join(f"{run['imitation_distance']:.2f} -> {run['distance']:.2f}" for run in res["runs"])
         rows.append([*_tball_setting(res), ", ".join(map(str, res["seeds"])),
                      _per_seed(res, "imitation_success_rate", "{:.0%}"), _per_seed(res, "success_rate", "{:.0%}"),
                      flights, _per_seed(res, "wall_s", "{:.0f}"), f"`{name}.json`"])
     header = ["space", "executor", "model", "seeds", "imitation success", "success after learning",
               "mean flight (m), imitation -> after", "wall (s)", "result file"]
-    return table(header, rows) + "\n" + provenance(*_tball_runs())
+    return table(header, rows) + "\n" + provenance(*runs)
 
 
 @register("tball_joint_tracking")

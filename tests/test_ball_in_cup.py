@@ -11,14 +11,8 @@ from torchrl.envs.utils import check_env_specs
 from mpskills.control import ComputedTorqueController
 from mpskills.policies import DMPPolicy
 from mpskills.primitives import DMP
-from mpskills.robots import Robot
 from mpskills.sim import BallInCupTask, build_ball_in_cup_model, load_ball_in_cup_demo, make_env, rim_crossing
 from train.common import torch_threads
-
-
-@pytest.fixture(scope="module")
-def arm7():
-    return Robot.load("arm7")
 
 
 @pytest.fixture(scope="module")
@@ -49,13 +43,13 @@ def test_string_is_slack_or_taut_never_stretched_under_wild_swings(arm7, control
     """The imitated swing under large exploration (0.1 rad per basis function) from wide starts: no instability,
     the ball never farther than 40 cm + 2.5 mm from the anchor, and closer at times (slack)."""
     from mpskills.policies import GaussianSearch
-    from train.common import dmp_exploration_std
+    from mpskills.policies import steady_state_std
 
     env = make_env("ball_in_cup", robot=arm7, num_envs=12, seed=0, angle_noise=0.3, rate_noise=3.0,
                    dynamics_observations=True)
     imitation = _imitation(env, controller)
     dmp = imitation.dmp
-    search = GaussianSearch(imitation.mean_theta(), dmp_exploration_std(dmp, 0.1))
+    search = GaussianSearch(imitation.mean_theta(), steady_state_std(dmp, 0.1))
     policy = DMPPolicy(dmp, controller, env.dt, env.horizon, search=search, dynamics="sim",
                        generator=torch.Generator().manual_seed(0))
     anchor, ball = env.model.site("cup/anchor").id, env.model.site("ball").id

@@ -7,7 +7,6 @@ correct result against an independent reference. docs/failure-modes.md lists the
 import json
 import os
 import re
-import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -18,10 +17,11 @@ import pytest
 import torch
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
+from mpskills.policies import steady_state_std
 from mpskills.robots import URDF_DIR, Robot
 from mpskills.sim import make_env, register_task
 from mpskills.sim.tasks import ViaPointTask
-from train.common import (Run, dmp_exploration_std, load_checkpoint, make_parser, new_run_directory,
+from train.common import (Run, load_checkpoint, make_parser, new_run_directory,
                           save_checkpoint)
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -175,13 +175,13 @@ def test_primitives_cli_checks_the_budget_against_the_batch(capsys):
     assert primitives.build_parser().parse_args(["--episodes", "40", "--batch", "20"]).episodes == 40
 
 
-def test_dmp_exploration_std_refuses_a_zero_scale():
+def test_steady_state_std_refuses_a_zero_scale():
     from mpskills.primitives import DMP
 
     dmp = DMP(2, 3, y0=torch.zeros(2, dtype=F64), goal=torch.ones(2, dtype=F64), tau=1.0, dtype=F64)
     for bad in (0.0, -1.0, float("nan"), float("inf")):
         with pytest.raises(ValueError, match="scale"):
-            dmp_exploration_std(dmp, bad)  # mpskills.policies.steady_state_std
+            steady_state_std(dmp, bad)
 
 
 # --------------------------------------------------------------------------------- run directories

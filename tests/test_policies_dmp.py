@@ -11,18 +11,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from mpskills.control import ComputedTorqueController, PDGravityController
 from mpskills.policies import DMPPolicy, GaussianSearch
 from mpskills.primitives import DMP
-from mpskills.robots import Robot
 from mpskills.sim import ViaPointTask
-
-
-@pytest.fixture(scope="module")
-def arm7():
-    return Robot.load("arm7")
-
-
-@pytest.fixture(scope="module")
-def planar3():
-    return Robot.load("planar3")
 
 
 def _mujoco_state(robot, q, qd, qacc=None):

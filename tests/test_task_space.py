@@ -12,21 +12,10 @@ from mpskills.learning import ENAC
 from mpskills.policies import DMPPolicy, GaussianSearch, TaskSpaceDMPPolicy
 from mpskills.policies.dmp_policy import _SkillExecution
 from mpskills.primitives import DMP, PoseDMP
-from mpskills.robots import Robot
 from mpskills.sim import ViaPointTask
 from train.common import torch_threads
 
 DT = torch.float64
-
-
-@pytest.fixture(scope="module")
-def arm7():
-    return Robot.load("arm7")
-
-
-@pytest.fixture(scope="module")
-def planar3():
-    return Robot.load("planar3")
 
 
 @pytest.fixture(autouse=True)

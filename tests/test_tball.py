@@ -9,14 +9,8 @@ import pytest
 import torch
 from torchrl.envs.utils import check_env_specs
 
-from mpskills.robots import Robot
 from mpskills.sim import TBallTask, build_tball_model, landing_point, load_swing_demo, make_env
 from train.common import torch_threads
-
-
-@pytest.fixture(scope="module")
-def arm7():
-    return Robot.load("arm7")
 
 
 @pytest.fixture(scope="module")

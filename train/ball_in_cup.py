@@ -39,11 +39,11 @@ import torch
 from mpskills.control import ComputedTorqueController
 from mpskills.learning import CMAES, ENAC, REPS, RWR, PoWER
 from mpskills.logging import render_frames
-from mpskills.policies import DMPPolicy, GaussianSearch
+from mpskills.policies import DMPPolicy, GaussianSearch, steady_state_std
 from mpskills.primitives import DMP
 from mpskills.robots import Robot
 from mpskills.sim import load_ball_in_cup_demo, make_env
-from train.common import (Run, dmp_exploration_std, evaluate, learner_state, make_parser, positive_float, positive_int,
+from train.common import (Run, evaluate, learner_state, make_parser, positive_float, positive_int,
                           seed_everything, torch_threads)
 
 # method -> (learner class, its fixed arguments, default batch, the keyword --step sets); without --step the
@@ -129,7 +129,7 @@ def _main(args) -> dict:
     generator = torch.Generator(device=device).manual_seed(args.seed)
     imitation = DMPPolicy(dmp, controller, env.dt, env.horizon, dynamics="sim")
     scale = args.step if args.method == "cmaes" and args.step is not None else 1.0
-    search = GaussianSearch(imitation.mean_theta(), scale * dmp_exploration_std(dmp, args.sigma_q))
+    search = GaussianSearch(imitation.mean_theta(), scale * steady_state_std(dmp, args.sigma_q))
     learner = make_learner(args.method, search, args)
     policy = DMPPolicy(dmp, controller, env.dt, env.horizon, search=_Asked(learner, search), generator=generator,
                        dynamics="sim")

@@ -62,11 +62,10 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from tqdm.auto import tqdm
 
 from mpskills.logging import TensorBoardLogger
-from mpskills.policies import steady_state_std
 
 __all__ = [
     "AttributeState", "CHECKPOINT_NAME", "Run", "RunParser", "SUMMARY_NAME", "capture_rng", "claim_logdir",
-    "dmp_exploration_std", "evaluate", "learner_state", "load_checkpoint", "make_parser", "new_run_directory",
+    "evaluate", "learner_state", "load_checkpoint", "make_parser", "new_run_directory",
     "positive_float", "positive_int", "print_summary", "restore_rng", "save_checkpoint", "seed_everything",
     "torch_threads",
 ]
@@ -198,7 +197,6 @@ def positive_float(text: str) -> float:
 
 # ------------------------------------------------------------------------------------------ exploration
 
-dmp_exploration_std = steady_state_std  # the scripts' --sigma-q: joint radians of steady-state shift per weight
 
 
 def evaluate(env, policy, metric: str) -> dict:

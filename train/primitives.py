@@ -34,11 +34,11 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from mpskills.control import ComputedTorqueController
 from mpskills.learning import ENAC, GPOMDP, RWR, FiniteDifference, NaturalPG, PoWER, Reinforce
 from mpskills.logging import TensorBoardLogger
-from mpskills.policies import DMPPolicy, GaussianSearch
+from mpskills.policies import DMPPolicy, GaussianSearch, steady_state_std
 from mpskills.primitives import DMP
 from mpskills.robots import Robot
 from mpskills.sim import make_env
-from train.common import (CHECKPOINT_NAME, Run, claim_logdir, dmp_exploration_std, learner_state, make_parser,
+from train.common import (CHECKPOINT_NAME, Run, claim_logdir, learner_state, make_parser,
                           positive_float, positive_int, print_summary, seed_everything, torch_threads)
 
 METHODS = {
@@ -99,7 +99,7 @@ def train_method(method: str, args, robot) -> dict:
     dmp = initial_dmp(env, args.n_basis)
     generator = torch.Generator().manual_seed(args.seed)
     mean = DMPPolicy(dmp, controller, env.dt, env.horizon).mean_theta()
-    search = GaussianSearch(mean, dmp_exploration_std(dmp, args.sigma_q), learn_std=False)
+    search = GaussianSearch(mean, steady_state_std(dmp, args.sigma_q), learn_std=False)
     policy = DMPPolicy(dmp, controller, env.dt, env.horizon, search=search, generator=generator)
     learner = METHODS[method](search, args.kl_bound)
     stateful = {"search": search, **learner_state(learner)}

@@ -44,11 +44,11 @@ from pytorch_kinematics.transforms import matrix_to_quaternion, quaternion_to_ma
 from mpskills.control import ComputedTorqueController, LearnedOSC, MujocoForwardDynamics, OperationalSpaceController
 from mpskills.learning import ENAC, RWR, FiniteDifference, NaturalPG, PoWER, Reinforce
 from mpskills.logging import render_frames
-from mpskills.policies import DMPPolicy, GaussianSearch, TaskSpaceDMPPolicy, rollout_sensitivity_std
+from mpskills.policies import DMPPolicy, GaussianSearch, TaskSpaceDMPPolicy, rollout_sensitivity_std, steady_state_std
 from mpskills.primitives import DMP, PoseDMP, finite_difference
 from mpskills.robots import Robot
 from mpskills.sim import load_swing_demo, make_env
-from train.common import (Run, dmp_exploration_std, evaluate, learner_state, make_parser, positive_float, positive_int,
+from train.common import (Run, evaluate, learner_state, make_parser, positive_float, positive_int,
                           seed_everything, torch_threads)
 
 # method -> (learner built from the search distribution and args, its step setting, that setting's default)
@@ -131,7 +131,7 @@ class Skill:
         if args.space == "joint":
             self.primitive = DMP.from_demonstration(q, dt, n_basis=n_basis)
             self.controller = ComputedTorqueController(robot, kp=400.0, kd=40.0).to(args.device)
-            self.std = dmp_exploration_std(self.primitive, args.sigma_q)
+            self.std = steady_state_std(self.primitive, args.sigma_q)
             self.posture = None
         else:
             self.primitive = PoseDMP.from_demonstration(*_flange_pose(robot, q), dt, n_basis=n_basis)

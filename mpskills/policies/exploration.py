@@ -5,6 +5,12 @@ from __future__ import annotations
 import torch
 
 
+def _check_positive(name: str, value) -> None:
+    """ValueError naming ``name`` unless ``value`` is a positive finite number."""
+    if isinstance(value, bool) or not (isinstance(value, (int, float)) and 0 < value < float("inf")):
+        raise ValueError(f"{name}: expected a positive finite number, got {value!r}")
+
+
 def rollout_sensitivity_std(primitive, n_steps: int, dt: float, scale: float, rotation_scale: float | None = None
                             ) -> torch.Tensor:
     r"""Std ``[P]`` of a search over ``primitive``'s flat parameters such that each moves its rollout by ``~scale``.
@@ -20,13 +26,11 @@ def rollout_sensitivity_std(primitive, n_steps: int, dt: float, scale: float, ro
 
     Shapes: returns ``[P]`` with the primitive's dtype/device.
     """
-    for name, value in (("n_steps", n_steps), ("dt", dt), ("scale", scale),
-                        ("rotation_scale", scale if rotation_scale is None else rotation_scale)):
-        if not (isinstance(value, (int, float)) and 0 < value < float("inf")) or isinstance(value, bool):
-            raise ValueError(f"{name}: expected a positive finite number, got {value!r}")
-    if not isinstance(n_steps, int):
-        raise ValueError(f"n_steps: expected a positive int, got {n_steps!r}")
     rotation_scale = scale if rotation_scale is None else rotation_scale
+    for name, value in (("dt", dt), ("scale", scale), ("rotation_scale", rotation_scale)):
+        _check_positive(name, value)
+    if not isinstance(n_steps, int) or isinstance(n_steps, bool) or n_steps < 1:
+        raise ValueError(f"n_steps: expected a positive int, got {n_steps!r}")
     theta = primitive.get_parameters()
     if theta.ndim != 1:
         raise ValueError(f"primitive: expected one primitive (parameters [P]), got parameters {tuple(theta.shape)}")
@@ -54,7 +58,6 @@ def steady_state_std(dmp, scale: float) -> torch.Tensor:
 
     Shapes: returns ``[n_dofs * n_basis]`` with the DMP's dtype/device.
     """
-    if not (isinstance(scale, (int, float)) and 0 < scale < float("inf")) or isinstance(scale, bool):
-        raise ValueError(f"scale: expected a positive finite number (the DMP's units), got {scale!r}")
+    _check_positive("scale", scale)
     per_dof = scale * dmp.alpha_z * dmp.beta_z / dmp.amplitude(dmp.goal - dmp.y0).detach().abs()
     return per_dof[:, None].expand(dmp.n_dofs, dmp.n_basis).reshape(-1)
