@@ -146,7 +146,7 @@ class BallInCupTask(BatchedMujocoEnv):
     def _reset_scene(self, ids: np.ndarray) -> None:
         self.batch.forward(ids, stage=_POS)  # the anchor where the arm's start configuration puts it
         n = len(ids)
-        uniform = 2 * torch.rand(n, 4, generator=self._generator, dtype=torch.float64).numpy() - 1
+        uniform = 2 * self._start_uniform(ids, 4).numpy() - 1
         angle, rate = uniform[:, :2] * self.angle_noise, uniform[:, 2:] * self.rate_noise
         e_xy, e_xy_dot = np.sin(angle), np.cos(angle) * rate
         e_z = -np.sqrt(1.0 - (e_xy**2).sum(-1, keepdims=True))

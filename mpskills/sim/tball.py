@@ -160,7 +160,7 @@ class TBallTask(BatchedMujocoEnv):
 
     # ---------------------------------------------------------------- reset distribution
     def _reset_scene(self, ids: np.ndarray) -> None:
-        offset = (2 * torch.rand(len(ids), 3, generator=self._generator, dtype=torch.float64) - 1) * self.tee_noise
+        offset = (2 * self._start_uniform(ids, 3) - 1) * self.tee_noise
         offset = offset.numpy()
         self._mocap_pos[ids, self._tee_mocap] = self._tee_home + offset
         start = self._ball_home + offset
