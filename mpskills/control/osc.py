@@ -10,6 +10,7 @@ from pytorch_kinematics.transforms import matrix_to_quaternion, quaternion_to_ax
 
 _METRICS = ("inertia", "inertia_sq", "identity")
 _TASKS = {"position": 3, "pose": 6}
+_SCALAR_GAINS = ("kp_null", "kd_null", "singular_threshold")
 
 
 class TaskKinematics(NamedTuple):
@@ -105,6 +106,10 @@ class OperationalSpaceController(nn.Module):
     :mod:`mpskills.control`) or computed by the robot's torch dynamics, and then the command is differentiable in
     ``q, q'`` and the references.
 
+    State: the gains ``kp, kd`` ``[k]``, ``q_rest`` and ``effort_limits`` ``[n_dofs]`` are buffers, the scalars
+    ``kp_null, kd_null, singular_threshold`` plain attributes kept as the module's extra state, so ``state_dict()``
+    holds every gain and ``load_state_dict`` restores them.
+
     Shapes: ``q, qd`` ``[*batch, n_dofs]``; position task ``x_ref, xd_ref, xdd_ref`` ``[*batch, 3]``; pose task
     ``x_ref`` ``[*batch, 3]``, ``rot_ref`` ``[*batch, 3, 3]``, ``xd_ref, xdd_ref`` ``[*batch, 6]``; ``mass_matrix``
     ``[*batch, n, n]``, ``bias_forces`` ``[*batch, n]``; output ``[*batch, n_dofs]`` torques.
@@ -146,8 +151,6 @@ class OperationalSpaceController(nn.Module):
             raise ValueError(f"task: expected one of {tuple(_TASKS)}, got {task!r}")
         if not (null_space is None or callable(null_space) or null_space == "posture"):
             raise ValueError(f"null_space: expected None, 'posture' or a callable (q, qd) -> qdd0, got {null_space!r}")
-        if not 0.0 <= singular_threshold < 1.0:
-            raise ValueError(f"singular_threshold: expected a value in [0, 1), got {singular_threshold}")
         rows = tuple(range(_TASKS[task])) if axes is None else tuple(int(a) for a in axes)
         if not rows or len(set(rows)) != len(rows) or not all(0 <= a < _TASKS[task] for a in rows):
             raise ValueError(f"axes: expected distinct task rows in [0, {_TASKS[task]}), got {axes!r}")
@@ -156,7 +159,7 @@ class OperationalSpaceController(nn.Module):
         self.task = task
         self.null_space = null_space
         self.clip_torques = clip_torques
-        self.singular_threshold = singular_threshold
+        self.set_extra_state(dict(kp_null=kp_null, kd_null=kd_null, singular_threshold=singular_threshold))
         self.axes = rows
         k = len(rows)
         kp = _gain(kp, k, "kp")
@@ -169,9 +172,25 @@ class OperationalSpaceController(nn.Module):
         if q_rest.shape != (robot.n_dofs,):
             raise ValueError(f"q_rest: expected shape ({robot.n_dofs},), got {tuple(q_rest.shape)}")
         self.register_buffer("q_rest", q_rest)
-        self.kp_null = float(kp_null)
-        self.kd_null = float(kd_null)
         self.register_buffer("effort_limits", torch.as_tensor(robot.effort_limits, dtype=torch.float64))
+
+    def get_extra_state(self) -> dict:
+        """The scalar gains, which ``state_dict()`` carries beside the buffers ``kp, kd, q_rest, effort_limits``:
+        ``{"kp_null": float, "kd_null": float, "singular_threshold": float}`` (plain attributes of the module)."""
+        return {name: getattr(self, name) for name in _SCALAR_GAINS}
+
+    def set_extra_state(self, state: dict) -> None:
+        """Set the scalar gains of :meth:`get_extra_state` (``load_state_dict``); ValueError naming a bad one."""
+        if not isinstance(state, dict) or set(state) != set(_SCALAR_GAINS):
+            raise ValueError(f"state: expected the scalar gains {_SCALAR_GAINS}, got {state!r}")
+        values = {name: float(value) for name, value in state.items()}
+        for name in ("kp_null", "kd_null"):
+            if not 0.0 <= values[name] < float("inf"):
+                raise ValueError(f"{name}: expected a finite value >= 0, got {state[name]!r}")
+        if not 0.0 <= values["singular_threshold"] < 1.0:
+            raise ValueError(f"singular_threshold: expected a value in [0, 1), got {state['singular_threshold']!r}")
+        for name, value in values.items():
+            setattr(self, name, value)
 
     @property
     def n_task(self) -> int:

@@ -5,3 +5,4 @@ from .search import GaussianSearch
 from .dmp_policy import DMPPolicy
 from .task_space import TaskSpaceDMPPolicy
 from .exploration import rollout_sensitivity_std, steady_state_std
+from .skill_file import Skill, load_skill, save_skill

@@ -182,6 +182,22 @@ class _SkillPolicy(TensorDictModule):
         """The primitive's own explored parameters as one vector ``[P]`` (e.g. the mean of a new ``GaussianSearch``)."""
         return self.primitive.get_parameters()
 
+    def save(self, path, *, task: str | None = None, env_kwargs: dict | None = None, metadata: dict | None = None):
+        """Write this skill to a file that a new process loads without running code (``save_skill``); returns the path."""
+        from .skill_file import save_skill  # the skill file knows every policy class: imported on use
+
+        return save_skill(path, self, task=task, env_kwargs=env_kwargs, metadata=metadata)
+
+    @classmethod
+    def load(cls, path, *, map_location=None):
+        """The policy of a skill file (``load_skill(path).policy``); ValueError if the file holds another class."""
+        from .skill_file import load_skill
+
+        policy = load_skill(path, map_location=map_location).policy
+        if not isinstance(policy, cls):
+            raise ValueError(f"path: {str(path)!r} holds a {type(policy).__name__}, not a {cls.__name__}")
+        return policy
+
 
 class DMPPolicy(_SkillPolicy):
     """A DMP's joint-space reference turned into torques by a joint controller, as a TorchRL policy.

@@ -244,6 +244,37 @@ class Robot:
         """
         return cls(_resolve(name_or_path), ee_link=ee_link, kinematics=kinematics)
 
+    def description(self) -> dict:
+        """What :meth:`from_description` rebuilds this robot from: ``{"urdf": ..., "ee_link": ..., "kinematics": ...}``.
+
+        ``"urdf"`` is the shipped name (``"arm7"``) for a file of :data:`URDF_DIR` named in :data:`ROBOT_NAMES`, so
+        that another checkout or install finds its own copy, else the URDF's absolute path. Plain strings only.
+        """
+        path = self.urdf_path.resolve()
+        shipped = path.parent == URDF_DIR.resolve() and path.stem in ROBOT_NAMES and path.suffix == ".urdf"
+        return {"urdf": path.stem if shipped else str(path), "ee_link": self.ee_link, "kinematics": self.kinematics}
+
+    @classmethod
+    def from_description(cls, description: dict) -> "Robot":
+        """The robot of a :meth:`description` (loaded afresh: URDF parsed, MuJoCo model compiled).
+
+        Raises ValueError for a description without ``"urdf"`` or with other keys, and what :meth:`load` raises.
+        """
+        keys = {"urdf", "ee_link", "kinematics"}
+        if not isinstance(description, dict) or "urdf" not in description or set(description) - keys:
+            raise ValueError(f"description: expected a dict with 'urdf' and optionally 'ee_link', 'kinematics', "
+                             f"got {description!r}")
+        return cls.load(description["urdf"], ee_link=description.get("ee_link"),
+                        kinematics=description.get("kinematics", "native"))
+
+    def __reduce__(self):
+        """Pickle (and deep-copy) as the :meth:`description`: the copy rebuilds its URDF parse and MuJoCo model.
+
+        (The yourdfpy parse holds a trimesh scene graph whose cache keeps a ``dict_keys`` view, which cannot be
+        pickled; the compiled models are in any case functions of the file.)
+        """
+        return type(self).from_description, (self.description(),)
+
     def __repr__(self) -> str:
         return f"Robot({self.urdf_path.name!r}, n_dofs={self.n_dofs}, ee_link={self.ee_link!r})"
 
