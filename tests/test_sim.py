@@ -210,8 +210,8 @@ def test_subclass_extension_points(robots):
     """A task written only through the documented hooks: a custom reset distribution and reward."""
 
     class Hold(BatchedMujocoEnv):
-        def _initial_state(self, n, generator):
-            q = torch.full((n, self.n_dofs), 0.25, dtype=torch.float64)
+        def _initial_state(self, ids):
+            q = torch.full((len(ids), self.n_dofs), 0.25, dtype=torch.float64)
             return q, torch.zeros_like(q)
 
         def _reward(self, obs, action):

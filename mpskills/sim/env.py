@@ -13,6 +13,8 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Binary, Bounded, Composite, Unbounded
 from torchrl.envs import EnvBase
 
+from mpskills.random import STREAM_SCENE, STREAM_START, episode_keys, keyed_normal, keyed_uniform
+
 _VEL = mujoco.mjtStage.mjSTAGE_VEL
 # the warnings that signal a diverging simulation (MuJoCo then auto-resets that MjData)
 _DIVERGENCE_WARNINGS = [
@@ -70,6 +72,19 @@ class BatchedMujocoEnv(EnvBase):
     control steps, after which ``"truncated"`` (and ``"done"``) is set; ``"terminated"`` is the task's
     terminal condition (none by default).
 
+    Episode numbering and randomness: row ``i`` of this env is the global slot ``s = slot_offset + i`` of
+    ``total_slots`` (default ``0`` and ``N``; a collector places each worker's env with ``assign_slots``),
+    and the ``r``-th episode the row starts since seeding is the global episode ``e = r * total_slots + s``.
+    A batch of ``k * total_slots`` episodes that starts with a reset of every row therefore holds the
+    episodes ``t B .. t B + B - 1`` at its ``t``-th repetition, however the slots are split over envs and
+    workers. A reset of a row that has not stepped since its last reset keeps the row's episode number
+    (the episode never ran). The observations ``"episode"`` (``e``) and ``"episode_key"``
+    (``mpskills.random.episode_keys(seed, e)``), ``[N, 1]`` int64, carry them to the policy, which draws
+    the episode's exploration from the key; the start perturbation is drawn from it too
+    (``_start_normal``/``_start_uniform``), so an episode is the same wherever it runs. ``set_seed(seed)``
+    sets the key seed and restarts the numbering (an unseeded env draws a non-deterministic seed); the
+    numbering is the module's extra state, so ``state_dict()``/``load_state_dict()`` checkpoint and resume it.
+
     Instability: a simulation whose state becomes non-finite, that raises a MuJoCo divergence warning
     (bad qpos/qvel/qacc/ctrl) or a ``SimulationError`` gets ``"unstable"`` set and reward
     ``unstable_reward`` at that step; it is then reset to the model's defaults and frozen there (not
@@ -83,10 +98,11 @@ class BatchedMujocoEnv(EnvBase):
       scene must contain the robot's joints under their names (extra bodies/joints are fine);
     - set-up: override ``_setup_task(self)`` to compute what needs the compiled scene (targets from
       ``_ee_position_at(q)``, bound ``batch`` fields); it runs before the specs are made;
-    - reset distribution: override ``_initial_state(self, n, generator) -> (q0, qd0)`` ``[n, n_dofs]``
-      (default: ``self.q0`` plus ``init_noise`` times standard normal noise, zero velocity) and, for
-      state outside the robot, ``_reset_scene(self, ids)`` (after ``Batch.reset`` to the model's
-      defaults, before the forward pass);
+    - reset distribution: override ``_initial_state(self, ids) -> (q0, qd0)`` ``[n, n_dofs]`` for the
+      resetting rows ``ids`` (default: ``self.q0`` plus ``init_noise`` times ``self._start_normal(ids,
+      n_dofs)``, zero velocity) and, for state outside the robot, ``_reset_scene(self, ids)`` (after
+      ``Batch.reset`` to the model's defaults, before the forward pass), drawing from
+      ``self._start_uniform(ids, width)`` (stream ``STREAM_SCENE``);
     - reward: implement ``_reward(self, obs, action) -> [N]`` from the observation TensorDict after the
       step and the applied (clipped) torques; ``self.step_count`` ``[N]`` is the index of the step just
       taken (1 .. horizon) and ``self.dt`` the control period;
@@ -110,7 +126,7 @@ class BatchedMujocoEnv(EnvBase):
         device: where the TensorDicts live (physics always runs on CPU).
         dtype: floating dtype of observations and actions.
         nthread: threads of ``mujoco.batch`` (0: all CPUs).
-        seed: seed of the reset-noise generator.
+        seed: the episode keys' seed (``None``: a non-deterministic one).
     """
 
     batch_locked = True
@@ -150,7 +166,10 @@ class BatchedMujocoEnv(EnvBase):
         self.q0 = self._default_q0(q0)
         self.batch = Batch(self.model, num_envs, nthread=nthread, persistent=True)
         self._bind()
-        self._generator = torch.Generator()
+        self.slot_offset, self.total_slots, self._first_round = 0, num_envs, 0
+        self._round = np.zeros(num_envs, dtype=np.int64)  # each row's episode count r since seeding
+        self._used = np.zeros(num_envs, dtype=bool)  # whether the row's current episode has stepped
+        self._keys = torch.zeros(num_envs, dtype=torch.int64)  # of the rows' current episodes (CPU)
         self._set_seed(seed)
         self._steps = np.zeros(num_envs, dtype=np.int64)
         self._unstable = np.zeros(num_envs, dtype=bool)
@@ -165,10 +184,10 @@ class BatchedMujocoEnv(EnvBase):
     def _setup_task(self) -> None:
         """Task set-up once the scene, ``q0``, ``dt`` and ``batch`` exist, before the specs; default none."""
 
-    def _initial_state(self, n: int, generator: torch.Generator):
-        """Initial ``(q, qd)`` ``[n, n_dofs]`` (float64, CPU) of ``n`` resetting simulations."""
-        noise = torch.randn(n, self.n_dofs, generator=generator, dtype=torch.float64)
-        return self.q0 + self.init_noise * noise, torch.zeros(n, self.n_dofs, dtype=torch.float64)
+    def _initial_state(self, ids: np.ndarray):
+        """Initial ``(q, qd)`` ``[n, n_dofs]`` (float64, CPU) of the resetting simulations ``ids`` ``[n]``."""
+        noise = self._start_normal(ids, self.n_dofs)
+        return self.q0 + self.init_noise * noise, torch.zeros(len(ids), self.n_dofs, dtype=torch.float64)
 
     def _reset_scene(self, ids: np.ndarray) -> None:
         """Set the state of the scene outside the robot for simulations ``ids``; default none."""
@@ -188,6 +207,49 @@ class BatchedMujocoEnv(EnvBase):
     def _task_observations(self) -> dict:
         """The task's extra observations, matching ``_task_observation_spec``; default none."""
         return {}
+
+    # ---------------------------------------------------------------- episodes and their randomness
+    @property
+    def episode(self) -> torch.Tensor:
+        """Global number ``e = r * total_slots + slot_offset + row`` of each row's current episode ``[N]`` (int64)."""
+        return torch.from_numpy(self._round * self.total_slots + self.slot_offset + np.arange(self.num_envs))
+
+    def assign_slots(self, offset: int, total: int, first_round: int = 0) -> None:
+        """Make rows ``0 .. N-1`` the global slots ``offset .. offset + N - 1`` of ``total``, numbering from round
+        ``first_round`` (the episode ``first_round * total + s`` is the next one slot ``s`` starts; e.g. the
+        first batch still to do when resuming). Takes effect at the next reset; ``set_seed`` keeps it."""
+        for name, value in (("offset", offset), ("total", total), ("first_round", first_round)):
+            if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+                raise ValueError(f"{name} must be an int >= 0, got {value!r}")
+        if offset + self.num_envs > total:
+            raise ValueError(f"slots: offset + num_envs = {offset} + {self.num_envs} must be <= total = {total}")
+        self.slot_offset, self.total_slots, self._first_round = offset, total, first_round
+        self._restart_numbering()
+
+    def _restart_numbering(self) -> None:
+        self._round[:] = self._first_round
+        self._used[:] = False
+
+    def _start_normal(self, ids: np.ndarray, width: int, stream: int = STREAM_START) -> torch.Tensor:
+        """Standard normal draws ``[n, width]`` (float64, CPU) of the episodes starting in rows ``ids``."""
+        return keyed_normal(self._keys[ids], (width,), stream)
+
+    def _start_uniform(self, ids: np.ndarray, width: int, stream: int = STREAM_SCENE) -> torch.Tensor:
+        """Uniform draws in ``(0, 1)`` ``[n, width]`` (float64, CPU) of the episodes starting in rows ``ids``."""
+        return keyed_uniform(self._keys[ids], (width,), stream)
+
+    def get_extra_state(self) -> dict:
+        """The episode numbering (key seed, slots, each row's round), so that a checkpoint resumes it."""
+        return {"seed": self.episode_seed, "slot_offset": self.slot_offset, "total_slots": self.total_slots,
+                "first_round": self._first_round, "round": torch.from_numpy(self._round.copy()),
+                "used": torch.from_numpy(self._used.copy())}
+
+    def set_extra_state(self, state: dict) -> None:
+        if state["round"].shape != (self.num_envs,):
+            raise ValueError(f"state: the numbering of {state['round'].shape[0]} rows, this env has {self.num_envs}")
+        self.episode_seed = state["seed"]
+        self.slot_offset, self.total_slots, self._first_round = state["slot_offset"], state["total_slots"], state["first_round"]
+        self._round[:], self._used[:] = state["round"].numpy(), state["used"].numpy()
 
     # ---------------------------------------------------------------- construction helpers
     @property
@@ -253,6 +315,8 @@ class BatchedMujocoEnv(EnvBase):
             ee_vel=Unbounded((n, 3), **f),
             time=Unbounded((n, 1), **f),
             unstable=Binary(n=1, shape=(n, 1), dtype=torch.bool, device=self.device),
+            episode=Unbounded((n, 1), dtype=torch.int64, device=self.device),
+            episode_key=Unbounded((n, 1), dtype=torch.int64, device=self.device),
             **self._dynamics_spec(),
             **self._task_observation_spec(),
             shape=shape,
@@ -303,6 +367,8 @@ class BatchedMujocoEnv(EnvBase):
             "ee_vel": self._tensor(ee_vel),
             "time": self._tensor(self._time[:, None].copy()),
             "unstable": torch.from_numpy(self._unstable[:, None].copy()).to(self.device),
+            "episode": self.episode[:, None].to(self.device),
+            "episode_key": self._keys[:, None].to(self.device, copy=True),
         }
         if self.dynamics_observations:
             obs.update(self._dynamics())
@@ -316,10 +382,10 @@ class BatchedMujocoEnv(EnvBase):
 
     # ---------------------------------------------------------------- EnvBase API
     def _set_seed(self, seed: int | None) -> None:
-        if seed is None:
-            self._generator.seed()  # a non-deterministic seed, leaving torch's global generator alone
-        else:
-            self._generator.manual_seed(int(seed))
+        """The episode keys' seed (``None``: a non-deterministic one, leaving torch's global generator alone);
+        restarts the episode numbering."""
+        self.episode_seed = torch.Generator().seed() if seed is None else int(seed)
+        self._restart_numbering()
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
         mask = None if tensordict is None else tensordict.get("_reset", None)
@@ -334,8 +400,11 @@ class BatchedMujocoEnv(EnvBase):
         return obs
 
     def _reset_sims(self, ids: np.ndarray) -> None:
+        self._round[ids] += self._used[ids]  # a new episode number only where the last one ran
+        self._used[ids] = False
+        self._keys[ids] = episode_keys(self.episode_seed, self.episode[ids])
         self.batch.reset(ids, stage=mujoco.mjtStage.mjSTAGE_NONE)
-        q, qd = self._initial_state(len(ids), self._generator)
+        q, qd = self._initial_state(ids)
         self._qpos[np.ix_(ids, self._qadr)] = q.numpy()
         self._qvel[np.ix_(ids, self._dof)] = qd.numpy()
         self._reset_scene(ids)
@@ -367,6 +436,7 @@ class BatchedMujocoEnv(EnvBase):
             self._freeze(np.flatnonzero(fresh))
         self._unstable |= fresh
         self._steps += 1
+        self._used[:] = True
         if self._unstable.any():  # the clock of a frozen simulation goes on
             self._time[self._unstable] = self._steps[self._unstable] * self.dt
         obs = self._observe()

@@ -93,10 +93,10 @@ class ViaPointTask(BatchedMujocoEnv):
         return {"via_point": Unbounded(**shape), "goal": Unbounded(**shape)}
 
     def _task_observations(self) -> dict:
-        n = self.num_envs
+        n = self.num_envs  # fresh tensors (repeat, not expand): a collector zeroes its copy of them in place
         return {
-            "via_point": self.via_point.to(self.device, self.dtype).expand(n, 3),
-            "goal": self.goal.to(self.device, self.dtype).expand(n, 3),
+            "via_point": self.via_point.to(self.device, self.dtype).repeat(n, 1),
+            "goal": self.goal.to(self.device, self.dtype).repeat(n, 1),
         }
 
     def _reward(self, obs: TensorDictBase, action: torch.Tensor) -> torch.Tensor:
