@@ -14,6 +14,8 @@ from tensordict.nn import TensorDictModule
 from torch import nn
 from torchrl.envs.utils import ExplorationType, exploration_type
 
+from mpskills.random import STREAM_COUPLING, keyed_normal
+
 from .normal import diag_normal_log_prob
 
 _DETERMINISTIC = (ExplorationType.DETERMINISTIC, ExplorationType.MODE, ExplorationType.MEAN)
@@ -41,7 +43,8 @@ class _JointExecutor(nn.Module):
 
 
 class _SkillExecution(nn.Module):
-    """``(q, qd, time, *model) -> torques`` (+ exploration and reference outputs) for one step of a batch of episodes."""
+    """``(q, qd, time, episode, episode_key, *model) -> torques`` (+ exploration and reference outputs) for one step
+    of a batch of episodes (``episode``/``episode_key`` ``[N, 1]`` or None)."""
 
     def __init__(self, primitive, executor, dt, horizon, search, coupling_std, parameters, start_from_state, generator,
                  model_inputs):
@@ -66,9 +69,11 @@ class _SkillExecution(nn.Module):
         return next(self.primitive.parameters())
 
     # ------------------------------------------------------------------ episodes
-    def _new_episodes(self, ids: torch.Tensor, q: torch.Tensor, qd: torch.Tensor, n_envs: int) -> None:
-        """Sample the exploration of episodes ``ids`` (starting at ``q, qd`` ``[n, n_dofs]``) and precompute
-        their reference with one batched rollout, on the primitive's device."""
+    def _new_episodes(self, ids: torch.Tensor, q: torch.Tensor, qd: torch.Tensor, n_envs: int,
+                      episodes: torch.Tensor | None, keys: torch.Tensor | None) -> None:
+        """Sample the exploration of episodes ``ids`` (starting at ``q, qd`` ``[n, n_dofs]``; global numbers and keys
+        ``episodes, keys`` ``[n]`` or None) and precompute their reference with one batched rollout, on the
+        primitive's device."""
         n, T = len(ids), self.horizon
         deterministic = exploration_type() in _DETERMINISTIC
         like = self._like()
@@ -76,6 +81,8 @@ class _SkillExecution(nn.Module):
             theta = self.primitive.get_parameters().expand(n, -1)
         elif deterministic:
             theta = self.search.mean.detach().expand(n, -1)
+        elif keys is not None:
+            theta = self.search.sample_keyed(keys, episodes).detach()
         else:
             theta = self.search.sample(n, generator=self.generator).detach()
         theta = theta.to(like)
@@ -84,8 +91,11 @@ class _SkillExecution(nn.Module):
             overrides.update(self.executor.start(q.to(like), qd.to(like), self.primitive))
         coupling = None
         if self.coupling_std is not None:
-            noise = torch.randn(n, T, self.coupling_std.shape[0], generator=self.generator, dtype=like.dtype,
-                                device=like.device)
+            width = self.coupling_std.shape[0]
+            if keys is None:
+                noise = torch.randn(n, T, width, generator=self.generator, dtype=like.dtype, device=like.device)
+            else:
+                noise = keyed_normal(keys, (T, width), STREAM_COUPLING, dtype=like.dtype)
             coupling = noise * (0.0 if deterministic else self.coupling_std)
             overrides["coupling"] = coupling
         with torch.no_grad():
@@ -106,7 +116,8 @@ class _SkillExecution(nn.Module):
             self._coupling[ids] = coupling
 
     # ------------------------------------------------------------------ one step
-    def forward(self, q: torch.Tensor, qd: torch.Tensor, time: torch.Tensor, *model: torch.Tensor):
+    def forward(self, q: torch.Tensor, qd: torch.Tensor, time: torch.Tensor, episode: torch.Tensor | None,
+                episode_key: torch.Tensor | None, *model: torch.Tensor):
         if q.ndim != 2 or time.shape[0] != q.shape[0]:
             raise ValueError(f"expected one step of N episodes: q [N, n_dofs], time [N, 1]; got q {tuple(q.shape)}, "
                              f"time {tuple(time.shape)}")
@@ -117,7 +128,8 @@ class _SkillExecution(nn.Module):
         device = self._like().device  # the episode buffers live with the primitive; q with the env
         if new.any():
             ids = new.nonzero().squeeze(-1)
-            self._new_episodes(ids.to(device), q[ids], qd[ids], q.shape[0])
+            numbered = [None if x is None else x[ids].reshape(-1).to(device) for x in (episode, episode_key)]
+            self._new_episodes(ids.to(device), q[ids], qd[ids], q.shape[0], *numbered)
         rows, k = torch.arange(q.shape[0], device=device), k.to(device)
         reference = tuple(r[rows, k].to(q) for r in self._reference)
         with torch.no_grad():
@@ -154,7 +166,8 @@ class _SkillPolicy(TensorDictModule):
         out_keys = ["action", "theta", *executor.reference_keys]
         if coupling_std is not None:
             out_keys += ["coupling", "coupling_log_prob"]
-        super().__init__(module, in_keys=["q", "qd", "time", *model_inputs], out_keys=out_keys)
+        # "episode"/"episode_key" are optional inputs (None when absent): the env's keys, when there, fix the draws
+        super().__init__(module, in_keys=["q", "qd", "time", "episode", "episode_key", *model_inputs], out_keys=out_keys)
 
     @property
     def primitive(self):
@@ -224,8 +237,13 @@ class DMPPolicy(_SkillPolicy):
     controller the simulator's model (the observations ``"mass_matrix"``/``"bias_forces"`` of an env made
     with ``dynamics_observations=True``, the controller's ``model_inputs``; see :mod:`mpskills.control`),
     which includes any tool the scene mounts on the robot, instead of the ``Robot``'s torch model
-    (``"robot"``). Randomness comes from ``generator``, or from torch's global generator when it is
-    ``None`` (as in collector worker processes, which TorchRL seeds per worker).
+    (``"robot"``).
+
+    Randomness: when the input carries ``"episode_key"`` (every ``mpskills.sim`` env writes it) the
+    exploration of episode ``i`` is drawn from its key: ``theta_i = search.sample_keyed(keys, episodes)``
+    (stream ``STREAM_EXPLORATION``) and ``C_k`` from stream ``STREAM_COUPLING`` (``mpskills.random``), so an
+    episode explores the same in any process, batch split or device, and ``generator`` is unused. Without
+    keys the draws come from ``generator``, or from torch's global generator when it is ``None``.
 
     Args:
         dmp: a ``mpskills.primitives.DMP`` with ``n_dofs`` = the robot's, no batch shape.

@@ -5,6 +5,8 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from mpskills.random import STREAM_EXPLORATION, keyed_normal
+
 from .normal import LOG_2PI, diag_normal_kl, diag_normal_log_prob, diag_normal_metric, positive_std
 
 _COVARIANCES = ("diag", "full")
@@ -44,7 +46,7 @@ class GaussianSearch(nn.Module):
         covariance: ``"diag"`` or ``"full"``.
         learn_std: whether the scale is an ``nn.Parameter`` (default False: a buffer).
 
-    Shapes: ``sample(n) -> [n, P]``, ``log_prob([*batch, P]) -> [*batch]``.
+    Shapes: ``sample(n) -> [n, P]``, ``sample_keyed(keys [n]) -> [n, P]``, ``log_prob([*batch, P]) -> [*batch]``.
     Example::
 
         >>> import torch
@@ -145,11 +147,22 @@ class GaussianSearch(nn.Module):
         """Draw ``theta_i = mu + L eps_i``, ``eps_i ~ N(0, I)``; returns detached ``[n, P]``."""
         if not isinstance(n, int) or n < 1:
             raise ValueError(f"n must be a positive int, got {n!r}")
-        with torch.no_grad():
-            eps = torch.randn(n, self.n_params, generator=generator, dtype=self.mean.dtype, device=self.mean.device)
-            if self.covariance == "diag":
-                return self.mean + eps * self.log_std.exp()
-            return self.mean + eps @ self.scale_tril.mT
+        eps = torch.randn(n, self.n_params, generator=generator, dtype=self.mean.dtype, device=self.mean.device)
+        return self._shift(eps)
+
+    def sample_keyed(self, keys: torch.Tensor, episodes: torch.Tensor | None = None) -> torch.Tensor:
+        """``theta_i = mu + L eps_i`` with ``eps_i`` drawn from episode ``i``'s key (``mpskills.random``, stream
+        ``STREAM_EXPLORATION``), the same in any process and batch; ``keys`` ``[n]`` int64 -> detached ``[n, P]``.
+        ``episodes`` (the episode numbers) is not needed: the key alone fixes the draw."""
+        return self._shift(keyed_normal(keys.to(self.mean.device), (self.n_params,), STREAM_EXPLORATION,
+                                        dtype=self.mean.dtype))
+
+    @torch.no_grad()
+    def _shift(self, eps: torch.Tensor) -> torch.Tensor:
+        """Standard normal ``eps`` ``[n, P]`` -> ``mu + L eps``."""
+        if self.covariance == "diag":
+            return self.mean + eps * self.log_std.exp()
+        return self.mean + eps @ self.scale_tril.mT
 
     def log_prob(self, theta: torch.Tensor) -> torch.Tensor:
         """``log N(theta; mu, Sigma)``, ``[*batch, P] -> [*batch]``."""
@@ -191,3 +204,84 @@ class GaussianSearch(nn.Module):
         scale_tril = torch.linalg.cholesky(covariance)
         self.log_std.copy_(scale_tril.diagonal().log())
         self.scale_offdiag.copy_(torch.tril(scale_tril, -1))
+
+
+class CandidateSearch(nn.Module):
+    r"""The parameter vectors of a batch set by the main process: an ask/tell learner's candidates, by episode number.
+
+    Ask/tell learners choose each batch's ``theta_1 .. theta_B`` themselves (CMA-ES samples its own
+    population, PoWER's first ask is the mean). ``set(theta)`` stores them in the buffer ``candidates``
+    ``[B, P]`` before the batch is collected; episode ``e`` then runs ``candidates[e mod B]``
+    (``sample_keyed(keys, episodes)``). Since a collector's batch ``t`` holds exactly the episodes
+    ``t B .. t B + B - 1`` (``mpskills.sim.BatchedMujocoEnv``'s numbering) sorted by number, row ``i`` of
+    the batch ran ``theta_i`` on every backend: the buffer reaches worker processes and Ray actors with
+    the policy's weights (TorchRL sends parameters and buffers), before every batch.
+
+    ``mean`` is ``search``'s mean (the deterministic policy's parameters, ``ExplorationType.DETERMINISTIC``);
+    ``search`` is the learner's distribution (e.g. the ``GaussianSearch`` that PoWER or CMA-ES updates) and
+    travels with it.
+
+    Typical loop (``learner.ask``/``tell`` of ``mpskills.learning``)::
+
+        search = CandidateSearch(gaussian, batch_size=B)
+        policy = DMPPolicy(dmp, controller, env.dt, env.horizon, search=search)
+        collector = make_collector(env_fn, policy, B, backend=...)
+        search.set(learner.ask(B, generator=g))
+        for episodes in collector:            # the collector syncs the new candidates before each batch
+            learner.tell(episodes["theta"][:, 0], episodes["next", "reward"].sum((1, 2)))
+            search.set(learner.ask(B, generator=g))
+
+    Example::
+
+        >>> import torch
+        >>> search = CandidateSearch(GaussianSearch(torch.zeros(2), 1.0), batch_size=3)
+        >>> search.set(torch.tensor([[1.0, 1.0], [2.0, 2.0], [3.0, 3.0]]))
+        >>> search.sample_keyed(torch.zeros(4, dtype=torch.long), torch.tensor([3, 4, 5, 6]))
+        tensor([[1., 1.],
+                [2., 2.],
+                [3., 3.],
+                [1., 1.]])
+
+    Args:
+        search: the learner's search distribution (anything with ``mean`` ``[P]``, e.g. ``GaussianSearch``).
+        batch_size: ``B``, the candidates per batch (the collector's ``episodes_per_batch``).
+    """
+
+    episodic = True
+
+    def __init__(self, search: nn.Module, batch_size: int):
+        super().__init__()
+        if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
+            raise ValueError(f"batch_size must be a positive int, got {batch_size!r}")
+        self.search = search
+        mean = search.mean.detach()
+        self.register_buffer("candidates", mean.expand(batch_size, -1).clone())
+
+    @property
+    def mean(self) -> torch.Tensor:
+        return self.search.mean
+
+    @property
+    def n_params(self) -> int:
+        return self.candidates.shape[1]
+
+    @torch.no_grad()
+    def set(self, theta: torch.Tensor) -> None:
+        """Store the next batch's candidates ``theta`` ``[B, P]`` (copied into the buffer, its dtype and device)."""
+        if tuple(theta.shape) != tuple(self.candidates.shape) or not bool(torch.isfinite(theta).all()):
+            raise ValueError(f"theta must be finite with shape [B, P] = {list(self.candidates.shape)}, "
+                             f"got {list(theta.shape)}")
+        self.candidates.copy_(theta)
+
+    def sample_keyed(self, keys: torch.Tensor, episodes: torch.Tensor | None = None) -> torch.Tensor:
+        """The candidates of episodes ``episodes`` ``[n]`` (global numbers): ``candidates[episodes mod B]``, ``[n, P]``."""
+        if episodes is None:
+            raise ValueError("episodes: CandidateSearch hands out its candidates by episode number (the env's "
+                             "'episode' observation), got None")
+        return self.candidates[episodes.to(self.candidates.device) % self.candidates.shape[0]]
+
+    def sample(self, n: int, generator: torch.Generator | None = None) -> torch.Tensor:
+        """The first ``n`` candidates (for episodes without numbers, e.g. ``n = B`` envs reset together)."""
+        if isinstance(n, bool) or not isinstance(n, int) or not 1 <= n <= self.candidates.shape[0]:
+            raise ValueError(f"n must be an int in [1, B={self.candidates.shape[0]}], got {n!r}")
+        return self.candidates[:n].clone()
