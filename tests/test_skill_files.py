@@ -15,10 +15,12 @@ import torch
 from pytorch_kinematics.transforms import matrix_to_quaternion, quaternion_to_matrix
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-from mpskills.control import ComputedTorqueController, LearnedOSC, MujocoForwardDynamics, OperationalSpaceController
-from mpskills.policies import DMPPolicy, GaussianSearch, Skill, TaskSpaceDMPPolicy, load_skill, save_skill
+from mpskills.control import (ComputedTorqueController, LearnedOSC, MujocoForwardDynamics, OperationalSpaceController,
+                              PDGravityController)
+from mpskills.policies import (CandidateSearch, DMPPolicy, GaussianSearch, Skill, TaskSpaceDMPPolicy, load_skill,
+                               save_skill)
 from mpskills.policies.skill_file import FORMAT, FORMAT_VERSION
-from mpskills.primitives import DMP, PoseDMP, finite_difference
+from mpskills.primitives import DMP, PoseDMP, RhythmicDMP, finite_difference
 from mpskills.sim import load_swing_demo, make_env
 
 HORIZON, N_ENVS, SEED = 25, 2, 3
@@ -255,6 +257,45 @@ def test_map_location_and_dtype_follow_the_stored_tensors(tmp_path, planar3):
     assert loaded.task is None and loaded.env_kwargs == {} and loaded.metadata == {}
     with pytest.raises(ValueError, match="saved without a task"):
         loaded.make_env()
+
+
+def _variants(planar3, arm7):
+    """Skills beside the T-ball's: a rhythmic DMP through PD + gravity with a learnable full-covariance search; an
+    ask/tell learner's candidates; a position DMP through the identity-metric OSC without null space."""
+    g = torch.Generator().manual_seed(1)
+    rhythmic = RhythmicDMP(3, 6, weights=torch.randn(3, 6, generator=g, dtype=torch.float64), goal=torch.full((3,), 0.3),
+                           r0=1.5, r_start=0.5, alpha_r=4.0, tau=0.2, dtype=torch.float64)
+    full = GaussianSearch(rhythmic.get_parameters(), torch.linspace(0.1, 0.3, 18), covariance="full", learn_std=True)
+    with torch.no_grad():
+        full.scale_offdiag.normal_(0.0, 0.01, generator=g)
+    yield "via_point", planar3, DMPPolicy(rhythmic, PDGravityController(planar3, [60.0, 50.0, 40.0], 6.0), 0.01, 20,
+                                          search=full)
+    dmp = DMP(3, 5, goal=torch.tensor([0.2, -0.1, 0.3]), dtype=torch.float64)
+    dmp.parameter_names = ("goal", "weights")
+    candidates = CandidateSearch(GaussianSearch(dmp.get_parameters(), 0.2), batch_size=2)
+    candidates.set(dmp.get_parameters() + torch.randn(2, dmp.n_parameters, generator=g, dtype=torch.float64))
+    yield "via_point", planar3, DMPPolicy(dmp, ComputedTorqueController(planar3), 0.01, 20, search=candidates,
+                                          start_from_state=False, dynamics="sim")
+    position = DMP(3, 5, y0=torch.tensor([0.3, 0.0, 0.6]), goal=torch.tensor([0.35, 0.05, 0.55]), dtype=torch.float64)
+    osc = OperationalSpaceController(arm7, "identity", "position", kp=[300.0, 200.0, 100.0], kd=20.0,
+                                     clip_torques=False, singular_threshold=0.01)
+    yield "via_point", arm7, TaskSpaceDMPPolicy(position, osc, 0.01, 20, coupling_std=[0.1, 0.2, 0.3])
+
+
+def test_other_primitives_searches_and_controllers_round_trip(tmp_path, planar3, arm7):
+    """Exploring episodes (drawn from the env's episode keys) equal the original's bitwise after save and load."""
+    for i, (task, robot, policy) in enumerate(_variants(planar3, arm7)):
+        path = policy.save(tmp_path / f"{i}.pt", task=task, env_kwargs={"horizon": 20, "dynamics_observations": True})
+        skill = load_skill(path)
+        assert type(skill.policy.search) is type(policy.search) and type(skill.policy.primitive) is type(policy.primitive)
+        assert _same_state(skill.policy.state_dict(), policy.state_dict())
+        assert skill.policy.primitive.parameter_names == policy.primitive.parameter_names
+        expected = _rollout(make_env(task, robot=robot, num_envs=2, seed=4, horizon=20, dynamics_observations=True),
+                            policy, explore=True)
+        episodes = _rollout(skill.make_env(num_envs=2, seed=4), skill.policy, explore=True)
+        assert torch.isfinite(expected["action"]).all()
+        for key in ("action", "theta"):
+            assert torch.equal(episodes[key], expected[key]), (i, key)
 
 
 # ------------------------------------------------------------------------------------------- errors

@@ -16,7 +16,7 @@ Format ``("mpskills-skill", 1)``; the top-level dict::
                      "posture": Tensor [3, T, n_dofs] or None (TaskSpaceDMPPolicy's null-space joint path)}
     primitive       {"class": "DMP" | "RhythmicDMP" | "PoseDMP" | "QuaternionDMP", "settings": {...},
                      "parameter_names": [str, ...], "state_dict": {...}}
-    search          {"class": "GaussianSearch", "settings": {"covariance", "learn_std"}, "state_dict": {...}} or None
+    search          {"class": "GaussianSearch" | "CandidateSearch", "settings": {...}, "state_dict": {...}} or None
     controller      {"class": "ComputedTorqueController" | "PDGravityController" | "OperationalSpaceController"
                      | "LearnedOSC", "settings": {...}, "state_dict": {...}}
     robot           Robot.description(): {"urdf": shipped name or absolute path, "ee_link": str, "kinematics": str}
@@ -29,7 +29,9 @@ alpha_x, amplitude_scaling`` (RhythmicDMP: ``r0, r_start, alpha_r`` too; PoseDMP
 ``n_dofs``); for the operational-space controller ``metric, task, axes, null_space, clip_torques``; for the
 learned one ``posture_input, min_std, ridge, ess_fraction`` and ``task``, the settings entry ``{"class",
 "settings"}`` of its analytical task controller, whose state is in the learned one's ``state_dict`` (prefix
-``task.``). Everything else — weights, goal, start, ``tau``, amplitude flags, search mean and scale, every gain
+``task.``); for a ``GaussianSearch`` ``covariance, learn_std``; for a ``CandidateSearch`` (an ask/tell learner's
+batch) ``batch_size`` and ``search``, the settings entry of the distribution it wraps (state prefix ``search.``).
+Everything else — weights, goal, start, ``tau``, amplitude flags, search mean and scale, every gain
 (``kp, kd, q_rest``, and the operational-space controller's ``kp_null, kd_null, singular_threshold`` as its
 extra state), the learned controller's fields and local models — is in the ``state_dict``\\ s, with their
 dtypes and devices (``load_skill(map_location=...)`` moves them). Callables (a metric ``N(q)``, a null-space
@@ -49,7 +51,7 @@ from mpskills.primitives import DMP, PoseDMP, QuaternionDMP, RhythmicDMP
 from mpskills.robots import Robot
 
 from .dmp_policy import DMPPolicy
-from .search import GaussianSearch
+from .search import CandidateSearch, GaussianSearch
 from .task_space import TaskSpaceDMPPolicy
 
 FORMAT = "mpskills-skill"
@@ -57,7 +59,7 @@ FORMAT_VERSION = 1
 
 _POLICIES = {"DMPPolicy": DMPPolicy, "TaskSpaceDMPPolicy": TaskSpaceDMPPolicy}
 _PRIMITIVES = {"DMP": DMP, "RhythmicDMP": RhythmicDMP, "QuaternionDMP": QuaternionDMP, "PoseDMP": PoseDMP}
-_SEARCHES = {"GaussianSearch": GaussianSearch}
+_SEARCHES = {"GaussianSearch": GaussianSearch, "CandidateSearch": CandidateSearch}
 _CONTROLLERS = {"ComputedTorqueController": ComputedTorqueController, "PDGravityController": PDGravityController,
                 "OperationalSpaceController": OperationalSpaceController, "LearnedOSC": LearnedOSC}
 _RESERVED_ENV_KWARGS = ("num_envs", "device")  # chosen when the env is made (Skill.make_env)
@@ -142,11 +144,8 @@ def save_skill(path, policy, *, task: str | None = None, env_kwargs: dict | None
         },
         "primitive": {"class": _name_of(primitive, _PRIMITIVES, "primitive"), "settings": _primitive_settings(primitive),
                       "parameter_names": list(primitive.parameter_names), "state_dict": _state(primitive)},
-        "search": None if policy.search is None else {
-            "class": _name_of(policy.search, _SEARCHES, "search"),
-            "settings": {"covariance": policy.search.covariance,
-                         "learn_std": isinstance(policy.search.log_std, torch.nn.Parameter)},
-            "state_dict": _state(policy.search)},
+        "search": None if policy.search is None else {**_search_entry(policy.search),
+                                                      "state_dict": _state(policy.search)},
         "controller": {**_controller_entry(policy.controller), "state_dict": _state(policy.controller)},
         "robot": description,
         "task": task,
@@ -197,6 +196,16 @@ def _primitive_settings(primitive) -> dict:
     if isinstance(primitive, RhythmicDMP):
         settings.update(r0=primitive.r0, r_start=primitive.r_start, alpha_r=primitive.alpha_r)
     return settings
+
+
+def _search_entry(search) -> dict:
+    """``{"class", "settings"}`` of a registered search distribution (module docstring); its state is saved beside it."""
+    name = _name_of(search, _SEARCHES, "search")
+    if isinstance(search, CandidateSearch):
+        return {"class": name, "settings": {"batch_size": search.candidates.shape[0],
+                                            "search": _search_entry(search.search)}}
+    return {"class": name, "settings": {"covariance": search.covariance,
+                                        "learn_std": isinstance(search.log_std, torch.nn.Parameter)}}
 
 
 def _controller_entry(controller) -> dict:
@@ -331,6 +340,14 @@ def _new_controller(entry: dict, robot: Robot, state: dict):
     return cls(robot, kp=state["kp"], kd=state["kd"], **settings)
 
 
+def _new_search(entry: dict, state: dict, prefix: str = ""):
+    """A registered search distribution of ``entry``'s settings (its state as in ``state``, set afterwards)."""
+    cls, settings = _lookup(_SEARCHES, entry, "search"), dict(entry["settings"])
+    if cls is CandidateSearch:
+        return CandidateSearch(_new_search(settings.pop("search"), state, f"{prefix}search."), **settings)
+    return GaussianSearch(state[f"{prefix}mean"], 1.0, **settings)
+
+
 def _build_policy(content: dict):
     robot = Robot.from_description(content["robot"])
     primitive = _build_primitive(content["primitive"])
@@ -338,8 +355,7 @@ def _build_policy(content: dict):
     controller = _restored(_new_controller(entry, robot, entry["state_dict"]), entry["state_dict"])
     search = content["search"]
     if search is not None:
-        cls, state = _lookup(_SEARCHES, search, "search"), search["state_dict"]
-        search = _restored(cls(state["mean"], 1.0, **search["settings"]), state)
+        search = _restored(_new_search(search, search["state_dict"]), search["state_dict"])
     settings = content["policy"]
     cls = _lookup(_POLICIES, settings, "policy")
     kwargs = dict(search=search, coupling_std=settings["coupling_std"], start_from_state=settings["start_from_state"],
