@@ -2,9 +2,11 @@
 
 `TensorBoardLogger` wraps `torch.utils.tensorboard.SummaryWriter`; videos are encoded as animated GIF
 image summaries with Pillow (TensorBoard's own `add_video` needs moviepy, which this stack does not
-require). `render_frames` renders a joint trajectory of a MuJoCo model offscreen with `mujoco.Renderer`
-(`MUJOCO_GL=osmesa` on machines without a display or GPU); when no OpenGL context can be made it warns
-and returns None, so a run without a renderer still trains and logs everything else.
+require), and `save_gif` writes the same frames to a file. A run's configuration goes to the Text tab (a
+markdown table) and, with its final figures, to the HParams tab. `render_frames` renders a joint trajectory
+of a MuJoCo model offscreen with `mujoco.Renderer` (`MUJOCO_GL=osmesa` on machines without a display or
+GPU, which `import mpskills` selects by itself when OSMesa is installed); when no OpenGL context can be made
+it warns and returns None, so a run without a renderer still trains and logs everything else.
 """
 
 from __future__ import annotations
@@ -17,9 +19,39 @@ from collections.abc import Iterable, Mapping
 import numpy as np
 import torch
 from torch.utils.tensorboard import SummaryWriter
-from torch.utils.tensorboard.summary import Summary
+from torch.utils.tensorboard.summary import Summary, hparams
 
-__all__ = ["TensorBoardLogger", "render_frames"]
+__all__ = ["TensorBoardLogger", "gif_bytes", "render_frames", "save_gif"]
+
+
+def _check_frames(frames) -> np.ndarray:
+    frames = np.asarray(frames)
+    if frames.ndim != 4 or frames.shape[-1] != 3 or frames.shape[0] == 0:
+        raise ValueError(f"frames: expected a non-empty [T, H, W, 3] RGB array, got shape {frames.shape}")
+    return frames.astype(np.uint8)
+
+
+def gif_bytes(frames, *, fps: float = 25.0) -> bytes:
+    """`frames` `[T, H, W, 3]` (uint8 RGB) encoded as an animated, looping GIF."""
+    from PIL import Image
+
+    images = [Image.fromarray(frame) for frame in _check_frames(frames)]
+    buffer = io.BytesIO()
+    images[0].save(buffer, format="GIF", save_all=True, append_images=images[1:],
+                   duration=max(1, round(1000.0 / fps)), loop=0)
+    return buffer.getvalue()
+
+
+def save_gif(path: str | os.PathLike, frames, *, fps: float = 25.0) -> None:
+    """Write `frames` `[T, H, W, 3]` (uint8 RGB) to `path` as an animated GIF."""
+    data = gif_bytes(frames, fps=fps)
+    with open(path, "wb") as file:
+        file.write(data)
+
+
+def _plain(value):
+    """An hparam value TensorBoard takes (bool, int, float, str): paths, devices, lists, None as text."""
+    return value if isinstance(value, (bool, int, float, str)) else str(value)
 
 
 class TensorBoardLogger:
@@ -54,19 +86,32 @@ class TensorBoardLogger:
 
     def log_video(self, tag: str, frames: np.ndarray, step: int, *, fps: float = 25.0) -> None:
         """Write `frames` `[T, H, W, 3]` (uint8 RGB) as an animated GIF image summary."""
-        frames = np.asarray(frames)
-        if frames.ndim != 4 or frames.shape[-1] != 3 or frames.shape[0] == 0:
-            raise ValueError(f"frames: expected a non-empty [T, H, W, 3] RGB array, got shape {frames.shape}")
-        from PIL import Image
-
-        images = [Image.fromarray(frame) for frame in frames.astype(np.uint8)]
-        buffer = io.BytesIO()
-        images[0].save(buffer, format="GIF", save_all=True, append_images=images[1:],
-                       duration=max(1, round(1000.0 / fps)), loop=0)
+        frames = _check_frames(frames)
         height, width = frames.shape[1:3]
-        image = Summary.Image(height=height, width=width, colorspace=3,
-                              encoded_image_string=buffer.getvalue())
+        image = Summary.Image(height=height, width=width, colorspace=3, encoded_image_string=gif_bytes(frames, fps=fps))
         self.writer._get_file_writer().add_summary(Summary(value=[Summary.Value(tag=tag, image=image)]), step)
+
+    def log_text(self, tag: str, text: str, step: int) -> None:
+        """Markdown `text` in the Text tab."""
+        self.writer.add_text(tag, text, step)
+
+    def log_config(self, config: Mapping[str, object], step: int = 0, *, tag: str = "config") -> None:
+        """A run's configuration as a markdown table `| setting | value |` in the Text tab."""
+        rows = "\n".join(f"| {name} | `{value}` |" for name, value in config.items())
+        self.log_text(tag, f"| setting | value |\n|---|---|\n{rows}", step)
+
+    def log_hparams(self, config: Mapping[str, object], metrics: Mapping[str, float], step: int) -> None:
+        """The run's `config` and final `metrics` in the HParams tab (one session: this run's directory).
+
+        What `SummaryWriter.add_hparams` writes, but into this run's own event file (add_hparams opens a
+        sub-directory per call); the metrics are also scalars `hparams/<name>` at `step`, where the tab reads them.
+        """
+        values = {name: _plain(value) for name, value in config.items()}
+        tags = {f"hparams/{name}": float(value) for name, value in metrics.items()}
+        writer = self.writer._get_file_writer()
+        for summary in hparams(values, tags):
+            writer.add_summary(summary, step)
+        self.log_scalars(tags, step)
 
     def flush(self) -> None:
         self.writer.flush()
@@ -88,8 +133,9 @@ def render_frames(model, qpos, *, width: int = 320, height: int = 240, camera: s
     Each frame sets `qpos`, runs the kinematics (`mj_forward`) and renders from `camera` (a named or
     indexed camera of the model; None is the free default camera). `every` keeps every n-th frame.
     Returns `[T', height, width, 3]` uint8, or None (with a warning) when no offscreen OpenGL context
-    is available, including the case of no display and no `MUJOCO_GL` (where MuJoCo's default GLFW
-    backend would abort the process). The renderer is always closed.
+    is available, including the case of MuJoCo's GLFW backend without a display (which would abort the
+    process; MuJoCo picks GLFW when `MUJOCO_GL` was unset at its import and `import mpskills` found no
+    OSMesa to select). The renderer is always closed.
     """
     import mujoco
 
@@ -98,10 +144,12 @@ def render_frames(model, qpos, *, width: int = 320, height: int = 240, camera: s
         raise ValueError(f"qpos: expected [T, nq={model.nq}], got shape {qpos.shape}")
     if every < 1:
         raise ValueError(f"every: expected a positive integer, got {every}")
-    if not os.environ.get("MUJOCO_GL") and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
-        # MuJoCo's default GLFW context crashes the process (not an exception) without a display
-        warnings.warn("offscreen rendering unavailable: no display and MUJOCO_GL is not set; set MUJOCO_GL=osmesa "
-                      "(or egl) before importing mujoco to log videos", RuntimeWarning)
+    backend = getattr(getattr(mujoco, "GLContext", None), "__module__", None)  # what MuJoCo chose on import
+    if backend == "mujoco.glfw" and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+        # MuJoCo's GLFW context crashes the process (not an exception) without a display
+        warnings.warn("offscreen rendering unavailable: no display and MUJOCO_GL was not set when mujoco was imported; "
+                      "set MUJOCO_GL=osmesa (or egl) before importing mujoco, or install libosmesa6, to log videos",
+                      RuntimeWarning)
         return None
     try:
         renderer = mujoco.Renderer(model, height=height, width=width)

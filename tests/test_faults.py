@@ -370,8 +370,9 @@ def test_kill_9_at_any_point_then_resume_gives_the_uninterrupted_run(tmp_path):
         summary.pop("wall_s"), summary.pop("logdir")
     assert summaries[0] == summaries[1] and summaries[0]["episodes"] == 9
     (scalars, images), (cut_scalars, cut_images) = _all_events(full), _all_events(cut)
-    assert cut_scalars == scalars and cut_images == images and images["swing/joints"] == [2]
-    assert [step for step, _ in scalars["return/mean"]] == [0, 1, 2]
+    assert cut_scalars == scalars and cut_images == images and images["swing/joints"] == [9]
+    assert [step for step, _ in scalars["return/mean"]] == [3, 6, 9]  # learning episodes
+    assert [step for step, _ in scalars["eval/success_rate"]] == [0, 3, 6, 9]  # the imitation at step 0
     final = [load_checkpoint(d) for d in (full, cut)]
     assert final[0]["history"] == final[1]["history"] and final[1]["iteration"] == 3
     for key, value in final[0]["state"]["search"].items():

@@ -49,7 +49,7 @@ def test_resume_continues_the_uninterrupted_curve(tmp_path):
     assert resumed.logdir == tmp_path / "cut"
     assert resumed.history["loss"] == full.history["loss"]  # bitwise: same floats
     assert _scalars(tmp_path / "cut", "loss") == _scalars(tmp_path / "full", "loss")
-    assert sorted(_scalars(tmp_path / "cut", "loss")) == list(range(8))
+    assert sorted(_scalars(tmp_path / "cut", "loss")) == list(range(1, 9))  # step: iterations done (one "episode" each)
 
 
 def test_checkpoint_loads_with_weights_only_and_is_written_before_the_first_iteration(tmp_path):
@@ -121,7 +121,9 @@ def test_tball_script_end_to_end_and_resume(tmp_path):
     assert resumed["success_rate"] == full["success_rate"] and resumed["distance"] == full["distance"]
     for tag in ("return/mean", "eval/success_rate", "eval/distance"):
         assert _scalars(tmp_path / "cut", tag) == _scalars(tmp_path / "full", tag)
-    assert sorted(_scalars(tmp_path / "full", "return/mean")) == [0, 1]
+    assert sorted(_scalars(tmp_path / "full", "return/mean")) == [3, 6]  # x-axis: learning episodes
+    assert sorted(_scalars(tmp_path / "full", "eval/success_rate")) == [0, 3, 6]  # step 0: the imitation
+    assert _scalars(tmp_path / "full", "eval/success_rate")[0] == full["imitation_success_rate"]
     events = EventAccumulator(str(tmp_path / "full"), size_guidance={"images": 0})
     events.Reload()
     assert "swing/joints" in events.Tags()["images"]  # the trajectory figure; the video needs offscreen GL
@@ -145,7 +147,7 @@ def test_tball_every_method_runs_logs_checkpoints_and_resumes(tmp_path, method):
     tball.main(tiny + ["--episodes", "3", "--logdir", str(tmp_path / "cut")])
     tball.main(tiny + ["--episodes", "6", "--resume", str(tmp_path / "cut")])
     assert _scalars(tmp_path / "cut", "return/mean") == _scalars(tmp_path / "full", "return/mean")
-    assert sorted(_scalars(tmp_path / "full", "return/mean")) == [0, 1]
+    assert sorted(_scalars(tmp_path / "full", "return/mean")) == [3, 6]
     events = EventAccumulator(str(tmp_path / "cut"))
     events.Reload()
     labels = [event.tensor_proto.string_val[0].decode() for event in events.Tensors("method/text_summary")]
@@ -171,8 +173,9 @@ def test_primitives_script_compares_every_method(tmp_path):
     assert sorted(result["returns"]) == methods and result["episodes"] == 4
     assert 0 <= result["success_rate"] <= 1 and (tmp_path / "learning_curves.png").stat().st_size > 1000
     for method in methods:
-        assert sorted(_scalars(tmp_path / method, "eval/return")) == [0]
+        assert sorted(_scalars(tmp_path / method, "eval/return")) == [0, 4]  # the initial policy, one iteration
         assert load_checkpoint(tmp_path / method)["iteration"] == 1
+        assert (tmp_path / method / "skill.pt").is_file()
 
 
 def test_power_resume_restores_its_kept_episodes(tmp_path):
@@ -187,3 +190,100 @@ def test_power_resume_restores_its_kept_episodes(tmp_path):
     tball.main(tiny + ["--episodes", "9", "--resume", str(tmp_path / "cut")])
     assert _scalars(tmp_path / "cut", "return/mean") == _scalars(tmp_path / "full", "return/mean")
     assert full["episodes"] == 9
+
+
+# ------------------------------------------------------------------ configuration, backends, flags, packaging
+
+def test_run_logs_its_configuration_and_final_figures_to_text_and_hparams(tmp_path):
+    """The Text tab holds the configuration table at step 0; the HParams tab the parsed flags and the final figures."""
+    from tensorboard.plugins.hparams import plugin_data_pb2
+
+    run = _noisy_regression(["--logdir", str(tmp_path), "--iterations", "2"])
+    events = EventAccumulator(str(tmp_path), size_guidance={"tensors": 0, "scalars": 0})
+    events.Reload()
+    (config,) = events.Tensors("config/text_summary")
+    table = config.tensor_proto.string_val[0].decode()
+    assert config.step == 0 and "| lr | `0.05` |" in table and "| iterations | `2` |" in table
+    assert _scalars(tmp_path, "hparams/loss") == {2: pytest.approx(run.history["loss"][-1], rel=1e-6)}  # float32
+    content = events.SummaryMetadata("_hparams_/session_start_info").plugin_data.content
+    start = plugin_data_pb2.HParamsPluginData.FromString(content).session_start_info
+    assert start.hparams["lr"].number_value == 0.05 and start.hparams["seed"].number_value == 0
+    assert start.hparams["logdir"].string_value == str(tmp_path)
+
+
+def _primitives(tmp_path, name, *backend):
+    from train import primitives
+
+    return primitives.main(["--methods", "enac", "--batch", "4", "--episodes", "8", "--horizon", "10",
+                            "--no-progress", "--logdir", str(tmp_path / name), *backend])
+
+
+def test_primitives_gives_the_same_run_on_the_local_and_the_multiprocess_backend(tmp_path):
+    """Two spawned workers with 2 episodes each collect the episodes one local env of 4 does (each drawn from its
+    global number's key): the same summary (4 decimals) and the same history to rtol 1e-7. Not bitwise: the policy
+    computes a worker's episodes together (the DMP rollout is one matrix product over them, the controller a
+    batched solve), and BLAS rounds a product over 2 rows differently from one over 4 (1e-16 relative per
+    operation; after two learner updates through 10 simulated steps 1e-11 to 2e-10, measured)."""
+    local = _primitives(tmp_path, "local")
+    workers = _primitives(tmp_path, "multiprocess", "--backend", "multiprocess", "--workers", "2")
+    for key in ("returns", "via_errors", "goal_errors", "success_rate", "episodes"):
+        assert workers[key] == local[key], key
+    histories = [load_checkpoint(tmp_path / name / "enac")["history"] for name in ("local", "multiprocess")]
+    assert sorted(histories[0]) == sorted(histories[1]) and len(histories[0]["return/mean"]) == 2
+    for tag, curve in histories[0].items():
+        assert histories[1][tag] == pytest.approx(curve, rel=1e-7, abs=1e-12), tag
+
+
+@pytest.mark.parametrize("argv, flag", [
+    (["--workers", "2"], "--workers"),  # local collects in this process
+    (["--backend", "multiprocess", "--ray-address", "auto"], "--ray-address"),
+    (["--backend", "ray", "--workers", "3", "--batch", "50"], "--workers"),  # 50 episodes do not split over 3
+    (["--sigma-x", "0.02"], "--sigma-x"),  # task-space exploration in joint space
+    (["--space", "task", "--sigma-q", "0.1"], "--sigma-q"),
+    (["--space", "task", "--osc-states", "64"], "--osc-states"),  # a learned-controller flag, analytic controller
+    (["--space", "task", "--controller", "learned", "--backend", "multiprocess"], "--backend"),
+    (["--method", "rwr", "--kl-bound", "1.0"], "--kl-bound"),
+])
+def test_tball_refuses_flags_its_setting_does_not_use(argv, flag, capsys):
+    from train import tball
+
+    with pytest.raises(SystemExit) as exit_:
+        tball.build_parser().parse_args(argv)
+    assert exit_.value.code == 2 and f"argument {flag}:" in capsys.readouterr().err
+
+
+def test_scripts_offer_only_the_flags_they_honour(capsys):
+    """osc.py runs no episodes and keeps MuJoCo's models on CPU; primitives.py renders no video."""
+    from train import osc, primitives, tball
+
+    for parse, argv in ((osc.parse_args, ["--episodes", "10"]), (osc.parse_args, ["--device", "cpu"]),
+                        (primitives.build_parser().parse_args, ["--video-every", "1"])):
+        with pytest.raises(SystemExit):
+            parse(argv)
+        assert f"unrecognized arguments: {' '.join(argv)}" in capsys.readouterr().err
+    args = tball.build_parser().parse_args(["--backend", "ray"])
+    assert args.workers == 2 and args.ray_address is None and args.sigma_q == 0.08 and args.sigma_x is None
+
+
+def test_packaging_lists_every_package_and_an_entry_point_per_script():
+    """pyproject.toml names its packages (train/ installs as mpskills_train): none may be missing, and every
+    console script resolves to a function of mpskills_train's namesake `train`."""
+    import tomllib
+    from pathlib import Path
+
+    import setuptools
+
+    import train
+
+    root = Path(__file__).resolve().parents[1]
+    project = tomllib.loads((root / "pyproject.toml").read_text())
+    packages = project["tool"]["setuptools"]["packages"]
+    assert sorted(packages) == sorted(setuptools.find_packages(str(root), include=["mpskills*"]) + ["mpskills_train"])
+    assert project["tool"]["setuptools"]["package-dir"] == {"mpskills_train": "train"}
+    scripts = project["project"]["scripts"]
+    assert set(scripts) == {"mpskills-train-tball", "mpskills-train-primitives", "mpskills-train-osc",
+                            "mpskills-train-ball-in-cup", "mpskills-evaluate"}
+    for name, target in scripts.items():
+        module, function = target.split(":")
+        assert module == "mpskills_train" and callable(getattr(train, function)), name
+        assert (root / "train" / f"{function.removesuffix('_cli')}.py").is_file(), name

@@ -3,21 +3,26 @@
 A script builds its parser with `make_parser`, creates its modules and `torch.Generator`s from
 `args.seed`, and hands everything with state to a `Run`:
 
-    # at the top of train/<experiment>.py, so that `python train/<experiment>.py` finds the package:
+    # at the top of train/<experiment>.py, so that `python train/<experiment>.py` imports it as `train` (PEP 366);
+    # installed, the scripts are the package `mpskills_train`, hence the relative imports
     if __package__ in (None, ""):
         sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-    from train.common import Run, make_parser, seed_everything
+        __package__ = "train"
+    from .common import Run, add_collector_arguments, make_parser, seed_everything
 
-    args = make_parser("osc", __doc__, iterations=100).parse_args(argv)
+    parser = make_parser("exp", __doc__, episodes=500)
+    add_collector_arguments(parser)                   # --backend --workers --ray-address
+    args = parser.parse_args(argv)
     seed_everything(args.seed)                        # before building any module
-    generator = torch.Generator().manual_seed(args.seed)
-    run = Run(args, "osc", stateful={"policy": policy, "learner": learner, "optim": optim},
-              generators={"sample": generator}, config={"algo": args.algo})
-    for iteration in run.iterations(args.iterations):
-        stats = ...                                   # one learning update
-        run.record(iteration, {"return/mean": ..., ...})   # TensorBoard + history + checkpoint
-        run.logger.log_histograms(policy.named_parameters(), iteration)
-    run.finish({"success_rate": ..., "episodes": ...})   # JSON line with --json
+    run = Run(args, "exp", stateful={"search": search, "learner": learner}, config={"algo": args.algo},
+              episodes_per_iteration=args.batch)      # TensorBoard's x-axis: learning episodes
+    run.log_baseline({"eval/return": ...})            # the imitation, at step 0
+    with run.collector(env_fn, policy, iterations) as batches:   # [B, T] episodes, any backend
+        for iteration, episodes in zip(run.iterations(iterations), batches):
+            stats = learner.update(episodes)          # one learning update
+            run.record(iteration, {"return/mean": ..., ...})   # TensorBoard + history + checkpoint
+            run.logger.log_histograms(policy.named_parameters(), run.step(iteration))
+    run.finish({"success_rate": ..., "episodes": ...})   # JSON line with --json; config + figures to HParams
 
 Checkpoints (`<logdir>/checkpoint.pt`) hold plain tensors, dicts, lists and numbers only, so they load
 with `torch.load(weights_only=True)`: the `state_dict()` of every stateful object, the global torch /
@@ -29,7 +34,13 @@ final one by `Run.finish`, after the last evaluation, holding the run's summary 
 any point (during a checkpoint write, the last evaluation, the final video) loses at most one
 checkpoint interval. `--resume PATH` (a checkpoint file or a run directory) restores all of it and
 logs into the same directory; TensorBoard events the interrupted run wrote after its last checkpoint
-are purged, so the resumed curve is the uninterrupted one. Resuming a finished run reports its saved
+are purged, so the resumed curve is the uninterrupted one. A collector continues the episode numbering
+of the interrupted run (batch `start` of the run), so a resumed run draws the episodes it would have.
+
+TensorBoard: the step of every event is the number of learning episodes (`episodes_per_iteration`
+per iteration; `osc.py`'s one-step samples), step 0 the policy before learning (`Run.log_baseline`);
+the full configuration (the parsed flags and the run's settings) is a markdown table in the Text tab
+at step 0 and, with the final figures, in the HParams tab (`Run.finish`). Resuming a finished run reports its saved
 summary unchanged (nothing is re-run); a larger `--iterations`/`--episodes` extends it.
 
 Run directories: by default a new `runs/<experiment>/<timestamp>` (`-2`, `-3`, ... when that exists,
@@ -37,7 +48,15 @@ claimed by an exclusive `mkdir`, so two runs started in the same second never sh
 non-empty `--logdir` is refused (an argparse error) unless `--resume` continues it or `--overwrite`
 replaces it; the first checkpoint is created exclusively, so two runs racing for one directory cannot
 both write it. CLI values are checked by the parser (`positive_int`, `positive_float`, `--episodes` a
-multiple of a script's `--batch`), so a bad flag is an argparse error naming it.
+multiple of a script's `--batch`), so a bad flag is an argparse error naming it; a flag that a setting
+does not use is refused too (`make_parser` offers `--episodes`, `--video-every`, `--device` only to the
+scripts that use them, `conditional_flags` for flags of one setting).
+
+Collection (`add_collector_arguments`, `Run.collector`): `--backend local|multiprocess|ray` (default
+local: one batched env in this process), `--workers N` (processes or Ray actors, default 2; refused with
+local) and `--ray-address ADDR` (an existing Ray cluster; only with ray; default a new local one). Every
+learning batch comes from `mpskills.collect.make_collector`, whose episodes depend only on the seed and
+their global number, so the backend and the number of workers do not change a run.
 """
 
 from __future__ import annotations
@@ -56,22 +75,26 @@ from contextlib import contextmanager
 from datetime import datetime
 from pathlib import Path
 
+import mpskills  # noqa: F401  (first: selects MuJoCo's offscreen GL on a headless machine; torchrl.envs imports mujoco)
 import numpy as np
 import torch
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from tqdm.auto import tqdm
 
+from mpskills.collect import BACKENDS, make_collector
 from mpskills.logging import TensorBoardLogger
 
 __all__ = [
-    "AttributeState", "CHECKPOINT_NAME", "Run", "RunParser", "SUMMARY_NAME", "capture_rng", "claim_logdir",
-    "evaluate", "learner_state", "load_checkpoint", "make_parser", "new_run_directory",
-    "positive_float", "positive_int", "print_summary", "restore_rng", "save_checkpoint", "seed_everything",
-    "torch_threads",
+    "AttributeState", "CHECKPOINT_NAME", "Run", "RunParser", "SKILL_NAME", "SUMMARY_NAME", "add_collector_arguments",
+    "capture_rng", "claim_logdir", "conditional_flags", "envs_per_worker", "evaluate", "evaluate_protocol",
+    "evaluate_via_point", "learner_state",
+    "load_checkpoint", "make_parser", "new_run_directory", "positive_float", "positive_int", "print_summary",
+    "restore_rng", "save_checkpoint", "seed_everything", "torch_threads",
 ]
 
 CHECKPOINT_NAME = "checkpoint.pt"
 SUMMARY_NAME = "summary.json"
+SKILL_NAME = "skill.pt"
 _FORMAT = "mpskills-checkpoint-v1"
 
 
@@ -83,14 +106,43 @@ class RunParser(argparse.ArgumentParser):
     - a new run's `--logdir` must not hold files unless `--overwrite` (which only replaces a directory
       that holds a run: a checkpoint, a summary or TensorBoard events);
     - a script with `--batch` episodes per iteration: `--episodes` (when it sets the number of
-      iterations) must be a positive multiple of `--batch`, so the run does exactly that budget.
+      iterations) must be a positive multiple of `--batch`, so the run does exactly that budget;
+    - collection (`add_collector_arguments`): `--workers` only with a multiprocess or ray backend (default
+      2 there) and dividing `--batch`, `--ray-address` only with ray;
+    - then the script's own checks (`add_check`), e.g. `conditional_flags`.
     """
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self._checks: list[Callable[[RunParser, argparse.Namespace], None]] = []
+
+    def add_check(self, check: Callable[["RunParser", argparse.Namespace], None]) -> None:
+        """Run `check(parser, args)` after parsing (it calls `parser.error` or completes `args`)."""
+        self._checks.append(check)
 
     def parse_args(self, args=None, namespace=None):
         namespace = super().parse_args(args, namespace)
         self._check_run_directory(namespace)
         self._check_budget(namespace)
+        self._check_collector(namespace)
+        for check in self._checks:
+            check(self, namespace)
         return namespace
+
+    def _check_collector(self, args: argparse.Namespace) -> None:
+        if not hasattr(args, "backend"):
+            return
+        if args.backend == "local":
+            if args.workers is not None:
+                self.error("argument --workers: --backend local collects in this process; workers need "
+                           "--backend multiprocess or ray")
+        elif args.workers is None:
+            args.workers = 2
+        if args.ray_address is not None and args.backend != "ray":
+            self.error(f"argument --ray-address: a Ray cluster's address needs --backend ray (got {args.backend})")
+        batch = getattr(args, "batch", None)
+        if args.workers is not None and isinstance(batch, int) and batch % args.workers:
+            self.error(f"argument --workers: --batch {batch} episodes do not split evenly over {args.workers} workers")
 
     def _check_run_directory(self, args: argparse.Namespace) -> None:
         if args.resume is not None:
@@ -108,8 +160,8 @@ class RunParser(argparse.ArgumentParser):
                 self.error(f"argument {problem}")
 
     def _check_budget(self, args: argparse.Namespace) -> None:
-        batch = getattr(args, "batch", None)
-        if args.iterations is not None or args.episodes is None or not isinstance(batch, int) or batch < 1:
+        batch, episodes = getattr(args, "batch", None), getattr(args, "episodes", None)
+        if args.iterations is not None or episodes is None or not isinstance(batch, int) or batch < 1:
             return
         if args.episodes % batch:
             below, above = batch * (args.episodes // batch), batch * (args.episodes // batch + 1)
@@ -118,14 +170,20 @@ class RunParser(argparse.ArgumentParser):
 
 
 def make_parser(experiment: str, description: str | None, *, iterations: int | None = None,
-                episodes: int | None = None) -> RunParser:
-    """The common CLI: `--seed --device --logdir --iterations --episodes --resume --overwrite --json` and friends."""
+                episodes: int | None = None, video: bool = True, device: bool = True) -> RunParser:
+    """The common CLI: `--seed --device --logdir --iterations --episodes --resume --overwrite --json` and friends.
+
+    Only what the script uses is offered: `--episodes` with an episode budget (`episodes`, the default
+    budget), `--video-every` if it renders videos (`video`), `--device` if it honours one (`device`).
+    """
     parser = RunParser(prog=f"train/{experiment}.py", description=description,
                        formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--seed", type=_nonnegative_int, default=0,
                         help="seed of every random number generator (default 0)")
-    parser.add_argument("--device", type=_device, default=torch.device("cpu"),
-                        help="torch device for policies and learners, e.g. cpu or cuda:0 (default cpu)")
+    if device:
+        parser.add_argument("--device", type=_device, default=torch.device("cpu"),
+                            help="torch device of the policy, the learner and the episodes' TensorDicts, e.g. cpu "
+                                 "or cuda:0 (default cpu; the physics runs on CPU)")
     parser.add_argument("--logdir", type=Path, default=None,
                         help=f"TensorBoard/checkpoint directory of a new run, refused if it holds files "
                              f"(default: a new runs/{experiment}/<timestamp>; with --resume, the checkpoint's)")
@@ -133,22 +191,58 @@ def make_parser(experiment: str, description: str | None, *, iterations: int | N
                         help="replace the run in an existing --logdir (its files are deleted)")
     parser.add_argument("--iterations", type=positive_int, default=iterations,
                         help=f"number of learning iterations (default {iterations})")
-    parser.add_argument("--episodes", type=positive_int, default=episodes,
-                        help=f"total episode budget (default {episodes})")
+    if episodes is not None:
+        parser.add_argument("--episodes", type=positive_int, default=episodes,
+                            help=f"total budget of learning episodes (default {episodes}; --iterations overrides it)")
     parser.add_argument("--resume", type=Path, default=None, metavar="PATH",
                         help="continue the run saved in PATH (a checkpoint file or a run directory); a finished "
                              "run reports its saved summary")
     parser.add_argument("--checkpoint-every", type=positive_int, default=5, metavar="N",
                         help="save a checkpoint every N iterations and at the end (default 5)")
-    parser.add_argument("--video-every", type=_video_every, default=0, metavar="N",
-                        help="render a video of the deterministic policy every N iterations (0: at the end only, "
-                             "-1: never; default 0)")
+    if video:
+        parser.add_argument("--video-every", type=_video_every, default=0, metavar="N",
+                            help="render a video of the deterministic policy every N iterations (0: at the end "
+                                 "only, -1: never; default 0)")
     parser.add_argument("--threads", type=positive_int, default=1,
                         help="torch intra-op threads (default 1: per-step tensors are small, and extra threads "
                              "cost more than they give, badly so on a shared machine)")
     parser.add_argument("--json", action="store_true", help="end with one JSON line of the final figures")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     return parser
+
+
+def add_collector_arguments(parser: argparse.ArgumentParser) -> None:
+    """`--backend`, `--workers`, `--ray-address`: where the learning episodes are collected (`Run.collector`).
+
+    Checked by `RunParser`: `--workers` (default 2) needs a multiprocess or ray backend and must divide
+    `--batch`; `--ray-address` needs ray.
+    """
+    group = parser.add_argument_group("collection (mpskills.collect.make_collector; the result does not depend on it)")
+    group.add_argument("--backend", choices=BACKENDS, default="local",
+                       help="local: one batched env in this process; multiprocess: --workers processes; ray: "
+                            "--workers Ray actors (default local)")
+    group.add_argument("--workers", type=positive_int, default=None, metavar="N",
+                       help="processes or Ray actors, each simulating --batch / N episodes (default 2; not with "
+                            "--backend local)")
+    group.add_argument("--ray-address", default=None, metavar="ADDR",
+                       help="address of an existing Ray cluster, e.g. 10.0.0.1:6379 or auto (default: start a "
+                            "local one; only with --backend ray)")
+
+
+def envs_per_worker(args: argparse.Namespace) -> int:
+    """Simulations in the env of each collector worker: `--batch / --workers` (all of `--batch` with local)."""
+    return args.batch // (args.workers or 1)
+
+
+def conditional_flags(parser: argparse.ArgumentParser, args: argparse.Namespace, defaults: Mapping[str, object],
+                      applies: bool, reason: str) -> None:
+    """Flags (parsed with default None) that only one setting uses: if not `applies`, an argparse error naming
+    the first one given (`reason` says which setting uses them); else their `defaults` where not given."""
+    for name, default in defaults.items():
+        if not applies and getattr(args, name) is not None:
+            parser.error(f"argument --{name.replace('_', '-')}: {reason}")
+        if applies and getattr(args, name) is None:
+            setattr(args, name, default)
 
 
 def _device(text: str) -> torch.device:
@@ -195,8 +289,12 @@ def positive_float(text: str) -> float:
     return value
 
 
-# ------------------------------------------------------------------------------------------ exploration
+# ------------------------------------------------------------------------------------------ evaluation
 
+def _deterministic_episodes(env, policy):
+    """The deterministic policy (the search mean, no exploration) on one batch of the env's episodes `[N, T]`."""
+    with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
+        return env.rollout(env.horizon, policy, break_when_any_done=False)
 
 
 def evaluate(env, policy, metric: str) -> dict:
@@ -204,11 +302,35 @@ def evaluate(env, policy, metric: str) -> dict:
 
     The task's `"success"` and `metric` observations `[N, 1]` are read at the last step of the episodes.
     """
-    with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
-        episodes = env.rollout(env.horizon, policy, break_when_any_done=False)
+    episodes = _deterministic_episodes(env, policy)
     last = episodes["next"][:, -1]
     return {"success_rate": last["success"].float().mean().item(), metric: last[metric].mean().item(),
             "episodes": episodes}
+
+
+def evaluate_via_point(env, policy) -> dict:
+    """Return and via-point / goal errors (m) of the deterministic policy's first episode (the via-point task has
+    no start noise), and the `episodes`."""
+    episodes = _deterministic_episodes(env, policy)
+    ee = episodes["next", "ee_pos"][0]
+    return {"return": episodes["next", "reward"][0].sum().item(),
+            "via_error": (ee[env.via_step - 1] - env.via_point.to(ee)).norm().item(),
+            "goal_error": (ee[-1] - env.goal.to(ee)).norm().item(), "episodes": episodes}
+
+
+def evaluate_protocol(protocol: Mapping, env, policy) -> dict:
+    """The figures of an evaluation protocol (what `Run.save_skill` stores as the skill's `metadata["evaluation"]`):
+    `{"protocol": "final_step" (evaluate, with "metric") | "via_point" (evaluate_via_point), "figures": [names]}`;
+    returns those figures and the `episodes`. `env` is the protocol's task env with `"episodes"` simulations; it
+    is seeded with the protocol's `"seed"` first, so every evaluation runs the same episodes."""
+    env.set_seed(protocol["seed"])
+    if protocol["protocol"] == "final_step":
+        result = evaluate(env, policy, protocol["metric"])
+    elif protocol["protocol"] == "via_point":
+        result = evaluate_via_point(env, policy)
+    else:
+        raise ValueError(f"protocol: expected 'final_step' or 'via_point', got {protocol['protocol']!r}")
+    return {**{name: result[name] for name in protocol["figures"]}, "episodes": result["episodes"]}
 
 
 # ----------------------------------------------------------------------------------------------- RNG
@@ -421,13 +543,16 @@ class Run:
     settings. After construction, `run.start` is the first iteration still to do and `run.history`
     the logged curves (`tag -> list of floats`, one entry per completed iteration). `run.finished` is
     the saved summary of a resumed run that had already finished (None otherwise): unless more
-    iterations are asked for, `finish` reports it unchanged.
+    iterations are asked for, `finish` reports it unchanged. TensorBoard's step after iteration `i` is
+    `run.step(i) = (i + 1) * episodes_per_iteration` (learning episodes so far).
     """
 
     def __init__(self, args: argparse.Namespace, experiment: str, *, stateful: Mapping[str, object],
-                 generators: Mapping[str, torch.Generator] | None = None, config: Mapping | None = None):
+                 generators: Mapping[str, torch.Generator] | None = None, config: Mapping | None = None,
+                 episodes_per_iteration: int = 1):
         self.args = args
         self.experiment = experiment
+        self.episodes_per_iteration = int(episodes_per_iteration)
         self.stateful = dict(stateful)
         self.generators = dict(generators or {})
         self.config = {"experiment": experiment, "seed": args.seed, **(config or {})}
@@ -459,7 +584,13 @@ class Run:
                 save_checkpoint(self.checkpoint_path, self.state(0), exclusive=True)
             except FileExistsError:
                 raise ValueError(f"--logdir: {self.logdir} was just claimed by another run") from None
-        self.logger = TensorBoardLogger(self.logdir, purge_step=self.start if args.resume is not None else None)
+        # a resumed run drops what the interrupted one logged after its checkpoint (all of it from step 0 on, if
+        # that checkpoint is the first: then the configuration and the baseline are logged again)
+        purge = (self.start * self.episodes_per_iteration + 1 if self.start else 0) if args.resume is not None else None
+        self.logger = TensorBoardLogger(self.logdir, purge_step=purge)
+        self.hparams = {**self.config, **{name: value for name, value in vars(args).items() if name not in self.config}}
+        if self.start == 0:
+            self.logger.log_config(self.hparams)
 
     def _restore(self, checkpoint: Mapping) -> None:
         saved = checkpoint["config"]
@@ -489,6 +620,52 @@ class Run:
             "wall_s": self.elapsed(),
         }
 
+    def step(self, iteration: int) -> int:
+        """TensorBoard's step after `iteration`: the learning episodes done by then."""
+        return (iteration + 1) * self.episodes_per_iteration
+
+    def log_baseline(self, scalars: Mapping[str, float]) -> None:
+        """Log the figures of the policy before learning (the imitation) at step 0, once per run (not on a resume
+        past the first checkpoint: those events are kept)."""
+        if self.start == 0:
+            self.logger.log_scalars({tag: float(value) for tag, value in scalars.items()}, 0)
+
+    @contextmanager
+    def collector(self, env_fn: Callable, policy, total: int) -> Iterator[Iterator]:
+        """The learning batches of iterations `start .. total-1`, episodes `[B, T]` from `make_collector` on
+        `--backend`/`--workers`/`--ray-address` (`add_collector_arguments`), `B = episodes_per_iteration`.
+
+        `env_fn()` builds one worker's env (`envs_per_worker(args)` simulations; picklable for the process and
+        Ray backends, e.g. a `functools.partial` of `make_env`); `policy` explores (its updates reach the workers
+        before every batch). The start-up time goes to stderr and the Text tab (`collector`). The collector is
+        shut down when the block ends, also on an error; none is started if no iteration is left.
+        """
+        remaining = total - self.start
+        if remaining <= 0:
+            yield iter(())
+            return
+        args, started = self.args, time.perf_counter()
+        workers = {} if args.workers is None else {"num_workers": args.workers}
+        collector = make_collector(env_fn, policy, self.episodes_per_iteration, args.backend, **workers,
+                                   seed=args.seed, ray_address=args.ray_address, total_batches=remaining,
+                                   first_batch=self.start)
+        try:
+            text = (f"{args.backend} collector ({args.workers or 1} worker{'s' * bool(args.workers)}, "
+                    f"{self.episodes_per_iteration} episodes per batch) started in {time.perf_counter() - started:.2f} s")
+            print(text, file=sys.stderr)
+            self.logger.log_text("collector", text, self.start * self.episodes_per_iteration)
+            yield iter(collector)
+        finally:
+            collector.shutdown()
+
+    def save_skill(self, policy, *, task: str, env_kwargs: Mapping, evaluation: Mapping) -> Path:
+        """Save the learned skill as `<logdir>/skill.pt` (`policy.save`, a skill file that runs no code on load) with
+        the task, its env keyword arguments and, in the metadata, the experiment, the run's settings and the
+        evaluation protocol (`evaluate_protocol`: with `"seed"` and `"episodes"` of its env), from which
+        `train/evaluate.py` reproduces the summary's figures."""
+        metadata = {"experiment": self.experiment, "config": self.config, "evaluation": dict(evaluation)}
+        return policy.save(self.logdir / SKILL_NAME, task=task, env_kwargs=dict(env_kwargs), metadata=metadata)
+
     def save(self) -> None:
         """Checkpoint the state after the `self.completed` iterations recorded so far."""
         save_checkpoint(self.checkpoint_path, self.state(self.completed))
@@ -515,7 +692,7 @@ class Run:
                   for tag, value in scalars.items()}
         for tag, value in values.items():
             self.history.setdefault(tag, []).append(value)
-        self.logger.log_scalars(values, iteration)
+        self.logger.log_scalars(values, self.step(iteration))
         if self._progress is not None and self._postfix in values:
             self._progress.set_postfix({self._postfix.replace("/", "_"): f"{values[self._postfix]:.4g}"})
         self.completed += 1
@@ -533,9 +710,10 @@ class Run:
         return iteration == total - 1 or (every > 0 and (iteration + 1) % every == 0)
 
     def finish(self, summary: Mapping[str, object], *, echo: bool = True) -> dict:
-        """Write the final checkpoint (the state after the last iteration, with the summary), close the
-        logger, write `summary.json` in the log directory and, if `echo`, print it (one JSON line with
-        --json, else one `key: value` line each); returns the summary.
+        """Write the final checkpoint (the state after the last iteration, with the summary), log the
+        configuration with the summary's numbers to the HParams tab, close the logger, write `summary.json` in
+        the log directory and, if `echo`, print it (one JSON line with --json, else one `key: value` line
+        each); returns the summary.
 
         A resumed run that had finished and did no iteration now reports its saved summary, not `summary`.
         """
@@ -543,6 +721,10 @@ class Run:
             result = {**self.finished, "logdir": str(self.logdir)}
         else:
             result = {**summary, "wall_s": round(self.elapsed(), 3), "logdir": str(self.logdir)}
+            metrics = {key: value for key, value in summary.items()
+                       if isinstance(value, (int, float)) and not isinstance(value, bool)}
+            self.logger.log_hparams(self.hparams, metrics, self.completed * self.episodes_per_iteration)
+            self.logger.flush()  # on disk before the checkpoint that says the run is finished
             state = self._final_state if self._final_state is not None else self.state(self.completed)
             save_checkpoint(self.checkpoint_path, {**state, "summary": result})
         self.logger.close()

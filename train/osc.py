@@ -12,8 +12,10 @@ closed loop.
 Contacts are switched off in the arm's MuJoCo model: figure-8 tracking touches nothing, and neither law models
 contact forces.
 
-Outputs (in --logdir): TensorBoard scalars (reward, temperature, effective sample size, exploration, task
-acceleration error, command error against the analytical law, tracking RMS), the figures
+Outputs (in --logdir): TensorBoard scalars against the one-step samples drawn so far (``--states`` x
+``--actions`` per iteration; step 0: the controller before its first fit) -- reward, temperature, effective
+sample size, exploration, task acceleration error, command error against the analytical law, tracking RMS --,
+a video of the learned controller tracking the figure 8 (``--video-every``; it needs offscreen OpenGL), the figures
 ``fig2b_figure8.png`` (traces over the reference) and ``fig2d_torques.png`` (learned vs analytical torques over
 one cycle), also copied to --figures, and with --json a last line holding analytic_rms_m, learned_rms_m,
 command_rel_err and wall_s.
@@ -25,9 +27,11 @@ import shutil
 import sys
 from pathlib import Path
 
-if __package__ in (None, ""):
+if __package__ in (None, ""):  # `python train/osc.py` from a checkout: import as the package `train` (PEP 366)
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    __package__ = "train"
 
+import mpskills  # noqa: F401  (first: on a headless machine it selects MuJoCo's offscreen GL before mujoco loads)
 import matplotlib
 
 matplotlib.use("Agg")
@@ -37,15 +41,17 @@ import torch
 from torchrl.envs.utils import step_mdp
 
 from mpskills.control import LearnedOSC, MujocoForwardDynamics, OperationalSpaceController
+from mpskills.logging import render_frames
 from mpskills.robots import Robot
 from mpskills.sim import make_env
-from train.common import Run, make_parser, positive_int, seed_everything, torch_threads
+
+from .common import Run, make_parser, positive_int, seed_everything, torch_threads
 
 SETTLE_S = 0.5  # the tracking RMS is taken after the first half second (the reference starts moving at t = 0)
 
 
 def parse_args(argv=None):
-    parser = make_parser("osc", __doc__, iterations=20)
+    parser = make_parser("osc", __doc__, iterations=20, device=False)  # MuJoCo's models on CPU throughout
     parser.add_argument("--robot", choices=["planar3", "arm7"], default="planar3")
     parser.add_argument("--metric", choices=["inertia", "inertia_sq", "identity"], default="inertia",
                         help="N = M^-1 (Khatib), M^-2 or I (default inertia)")
@@ -153,29 +159,38 @@ def _experiment(args) -> dict:
     reference_u = analytic_commands(osc, analytic["q"], analytic["qd"], analytic["xdd_cmd"])
     run = Run(args, "osc", stateful={"learned_osc": learned_osc}, generators={"sample": generator},
               config={"robot": args.robot, "metric": args.metric, "states": args.states, "actions": args.actions,
-                      "models": args.models})
+                      "models": args.models}, episodes_per_iteration=args.states * args.actions)
+
+    def figures_of_merit(learned: dict) -> dict:
+        """The learned controller's command and task-acceleration errors on the analytical path, tracking RMS."""
+        path_u = learned_osc.mean(analytic["q"], analytic["qd"], analytic["xdd_cmd"])
+        return {"command/rel_err_on_path": float((path_u - reference_u).norm() / reference_u.norm()),
+                "command/task_acc_err": float(learned_osc.task_error(analytic["q"], analytic["qd"],
+                                                                     analytic["xdd_cmd"], dynamics).mean()),
+                "tracking/learned_rms_mm": 1e3 * float(learned["rms"]),
+                "tracking/analytic_rms_mm": 1e3 * float(analytic["rms"])}
+
+    if run.start == 0:
+        run.log_baseline(figures_of_merit(track(env, learned_osc, osc)))
     for iteration in run.iterations(args.iterations, postfix="tracking/learned_rms_mm"):
         samples = learned_osc.collect(*perturbed_states(analytic, args.states, generator), dynamics, args.actions,
                                       generator=generator)
         stats = learned_osc.fit(samples)
-        path_u = learned_osc.mean(analytic["q"], analytic["qd"], analytic["xdd_cmd"])
         learned = track(env, learned_osc, osc)
         run.record(iteration, {
             "reward/mean": -stats["cost"],
             "rwr/temperature": stats["temperature"], "rwr/ess_fraction": stats["ess_fraction"],
-            "rwr/exploration_std": stats["std"], "rwr/cost": stats["cost"],
-            "command/rel_err_on_path": float((path_u - reference_u).norm() / reference_u.norm()),
-            "command/task_acc_err": float(learned_osc.task_error(analytic["q"], analytic["qd"], analytic["xdd_cmd"],
-                                                                 dynamics).mean()),
-            "tracking/learned_rms_mm": 1e3 * float(learned["rms"]),
-            "tracking/analytic_rms_mm": 1e3 * float(analytic["rms"]),
-        })
+            "rwr/exploration_std": stats["std"], "rwr/cost": stats["cost"], **figures_of_merit(learned)})
+        if run.wants_video(iteration, args.iterations):
+            frames = render_frames(env.model, learned["q"], every=2)
+            if frames is not None:
+                run.logger.log_video("tracking/learned_video", frames, run.step(iteration), fps=1 / (2 * env.dt))
     learned = track(env, learned_osc, osc)
     figures = {"fig2b_figure8.png": figure_traces(analytic, learned, axes),
                "fig2d_torques.png": figure_torques(analytic, learned)}
     for name, figure in figures.items():
         figure.savefig(run.logdir / name, dpi=120)
-        run.logger.log_figure(f"figures/{name[:-4]}", figure, args.iterations)
+        run.logger.log_figure(f"figures/{name[:-4]}", figure, run.step(args.iterations - 1))
         if args.figures is not None:
             args.figures.mkdir(parents=True, exist_ok=True)
             shutil.copyfile(run.logdir / name, args.figures / name)

@@ -6,12 +6,15 @@ controller; the task rewards passing a task-space via point at half time and rea
 with little torque. Every method improves the DMP weights from the same initial policy with the same
 episodic Gaussian exploration (`GaussianSearch`, fixed diagonal scale of about `--sigma-q` radians of joint
 displacement per weight), the same episode budget and
-the same seed, `--batch` episodes per iteration simulated in one batched environment:
+the same seed, `--batch` episodes per iteration collected by `make_collector` (one batched environment, or
+`--backend multiprocess|ray` over `--workers`: the same episodes on every backend):
 finite differences (FD), REINFORCE, GPOMDP, the natural policy gradient (autograd Fisher-vector products),
 eNAC, reward-weighted regression (RWR) and PoWER.
 
 Each method gets its own TensorBoard run (`<logdir>/<method>`: return of the exploring episodes, return
-and via-point/goal errors of the deterministic policy, learner statistics) and checkpoints; the
+and via-point/goal errors of the deterministic policy against learning episodes, from the initial policy at
+step 0, learner statistics, the configuration in the Text and HParams tabs), checkpoints and learned skill
+(`<logdir>/<method>/skill.pt`, which `train/evaluate.py <logdir>` replays); the
 combined learning curves (deterministic return against episodes) are written to
 `<logdir>/learning_curves.png`. `--resume <logdir>` resumes every method where its checkpoint left it,
 and runs those an interrupted run had not reached.
@@ -22,14 +25,16 @@ within `--tolerance` metres; `success_rate` is the fraction of methods that succ
 from __future__ import annotations
 
 import copy
+import functools
 import sys
 from pathlib import Path
 
-if __package__ in (None, ""):
+if __package__ in (None, ""):  # `python train/primitives.py` from a checkout: import as the package `train` (PEP 366)
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    __package__ = "train"
 
+import mpskills  # noqa: F401  (first: on a headless machine it selects MuJoCo's offscreen GL before mujoco loads)
 import torch
-from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from mpskills.control import ComputedTorqueController
 from mpskills.learning import ENAC, GPOMDP, RWR, FiniteDifference, NaturalPG, PoWER, Reinforce
@@ -38,8 +43,9 @@ from mpskills.policies import DMPPolicy, GaussianSearch, steady_state_std
 from mpskills.primitives import DMP
 from mpskills.robots import Robot
 from mpskills.sim import make_env
-from train.common import (CHECKPOINT_NAME, Run, claim_logdir, learner_state, make_parser,
-                          positive_float, positive_int, print_summary, seed_everything, torch_threads)
+from .common import (CHECKPOINT_NAME, Run, add_collector_arguments, claim_logdir, envs_per_worker, evaluate_protocol,
+                     learner_state, make_parser, positive_float, positive_int, print_summary, seed_everything,
+                     torch_threads)
 
 METHODS = {
     "fd": lambda search, kl: FiniteDifference(search, kl_bound=kl, ridge=1e-6),
@@ -53,7 +59,7 @@ METHODS = {
 
 
 def build_parser():
-    parser = make_parser("primitives", __doc__, episodes=600)
+    parser = make_parser("primitives", __doc__, episodes=600, video=False)
     parser.add_argument("--methods", nargs="+", choices=sorted(METHODS), default=list(METHODS),
                         help="methods to compare (default all)")
     parser.add_argument("--batch", type=positive_int, default=20, help="episodes per iteration (default 20)")
@@ -65,24 +71,18 @@ def build_parser():
     parser.add_argument("--horizon", type=positive_int, default=100, help="control steps per episode (default 100)")
     parser.add_argument("--tolerance", type=positive_float, default=0.05,
                         help="via-point/goal tolerance in m (default 0.05)")
+    add_collector_arguments(parser)
     return parser
 
 
-def initial_dmp(env, n_basis: int) -> DMP:
+FIGURES = ("return", "via_error", "goal_error")
+
+
+def initial_dmp(env, n_basis: int, device) -> DMP:
     """Zero-weight DMP from the home configuration to the joint configuration the task's goal was made from."""
     start = env.q0
     goal = start + torch.tensor([0.6, -0.6, 0.6], dtype=start.dtype)[: env.n_dofs]
-    return DMP(env.n_dofs, n_basis, y0=start, goal=goal, tau=env.horizon * env.dt, dtype=torch.float64)
-
-
-def evaluate(env, policy) -> dict:
-    """Return and via-point / goal errors (m) of the deterministic policy (the task has no start noise)."""
-    with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
-        episodes = env.rollout(env.horizon, policy, break_when_any_done=False)
-    ee = episodes["next", "ee_pos"][0]
-    return {"return": episodes["next", "reward"][0].sum().item(),
-            "via_error": (ee[env.via_step - 1] - env.via_point.to(ee)).norm().item(),
-            "goal_error": (ee[-1] - env.goal.to(ee)).norm().item()}
+    return DMP(env.n_dofs, n_basis, y0=start, goal=goal, tau=env.horizon * env.dt, dtype=torch.float64).to(device)
 
 
 def train_method(method: str, args, robot) -> dict:
@@ -93,34 +93,37 @@ def train_method(method: str, args, robot) -> dict:
     method_args.resume = args.resume / method if started else None  # a method a killed run never reached starts
     method_args.overwrite = False  # _main has claimed (and with --overwrite emptied) the top directory
     seed_everything(args.seed)
-    env = make_env("via_point", robot=robot, num_envs=args.batch, seed=args.seed, horizon=args.horizon)
-    eval_env = make_env("via_point", robot=robot, num_envs=1, seed=args.seed, horizon=args.horizon)
-    controller = ComputedTorqueController(robot, kp=400.0, kd=40.0)
-    dmp = initial_dmp(env, args.n_basis)
-    generator = torch.Generator().manual_seed(args.seed)
-    mean = DMPPolicy(dmp, controller, env.dt, env.horizon).mean_theta()
+    device, env_kwargs = args.device, {"horizon": args.horizon}
+    # one collector worker's env (a picklable partial: the robot pickles as its description); the collector seeds it
+    env_fn = functools.partial(make_env, "via_point", robot=robot, num_envs=envs_per_worker(args), device=device,
+                               **env_kwargs)
+    protocol = {"protocol": "via_point", "figures": list(FIGURES), "seed": args.seed, "episodes": 1}
+    eval_env = make_env("via_point", robot=robot, num_envs=1, device=device, **env_kwargs)
+    controller = ComputedTorqueController(robot, kp=400.0, kd=40.0).to(device)
+    dmp = initial_dmp(eval_env, args.n_basis, device)
+    mean = DMPPolicy(dmp, controller, eval_env.dt, eval_env.horizon).mean_theta()
     search = GaussianSearch(mean, steady_state_std(dmp, args.sigma_q), learn_std=False)
-    policy = DMPPolicy(dmp, controller, env.dt, env.horizon, search=search, generator=generator)
+    policy = DMPPolicy(dmp, controller, eval_env.dt, eval_env.horizon, search=search)
     learner = METHODS[method](search, args.kl_bound)
     stateful = {"search": search, **learner_state(learner)}
-    run = Run(method_args, f"primitives/{method}", stateful=stateful,
-              generators={"exploration": generator, "starts": env._generator},
+    run = Run(method_args, f"primitives/{method}", stateful=stateful, episodes_per_iteration=args.batch,
               config={"method": method, "batch": args.batch, "n_basis": args.n_basis, "sigma_q": args.sigma_q,
                       "kl_bound": args.kl_bound, "horizon": args.horizon})
     iterations = args.iterations if args.iterations is not None else max(1, args.episodes // args.batch)
-    for iteration in run.iterations(iterations):
-        with torch.no_grad():
-            episodes = env.rollout(env.horizon, policy, break_when_any_done=False)
-        stats = learner.tell(episodes["theta"][:, 0], episodes["next", "reward"].sum((1, 2)))
-        final = evaluate(eval_env, policy)
-        run.record(iteration, {"return/mean": stats["return_mean"], "return/std": stats["return_std"],
-                               "eval/return": final["return"], "eval/via_error": final["via_error"],
-                               "eval/goal_error": final["goal_error"], "episodes": (iteration + 1) * args.batch,
-                               "exploration/scale": search.stddev.mean(),
-                               **{f"learner/{k}": v for k, v in stats.items()
-                                  if k not in ("return_mean", "return_std")}})
-        run.logger.log_histograms({"mean": search.mean, "std": search.stddev}, iteration, prefix="search")
-    final = evaluate(eval_env, policy)
+    final = evaluate_protocol(protocol, eval_env, policy)
+    run.log_baseline({f"eval/{name}": final[name] for name in FIGURES})
+    with run.collector(env_fn, policy, iterations) as batches:
+        for iteration, episodes in zip(run.iterations(iterations), batches):
+            stats = learner.update(episodes)
+            final = evaluate_protocol(protocol, eval_env, policy)
+            run.record(iteration, {"return/mean": stats["return_mean"], "return/std": stats["return_std"],
+                                   **{f"eval/{name}": final[name] for name in FIGURES},
+                                   "episodes": (iteration + 1) * args.batch, "exploration/scale": search.stddev.mean(),
+                                   **{f"learner/{k}": v for k, v in stats.items()
+                                      if k not in ("return_mean", "return_std")}})
+            run.logger.log_histograms({"mean": search.mean, "std": search.stddev}, run.step(iteration), prefix="search")
+    final = {name: final[name] for name in FIGURES}
+    run.save_skill(policy, task="via_point", env_kwargs=env_kwargs, evaluation=protocol)
     success = final["via_error"] <= args.tolerance and final["goal_error"] <= args.tolerance
     summary = run.finish({**final, "success": success, "episodes": iterations * args.batch}, echo=False)
     return {"history": run.history, "final": {key: summary[key] for key in final}, "success": summary["success"],

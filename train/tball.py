@@ -18,25 +18,31 @@
    (`GaussianSearch`, diagonal, fixed scale). Joint space: the per-joint std `sigma_q alpha_z beta_z / |g - y0|`,
    about `sigma_q` radians of joint displacement per basis function; task space: each weight's std gives a peak
    displacement of the rolled-out reference of `sigma_x` metres and `sigma_r` radians (`rollout_sensitivity_std`).
-   Each iteration runs `--batch` episodes in ONE batched environment and hands `(theta_i, R_i)` to the
-   learner (`tell`). `--method` (alias `--algo`) picks eNAC (default) or another learner of the episodic
+   Each iteration collects `--batch` episodes (`make_collector`: one batched environment in this process, or
+   `--backend multiprocess|ray` over `--workers`; the episodes, and so the run, are the same on every backend)
+   and hands them to the learner (`update`). `--method` (alias `--algo`) picks eNAC (default) or another learner of the episodic
    interface: `natural_pg`, `reinforce`, `fd` (KL-bounded steps, `--kl-bound`) or the EM learners `rwr`,
    `power` (ESS-matched temperature, `--ess-fraction`; they also refit the exploration variance). Each
    method's default setting was chosen on seeds 100-101 (README, "T-ball"). GPOMDP is left out: with one
    parameter draw per episode and episode returns it is REINFORCE.
 
-The episode budget `--episodes` counts learning episodes; evaluation rollouts are reported apart.
+The episode budget `--episodes` counts learning episodes (TensorBoard's x-axis; step 0 is the imitation);
+evaluation rollouts are reported apart. The learned skill is saved as `<logdir>/skill.pt`; `train/evaluate.py
+<logdir>` replays it and reproduces the summary's `success_rate` and `distance`.
 """
 
 from __future__ import annotations
 
 import copy
+import functools
 import sys
 from pathlib import Path
 
-if __package__ in (None, ""):
+if __package__ in (None, ""):  # `python train/tball.py` from a checkout: import as the package `train` (PEP 366)
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    __package__ = "train"
 
+import mpskills  # noqa: F401  (first: on a headless machine it selects MuJoCo's offscreen GL before mujoco loads)
 import mujoco
 import torch
 from pytorch_kinematics.transforms import matrix_to_quaternion, quaternion_to_matrix
@@ -48,8 +54,8 @@ from mpskills.policies import DMPPolicy, GaussianSearch, TaskSpaceDMPPolicy, rol
 from mpskills.primitives import DMP, PoseDMP, finite_difference
 from mpskills.robots import Robot
 from mpskills.sim import load_swing_demo, make_env
-from train.common import (Run, evaluate, learner_state, make_parser, positive_float, positive_int,
-                          seed_everything, torch_threads)
+from .common import (Run, add_collector_arguments, conditional_flags, envs_per_worker, evaluate, evaluate_protocol,
+                     learner_state, make_parser, positive_float, positive_int, seed_everything, torch_threads)
 
 # method -> (learner built from the search distribution and args, its step setting, that setting's default)
 METHODS = {
@@ -62,6 +68,11 @@ METHODS = {
               "ess_fraction", 0.5),
 }
 N_BASIS = {"joint": 8, "task": 15}  # pose imitation error of the swing: 83 mm with 8 basis functions, 3 mm with 15
+# the defaults of the flags of one setting (parsed as None, so that a flag its setting does not use is refused)
+JOINT_DEFAULTS = {"sigma_q": 0.08}
+TASK_DEFAULTS = {"sigma_x": 0.01, "sigma_r": 0.02, "singular_threshold": 0.1}
+LEARNED_DEFAULTS = {"osc_states": 2048, "osc_actions": 8, "osc_models": 20, "osc_pretrain": 10, "osc_overlap": 3.0,
+                    "osc_tolerance": 0.05}
 
 
 def build_parser():
@@ -75,36 +86,36 @@ def build_parser():
                              " bias_forces), or the Robot's torch model of the bare arm (default sim)")
     parser.add_argument("--method", "--algo", dest="algo", choices=sorted(METHODS), default="enac",
                         metavar="METHOD", help=f"learner: {', '.join(METHODS)} (default enac)")
-    parser.add_argument("--batch", type=positive_int, default=50, help="episodes per iteration, one batched env (default 50)")
+    parser.add_argument("--batch", type=positive_int, default=50, help="episodes per iteration (default 50)")
     parser.add_argument("--eval-episodes", type=positive_int, default=50,
                         help="start perturbations the deterministic policy is evaluated on (default 50)")
     parser.add_argument("--eval-every", type=positive_int, default=2, help="evaluate every N iterations and at the end")
     parser.add_argument("--n-basis", type=positive_int, default=None,
                         help=f"basis functions per DoF (default {N_BASIS['joint']} joint, {N_BASIS['task']} task space)")
-    parser.add_argument("--sigma-q", type=positive_float, default=0.08,
+    parser.add_argument("--sigma-q", type=positive_float, default=None,
                         help="joint space: exploration in joint radians per basis function (default 0.08)")
-    parser.add_argument("--sigma-x", type=positive_float, default=0.01,
+    parser.add_argument("--sigma-x", type=positive_float, default=None,
                         help="task space: peak flange displacement per weight in metres (default 0.01)")
-    parser.add_argument("--sigma-r", type=positive_float, default=0.02,
+    parser.add_argument("--sigma-r", type=positive_float, default=None,
                         help="task space: peak flange rotation per weight in radians (default 0.02)")
     parser.add_argument("--horizon", type=positive_int, default=120,
                         help="control steps of 10 ms per episode (default 120: the swing and the hit)")
-    parser.add_argument("--singular-threshold", type=positive_float, default=0.1,
+    parser.add_argument("--singular-threshold", type=positive_float, default=None,
                         help="task space: the OSC damps task directions weaker than this fraction of sigma_max (default "
                              "0.1: the swing passes within sigma_min / sigma_max = 0.004 of arm7's wrist and elbow "
                              "singularities, q4, q6 ~ 0, where the joint-demonstration posture takes over)")
-    parser.add_argument("--osc-states", type=positive_int, default=2048,
+    parser.add_argument("--osc-states", type=positive_int, default=None,
                         help="learned OSC: states per RWR fit (default 2048)")
-    parser.add_argument("--osc-actions", type=positive_int, default=8,
+    parser.add_argument("--osc-actions", type=positive_int, default=None,
                         help="learned OSC: sampled commands per state (default 8)")
-    parser.add_argument("--osc-models", type=positive_int, default=20,
+    parser.add_argument("--osc-models", type=positive_int, default=None,
                         help="learned OSC: local linear models (k-means centres of the swing, default 20)")
-    parser.add_argument("--osc-pretrain", type=positive_int, default=10,
+    parser.add_argument("--osc-pretrain", type=positive_int, default=None,
                         help="learned OSC: RWR fits around the imitated swing before learning (default 10)")
-    parser.add_argument("--osc-overlap", type=positive_float, default=3.0,
+    parser.add_argument("--osc-overlap", type=positive_float, default=None,
                         help="learned OSC: receptive-field width over the spacing of their centres (default 3: the "
                              "executed swing's joints leave the demonstration's by up to 0.25 rad)")
-    parser.add_argument("--osc-tolerance", type=positive_float, default=0.05,
+    parser.add_argument("--osc-tolerance", type=positive_float, default=None,
                         help="learned OSC: fits take the states of a swing up to where its flange first leaves the "
                              "reference by more than this, in metres (default 0.05)")
     for setting, text in (("kl_bound", "KL bound of the gradient steps"),
@@ -112,7 +123,32 @@ def build_parser():
         defaults = ", ".join(f"{method} {value}" for method, (_, name, value) in METHODS.items() if name == setting)
         parser.add_argument(f"--{setting.replace('_', '-')}", type=positive_float, default=None,
                             help=f"{text} (default per method: {defaults})")
+    add_collector_arguments(parser)
+    parser.add_check(_check_args)
     return parser
+
+
+def _check_args(parser, args) -> None:
+    """Settings that exclude each other, flags their setting does not use (argparse errors), the per-setting defaults."""
+    setting, default = METHODS[args.algo][1:]
+    for name in ("kl_bound", "ess_fraction"):
+        if name != setting and getattr(args, name) is not None:
+            parser.error(f"argument --{name.replace('_', '-')}: does not apply to --method {args.algo}")
+    if getattr(args, setting) is None:
+        setattr(args, setting, default)
+    if args.space == "joint" and args.controller != "analytic":
+        parser.error("argument --controller: learned needs --space task (the joint space runs computed torque)")
+    if args.controller == "learned" and args.dynamics != "sim":
+        parser.error("argument --dynamics: applies to the analytical executors (the learned controller learns the "
+                     "scene's own)")
+    if args.controller == "learned" and args.backend != "local":
+        parser.error("argument --backend: --controller learned refits on the states of the batch's swings, which it "
+                     "reads from the exploring policy in this process: use --backend local")
+    conditional_flags(parser, args, JOINT_DEFAULTS, args.space == "joint", "applies to --space joint (task space: "
+                      "--sigma-x, --sigma-r)")
+    conditional_flags(parser, args, TASK_DEFAULTS, args.space == "task", "applies to --space task")
+    conditional_flags(parser, args, LEARNED_DEFAULTS, args.controller == "learned", "applies to --controller learned")
+    args.n_basis = args.n_basis or N_BASIS[args.space]
 
 
 def _flange_pose(robot, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -122,7 +158,10 @@ def _flange_pose(robot, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
 
 
 class Skill:
-    """The T-ball skill of one space: primitive, controller, exploration std, the policy and its learned-OSC updates."""
+    """The T-ball skill of one space: primitive, controller, exploration std, the policy and its learned-OSC updates.
+
+    ``env`` is a T-ball env of the run (its ``dt``, ``horizon`` and scene); ``generator`` draws the learned
+    controller's fit states and commands."""
 
     def __init__(self, args, robot, env, demo, generator):
         self.args, self.robot, self.env = args, robot, env
@@ -148,9 +187,10 @@ class Skill:
                 self.controller = self.learned
         self.generator = generator
 
-    def policy(self, search=None, generator=None) -> DMPPolicy | TaskSpaceDMPPolicy:
-        """The deterministic imitation (``search=None``) or the exploring policy; models from ``--dynamics``."""
-        common = dict(search=search, generator=generator)
+    def policy(self, search=None) -> DMPPolicy | TaskSpaceDMPPolicy:
+        """The deterministic imitation (``search=None``) or the exploring policy (drawing each episode's parameters
+        from its key); models from ``--dynamics``."""
+        common = dict(search=search)
         if self.space == "joint":
             return DMPPolicy(self.primitive, self.controller, self.env.dt, self.env.horizon, dynamics=self.args.dynamics,
                              **common)
@@ -193,15 +233,15 @@ class Skill:
         noise = torch.randn(2, *states[0].shape, generator=self.generator, dtype=q.dtype, device=q.device)
         return self._fit(states[0] + 0.05 * noise[0], states[1] + qd_scale * noise[1], *states[2:])
 
-    def pretrain(self) -> dict:
+    def pretrain(self, env) -> dict:
         """``--osc-pretrain`` fits around the imitated swing (:meth:`_fit_around_swing`), the second half of them on
-        the swing the current controller executes too (one deterministic batch)."""
+        the swing the current controller executes too (one deterministic batch of ``env``'s starts)."""
         stats = {}
         for fit in range(self.args.osc_pretrain):
             executed = None
             if fit >= self.args.osc_pretrain // 2:
                 policy = self.policy()
-                episodes = evaluate(self.env, policy, "distance")["episodes"]
+                episodes = evaluate(env, policy, "distance")["episodes"]
                 executed = self._on_swing(episodes, policy, self.args.osc_states // 2)
             stats = self._fit_around_swing(executed)
         return stats
@@ -289,19 +329,7 @@ def tracking_error(skill: Skill, episodes) -> dict:
 
 
 def main(argv=None) -> dict:
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    setting, default = METHODS[args.algo][1:]
-    for name in ("kl_bound", "ess_fraction"):
-        if name != setting and getattr(args, name) is not None:
-            parser.error(f"--{name.replace('_', '-')} does not apply to --method {args.algo}")
-    if getattr(args, setting) is None:
-        setattr(args, setting, default)
-    if args.space == "joint" and args.controller != "analytic":
-        parser.error("--controller learned needs --space task (the joint space runs computed torque)")
-    if args.controller == "learned" and args.dynamics != "sim":
-        parser.error("--dynamics applies to the analytical executors (the learned controller learns the scene's own)")
-    args.n_basis = args.n_basis or N_BASIS[args.space]
+    args = build_parser().parse_args(argv)
     with torch_threads(args.threads):
         return _main(args)
 
@@ -311,64 +339,66 @@ def _main(args) -> dict:
     device = args.device
     demo = load_swing_demo()
     robot = Robot.load("arm7")
-    env = make_env("tball", robot=robot, num_envs=args.batch, device=device, seed=args.seed, horizon=args.horizon,
-                   dynamics_observations=True)
-    eval_env = make_env("tball", robot=robot, num_envs=args.eval_episodes, device=device, seed=args.seed + 1,
-                        horizon=args.horizon, dynamics_observations=True)
-    generator = torch.Generator(device=device).manual_seed(args.seed)
+    env_kwargs = {"horizon": args.horizon, "dynamics_observations": True}
+    # one collector worker's env (a picklable partial: the robot pickles as its description); the collector seeds it
+    env_fn = functools.partial(make_env, "tball", robot=robot, num_envs=envs_per_worker(args), device=device,
+                               **env_kwargs)
+    # every evaluation sees the same start perturbations: episodes 0 .. N-1 of the seed + 1
+    protocol = {"protocol": "final_step", "metric": "distance", "figures": ["success_rate", "distance"],
+                "seed": args.seed + 1, "episodes": args.eval_episodes}
+    eval_env = make_env("tball", robot=robot, num_envs=args.eval_episodes, device=device, **env_kwargs)
+    evaluate_policy = functools.partial(evaluate_protocol, protocol, eval_env)
+
     osc_generator = torch.Generator(device=device).manual_seed(args.seed + 10_000)
-    skill = Skill(args, robot, env, demo, osc_generator)
+    skill = Skill(args, robot, eval_env, demo, osc_generator)
     search = GaussianSearch(skill.primitive.get_parameters(), skill.std, learn_std=False)
-    imitation, policy = skill.policy(), skill.policy(search, generator)
+    imitation, policy = skill.policy(), skill.policy(search)
     make_learner, setting, _ = METHODS[args.algo]
     learner = make_learner(search, args)
     iterations = args.iterations if args.iterations is not None else max(1, args.episodes // args.batch)
     stateful = {"search": search, **learner_state(learner)}
     if skill.learned is not None:
         stateful["learned_osc"] = skill.learned
-    config = {"algo": args.algo, "batch": args.batch, "n_basis": args.n_basis, "sigma_q": args.sigma_q,
-              setting: getattr(args, setting), "eval_episodes": args.eval_episodes, "horizon": args.horizon,
-              "space": args.space, "controller": args.controller, "dynamics": args.dynamics}
-    if args.space == "task":
-        config.update(sigma_x=args.sigma_x, sigma_r=args.sigma_r, singular_threshold=args.singular_threshold)
-    if skill.learned is not None:
-        config.update(osc_states=args.osc_states, osc_actions=args.osc_actions, osc_models=args.osc_models,
-                      osc_pretrain=args.osc_pretrain, osc_overlap=args.osc_overlap,
-                      osc_tolerance=args.osc_tolerance)
-    run = Run(args, "tball", stateful=stateful, config=config,
-              generators={"exploration": generator, "starts": env._generator, "osc": osc_generator})
+    config = {"algo": args.algo, "batch": args.batch, "n_basis": args.n_basis, setting: getattr(args, setting),
+              "eval_episodes": args.eval_episodes, "horizon": args.horizon, "space": args.space,
+              "controller": args.controller, "dynamics": args.dynamics,
+              **{name: getattr(args, name) for name in (*JOINT_DEFAULTS, *TASK_DEFAULTS, *LEARNED_DEFAULTS)
+                 if getattr(args, name) is not None}}
+    run = Run(args, "tball", stateful=stateful, config=config, generators={"osc": osc_generator},
+              episodes_per_iteration=args.batch)
     pretrained = None  # the learned controller's diagnosis after its pre-training (a resumed run skips it)
     if run.start == 0:  # label the run in TensorBoard (Text tab) with its method and step setting
-        run.logger.writer.add_text("method", f"{args.space} space, {args.controller} controller, {args.algo} "
-                                             f"({setting} {getattr(args, setting)})", 0)
-        if skill.learned is not None:
-            stats, pretrained = skill.pretrain(), skill.diagnose()
-            run.logger.writer.add_text("learned_osc", f"pre-trained: {stats}, on the swing: {pretrained}", 0)
+        run.logger.log_text("method", f"{args.space} space, {args.controller} controller, {args.algo} "
+                                      f"({setting} {getattr(args, setting)})", 0)
+        if skill.learned is not None:  # on starts of their own (seed + 2), neither the learning nor the evaluation's
+            swing_env = make_env("tball", robot=robot, num_envs=args.batch, device=device, seed=args.seed + 2,
+                                 **env_kwargs)
+            stats, pretrained = skill.pretrain(swing_env), skill.diagnose()
+            run.logger.log_text("learned_osc", f"pre-trained: {stats}, on the swing: {pretrained}", 0)
 
-    before = evaluate(eval_env, imitation, "distance")
-    eval_env.set_seed(args.seed + 1)  # every evaluation sees the same start perturbations
+    before = evaluate_policy(imitation)
     imitation_tracking = tracking_error(skill, before["episodes"])
+    run.log_baseline({"eval/success_rate": before["success_rate"], "eval/distance": before["distance"]})
     latest = before
-    for iteration in run.iterations(iterations):
-        with torch.no_grad():
-            episodes = env.rollout(env.horizon, policy, break_when_any_done=False)
-        returns = episodes["next", "reward"].sum((1, 2))
-        stats = learner.tell(episodes["theta"][:, 0], returns)
-        osc_stats = skill.improve(episodes, policy)
-        scalars = {"return/mean": returns.mean(), "return/std": returns.std(),
-                   "exploration/success_rate": episodes["next", "success"][:, -1].float().mean(),
-                   "exploration/distance": episodes["next", "distance"][:, -1].mean(),
-                   "exploration/scale": search.stddev.mean(), "episodes": (iteration + 1) * args.batch,
-                   **{f"learner/{k}": v for k, v in stats.items() if k not in ("return_mean", "return_std")},
-                   **{f"learned_osc/{k}": v for k, v in osc_stats.items()}}
-        if (iteration + 1) % args.eval_every == 0 or iteration + 1 == iterations:
-            latest = evaluate(eval_env, policy, "distance")
-            eval_env.set_seed(args.seed + 1)
-            scalars.update({"eval/success_rate": latest["success_rate"], "eval/distance": latest["distance"]})
-        run.record(iteration, scalars)
-        if run.wants_video(iteration, iterations):
-            _log_swing(run, eval_env, skill, demo, latest["episodes"], iteration)
-        run.logger.log_histograms({"mean": search.mean}, iteration, prefix="search")
+    with run.collector(env_fn, policy, iterations) as batches:
+        for iteration, episodes in zip(run.iterations(iterations), batches):
+            returns = episodes["next", "reward"].sum((1, 2))
+            stats = learner.update(episodes)
+            osc_stats = skill.improve(episodes, policy)
+            scalars = {"return/mean": returns.mean(), "return/std": returns.std(),
+                       "exploration/success_rate": episodes["next", "success"][:, -1].float().mean(),
+                       "exploration/distance": episodes["next", "distance"][:, -1].mean(),
+                       "exploration/scale": search.stddev.mean(), "episodes": (iteration + 1) * args.batch,
+                       **{f"learner/{k}": v for k, v in stats.items() if k not in ("return_mean", "return_std")},
+                       **{f"learned_osc/{k}": v for k, v in osc_stats.items()}}
+            if (iteration + 1) % args.eval_every == 0 or iteration + 1 == iterations:
+                latest = evaluate_policy(policy)
+                scalars.update({"eval/success_rate": latest["success_rate"], "eval/distance": latest["distance"]})
+            run.record(iteration, scalars)
+            if run.wants_video(iteration, iterations):
+                _log_swing(run, eval_env, skill, demo, latest["episodes"], iteration)
+            run.logger.log_histograms({"mean": search.mean}, run.step(iteration), prefix="search")
+    run.save_skill(policy, task="tball", env_kwargs=env_kwargs, evaluation=protocol)
     result = run.finish({"success_rate": latest["success_rate"], "imitation_success_rate": before["success_rate"],
                          "distance": latest["distance"], "imitation_distance": before["distance"],
                          "episodes": iterations * args.batch, "eval_episodes": args.eval_episodes,
@@ -403,7 +433,8 @@ def _log_swing(run: Run, env, skill: Skill, demo, episodes, iteration: int) -> N
     axes.scatter(*episodes["ball_pos"][0, 0].cpu(), color="C3", label="ball")
     axes.set(xlabel="x [m]", ylabel="y [m]", zlabel="z [m]", title=f"flange path, iteration {iteration}")
     axes.legend(fontsize=7)
-    run.logger.log_figure("swing/flange_path", figure, iteration)
+    step = run.step(iteration)
+    run.logger.log_figure("swing/flange_path", figure, step)
     if skill.space == "joint":
         q, q_ref = episodes["q"][0].cpu(), episodes["q_ref"][0].cpu()
         t = torch.arange(q.shape[0]) * env.dt
@@ -413,11 +444,11 @@ def _log_swing(run: Run, env, skill: Skill, demo, episodes, iteration: int) -> N
             axes.plot(t, q_ref[:, j], color=f"C{j}", linestyle=":")
         axes.set(xlabel="t [s]", ylabel="q [rad]", title=f"swing after iteration {iteration} (dotted: DMP reference)")
         axes.legend(fontsize=6, ncol=2)
-        run.logger.log_figure("swing/joints", figure, iteration)
+        run.logger.log_figure("swing/joints", figure, step)
     qpos = env.scene_qpos(episodes["q"][0], episodes["ball_pos"][0])
     frames = render_frames(env.model, qpos, width=320, height=240, camera="side", every=2)
     if frames is not None:
-        run.logger.log_video("swing/video", frames, iteration, fps=50)
+        run.logger.log_video("swing/video", frames, step, fps=50)
 
 
 if __name__ == "__main__":
