@@ -2,6 +2,7 @@
 
 import copy
 import functools
+import pickle
 
 import mujoco
 import numpy as np
@@ -9,7 +10,8 @@ import pytest
 import torch
 from mujoco.batch import Batch
 
-from mpskills.control import OperationalSpaceController, rotation_error
+from mpskills.control import (ComputedTorqueController, LearnedOSC, OperationalSpaceController, PDGravityController,
+                              rotation_error)
 from mpskills.robots import Robot
 
 DT = torch.float64
@@ -266,3 +268,68 @@ def test_bad_call_arguments_raise():
                                           bias_forces=q)
     with pytest.raises(ValueError, match="posture: a posture reference needs"):
         OperationalSpaceController(robot)(q, q, x, x, x, posture=(q, q, q))
+
+
+# ------------------------------------------------------------------------- pickling and gains as state
+def _controllers(robot):
+    """Every controller of mpskills.control with gains away from their defaults, and a command call of each."""
+    q, qd, g = _random_states(robot, 6, seed=9)
+    x, rot = robot.forward_kinematics(q + 0.05)
+    v6 = torch.randn(2, 6, 6, generator=g, dtype=DT).unbind(0)
+    osc = OperationalSpaceController(robot, "inertia", "pose", kp=[400.0, 300, 200, 100, 90, 80], kd=30.0,
+                                     null_space="posture", q_rest=q[0], kp_null=20.0, kd_null=7.0,
+                                     singular_threshold=0.05)
+    learned = LearnedOSC.from_states(osc, q, 3, generator=g)
+    learned.theta.normal_(0.0, 0.1, generator=g)
+    joint = (q, qd, q + 0.1, qd - 0.2, torch.ones_like(q))
+    return [(PDGravityController(robot, torch.linspace(50.0, 20.0, robot.n_dofs), 4.0), joint),
+            (ComputedTorqueController(robot, kp=250.0, kd=torch.linspace(20.0, 30.0, robot.n_dofs)), joint),
+            (osc, dict(q=q, qd=qd, x_ref=x, xd_ref=v6[0], xdd_ref=v6[1], rot_ref=rot)),
+            (learned, dict(q=q, qd=qd, x_ref=x, xd_ref=v6[0], xdd_ref=v6[1], rot_ref=rot))]
+
+
+def _command(controller, args):
+    return controller(**args) if isinstance(args, dict) else controller(*args)
+
+
+def _analytical(controller):
+    return controller.task if isinstance(controller, LearnedOSC) else controller
+
+
+def test_controllers_pickle_deep_copy_and_carry_their_gains_in_the_state_dict():
+    """Round trips give the command bitwise and an independent copy; ``state_dict`` holds every gain (buffers, and the
+    OSC's scalar gains as extra state), and ``load_state_dict`` restores them into a controller built with defaults."""
+    robot = _robot("arm7")
+    for controller, args in _controllers(robot):
+        expected = _command(controller, args)
+        for copied in (pickle.loads(pickle.dumps(controller)), copy.deepcopy(controller)):
+            assert torch.equal(_command(copied, args), expected)
+            (copied.theta if isinstance(copied, LearnedOSC) else copied.kp).mul_(2.0)
+            if isinstance(_analytical(copied), OperationalSpaceController):
+                _analytical(copied).kd_null = 1.0
+                assert _analytical(controller).kd_null == 7.0
+            assert not torch.equal(_command(copied, args), expected)
+            assert torch.equal(_command(controller, args), expected)
+        state = controller.state_dict()
+        if isinstance(controller, (PDGravityController, ComputedTorqueController)):
+            fresh = type(controller)(robot, 1.0, 1.0)
+            assert {"kp", "kd"} <= set(state)
+        else:
+            task = OperationalSpaceController(robot, "inertia", "pose", null_space="posture")
+            fresh = task if controller is _analytical(controller) else LearnedOSC(task, torch.zeros(3, 7, dtype=DT))
+            prefix = "" if fresh is task else "task."
+            assert state[f"{prefix}_extra_state"] == {"kp_null": 20.0, "kd_null": 7.0, "singular_threshold": 0.05}
+            assert {f"{prefix}{k}" for k in ("kp", "kd", "q_rest")} <= set(state)
+        assert not torch.equal(_command(fresh, args), expected)
+        fresh.load_state_dict(state)
+        assert torch.equal(_command(fresh, args), expected)
+
+
+def test_scalar_gains_are_checked_when_set_from_a_state():
+    osc = OperationalSpaceController(_robot("planar3"), axes=(0, 2))
+    for state, match in (({"kp_null": 1.0}, "expected the scalar gains"),
+                         ({"kp_null": -1.0, "kd_null": 1.0, "singular_threshold": 0.1}, "kp_null: expected a finite"),
+                         ({"kp_null": 1.0, "kd_null": 1.0, "singular_threshold": 1.0}, "singular_threshold")):
+        with pytest.raises(ValueError, match=match):
+            osc.set_extra_state(state)
+    assert osc.get_extra_state() == {"kp_null": 25.0, "kd_null": 10.0, "singular_threshold": 1e-6}

@@ -1,7 +1,9 @@
 """Robot models: torch kinematics/dynamics against MuJoCo's C functions, yourdfpy, finite differences, gradcheck."""
 
+import copy
 import functools
 import importlib.metadata
+import pickle
 import sys
 
 import mujoco
@@ -286,6 +288,35 @@ def test_cuda_matches_cpu():
     assert mass.is_cuda and jac.is_cuda
     for cuda, cpu in zip((mass, bias, jac, jdqd), (*robot.mass_matrix_and_bias_forces(q, qd), *robot.jacobian_and_dot_qdot(q, qd))):
         torch.testing.assert_close(cuda.cpu(), cpu, atol=1e-10, rtol=1e-10)
+
+
+# ------------------------------------------------------------------------- pickling
+def _outputs(robot, q, qd):
+    return (*robot.forward_kinematics(q), robot.jacobian(q), *robot.jacobian_and_dot_qdot(q, qd),
+            *robot.mass_matrix_and_bias_forces(q, qd))
+
+
+def test_pickle_and_deepcopy_rebuild_the_robot_from_its_description(tmp_path):
+    """A shipped robot pickles as its name, any other URDF as its path, with ee_link and kinematics backend; the copy's
+    models are its own and give the original's outputs bitwise."""
+    path = tmp_path / "general.urdf"
+    path.write_text(_GENERAL_URDF)
+    robots = [_robot("arm7"), Robot.load("planar3", kinematics="pytorch_kinematics"), Robot.load(path, ee_link="hand")]
+    assert [r.description() for r in robots] == [
+        {"urdf": "arm7", "ee_link": "ee_link", "kinematics": "native"},
+        {"urdf": "planar3", "ee_link": "ee_link", "kinematics": "pytorch_kinematics"},
+        {"urdf": str(path.resolve()), "ee_link": "hand", "kinematics": "native"}]
+    for robot in robots:
+        q, qd = _states(robot, n=4, seed=1)
+        expected = _outputs(robot, q, qd)
+        for copied in (pickle.loads(pickle.dumps(robot)), copy.deepcopy(robot)):
+            assert copied.description() == robot.description() and copied.joint_names == robot.joint_names
+            assert copied.mj_model is not robot.mj_model and copied.urdf is not robot.urdf
+            assert all(torch.equal(a, b) for a, b in zip(_outputs(copied, q, qd), expected))
+            copied.gravity.zero_()  # the copy's tensors are its own
+            assert robot.gravity[2] == -9.81
+    with pytest.raises(ValueError, match="description: expected a dict with 'urdf'"):
+        Robot.from_description({"urdf": "arm7", "dtype": "float64"})
 
 
 # ------------------------------------------------------------------------- errors

@@ -305,7 +305,7 @@ def test_loading_errors_name_the_file_and_what_was_expected(tmp_path, fresh_proc
         load_skill(tmp_path / "missing.pt")
     text = tmp_path / "text.pt"
     text.write_text("not a skill")
-    with pytest.raises(ValueError, match="text.pt.*is not an mpskills-skill file"):
+    with pytest.raises(ValueError, match="text.pt.*cannot be read as an mpskills-skill file"):
         load_skill(text)
     other = tmp_path / "other.pt"
     torch.save({"weights": torch.zeros(3)}, other)

@@ -33,9 +33,24 @@ learned one ``posture_input, min_std, ridge, ess_fraction`` and ``task``, the se
 batch) ``batch_size`` and ``search``, the settings entry of the distribution it wraps (state prefix ``search.``).
 Everything else — weights, goal, start, ``tau``, amplitude flags, search mean and scale, every gain
 (``kp, kd, q_rest``, and the operational-space controller's ``kp_null, kd_null, singular_threshold`` as its
-extra state), the learned controller's fields and local models — is in the ``state_dict``\\ s, with their
-dtypes and devices (``load_skill(map_location=...)`` moves them). Callables (a metric ``N(q)``, a null-space
-function) cannot be saved.
+extra state), the learned controller's fields and local models — is in the state dicts, as CPU tensors of the
+modules' dtypes (``load_skill(map_location="cuda")`` puts them on a GPU). Callables (a metric ``N(q)``, a
+null-space function) cannot be saved.
+
+Example (save a joint-space skill with its task, load it, and make its env)::
+
+    >>> import tempfile, torch
+    >>> from mpskills.control import ComputedTorqueController
+    >>> from mpskills.policies import DMPPolicy, load_skill
+    >>> from mpskills.primitives import DMP
+    >>> robot = Robot.load("planar3")
+    >>> policy = DMPPolicy(DMP(3, 5, dtype=torch.float64), ComputedTorqueController(robot), dt=0.01, horizon=50)
+    >>> path = policy.save(Path(tempfile.mkdtemp()) / "skill.pt", task="via_point", env_kwargs={"horizon": 50})
+    >>> skill = load_skill(path)
+    >>> skill.env_kwargs, type(skill.policy).__name__
+    ({'robot': 'planar3', 'horizon': 50}, 'DMPPolicy')
+    >>> skill.make_env(num_envs=4).batch_size
+    torch.Size([4])
 """
 
 from __future__ import annotations
@@ -139,8 +154,8 @@ def save_skill(path, policy, *, task: str | None = None, env_kwargs: dict | None
             "horizon": int(module.horizon),
             "start_from_state": bool(module.start_from_state),
             "dynamics": "sim" if module.model_inputs else "robot",
-            "coupling_std": None if module.coupling_std is None else module.coupling_std.detach().clone(),
-            "posture": None if posture is None else posture.detach().clone(),
+            "coupling_std": None if module.coupling_std is None else _cpu(module.coupling_std),
+            "posture": None if posture is None else _cpu(posture),
         },
         "primitive": {"class": _name_of(primitive, _PRIMITIVES, "primitive"), "settings": _primitive_settings(primitive),
                       "parameter_names": list(primitive.parameter_names), "state_dict": _state(primitive)},
@@ -171,10 +186,14 @@ def _name_of(obj, registry: dict, what: str) -> str:
     return name
 
 
+def _cpu(tensor: torch.Tensor) -> torch.Tensor:
+    """A detached CPU copy (the file never aliases the live module and loads on machines without its device)."""
+    return tensor.detach().to("cpu", copy=True)
+
+
 def _state(module: torch.nn.Module) -> dict:
-    """``module.state_dict()`` with detached copies of its tensors (the file never aliases the live module)."""
-    return {key: value.detach().clone() if isinstance(value, torch.Tensor) else value
-            for key, value in module.state_dict().items()}
+    """``module.state_dict()`` with CPU copies of its tensors."""
+    return {key: _cpu(value) if isinstance(value, torch.Tensor) else value for key, value in module.state_dict().items()}
 
 
 def _discrete_settings(primitive) -> dict:
@@ -233,7 +252,7 @@ def _plain(name: str, value):
     if value is None or isinstance(value, (bool, int, float, str, torch.dtype)):
         return value
     if isinstance(value, torch.Tensor):
-        return value.detach().clone()
+        return _cpu(value)
     if isinstance(value, (list, tuple)):
         return type(value)(_plain(f"{name}[{i}]", v) for i, v in enumerate(value))
     if isinstance(value, dict):
@@ -286,8 +305,8 @@ def load_skill(path, *, map_location=None) -> Skill:
     try:
         content = torch.load(path, map_location=map_location, weights_only=True)
     except Exception as error:  # not a torch file, or one holding objects outside the plain types
-        raise ValueError(f"path: {str(path)!r} is not an {FORMAT} file (torch.load(weights_only=True) failed: "
-                         f"{type(error).__name__}: {str(error).splitlines()[0] if str(error) else ''})") from None
+        raise ValueError(f"path: {str(path)!r} cannot be read as an {FORMAT} file (torch.load(weights_only=True) "
+                         f"failed: {type(error).__name__}: {str(error).splitlines()[0] if str(error) else ''})") from None
     if not isinstance(content, dict) or content.get("format") != FORMAT:
         found = content.get("format") if isinstance(content, dict) else type(content).__name__
         raise ValueError(f"path: {str(path)!r} is not an {FORMAT} file (expected a dict with format={FORMAT!r}, "
