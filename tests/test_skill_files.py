@@ -337,9 +337,11 @@ def test_saving_errors_name_the_argument(tmp_path, skills, planar3):
     with pytest.raises(ValueError, match="task: expected one of"):
         policy.save(tmp_path / "a.pt", task="juggling")
     with pytest.raises(ValueError, match=r"\['num_envs'\] are chosen when the env is made"):
-        policy.save(tmp_path / "a.pt", task="tball", env_kwargs={"num_envs": 4})
+        policy.save(tmp_path / "a.pt", task="tball", env_kwargs={"num_envs": 4, "dynamics_observations": True})
     with pytest.raises(ValueError, match="env_kwargs\\['robot'\\]: expected the policy's robot"):
-        policy.save(tmp_path / "a.pt", task="tball", env_kwargs={"robot": "planar3"})
+        policy.save(tmp_path / "a.pt", task="tball", env_kwargs={"robot": "planar3", "dynamics_observations": True})
+    with pytest.raises(ValueError, match="dynamics='sim'.*needs dynamics_observations=True"):
+        policy.save(tmp_path / "a.pt", task="tball", env_kwargs={"horizon": 5})
     with pytest.raises(ValueError, match="policy: expected one of"):
         save_skill(tmp_path / "a.pt", policy.controller)
     osc = OperationalSpaceController(planar3, lambda q: torch.eye(3, dtype=q.dtype).expand(*q.shape[:-1], 3, 3),
@@ -347,5 +349,6 @@ def test_saving_errors_name_the_argument(tmp_path, skills, planar3):
     with pytest.raises(ValueError, match="callable metric cannot be saved"):
         TaskSpaceDMPPolicy(DMP(3, 4, dtype=torch.float64), osc, 0.01, 5).save(tmp_path / "a.pt")
     assert not any(tmp_path.iterdir())  # nothing written, not even a temporary file
-    path = policy.save(tmp_path / "a.pt", task="tball", env_kwargs={"robot": policy.controller.robot})
-    assert load_skill(path).env_kwargs == {"robot": "arm7"}
+    env_kwargs = {"robot": policy.controller.robot, "dynamics_observations": True}
+    path = policy.save(tmp_path / "a.pt", task="tball", env_kwargs=env_kwargs)
+    assert load_skill(path).env_kwargs == {"robot": "arm7", "dynamics_observations": True}

@@ -85,8 +85,10 @@ class Skill:
     """A loaded skill file: the rebuilt policy and how to make its environment.
 
     ``policy``: the ``DMPPolicy`` / ``TaskSpaceDMPPolicy`` with its primitive, search distribution (or per-step
-    exploration), controller and robot; it draws its exploration from torch's global generator. ``task``,
-    ``env_kwargs``, ``metadata``: as saved (``env_kwargs["robot"]`` names the policy's robot).
+    exploration), controller and robot, on the device of the loaded tensors; it draws its exploration from the
+    env's episode keys (as the saved one did), or from torch's global generator for inputs without keys (a
+    policy's own ``generator`` is not saved). ``task``, ``env_kwargs``, ``metadata``: as saved
+    (``env_kwargs["robot"]`` names the policy's robot).
     """
 
     policy: DMPPolicy | TaskSpaceDMPPolicy
@@ -124,7 +126,8 @@ def save_skill(path, policy, *, task: str | None = None, env_kwargs: dict | None
 
     ``task``: the registered task it runs on (``mpskills.sim.available_tasks()``), ``env_kwargs`` that task's keyword
     arguments without ``num_envs``/``device`` (``"robot"``, if given, must name the policy's robot, and is stored as
-    its shipped name or path), ``metadata`` anything else; all plain values (None, bool, int, float, str, tensors,
+    its shipped name or path; ``dynamics_observations=True`` for a policy with ``dynamics="sim"``), ``metadata``
+    anything else; all plain values (None, bool, int, float, str, tensors,
     torch dtypes, lists, tuples, dicts with str keys; paths are stored as strings). Written atomically (a temporary
     file, then renamed). Raises ValueError for a policy, primitive, search or controller this format cannot hold
     (with what it can), or an argument that is not plain.
@@ -139,6 +142,9 @@ def save_skill(path, policy, *, task: str | None = None, env_kwargs: dict | None
         raise ValueError(f"env_kwargs, metadata: expected dicts, got {type(env_kwargs).__name__}, "
                          f"{type(metadata).__name__}")
     _check_task(task, env_kwargs, robot)
+    if task is not None and policy.module.model_inputs and env_kwargs.get("dynamics_observations") is not True:
+        raise ValueError("env_kwargs: the policy runs on the simulator's model (dynamics='sim'), whose env needs "
+                         "dynamics_observations=True")
     env_kwargs = _plain("env_kwargs", {key: value for key, value in env_kwargs.items() if key != "robot"})
     if task is not None:
         env_kwargs = {"robot": description["urdf"], **env_kwargs}
@@ -168,8 +174,11 @@ def save_skill(path, policy, *, task: str | None = None, env_kwargs: dict | None
         "metadata": metadata,
     }
     temporary = path.with_name(f".{path.name}.tmp")
-    torch.save(content, temporary)
-    os.replace(temporary, path)
+    try:
+        torch.save(content, temporary)
+        os.replace(temporary, path)
+    finally:
+        temporary.unlink(missing_ok=True)
     return path
 
 
