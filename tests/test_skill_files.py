@@ -25,7 +25,6 @@ from mpskills.sim import load_swing_demo, make_env
 
 HORIZON, N_ENVS, SEED = 25, 2, 3
 ENV_KWARGS = {"horizon": HORIZON, "dynamics_observations": True, "tee_noise": 0.02}
-OUT_KEYS = ("action", "theta")
 
 
 @pytest.fixture(autouse=True)
