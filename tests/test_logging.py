@@ -101,9 +101,49 @@ def test_render_without_opengl_warns_instead_of_crashing(monkeypatch):
 
 
 def test_render_without_display_or_backend_warns_instead_of_aborting(monkeypatch):
-    """No MUJOCO_GL and no display: GLFW would abort the process, so render_frames declines with a warning."""
-    for name in ("MUJOCO_GL", "DISPLAY", "WAYLAND_DISPLAY"):
+    """MuJoCo on its GLFW backend (MUJOCO_GL unset when it was imported) and no display: GLFW would abort the
+    process, so render_frames declines with a warning."""
+    class GLFWContext:  # what mujoco.GLContext is when MuJoCo chose GLFW
+        __module__ = "mujoco.glfw"
+
+    for name in ("DISPLAY", "WAYLAND_DISPLAY"):
         monkeypatch.delenv(name, raising=False)
+    monkeypatch.setattr(mujoco, "GLContext", GLFWContext, raising=False)
     model = mujoco.MjModel.from_xml_string(_SCENE)
-    with pytest.warns(RuntimeWarning, match="MUJOCO_GL is not set"):
+    with pytest.warns(RuntimeWarning, match="MUJOCO_GL was not set"):
         assert render_frames(model, [[0.0]]) is None
+
+
+def test_import_mpskills_selects_osmesa_on_a_headless_machine():
+    """A new interpreter without MUJOCO_GL and display: `import mpskills` sets MUJOCO_GL=osmesa where libOSMesa is
+    installed, before mujoco (imported after it) picks its backend; it leaves an explicit MUJOCO_GL alone."""
+    import ctypes.util
+    import os
+    import subprocess
+    import sys
+
+    if ctypes.util.find_library("OSMesa") is None:
+        pytest.skip("libOSMesa is not installed")
+    code = "import os, mpskills, mujoco; print(os.environ.get('MUJOCO_GL'), mujoco.GLContext.__module__)"
+    env = {k: v for k, v in os.environ.items() if k not in ("MUJOCO_GL", "DISPLAY", "WAYLAND_DISPLAY", "PYOPENGL_PLATFORM")}
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
+    assert out.stdout.split() == ["osmesa", "mujoco.osmesa"], out.stderr[-2000:]
+    out = subprocess.run([sys.executable, "-c", code], env={**env, "MUJOCO_GL": "egl"}, capture_output=True,
+                         text=True, timeout=120)
+    assert out.stdout.split()[0] == "egl", out.stderr[-2000:]
+
+
+def test_save_gif_writes_every_frame(tmp_path):
+    from PIL import Image
+
+    from mpskills.logging import save_gif
+
+    frames = np.zeros((3, 8, 10, 3), dtype=np.uint8)
+    frames[1, ..., 1] = 255
+    save_gif(tmp_path / "clip.gif", frames, fps=10)
+    gif = Image.open(tmp_path / "clip.gif")
+    assert gif.n_frames == 3 and gif.size == (10, 8)
+    gif.seek(1)
+    assert np.asarray(gif.convert("RGB"))[0, 0].tolist() == [0, 255, 0]
+    with pytest.raises(ValueError, match="frames"):
+        save_gif(tmp_path / "bad.gif", np.zeros((2, 8, 10)))

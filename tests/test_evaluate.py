@@ -1,0 +1,63 @@
+"""train/evaluate.py: a run's saved skill, replayed in a new process, gives the figures of its summary.json exactly."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _evaluate(*argv) -> subprocess.CompletedProcess:
+    """train/evaluate.py in a new interpreter (one thread), as a user runs it from a checkout."""
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    return subprocess.run([sys.executable, str(ROOT / "train" / "evaluate.py"), *map(str, argv)], cwd=ROOT, env=env,
+                          capture_output=True, text=True, timeout=300)
+
+
+def test_tball_run_replays_to_its_summary_in_a_new_process(tmp_path):
+    """A tiny T-ball run (the whole 1.2 s swing, so the ball flies) and its skill replayed elsewhere: the success
+    rate and flight distance equal the summary's bitwise; the video of the first evaluation episode is a GIF."""
+    from PIL import Image
+
+    from train import tball
+
+    summary = tball.main(["--batch", "3", "--episodes", "3", "--eval-episodes", "2", "--no-progress", "--video-every",
+                          "-1", "--logdir", str(tmp_path / "run")])
+    assert summary["imitation_distance"] > 1.0  # a real swing: the evaluation has something to reproduce
+    out = _evaluate(tmp_path / "run", "--json", "--video", tmp_path / "swing.gif")
+    assert out.returncode == 0, out.stderr[-3000:]
+    report = json.loads(out.stdout.strip().splitlines()[-1])
+    assert report["figures"] == {"success_rate": summary["success_rate"], "distance": summary["distance"]}
+    assert report["matches_summary"] is True and (report["episodes"], report["seed"]) == (2, 1)
+    if "offscreen rendering unavailable" in out.stderr:
+        assert not (tmp_path / "swing.gif").exists()
+    else:
+        assert Image.open(tmp_path / "swing.gif").n_frames == 60  # 120 steps, every second one
+    from train import evaluate
+
+    other = evaluate.main([str(tmp_path / "run" / "skill.pt"), "--seed", "7", "--episodes", "1"])
+    assert (other["seed"], other["episodes"]) == (7, 1) and "matches_summary" not in other
+
+
+def test_primitives_comparison_replays_each_method(tmp_path, capsys):
+    """train/primitives.py's directory holds one run per method: each replays to its summary; --video needs one."""
+    from train import evaluate, primitives
+
+    primitives.main(["--methods", "enac", "rwr", "--episodes", "8", "--batch", "4", "--horizon", "10", "--no-progress",
+                     "--logdir", str(tmp_path)])
+    out = _evaluate(tmp_path, "--json")
+    assert out.returncode == 0, out.stderr[-3000:]
+    report = json.loads(out.stdout.strip().splitlines()[-1])
+    assert sorted(report["runs"]) == ["enac", "rwr"] and report["matches_summary"] is True
+    for method, result in report["runs"].items():
+        saved = json.loads((tmp_path / method / "summary.json").read_text())
+        assert result["figures"] == {key: saved[key] for key in ("return", "via_error", "goal_error")}, method
+    for argv, flag in (([str(tmp_path), "--video", str(tmp_path / "x.gif")], "--video"),
+                       ([str(tmp_path / "nothing")], "RUN_OR_SKILL")):
+        with pytest.raises(SystemExit):
+            evaluate.main(argv)
+        assert f"argument {flag}:" in capsys.readouterr().err
