@@ -1,7 +1,13 @@
-"""TorchRL collectors that yield complete fixed-horizon episodes: one process, several processes, a Ray cluster."""
+"""TorchRL collectors that yield complete fixed-horizon episodes: one process, several processes, a Ray cluster.
+
+Whatever the backend and the number of workers, batch ``t`` holds the same episodes, in the same order:
+the global episodes ``t B .. t B + B - 1`` of ``mpskills.sim.BatchedMujocoEnv``'s numbering, each drawing its
+start perturbation and its exploration from its own key (``mpskills.random``).
+"""
 
 from __future__ import annotations
 
+import multiprocessing
 from typing import Callable
 
 from tensordict import TensorDictBase
@@ -11,20 +17,36 @@ BACKENDS = ("local", "multiprocess", "ray")
 
 
 class EpisodeBatch:
-    """Collector ``postproc``: frames ``[*envs, k T]`` (each env ran k whole episodes) -> episodes ``[B, T]``."""
+    """Collector ``postproc``: frames ``[*workers, envs, k T]`` (each env ran k whole episodes) -> episodes ``[B, T]``
+    sorted by their global number ``"episode"``, so that row ``i`` of batch ``t`` is episode ``t B + i``."""
 
     def __init__(self, horizon: int):
         self.horizon = horizon
 
     def __call__(self, frames: TensorDictBase) -> TensorDictBase:
-        return frames.reshape(-1, self.horizon)
+        episodes = frames.reshape(-1, self.horizon)
+        return episodes[episodes["episode"][:, 0, 0].argsort()]
 
 
-def _probe(env_fn: Callable) -> tuple[int, int]:
-    """``(num_envs, horizon)`` of the environments ``env_fn`` builds."""
+class _WorkerEnv:
+    """The env factory of one worker (picklable): ``env_fn()`` placed on the global slots ``offset ..`` of ``total``,
+    numbering from round ``first_round``, with the run's key seed."""
+
+    def __init__(self, env_fn: Callable, offset: int, total: int, first_round: int, seed: int):
+        self.env_fn, self.offset, self.total, self.first_round, self.seed = env_fn, offset, total, first_round, seed
+
+    def __call__(self):
+        env = self.env_fn()
+        env.set_seed(self.seed, static_seed=True)
+        env.assign_slots(self.offset, self.total, self.first_round)
+        return env
+
+
+def _probe(env_fn: Callable) -> tuple[int, int, int]:
+    """``(num_envs, horizon, episode_seed)`` of the environments ``env_fn`` builds."""
     env = env_fn()
     try:
-        return env.batch_size.numel(), env.horizon
+        return env.batch_size.numel(), env.horizon, env.episode_seed
     finally:
         env.close()
 
@@ -38,30 +60,36 @@ def make_collector(
     num_workers: int = 2,
     total_batches: int | None = None,
     seed: int | None = None,
+    first_batch: int = 0,
     exploration_type: ExplorationType = ExplorationType.RANDOM,
     ray_address: str | None = None,
     ray_init_config: dict | None = None,
     **collector_kwargs,
 ):
-    """A TorchRL collector whose every batch is ``episodes_per_batch`` complete episodes, ``[B, T]``.
+    """A TorchRL collector whose batch ``t`` is the episodes ``t B .. t B + B - 1`` (``B = episodes_per_batch``), ``[B, T]``.
 
     ``env_fn()`` builds a fixed-horizon ``BatchedMujocoEnv`` (e.g. ``functools.partial(make_env,
     "via_point", robot="planar3", num_envs=64)``; a picklable callable for the process and Ray backends).
-    Every environment of every worker runs ``k = B / (workers * num_envs)`` whole episodes per batch,
-    starting from a reset (``reset_at_each_iter``), so the frames ``[*envs, k T]`` reshape exactly into
-    episodes ``[B, T]`` (the ``EpisodeBatch`` postproc).
+    Worker ``w``'s env holds the global slots ``w N .. w N + N - 1`` of ``S = workers * N`` and every env
+    runs ``k = B / S`` whole episodes per batch, starting from a reset (``reset_at_each_iter``); the
+    frames reshape into episodes and are sorted by their number (the ``EpisodeBatch`` postproc). All
+    workers share one key seed, so episode ``e`` starts and explores the same on every backend and for
+    every split of ``B`` into workers and envs: with ``ExplorationType.RANDOM`` a batch equals
+    ``env.rollout`` of one env with ``num_envs = B`` and the same seed, which numbers its episodes the same
+    way (``tests/test_collect.py``). The policy must draw from the episode keys (``DMPPolicy`` and
+    ``TaskSpaceDMPPolicy`` do; an ask/tell learner sets its candidates in ``CandidateSearch``).
 
     Backends: ``"local"`` (``torchrl.collectors.Collector`` in this process: it runs ``policy`` itself, so
     in-place updates are seen at once), ``"multiprocess"`` (``MultiSyncCollector`` over ``num_workers``
-    processes) and ``"ray"`` (``RayCollector`` with ``num_workers`` remote collectors, on
-    ``ray.init(address=ray_address, **ray_init_config)``: a local cluster by default). Policy weights reach
-    the workers before every batch (``update_at_each_batch`` / ``update_after_each_batch``), i.e. after
-    every learner update; ``collector.update_policy_weights_()`` pushes them at any other time. TorchRL
-starts worker processes with ``spawn`` (each imports torch, TorchRL and MuJoCo afresh: tens of seconds
-on a loaded machine, and the calling script needs an ``if __name__ == "__main__":`` guard) unless the
-program chose another start method (``multiprocessing.set_start_method("fork")``). A policy given an
-explicit ``generator`` would repeat the same draws in every worker: leave it ``None`` there (TorchRL
-seeds each worker's global generator from ``seed``).
+    processes) and ``"ray"`` (``RayCollector`` with ``num_workers`` one-CPU remote collectors, on
+    ``ray.init(address=ray_address, **ray_init_config)``: a local cluster by default). The policy's
+    weights -- parameters and buffers, e.g. ``CandidateSearch.candidates`` -- reach the workers before
+    every batch (``update_at_each_batch`` / ``update_after_each_batch``), i.e. after every learner update;
+    ``collector.update_policy_weights_()`` pushes them at any other time. Worker processes start with
+    ``spawn`` (each imports torch, TorchRL and MuJoCo afresh: seconds to tens of seconds, and the calling
+    script needs an ``if __name__ == "__main__":`` guard) or ``forkserver``; the ``fork`` start method is
+    refused: it copies only the calling thread of a process whose MuJoCo and OpenMP thread pools may hold
+    locks, so a forked worker can deadlock.
 
     Args:
         env_fn: builds one environment (``batch_size=[num_envs]``, attribute ``horizon``).
@@ -70,23 +98,35 @@ seeds each worker's global generator from ``seed``).
         backend: one of ``BACKENDS``.
         num_workers: processes / remote collectors (ignored by ``"local"``).
         total_batches: number of batches to yield (``None``: endless).
-        seed: seeds the environments (and, in worker processes, torch's global generator).
+        seed: the episode keys' seed of every worker's env (``None``: the seed ``env_fn``'s env has, its
+            ``seed`` argument or a random one, drawn once for all workers).
+        first_batch: the index ``t`` of the first batch (a resumed run's next iteration).
         exploration_type: TorchRL exploration type during collection (``DETERMINISTIC`` evaluates the mean).
         collector_kwargs: passed on to the TorchRL collector.
     """
     if backend not in BACKENDS:
         raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
     workers = 1 if backend == "local" else num_workers
-    if not isinstance(workers, int) or workers < 1:
+    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
         raise ValueError(f"num_workers must be a positive int, got {num_workers!r}")
-    num_envs, horizon = _probe(env_fn)
-    if not isinstance(episodes_per_batch, int) or episodes_per_batch < 1 or episodes_per_batch % (workers * num_envs):
+    if backend == "multiprocess" and multiprocessing.get_start_method(allow_none=True) == "fork":
+        raise ValueError("backend='multiprocess': the 'fork' start method can deadlock the workers (it copies only "
+                         "the calling thread of a multi-threaded process); use multiprocessing.set_start_method("
+                         "'spawn', force=True) or 'forkserver'")
+    if isinstance(first_batch, bool) or not isinstance(first_batch, int) or first_batch < 0:
+        raise ValueError(f"first_batch must be an int >= 0, got {first_batch!r}")
+    num_envs, horizon, env_seed = _probe(env_fn)
+    slots = workers * num_envs
+    if not isinstance(episodes_per_batch, int) or episodes_per_batch < 1 or episodes_per_batch % slots:
         raise ValueError(
             f"episodes_per_batch must be a positive multiple of workers * num_envs = {workers} * {num_envs}, "
             f"got {episodes_per_batch!r}"
         )
     if total_batches is not None and (not isinstance(total_batches, int) or total_batches < 1):
         raise ValueError(f"total_batches must be a positive int or None, got {total_batches!r}")
+    first_round = first_batch * (episodes_per_batch // slots)
+    env_fns = [_WorkerEnv(env_fn, w * num_envs, slots, first_round, env_seed if seed is None else seed)
+               for w in range(workers)]
     frames = episodes_per_batch * horizon
     common = dict(
         frames_per_batch=frames,
@@ -101,22 +141,16 @@ seeds each worker's global generator from ``seed``).
     if backend == "local":
         from torchrl.collectors import Collector
 
-        collector = Collector(env_fn, policy, **local, **common)
-    elif backend == "multiprocess":
+        return Collector(env_fns[0], policy, **local, **common)
+    if backend == "multiprocess":
         from torchrl.collectors import MultiSyncCollector
 
-        collector = MultiSyncCollector(
-            [env_fn] * workers, policy, cat_results=0, update_at_each_batch=True, **local, **common
-        )
-    else:
-        collector = _ray_collector(env_fn, policy, workers, ray_address, ray_init_config, common)
-    if seed is not None:
-        collector.set_seed(seed)
-    return collector
+        return MultiSyncCollector(env_fns, policy, cat_results=0, update_at_each_batch=True, **local, **common)
+    return _ray_collector(env_fns, policy, ray_address, ray_init_config, common)
 
 
-def _ray_collector(env_fn, policy, workers, address, init_config, common):
-    """``RayCollector`` with ``workers`` one-CPU remote collectors and synchronous batches.
+def _ray_collector(env_fns, policy, address, init_config, common):
+    """``RayCollector`` with one one-CPU remote collector per env factory and synchronous batches.
 
     The collector connects to the cluster at ``address`` (``None``: a new local one) unless Ray is
     already initialised in this process, and releases what it started on ``shutdown()``.
@@ -124,9 +158,9 @@ def _ray_collector(env_fn, policy, workers, address, init_config, common):
     from torchrl.collectors.distributed import RayCollector
 
     collector = RayCollector(
-        [env_fn] * workers,
+        env_fns,
         policy,
-        num_collectors=workers,
+        num_collectors=len(env_fns),
         sync=True,
         update_after_each_batch=True,
         remote_configs={"num_cpus": 1},

@@ -1,7 +1,22 @@
-"""make_collector: complete [B, T] episodes from each backend, and policy weights reaching the workers."""
+"""make_collector: every backend and split yields the episodes env.rollout runs, batch after batch.
+
+The reference is one plain env with the same seed, rolled out ``B / num_envs`` times per batch: its
+rollouts run the global episodes ``t B .. t B + B - 1``, which is what batch ``t`` of every collector must
+hold, row by row. Between batches the policy changes the way a learner's update does (the search mean
+moves; an ask/tell learner's candidates are replaced), so the second batch also checks that the weights --
+parameters and buffers -- reached the workers.
+
+Equality: the random draws (theta, the start states, episode numbers and keys) bitwise on every backend
+and split; the rest (the dynamics) bitwise in one process with the same ``num_envs``, else to
+``DYNAMICS_TOL``: the DMP's reference rollout is one MKL GEMM over ``batch * n_dofs`` columns
+(``DMP._rollout_basis``) whose rounding depends on how many episodes start together and on the number of
+threads (TorchRL's workers run with fewer): 2e-16 in ``q_ref``, 1e-10 N m in the torques after the PD
+gains, 3e-13 rad in ``q`` over the 6 steps.
+"""
 
 import functools
-import multiprocessing
+import subprocess
+import sys
 
 import pytest
 import torch
@@ -9,89 +24,186 @@ from torchrl.envs.utils import ExplorationType
 
 from mpskills.collect import make_collector
 from mpskills.control import PDGravityController
-from mpskills.policies import DMPPolicy, GaussianSearch
+from mpskills.policies import CandidateSearch, DMPPolicy, GaussianSearch
 from mpskills.primitives import DMP
 from mpskills.sim import make_env
 
-HORIZON = 6
-ENV_FN = functools.partial(make_env, "via_point", robot="planar3", num_envs=2, horizon=HORIZON,
-                           init_noise=0.05, dynamics_observations=True)
+HORIZON, B, SEED = 6, 4, 7
+DYNAMICS_TOL = 1e-9
+# via point: GaussianSearch (keyed exploration, a learner moving the mean); T-ball: CandidateSearch (an
+# ask/tell learner's candidates) and the tee's keyed start perturbation
+TASKS = {"via_point": dict(task="via_point", robot="planar3", init_noise=0.05),
+         "tball": dict(task="tball", robot="arm7", init_noise=0.02, tee_noise=0.02)}
 
 
-def _policy():
-    env = ENV_FN()
+def _env_fn(name, num_envs, **kwargs):
+    return functools.partial(make_env, num_envs=num_envs, horizon=HORIZON, dynamics_observations=True,
+                             **TASKS[name], **kwargs)
+
+
+def _policy(name):
+    env = _env_fn(name, 1)()
     dmp = DMP(env.n_dofs, 3, goal=env.q0 + 0.2, y0=env.q0, tau=HORIZON * env.dt, dtype=torch.float64)
     controller = PDGravityController(env.robot, 50.0, 5.0)
-    mean = torch.zeros(env.n_dofs * 3, dtype=torch.float64)
-    return DMPPolicy(dmp, controller, env.dt, HORIZON, search=GaussianSearch(mean, 1e-3), dynamics="sim")
+    search = GaussianSearch(torch.zeros(dmp.n_parameters, dtype=torch.float64), 5.0)
+    if name == "tball":
+        search = CandidateSearch(search, B)
+    return DMPPolicy(dmp, controller, env.dt, HORIZON, search=search, dynamics="sim")
 
 
-def _check_episodes(batch, n_episodes):
-    assert batch.shape == (n_episodes, HORIZON)
-    assert (batch["time"][:, 0] == 0).all()  # every row starts an episode ...
-    assert batch["next", "truncated"][:, -1].all() and not batch["next", "done"][:, :-1].any()  # ... and ends it
-    assert (batch["theta"] == batch["theta"][:, :1]).all()  # one draw per episode
+def _prepare(policy, t):
+    """The policy of batch ``t``: the mean after ``t`` updates, or the candidates the learner asks for."""
+    with torch.no_grad():
+        if isinstance(policy.search, CandidateSearch):
+            P = policy.search.n_params
+            policy.search.set(5.0 * torch.arange(t * B * P, (t + 1) * B * P, dtype=torch.float64).reshape(B, P).sin())
+        else:
+            policy.search.mean.fill_(10.0 * t)
 
 
-def _collect_two_batches(backend, **kwargs):
-    """Two batches; between them the search mean moves by +100, which the second batch's theta must show."""
-    policy = _policy()
-    collector = make_collector(ENV_FN, policy, 4, backend=backend, total_batches=2, seed=0, **kwargs)
-    try:
-        batches = []
-        for batch in collector:
-            batches.append(batch)
-            with torch.no_grad():
-                policy.search.mean.add_(100.0)  # a learner's update
-    finally:
-        collector.shutdown()
-    assert len(batches) == 2
-    for batch in batches:
-        _check_episodes(batch, 4)
-    assert batches[0]["theta"].abs().max() < 1.0
-    assert (batches[1]["theta"] - 100.0).abs().max() < 1.0
+@functools.cache
+def _reference(name, num_envs=B):
+    """Batches ``t = 0, 1``: ``B / num_envs`` calls of ``env.rollout`` on one env (episodes ``t B .. t B + B - 1``)."""
+    env, policy = _env_fn(name, num_envs, seed=SEED)(), _policy(name)
+    batches = []
+    for t in range(2):
+        _prepare(policy, t)
+        with torch.no_grad():
+            rollouts = [env.rollout(HORIZON, policy, break_when_any_done=False) for _ in range(B // num_envs)]
+        batches.append(torch.cat(rollouts))
     return batches
 
 
-def test_local_collector():
-    torch.manual_seed(0)  # the policy draws from the global generator here, as in worker processes
-    first, _ = _collect_two_batches("local")
-    torch.manual_seed(0)
-    again = _collect_two_batches("local")[0]
-    torch.testing.assert_close(again["next", "q"], first["next", "q"], rtol=0, atol=0)  # seeded runs repeat
-    policy = _policy()
-    evaluation = make_collector(ENV_FN, policy, 2, total_batches=1, exploration_type=ExplorationType.DETERMINISTIC)
-    batch = next(iter(evaluation))
-    evaluation.shutdown()
-    assert (batch["theta"] == policy.search.mean.detach()).all()  # the mean, no exploration
-
-
-@pytest.fixture
-def fork_start_method():
-    """Fork the workers (they inherit the imported modules: seconds instead of tens of seconds to start)."""
-    previous = multiprocessing.get_start_method(allow_none=True)
-    multiprocessing.set_start_method("fork", force=True)
-    yield
-    multiprocessing.set_start_method(previous, force=True)
-
-
-def test_multiprocess_collector(fork_start_method):
-    _collect_two_batches("multiprocess", num_workers=2)
-
-
-def test_ray_collector():
-    ray = pytest.importorskip("ray", reason="ray is in the 'distributed' extra")
+def _collect(name, backend, num_envs, *, batches=2, prepare_from=0, env_kwargs=None, reset=False, **kwargs):
+    policy = _policy(name)
+    _prepare(policy, prepare_from)
+    kwargs.setdefault("seed", SEED)
+    collector = make_collector(_env_fn(name, num_envs, **(env_kwargs or {})), policy, B, backend=backend,
+                               total_batches=batches, **kwargs)
+    if reset:
+        collector.reset()
+    out = []
     try:
-        _collect_two_batches("ray", num_workers=2, ray_init_config={"num_cpus": 2, "include_dashboard": False})
+        for t, batch in enumerate(collector):
+            out.append(batch.clone())  # the collector may reuse its buffers
+            _prepare(policy, prepare_from + t + 1)  # a learner's update between batches
     finally:
-        ray.shutdown()
+        collector.shutdown()
+    assert len(out) == batches
+    return out
+
+
+_DRAWN = ("theta", "episode", "episode_key")  # the random draws: bitwise equal whatever the split
+
+
+def _assert_same_episodes(batches, reference, tolerance=0.0, first_batch=0):
+    """Every entry of the reference rollout (observations incl. the task's, actions, rewards, theta, flags)
+    equal (bitwise; the dynamics to ``tolerance`` absolute and relative), and the episode numbers the expected ones."""
+    for batch, rollout in zip(batches, reference, strict=True):
+        assert batch.shape == rollout.shape == (B, HORIZON)
+        for key in rollout.keys(True, True):
+            tol = 0.0 if key in _DRAWN or not rollout[key].is_floating_point() else tolerance
+            torch.testing.assert_close(batch[key], rollout[key], rtol=tol, atol=tol, msg=lambda m, key=key: f"{key}: {m}")
+        for key in ("q", "qd", *(["ball_pos"] if "ball_pos" in rollout.keys() else [])):
+            torch.testing.assert_close(batch[key][:, 0], rollout[key][:, 0], rtol=0, atol=0)  # the keyed start state
+    for t, batch in enumerate(batches, first_batch):
+        assert batch["episode"][:, :, 0].tolist() == [[t * B + i] * HORIZON for i in range(B)]
+
+
+@pytest.mark.parametrize("name", sorted(TASKS))
+def test_reference_episodes_explore(name):
+    """The reference itself: one theta per episode, distinct episodes, the policy's update seen in batch 2."""
+    first, second = _reference(name)
+    for rollout in (first, second):
+        assert (rollout["theta"] == rollout["theta"][:, :1]).all()
+        assert rollout["theta"][:, 0].unique(dim=0).shape[0] == B and rollout["q"][:, 0].unique(dim=0).shape[0] == B
+        assert rollout["next", "truncated"][:, -1].all() and not rollout["next", "done"][:, :-1].any()
+    if name == "tball":
+        policy = _policy(name)
+        _prepare(policy, 1)
+        torch.testing.assert_close(second["theta"][:, 0], policy.search.candidates, rtol=0, atol=0)
+        assert first["ball_pos"][:, 0].unique(dim=0).shape[0] == B  # the tee moves with the episode key
+    else:
+        assert (first["theta"].mean() - 0).abs() < 5 and (second["theta"].mean() - 10).abs() < 5
+
+
+@pytest.mark.parametrize("name", sorted(TASKS))
+@pytest.mark.parametrize("num_envs", [1, 2])
+def test_local_matches_rollout(name, num_envs):
+    """One process, the B episodes as B / num_envs rounds of num_envs envs; ``collector.reset()`` first (it zeroed
+    ViaPointTask's targets in place when they were views of the env's own tensors)."""
+    _assert_same_episodes(_collect(name, "local", num_envs, reset=True), _reference(name, num_envs))
+
+
+@pytest.mark.parametrize("name", sorted(TASKS))
+@pytest.mark.parametrize("num_envs", [1, 2])
+def test_split_changes_only_rounding(name, num_envs):
+    """The same episodes on B / num_envs rollouts of num_envs envs as on one rollout of B: the draws bitwise."""
+    _assert_same_episodes(_reference(name, num_envs), _reference(name), tolerance=DYNAMICS_TOL)
+
+
+def test_seed_from_env_fn_and_first_batch():
+    """``seed=None`` keeps the seed env_fn gives; ``first_batch=1`` starts at episodes B .. 2B-1 (a resumed run)."""
+    batches = _collect("via_point", "local", 2, batches=1, prepare_from=1, first_batch=1, seed=None,
+                       env_kwargs={"seed": SEED})
+    _assert_same_episodes(batches, _reference("via_point", 2)[1:], first_batch=1)
+
+
+@pytest.mark.parametrize(("name", "num_envs"), [("via_point", 2), ("tball", 1)])
+def test_multiprocess_matches_rollout(name, num_envs):
+    """Two worker processes (spawned): slots 0..N-1 and N..2N-1 of 2N."""
+    _assert_same_episodes(_collect(name, "multiprocess", num_envs, num_workers=2), _reference(name, num_envs),
+                          tolerance=DYNAMICS_TOL)
+
+
+@pytest.fixture(scope="module")
+def ray_session():
+    ray = pytest.importorskip("ray", reason="ray is in the 'distributed' extra")
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    yield
+    ray.shutdown()
+
+
+@pytest.mark.parametrize(("name", "num_envs"), [("via_point", 1), ("tball", 2)])
+def test_ray_matches_rollout(ray_session, name, num_envs):
+    _assert_same_episodes(_collect(name, "ray", num_envs, num_workers=2), _reference(name, num_envs),
+                          tolerance=DYNAMICS_TOL)
+
+
+def test_deterministic_collection_runs_the_mean():
+    policy = _policy("via_point")
+    collector = make_collector(_env_fn("via_point", 2), policy, 2, total_batches=1,
+                               exploration_type=ExplorationType.DETERMINISTIC)
+    batch = next(iter(collector))
+    collector.shutdown()
+    assert (batch["theta"] == policy.search.mean.detach()).all()
+
+
+def test_fork_is_refused():
+    """In a subprocess with a timeout, so that a hang could not block the suite."""
+    code = ("import functools, multiprocessing\n"
+            "from mpskills.collect import make_collector\n"
+            "from mpskills.sim import make_env\n"
+            "multiprocessing.set_start_method('fork', force=True)\n"
+            "try:\n"
+            "    make_collector(functools.partial(make_env, 'via_point', num_envs=2), None, 4, backend='multiprocess')\n"
+            "except ValueError as error:\n"
+            "    print(error)\n")
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stderr
+    assert "'fork' start method can deadlock" in result.stdout and "set_start_method('spawn'" in result.stdout
 
 
 def test_collector_errors():
-    policy = _policy()
+    policy = _policy("via_point")
+    env_fn = _env_fn("via_point", 2)
     with pytest.raises(ValueError, match="backend must be one of"):
-        make_collector(ENV_FN, policy, 4, backend="mpi")
+        make_collector(env_fn, policy, 4, backend="mpi")
     with pytest.raises(ValueError, match="multiple of workers \\* num_envs = 2 \\* 2"):
-        make_collector(ENV_FN, policy, 6, backend="multiprocess")
+        make_collector(env_fn, policy, 6, backend="multiprocess")
     with pytest.raises(ValueError, match="total_batches"):
-        make_collector(ENV_FN, policy, 4, total_batches=0)
+        make_collector(env_fn, policy, 4, total_batches=0)
+    with pytest.raises(ValueError, match="first_batch must be an int >= 0"):
+        make_collector(env_fn, policy, 4, first_batch=-1)
+    with pytest.raises(ValueError, match="num_workers must be a positive int"):
+        make_collector(env_fn, policy, 4, backend="ray", num_workers=0)
