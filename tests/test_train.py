@@ -211,21 +211,25 @@ def test_run_logs_its_configuration_and_final_figures_to_text_and_hparams(tmp_pa
     assert start.hparams["logdir"].string_value == str(tmp_path)
 
 
-def _primitives(tmp_path, name, *backend):
+def _primitives(tmp_path, name, episodes, *argv):
     from train import primitives
 
-    return primitives.main(["--methods", "enac", "--batch", "4", "--episodes", "8", "--horizon", "10",
-                            "--no-progress", "--logdir", str(tmp_path / name), *backend])
+    return primitives.main(["--methods", "enac", "--batch", "4", "--episodes", str(episodes), "--horizon", "10",
+                            "--no-progress", "--checkpoint-every", "1", *argv])
 
 
 def test_primitives_gives_the_same_run_on_the_local_and_the_multiprocess_backend(tmp_path):
     """Two spawned workers with 2 episodes each collect the episodes one local env of 4 does (each drawn from its
-    global number's key): the same summary (4 decimals) and the same history to rtol 1e-7. Not bitwise: the policy
-    computes a worker's episodes together (the DMP rollout is one matrix product over them, the controller a
-    batched solve), and BLAS rounds a product over 2 rows differently from one over 4 (1e-16 relative per
-    operation; after two learner updates through 10 simulated steps 1e-11 to 2e-10, measured)."""
-    local = _primitives(tmp_path, "local")
-    workers = _primitives(tmp_path, "multiprocess", "--backend", "multiprocess", "--workers", "2")
+    global number's key), here against a local run cut after one batch and resumed (its collector then numbers from
+    batch 1): the same summary (4 decimals) and the same history to rtol 1e-7. Not bitwise: the policy computes a
+    worker's episodes together (the DMP rollout is one matrix product over them, the controller a batched solve),
+    and BLAS rounds a product over 2 rows differently from one over 4 (1e-16 relative per operation; after two
+    learner updates through 10 simulated steps 1e-11 to 2e-10, measured). A wrong episode numbering on resume
+    would repeat batch 0's episodes: differences of order 1."""
+    workers = _primitives(tmp_path, "multiprocess", 8, "--logdir", str(tmp_path / "multiprocess"), "--backend",
+                          "multiprocess", "--workers", "2")
+    _primitives(tmp_path, "local", 4, "--logdir", str(tmp_path / "local"))
+    local = _primitives(tmp_path, "local", 8, "--resume", str(tmp_path / "local"))
     for key in ("returns", "via_errors", "goal_errors", "success_rate", "episodes"):
         assert workers[key] == local[key], key
     histories = [load_checkpoint(tmp_path / name / "enac")["history"] for name in ("local", "multiprocess")]
