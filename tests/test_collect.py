@@ -15,6 +15,7 @@ gains, 3e-13 rad in ``q`` over the 6 steps.
 """
 
 import functools
+import multiprocessing
 import subprocess
 import sys
 
@@ -149,9 +150,19 @@ def test_seed_from_env_fn_and_first_batch():
     _assert_same_episodes(batches, _reference("via_point", 2)[1:], first_batch=1)
 
 
+@pytest.fixture(scope="module")
+def forkserver():
+    """Workers forked from a server that imported mpskills once (seconds instead of tens of seconds to start)."""
+    previous = multiprocessing.get_start_method(allow_none=True)
+    multiprocessing.set_start_method("forkserver", force=True)
+    multiprocessing.set_forkserver_preload(["mpskills.collect", "mpskills.sim", "mpskills.policies", "mpskills.control"])
+    yield
+    multiprocessing.set_start_method(previous, force=True)
+
+
 @pytest.mark.parametrize(("name", "num_envs"), [("via_point", 2), ("tball", 1)])
-def test_multiprocess_matches_rollout(name, num_envs):
-    """Two worker processes (spawned): slots 0..N-1 and N..2N-1 of 2N."""
+def test_multiprocess_matches_rollout(forkserver, name, num_envs):
+    """Two worker processes: slots 0..N-1 and N..2N-1 of 2N."""
     _assert_same_episodes(_collect(name, "multiprocess", num_envs, num_workers=2), _reference(name, num_envs),
                           tolerance=DYNAMICS_TOL)
 

@@ -93,3 +93,32 @@ def test_errors():
         episode_keys(0, torch.tensor([-1]))
     with pytest.raises(ValueError, match="seed must be an int"):
         episode_keys(0.5, torch.arange(2))
+
+
+def test_search_draws_from_the_keys():
+    """GaussianSearch.sample_keyed = mu + L eps with eps = keyed_normal(keys, STREAM_EXPLORATION); CandidateSearch
+    hands out row e mod B of its candidates."""
+    from mpskills.policies import CandidateSearch, GaussianSearch
+
+    keys = episode_keys(5, torch.arange(6))
+    eps = keyed_normal(keys, (3,), STREAM_EXPLORATION)
+    diag = GaussianSearch(torch.tensor([1.0, 2.0, 3.0], dtype=torch.float64), torch.tensor([0.1, 0.2, 0.3]))
+    torch.testing.assert_close(diag.sample_keyed(keys), diag.mean.detach() + eps * torch.tensor([0.1, 0.2, 0.3]).double())
+    full = GaussianSearch(torch.zeros(3, dtype=torch.float64), 1.0, covariance="full")
+    covariance = torch.tensor([[1.0, 0.5, 0.0], [0.5, 2.0, 0.3], [0.0, 0.3, 1.5]], dtype=torch.float64)
+    full.set_parameters(covariance=covariance)
+    torch.testing.assert_close(full.sample_keyed(keys), eps @ torch.linalg.cholesky(covariance).mT)
+    assert diag.sample_keyed(keys, torch.arange(6)).dtype == torch.float64
+    candidates = CandidateSearch(diag, batch_size=3)
+    torch.testing.assert_close(candidates.candidates, diag.mean.detach().expand(3, 3))  # the mean until set
+    theta = torch.arange(9, dtype=torch.float64).reshape(3, 3)
+    candidates.set(theta)
+    torch.testing.assert_close(candidates.sample_keyed(keys, torch.arange(6, 12)), theta[[0, 1, 2, 0, 1, 2]], rtol=0, atol=0)
+    torch.testing.assert_close(candidates.sample(2), theta[:2], rtol=0, atol=0)
+    assert "candidates" in candidates.state_dict() and candidates.mean is diag.mean
+    with pytest.raises(ValueError, match=r"theta must be finite with shape \[B, P\] = \[3, 3\]"):
+        candidates.set(theta[:2])
+    with pytest.raises(ValueError, match="by episode number"):
+        candidates.sample_keyed(keys)
+    with pytest.raises(ValueError, match="batch_size must be a positive int"):
+        CandidateSearch(diag, batch_size=0)

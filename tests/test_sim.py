@@ -8,6 +8,7 @@ import pytest
 import torch
 from torchrl.envs.utils import check_env_specs
 
+from mpskills.random import episode_keys
 from mpskills.robots import Robot
 from mpskills.sim import BatchedMujocoEnv, Figure8Task, ViaPointTask, available_tasks, make_env, register_task
 
@@ -235,3 +236,31 @@ def test_timestep_and_frame_skip(robots):
     assert out["next", "time"][0, :, 0].tolist() == pytest.approx([0.008, 0.016, 0.024, 0.032])
     with pytest.raises(ValueError, match="timestep must be > 0"):
         ViaPointTask(robot, timestep=0.0)
+
+
+def test_episode_numbering(robots):
+    """Slot s's r-th episode is r * total + s; a reset that follows no step keeps the number; set_seed restarts
+    it; the numbering checkpoints through state_dict; the start state is a function of the episode key."""
+    zero = lambda td: td.set("action", torch.zeros(td.batch_size[0], 3, dtype=torch.float64))  # noqa: E731
+    make = lambda n: ViaPointTask(robots["planar3"], num_envs=n, horizon=2, init_noise=0.1, seed=5)  # noqa: E731
+    env = make(2)
+    first = env.rollout(2, zero, break_when_any_done=False)
+    env.reset()  # a reset more before the rollout's own: no new number for an episode that never stepped
+    second = env.rollout(2, zero, break_when_any_done=False)
+    assert first["episode"][:, 0, 0].tolist() == [0, 1] and second["episode"][:, 0, 0].tolist() == [2, 3]
+    assert (first["episode_key"][:, 0, 0] == episode_keys(5, torch.tensor([0, 1]))).all()
+    wide = make(4).reset()  # episodes 0..3 in one env: the same start states
+    torch.testing.assert_close(wide["q"], torch.cat([first["q"][:, 0], second["q"][:, 0]]), rtol=0, atol=0)
+    placed = make(2)
+    placed.assign_slots(2, 4, first_round=1)  # slots 2, 3 of 4, from round 1: episodes 6, 7
+    assert placed.reset()["episode"][:, 0].tolist() == [6, 7]
+    state = placed.state_dict()
+    resumed = make(2)
+    resumed.load_state_dict(state)
+    assert resumed.reset()["episode"][:, 0].tolist() == [6, 7]
+    env.set_seed(5)
+    torch.testing.assert_close(env.reset()["q"], first["q"][:, 0], rtol=0, atol=0)
+    with pytest.raises(ValueError, match="offset \\+ num_envs = 3 \\+ 2 must be <= total = 4"):
+        placed.assign_slots(3, 4)
+    with pytest.raises(ValueError, match="first_round must be an int >= 0"):
+        placed.assign_slots(0, 4, first_round=-1)
