@@ -168,7 +168,8 @@ def robots_table() -> str:
 
 @register("sim")
 def sim_table() -> str:
-    """Env-steps per second from the bare physics to the collectors, per robot."""
+    """Env-steps per second from the bare physics to the collectors, per robot; the backends' start-up; the T-ball
+    training iteration on one and two workers."""
     record = read_result("sim")
     res = record["results"]
     robots = sorted(k.removeprefix("raw_").removesuffix("_steps_per_s") for k in res if k.startswith("raw_") and k.endswith("_steps_per_s"))
@@ -176,12 +177,31 @@ def sim_table() -> str:
     for robot in robots:
         def rate(name):
             return res.get(f"{name}_{robot}_steps_per_s")
-        rows.append([robot, rate("raw"), rate("rollout"), rate("collector"), rate("multiprocess"),
-                     res.get(f"collector_over_raw_{robot}")])
-    header = ["robot", "(a) raw mujoco.batch", "(b) env.rollout", "(c) local collector", "(d) 2-process collector",
-              "(c)/(a)"]
-    note = f"num_envs {res['num_envs']}, horizon {res['horizon']}, median of {res['repeats']} runs; env-steps/s.\n\n"
-    return table(header, rows) + "\n" + note + provenance("sim")
+        rows.append([robot, rate("raw"), rate("rollout"), rate("collector"), rate("multiprocess"), rate("ray"),
+                     res.get(f"collector_over_raw_{robot}"), res.get(f"ray_over_local_{robot}")])
+    header = ["robot", "(a) raw mujoco.batch", "(b) env.rollout", "(c) local collector", "(d) multiprocess collector",
+              "(e) Ray collector", "(c)/(a)", "(e)/(c)"]
+    note = (f"num_envs {res['num_envs']}, horizon {res['horizon']}, median of {res['repeats']} runs; env-steps/s; "
+            f"(d) {fmt(res.get('workers'))} worker processes, (e) a local Ray cluster of {fmt(res.get('ray_workers'))} "
+            "one-CPU nodes, one remote collector each.\n\n")
+    out = table(header, rows) + "\n" + note
+    if "startup_s_local" in res:
+        backends = [b for b in ("local", "multiprocess", "ray") if f"startup_s_{b}" in res]
+        out += table(["backend (arm7 collector)", "make_collector -> collector (s)", "-> first batch (s)"],
+                     [[b, res[f"construct_s_{b}"], res[f"startup_s_{b}"]] for b in backends])
+        out += (f"\nStart-up: worker processes start by {res['start_method']}; the first batch includes collecting it"
+                + (f"; the Ray cluster itself took {fmt(res['ray_cluster_start_s'])} s to start before" if "ray" in backends
+                   else "") + ".\n\n")
+    if "tball_iteration_s_local" in res:
+        variants = [("local", "local, MuJoCo on all cores (the default)"), ("local_1_thread", "local, 1 MuJoCo thread"),
+                    ("multiprocess_1", "multiprocess, 1 worker"), ("multiprocess_2", "multiprocess, 2 workers")]
+        rows = [[label, res[f"tball_iteration_s_{v}"], res["tball_iteration_s_local"] / res[f"tball_iteration_s_{v}"],
+                 res[f"tball_startup_s_{v}"]] for v, label in variants if f"tball_iteration_s_{v}" in res]
+        out += table(["(f) T-ball iteration", "s / iteration", "speedup over local", "start-up to first batch (s)"], rows)
+        out += (f"\n(f): {res['tball_episodes']} episodes of {res['tball_horizon']} steps (the joint-space skill of "
+                f"`train/tball.py`) and one eNAC update per iteration, median of {res['tball_iterations']}; 2 workers over "
+                f"1: {fmt(res['tball_iteration_speedup_2_over_1_workers'])}x.\n\n")
+    return out + provenance("sim")
 
 
 def _osc_rows(name: str) -> list[list]:

@@ -1,4 +1,5 @@
-"""Simulation throughput: env-steps/s of the batched MuJoCo stack, from the bare physics to the collectors.
+"""Simulation throughput: env-steps/s of the batched MuJoCo stack, from the bare physics to the collectors, and
+the T-ball training iteration on one and two workers.
 
 At ``num_envs`` simulations and ``horizon`` control steps (frame_skip MuJoCo substeps each) of the
 ``via_point`` task, for planar3 and arm7:
@@ -6,14 +7,32 @@ At ``num_envs`` simulations and ``horizon`` control steps (frame_skip MuJoCo sub
 (a) raw: a bare ``mujoco.batch`` step loop with zero torque (the floor: physics only);
 (b) rollout: ``env.rollout`` with the DMP + PD-plus-gravity policy;
 (c) collector: ``make_collector(..., backend="local")`` with that policy, one batch of ``num_envs`` episodes;
-(d) multiprocess: ``make_collector(..., backend="multiprocess")`` with 2 workers of ``num_envs / 2`` envs.
+(d) multiprocess: ``make_collector(..., backend="multiprocess")`` with ``--workers`` workers of
+    ``num_envs / workers`` envs;
+(e) ray (arm7): ``make_collector(..., backend="ray")`` with ``--ray-workers`` remote collectors on a local
+    ``ray.cluster_utils.Cluster`` of as many nodes of one CPU each (the scale-out path, on one machine);
+(f) the T-ball training iteration: ``--tball-episodes`` episodes of ``make_env("tball")`` on arm7 with the
+    joint-space skill of ``train/tball.py`` at its defaults (the imitated swing's DMP executed by computed torque,
+    ``GaussianSearch`` exploration), collected through ``make_collector``, plus one ``ENAC`` update on the batch;
+    seconds per iteration on the local backend (the env's MuJoCo threads at their default, all cores, and at
+    one) and on the multiprocess backend with 1 and 2 workers.
 
-The controller compensates the simulator's own ``h(q, q')`` (``dynamics="sim"``, read from the env's
-``"bias_forces"``); with ``--torch-dynamics``, ``*_torchdyn`` repeats (b) and (c) with the gravity torques
-of the ``Robot``'s torch rigid-body model (``dynamics="robot"``), which adds its cost per step.
+Every worker's env runs ``cores / workers`` MuJoCo threads and one torch thread (TorchRL's default for its
+workers), so that the workers do not oversubscribe the cores. The controller compensates the simulator's own
+``h(q, q')`` (``dynamics="sim"``, read from the env's ``"bias_forces"``); with ``--torch-dynamics``,
+``*_torchdyn`` repeats (b) and (c) with the gravity torques of the ``Robot``'s torch rigid-body model
+(``dynamics="robot"``), which adds its cost per step.
 
 Env-steps = simulations x control steps. Each figure is the median of ``--repeats`` timed runs after one
-warm-up, (a)-(c) interleaved round by round so that they share the machine's load. The last line printed is one JSON object; ``collector_over_raw_arm7`` = (c) / (a) on arm7.
+warm-up, (a)-(c) interleaved round by round so that they share the machine's load, and likewise the variants of
+(f) (``--tball-iterations`` rounds after each collector's first batch). Start-up: seconds from the
+``make_collector`` call to the collector object (``construct_s_<backend>``) and to its first batch of arm7
+episodes (``startup_s_<backend>``, collecting that batch included); TorchRL starts worker processes with
+``--start-method`` (default spawn: every worker imports torch, TorchRL and MuJoCo afresh; forkserver: they fork
+from a server that imported mpskills once). The last line printed
+is one JSON object; ``collector_over_raw_arm7`` = (c) / (a), ``ray_over_local_arm7`` = (e) / (c) on arm7;
+``tball_iteration_speedup_2_workers`` = local (default threads) / 2-worker time per T-ball iteration,
+``tball_iteration_speedup_2_over_1_workers`` = 1-worker / 2-worker time.
 """
 
 from __future__ import annotations
@@ -21,13 +40,15 @@ from __future__ import annotations
 import argparse
 import functools
 import json
+import multiprocessing
+import os
 import statistics
 import sys
 import time
 from pathlib import Path
+from types import SimpleNamespace
 
 import mujoco
-import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -36,9 +57,11 @@ from mujoco.batch import Batch
 
 from mpskills.collect import make_collector
 from mpskills.control import PDGravityController
-from mpskills.policies import DMPPolicy
+from mpskills.policies import DMPPolicy, GaussianSearch
 from mpskills.primitives import DMP
-from mpskills.sim import make_env
+from mpskills.robots import Robot
+from mpskills.sim import load_swing_demo, make_env
+from train.tball import JOINT_DEFAULTS, METHODS, N_BASIS, Skill
 
 
 def _median_rates(runs: dict, n_steps: int, repeats: int) -> dict:
@@ -47,14 +70,20 @@ def _median_rates(runs: dict, n_steps: int, repeats: int) -> dict:
     Interleaving exposes every variant to the same machine load, so their ratios stay meaningful on a
     shared machine. One untimed warm-up round first (thread pools, caches, trajectory bases).
     """
+    return {name: n_steps / t for name, t in _median_times(runs, repeats, warm_up=True).items()}
+
+
+def _median_times(runs: dict, repeats: int, warm_up: bool) -> dict:
+    """Seconds of each callable in ``runs``, median over ``repeats`` rounds that run them in turn (after one
+    untimed round if ``warm_up``)."""
     times = {name: [] for name in runs}
-    for round_ in range(repeats + 1):
+    for round_ in range(repeats + warm_up):
         for name, run in runs.items():
             start = time.perf_counter()
             run()
-            if round_:
+            if round_ or not warm_up:
                 times[name].append(time.perf_counter() - start)
-    return {name: n_steps / statistics.median(t) for name, t in times.items()}
+    return {name: statistics.median(t) for name, t in times.items()}
 
 
 def _policy(env, dynamics: str) -> DMPPolicy:
@@ -76,9 +105,42 @@ def raw_loop(env) -> None:
         batch.step(nstep=env.frame_skip, stage=mujoco.mjtStage.mjSTAGE_VEL)
 
 
-def bench_robot(robot: str, num_envs: int, horizon: int, repeats: int, workers: int, torch_dynamics: bool) -> dict:
-    """Rates (a)-(d) with the simulator's h in the controller; (b), (c) again with the Robot's torch model."""
-    runs, collectors = {}, []
+def worker_env_fn(env_fn, workers: int):
+    """``env_fn`` for one of ``workers`` workers: ``1 / workers`` of its simulations on ``cores / workers`` MuJoCo
+    threads (at least one), so that the workers together use the machine's cores once."""
+    num_envs = env_fn.keywords["num_envs"]
+    if num_envs % workers:
+        raise ValueError(f"workers must divide num_envs = {num_envs}, got {workers}")
+    return functools.partial(env_fn, num_envs=num_envs // workers, nthread=max(1, (os.cpu_count() or 1) // workers))
+
+
+def start(make) -> tuple:
+    """Build a collector with ``make()`` and take its first batch.
+
+    Returns ``(collector, next_batch, construct_s, startup_s)``: ``next_batch()`` yields the following batches;
+    seconds from the call to the collector object and to its first batch.
+    """
+    begin = time.perf_counter()
+    collector = make()
+    built = time.perf_counter()
+    batches = iter(collector)
+    next(batches)
+    return collector, functools.partial(next, batches), built - begin, time.perf_counter() - begin
+
+
+def shutdown(collector) -> None:
+    """``collector.shutdown()``, keeping this process's torch threads (TorchRL's multiprocess shutdown raises them)."""
+    threads = torch.get_num_threads()
+    collector.shutdown()
+    torch.set_num_threads(threads)
+
+
+def bench_robot(robot: str, num_envs: int, horizon: int, repeats: int, workers: int, torch_dynamics: bool) -> tuple:
+    """Rates (a)-(d) with the simulator's h in the controller; (b), (c) again with the Robot's torch model.
+
+    Returns ``(rates, startup)``: env-steps/s by variant, and ``{backend: (construct_s, startup_s)}`` of (c), (d).
+    """
+    runs, collectors, startup = {}, [], {}
     for dynamics in ("sim", "robot") if torch_dynamics else ("sim",):
         suffix = "" if dynamics == "sim" else "_torchdyn"
         env_fn = functools.partial(make_env, "via_point", robot=robot, num_envs=num_envs, horizon=horizon,
@@ -89,16 +151,97 @@ def bench_robot(robot: str, num_envs: int, horizon: int, repeats: int, workers: 
             runs["raw"] = functools.partial(raw_loop, env)
             sim_fn, sim_policy = env_fn, policy
         runs["rollout" + suffix] = functools.partial(env.rollout, horizon, policy, break_when_any_done=False)
-        collectors.append(make_collector(env_fn, policy, num_envs, backend="local"))
-        runs["collector" + suffix] = functools.partial(next, iter(collectors[-1]))
+        collector, runs["collector" + suffix], *seconds = start(lambda: make_collector(env_fn, policy, num_envs))
+        collectors.append(collector)
+        if dynamics == "sim":
+            startup["local"] = seconds
     out = _median_rates(runs, num_envs * horizon, repeats)
     for collector in collectors:
         collector.shutdown()
     if workers:
-        worker_fn = functools.partial(sim_fn, num_envs=num_envs // workers)
-        multi = make_collector(worker_fn, sim_policy, num_envs, backend="multiprocess", num_workers=workers)
-        out.update(_median_rates({"multiprocess": functools.partial(next, iter(multi))}, num_envs * horizon, repeats))
-        multi.shutdown()
+        multi, run, *startup["multiprocess"] = start(lambda: make_collector(
+            worker_env_fn(sim_fn, workers), sim_policy, num_envs, backend="multiprocess", num_workers=workers,
+            num_threads=torch.get_num_threads()))
+        out.update(_median_rates({"multiprocess": run}, num_envs * horizon, repeats))
+        shutdown(multi)
+    return out, startup
+
+
+def bench_ray(robot: str, num_envs: int, horizon: int, repeats: int, nodes: int) -> tuple:
+    """(e): env-steps/s of the Ray collector with one remote collector per node of a local ``nodes``-node cluster
+    (one CPU each). Returns ``(rate, cluster_s, (construct_s, startup_s))``; the cluster is shut down after."""
+    import ray
+    from ray.cluster_utils import Cluster
+
+    begin = time.perf_counter()
+    cluster = Cluster(initialize_head=True, head_node_args={"num_cpus": 1, "include_dashboard": False})
+    try:
+        for _ in range(nodes - 1):
+            cluster.add_node(num_cpus=1)
+        ray.init(address=cluster.address, log_to_driver=False)
+        cluster_s = time.perf_counter() - begin
+        env_fn = functools.partial(make_env, "via_point", robot=robot, num_envs=num_envs, horizon=horizon,
+                                   dynamics_observations=True)
+        policy = _policy(env_fn(), "sim")
+        collector, run, *seconds = start(lambda: make_collector(  # RayCollector yields nothing when endless
+            worker_env_fn(env_fn, nodes), policy, num_envs, backend="ray", num_workers=nodes,
+            ray_address=cluster.address, total_batches=repeats + 2))
+        try:
+            rate = _median_rates({"ray": run}, num_envs * horizon, repeats)["ray"]
+        finally:
+            collector.shutdown()
+    finally:
+        ray.shutdown()
+        cluster.shutdown()
+    return rate, cluster_s, tuple(seconds)
+
+
+def tball_skill(horizon: int) -> tuple:
+    """The joint-space T-ball skill at ``train/tball.py``'s defaults: ``(env_fn, policy, learner)``.
+
+    ``env_fn`` builds the tee scene with arm7 and its bat (``num_envs`` to be set); the policy executes the imitated
+    swing's DMP by computed torque with the simulator's model (the env's ``mass_matrix``, ``bias_forces``) and
+    explores by ``GaussianSearch`` over its weights; the learner is eNAC at its T-ball setting.
+    """
+    robot = Robot.load("arm7")
+    env_fn = functools.partial(make_env, "tball", robot=robot, horizon=horizon, dynamics_observations=True)
+    args = SimpleNamespace(space="joint", controller="analytic", dynamics="sim", device=torch.device("cpu"),
+                           n_basis=N_BASIS["joint"], **JOINT_DEFAULTS)
+    skill = Skill(args, robot, env_fn(num_envs=1), load_swing_demo(), None)
+    search = GaussianSearch(skill.primitive.get_parameters(), skill.std, learn_std=False)
+    make_learner, setting, default = METHODS["enac"]
+    return env_fn, skill.policy(search), make_learner(search, SimpleNamespace(**{setting: default}))
+
+
+TBALL_VARIANTS = {  # name -> (backend, workers, MuJoCo threads of the env: None = the env's default, all cores)
+    "local": ("local", 1, None),
+    "local_1_thread": ("local", 1, 1),
+    "multiprocess_1": ("multiprocess", 1, None),
+    "multiprocess_2": ("multiprocess", 2, None),
+}
+
+
+def bench_tball(episodes: int, horizon: int, iterations: int, variants: dict = TBALL_VARIANTS, seed: int = 0) -> dict:
+    """(f): seconds per T-ball training iteration (collect ``episodes`` episodes, one eNAC update) of each of
+    ``variants`` (as ``TBALL_VARIANTS``), median over ``iterations`` rounds after each collector's first batch, the
+    variants interleaved round by round; and each variant's start-up (to its first batch)."""
+    runs, collectors, out = {}, [], {}
+    for name, (backend, workers, nthread) in variants.items():
+        env_fn, policy, learner = tball_skill(horizon)
+        env_fn = functools.partial(env_fn, num_envs=episodes)
+        if backend == "local":
+            env_fn = env_fn if nthread is None else functools.partial(env_fn, nthread=nthread)
+            kwargs = {}
+        else:
+            env_fn, kwargs = worker_env_fn(env_fn, workers), {"num_threads": torch.get_num_threads()}
+        collector, next_batch, _, out[f"tball_startup_s_{name}"] = start(lambda: make_collector(
+            env_fn, policy, episodes, backend, num_workers=workers, seed=seed, **kwargs))
+        collectors.append(collector)
+        runs[name] = lambda next_batch=next_batch, learner=learner: learner.update(next_batch())
+    for name, seconds in _median_times(runs, iterations, warm_up=False).items():
+        out[f"tball_iteration_s_{name}"] = seconds
+    for collector in collectors:
+        shutdown(collector)
     return out
 
 
@@ -108,28 +251,69 @@ def main(argv=None) -> dict:
     parser.add_argument("--horizon", type=int, default=500)
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--workers", type=int, default=2, help="multiprocess workers (0 skips (d))")
+    parser.add_argument("--ray-workers", type=int, default=2,
+                        help="(e): nodes of one CPU in the local Ray cluster, one remote collector each (0 skips (e))")
     parser.add_argument("--robots", nargs="+", default=["planar3", "arm7"])
     parser.add_argument("--torch-dynamics", action="store_true",
                         help="also time (b), (c) with the Robot's torch dynamics in the controller (slow)")
+    parser.add_argument("--tball-episodes", type=int, default=50, help="(f): episodes per T-ball iteration")
+    parser.add_argument("--tball-horizon", type=int, default=120, help="(f): control steps per T-ball episode")
+    parser.add_argument("--tball-iterations", type=int, default=5,
+                        help="(f): timed iterations per variant, after the first batch (0 skips (f))")
+    parser.add_argument("--threads", type=int, default=1, help="torch threads of this process (default 1)")
+    parser.add_argument("--start-method", choices=("spawn", "forkserver"), default="spawn",
+                        help="how worker processes start (default spawn, TorchRL's; forkserver preloads mpskills; "
+                             "make_collector refuses fork)")
+    parser.add_argument("--results-dir", type=Path, default=None, help="where sim.json goes (default: benchmarks/results)")
     parser.add_argument("--json", action="store_true", help="print only the JSON line")
     args = parser.parse_args(argv)
-    start = machine_info()
-    results = {}
+    if args.ray_workers and "arm7" not in args.robots:
+        parser.error("argument --ray-workers: (e) runs on arm7 and is measured against its (c): add arm7 to --robots")
+    if args.workers or args.tball_iterations:
+        multiprocessing.set_start_method(args.start_method, force=True)
+        if args.start_method == "forkserver":  # the server imports the library once; every worker forks from it
+            multiprocessing.set_forkserver_preload(["mpskills.collect", "mpskills.sim", "mpskills.policies",
+                                                    "mpskills.control"])
+    torch.set_num_threads(args.threads)
+    machine = machine_info()
+    results, summary = {}, {}
     for robot in args.robots:
-        rates = bench_robot(robot, args.num_envs, args.horizon, args.repeats, args.workers, args.torch_dynamics)
+        rates, startup = bench_robot(robot, args.num_envs, args.horizon, args.repeats, args.workers,
+                                     args.torch_dynamics)
         for name, rate in rates.items():
             results[f"{name}_{robot}"] = rate
+        if robot == "arm7":
+            for backend, (construct_s, startup_s) in startup.items():
+                summary.update({f"construct_s_{backend}": construct_s, f"startup_s_{backend}": startup_s})
         if not args.json:
             print(f"{robot}: " + ", ".join(f"{k} {v:,.0f} env-steps/s" for k, v in rates.items()), flush=True)
-    summary = {f"{k}_steps_per_s": round(v) for k, v in results.items()}
+    if args.ray_workers:
+        results["ray_arm7"], summary["ray_cluster_start_s"], (summary["construct_s_ray"], summary["startup_s_ray"]) = (
+            bench_ray("arm7", args.num_envs, args.horizon, args.repeats, args.ray_workers))
+    summary.update({f"{k}_steps_per_s": round(v) for k, v in results.items()})
     for robot in args.robots:
         for variant in ("", "_torchdyn"):
             if f"collector{variant}_{robot}" in results:
                 ratio = results[f"collector{variant}_{robot}"] / results[f"raw_{robot}"]
                 summary[f"collector_over_raw{variant}_{robot}"] = round(ratio, 3)
-    summary.update(num_envs=args.num_envs, horizon=args.horizon, repeats=args.repeats,
-                   torch_threads=torch.get_num_threads())
-    write_result("sim", summary, start=start)
+    if args.ray_workers:
+        summary["ray_over_local_arm7"] = round(results["ray_arm7"] / results["collector_arm7"], 3)
+    if args.tball_iterations:
+        tball = bench_tball(args.tball_episodes, args.tball_horizon, args.tball_iterations)
+        summary.update(tball)
+        summary["tball_iteration_speedup_2_workers"] = (
+            tball["tball_iteration_s_local"] / tball["tball_iteration_s_multiprocess_2"])
+        summary["tball_iteration_speedup_2_over_1_workers"] = (
+            tball["tball_iteration_s_multiprocess_1"] / tball["tball_iteration_s_multiprocess_2"])
+        if not args.json:
+            print("T-ball iteration: " + ", ".join(f"{k.removeprefix('tball_iteration_s_')} {v:.3f} s"
+                                                   for k, v in tball.items() if k.startswith("tball_iteration_s_")))
+    summary = {k: round(v, 3) if isinstance(v, float) else v for k, v in summary.items()}
+    summary.update(num_envs=args.num_envs, horizon=args.horizon, repeats=args.repeats, workers=args.workers,
+                   ray_workers=args.ray_workers, tball_episodes=args.tball_episodes, tball_horizon=args.tball_horizon,
+                   tball_iterations=args.tball_iterations, torch_threads=torch.get_num_threads(),
+                   start_method=args.start_method)
+    write_result("sim", summary, start=machine, directory=args.results_dir)
     print(json.dumps(summary))
     return summary
 

@@ -1,4 +1,6 @@
-"""Smoke test of the defaults benchmark's harness (benchmarks/defaults.py): the JSON it writes and its ratio."""
+"""Smoke tests of the benchmarks' harnesses: defaults.py (the JSON it writes and its ratio) and sim.py (its figures
+at a tiny size; the Ray path (e) is left to tests/test_collect.py, the multiprocess ones start workers for tens of
+seconds)."""
 
 import json
 import math
@@ -9,7 +11,11 @@ import pytest
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from benchmarks import defaults  # noqa: E402
+from benchmarks import defaults, sim  # noqa: E402
+from mpskills.control import ComputedTorqueController  # noqa: E402
+from mpskills.policies import steady_state_std  # noqa: E402
+from mpskills.primitives import DMP  # noqa: E402
+from mpskills.sim import load_swing_demo  # noqa: E402
 
 
 def test_defaults_over_tuned_hand_example():
@@ -56,3 +62,32 @@ def test_quick_run_writes_the_summary(tmp_path):
             if ratio is not None:  # the ratio of the recorded seed-mean finals
                 expected = (default["final_mean"] - start) / (tuned["final_mean"] - start)
                 assert ratio == pytest.approx(expected, rel=1e-12)
+
+
+def test_sim_tiny_run_writes_its_figures(tmp_path):
+    figures = sim.main(["--robots", "arm7", "--num-envs", "4", "--horizon", "5", "--repeats", "1", "--workers", "0",
+                        "--ray-workers", "0", "--tball-iterations", "0", "--results-dir", str(tmp_path), "--json"])
+    record = json.loads((tmp_path / "sim.json").read_text())
+    assert record["name"] == "sim" and record["results"] == figures and figures["torch_threads"] == 1
+    rates = {k: figures[f"{k}_arm7_steps_per_s"] for k in ("raw", "rollout", "collector")}
+    assert all(rate > 0 for rate in rates.values())
+    # the ratio of the unrounded rates; the rates are rounded to whole env-steps/s (about 500 here)
+    assert figures["collector_over_raw_arm7"] == pytest.approx(rates["collector"] / rates["raw"], rel=0.01, abs=1e-3)
+    assert 0 < figures["construct_s_local"] <= figures["startup_s_local"]
+    assert not any(k.startswith(("multiprocess_", "ray_arm7", "tball_iteration_s_", "startup_s_ray")) for k in figures)
+
+
+def test_sim_tball_times_the_training_scripts_skill():
+    env_fn, policy, learner = sim.tball_skill(horizon=5)
+    demo = load_swing_demo()
+    dmp = DMP.from_demonstration(demo["q"], demo["dt"], n_basis=8)  # train/tball.py: 8 basis functions per joint
+    torch.testing.assert_close(policy.search.mean, dmp.get_parameters(), rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(policy.search.stddev, steady_state_std(dmp, 0.08), rtol=1e-12, atol=0)
+    controller = policy.module.executor.controller
+    assert isinstance(controller, ComputedTorqueController)
+    assert (controller.kp == 400.0).all() and (controller.kd == 40.0).all()  # train/tball.py's gains
+    assert learner.policy is policy.search and (learner.kl_bound, learner.ridge) == (4.0, 1e-6)  # eNAC at its default
+    assert env_fn(num_envs=3).batch_size == (3,)
+    seconds = sim.bench_tball(episodes=2, horizon=5, iterations=2, variants={"local": ("local", 1, None)})
+    assert set(seconds) == {"tball_startup_s_local", "tball_iteration_s_local"}
+    assert all(0 < s < 60 for s in seconds.values())
