@@ -90,16 +90,16 @@ def test_missed_swing_earns_no_distance_and_pays_effort_and_clearance(arm7):
 
 
 def test_imitation_hits_weakly_and_a_lowered_swing_succeeds(arm7):
-    """The shipped demonstration passes a little high: lowering the shoulder pitch by 0.03 rad hits far."""
+    """The shipped demonstration passes a little high: lowering the shoulder pitch by 0.04 rad hits far (0.92 of 64 starts)."""
     from mpskills.control import ComputedTorqueController
     from mpskills.policies import DMPPolicy
     from mpskills.primitives import DMP
 
     demo = load_swing_demo()
-    env = make_env("tball", robot=arm7, num_envs=8, seed=0, horizon=70)  # 0.7 s: through the contact
+    env = make_env("tball", robot=arm7, num_envs=64, seed=0, horizon=70)  # 0.7 s: through the contact
     controller = ComputedTorqueController(arm7, kp=400.0, kd=40.0)
     outcome = {}
-    for name, pitch_offset in (("demo", 0.0), ("lowered", -0.03)):
+    for name, pitch_offset in (("demo", 0.0), ("lowered", -0.04)):
         q = demo["q"].clone()
         q[:, 1] += pitch_offset
         dmp = DMP.from_demonstration(q, demo["dt"], n_basis=8)
@@ -142,8 +142,9 @@ def test_task_space_script_logs_checkpoints_and_resumes(tmp_path, controller):
     from train.common import load_checkpoint
 
     tiny = ["--space", "task", "--controller", controller, "--batch", "3", "--eval-episodes", "2", "--eval-every",
-            "1", "--n-basis", "4", "--no-progress", "--checkpoint-every", "1", "--horizon", "8",
-            "--osc-states", "512", "--osc-models", "1", "--osc-actions", "4", "--osc-pretrain", "2"]
+            "1", "--n-basis", "4", "--no-progress", "--checkpoint-every", "1", "--horizon", "8"]
+    if controller == "learned":  # the analytic controller refuses the learned one's flags
+        tiny += ["--osc-states", "512", "--osc-models", "1", "--osc-actions", "4", "--osc-pretrain", "2"]
     with torch_threads(1):
         full = tball.main(tiny + ["--episodes", "6", "--logdir", str(tmp_path / "full"), "--json"])
         tball.main(tiny + ["--episodes", "3", "--logdir", str(tmp_path / "cut"), "--video-every", "-1"])
@@ -153,7 +154,7 @@ def test_task_space_script_logs_checkpoints_and_resumes(tmp_path, controller):
                                                "position_error_m", "rotation_error_rad"}
     assert resumed["success_rate"] == full["success_rate"] and resumed["tracking"] == full["tracking"]
     events, full_curve = _scalars(tmp_path / "full", "return/mean")
-    assert _scalars(tmp_path / "cut", "return/mean")[1] == full_curve and sorted(full_curve) == [0, 1]
+    assert _scalars(tmp_path / "cut", "return/mean")[1] == full_curve and sorted(full_curve) == [3, 6]  # x-axis: learning episodes
     assert "swing/flange_path" in events.Tags()["images"]
     checkpoint = load_checkpoint(tmp_path / "full")
     assert checkpoint["config"]["space"] == "task" and ("learned_osc" in checkpoint["state"]) == (controller == "learned")
@@ -168,6 +169,6 @@ def test_joint_space_run_uses_the_simulators_model_and_rejects_a_learned_control
     args.n_basis = 8
     env = make_env("tball", robot=arm7, num_envs=2, horizon=5, dynamics_observations=True)
     skill = tball.Skill(args, arm7, env, load_swing_demo(), torch.Generator())
-    assert skill.policy().in_keys == ["q", "qd", "time", "mass_matrix", "bias_forces"]
+    assert skill.policy().in_keys == ["q", "qd", "time", "episode", "episode_key", "mass_matrix", "bias_forces"]
     with pytest.raises(SystemExit):
         tball.main(["--controller", "learned"])
