@@ -192,12 +192,11 @@ def test_deterministic_collection_runs_the_mean():
 
 def test_fork_is_refused():
     """In a subprocess with a timeout, so that a hang could not block the suite."""
-    code = ("import functools, multiprocessing\n"
+    code = ("import multiprocessing\n"
             "from mpskills.collect import make_collector\n"
-            "from mpskills.sim import make_env\n"
             "multiprocessing.set_start_method('fork', force=True)\n"
             "try:\n"
-            "    make_collector(functools.partial(make_env, 'via_point', num_envs=2), None, 4, backend='multiprocess')\n"
+            "    make_collector(None, None, 4, backend='multiprocess')  # refused before anything is built\n"
             "except ValueError as error:\n"
             "    print(error)\n")
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
