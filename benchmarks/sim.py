@@ -32,7 +32,11 @@ episodes (``startup_s_<backend>``, collecting that batch included); TorchRL star
 from a server that imported mpskills once). The last line printed
 is one JSON object; ``collector_over_raw_arm7`` = (c) / (a), ``ray_over_local_arm7`` = (e) / (c) on arm7;
 ``tball_iteration_speedup_2_workers`` = local (default threads) / 2-worker time per T-ball iteration,
-``tball_iteration_speedup_2_over_1_workers`` = 1-worker / 2-worker time.
+``tball_iteration_speedup_2_over_1_workers`` = 1-worker / 2-worker time. Where (f)'s time goes: the bare physics
+of its episodes on one MuJoCo thread (``tball_physics_s``, and ``_half`` for one of two workers) against the local
+1-thread iteration; the rest (``tball_iteration_s_not_physics``) is per control step, not per episode, so every worker
+pays it whole, and ``tball_speedup_bound_2_workers`` = local 1-thread time / (rest + half the physics) bounds what two
+workers can gain.
 """
 
 from __future__ import annotations
@@ -94,9 +98,10 @@ def _policy(env, dynamics: str) -> DMPPolicy:
     return DMPPolicy(dmp, controller, env.dt, env.horizon, dynamics=dynamics)
 
 
-def raw_loop(env) -> None:
-    """The floor: ``horizon`` zero-torque steps of a bare persistent ``mujoco.batch`` of the env's model."""
-    batch = Batch(env.model, env.num_envs, persistent=True)
+def raw_loop(env, nthread: int = 0) -> None:
+    """The floor: ``horizon`` zero-torque steps of a bare persistent ``mujoco.batch`` of the env's model (on
+    ``nthread`` threads, 0: all cores)."""
+    batch = Batch(env.model, env.num_envs, nthread=nthread, persistent=True)
     batch.bind("qpos")[:, env._qadr] = env.q0.numpy()
     batch.forward(stage=mujoco.mjtStage.mjSTAGE_VEL)
     qfrc = batch.bind("qfrc_applied")
@@ -245,6 +250,15 @@ def bench_tball(episodes: int, horizon: int, iterations: int, variants: dict = T
     return out
 
 
+def tball_physics(episodes: int, horizon: int, repeats: int) -> dict:
+    """The physics of (f) alone: seconds of ``raw_loop`` over the T-ball scene on one MuJoCo thread, for all
+    ``episodes`` simulations (``tball_physics_s``) and for one of two workers' halves (``tball_physics_s_half``)."""
+    env_fn = tball_skill(horizon)[0]
+    runs = {f"tball_physics_s{suffix}": functools.partial(raw_loop, env_fn(num_envs=n), nthread=1)
+            for suffix, n in (("", episodes), ("_half", episodes // 2))}
+    return _median_times(runs, repeats, warm_up=True)
+
+
 def main(argv=None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--num-envs", type=int, default=256)
@@ -305,6 +319,13 @@ def main(argv=None) -> dict:
             tball["tball_iteration_s_local"] / tball["tball_iteration_s_multiprocess_2"])
         summary["tball_iteration_speedup_2_over_1_workers"] = (
             tball["tball_iteration_s_multiprocess_1"] / tball["tball_iteration_s_multiprocess_2"])
+        physics = tball_physics(args.tball_episodes, args.tball_horizon, args.tball_iterations)
+        summary.update(physics)
+        # what is not physics (per-step Python: env, policy, TensorDicts, collector) runs whole in every worker
+        rest = tball["tball_iteration_s_local_1_thread"] - physics["tball_physics_s"]
+        summary["tball_iteration_s_not_physics"] = rest
+        summary["tball_speedup_bound_2_workers"] = tball["tball_iteration_s_local_1_thread"] / (
+            rest + physics["tball_physics_s_half"])
         if not args.json:
             print("T-ball iteration: " + ", ".join(f"{k.removeprefix('tball_iteration_s_')} {v:.3f} s"
                                                    for k, v in tball.items() if k.startswith("tball_iteration_s_")))

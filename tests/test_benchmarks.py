@@ -91,3 +91,5 @@ def test_sim_tball_times_the_training_scripts_skill():
     seconds = sim.bench_tball(episodes=2, horizon=5, iterations=2, variants={"local": ("local", 1, None)})
     assert set(seconds) == {"tball_startup_s_local", "tball_iteration_s_local"}
     assert all(0 < s < 60 for s in seconds.values())
+    physics = sim.tball_physics(episodes=2, horizon=5, repeats=1)
+    assert set(physics) == {"tball_physics_s", "tball_physics_s_half"} and all(0 < s < 60 for s in physics.values())
