@@ -132,7 +132,7 @@ def test_sim_dynamics_gives_the_same_torques(planar3):
     controller = ComputedTorqueController(planar3)
     robot_policy = DMPPolicy(dmp, controller, env.dt, env.horizon)
     sim_policy = DMPPolicy(dmp, controller, env.dt, env.horizon, dynamics="sim")
-    assert sim_policy.in_keys == ["q", "qd", "time", "mass_matrix", "bias_forces"]
+    assert sim_policy.in_keys == ["q", "qd", "time", "episode", "episode_key", "mass_matrix", "bias_forces"]
     out = env.rollout(8, sim_policy, break_when_any_done=False)
     for k in range(8):  # the policy runs one step of the N episodes at a time
         again = robot_policy(out[:, k].exclude("action", "q_ref", "theta"))

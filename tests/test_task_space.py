@@ -48,7 +48,7 @@ def test_pose_reference_is_tracked_on_arm7_and_starts_at_the_measured_pose(arm7)
     osc = OperationalSpaceController(arm7, "inertia", "pose", kp=1600.0, null_space="posture", q_rest=env.q0)
     policy = TaskSpaceDMPPolicy(primitive, osc, env.dt, env.horizon, dynamics="sim")
     assert policy.out_keys == ["action", "theta", "x_ref", "quat_ref"]
-    assert policy.in_keys == ["q", "qd", "time", "mass_matrix", "bias_forces"]
+    assert policy.in_keys == ["q", "qd", "time", "episode", "episode_key", "mass_matrix", "bias_forces"]
     out = env.rollout(env.horizon, policy, break_when_any_done=False)
     pos, rot = arm7.forward_kinematics(out["q"])
     torch.testing.assert_close(out["x_ref"][:, 0], pos[:, 0])  # the reference starts at each episode's start
