@@ -196,12 +196,12 @@ def sim_table() -> str:
         variants = [("local", "local, MuJoCo on all cores (the default)"), ("local_1_thread", "local, 1 MuJoCo thread"),
                     ("multiprocess_1", "multiprocess, 1 worker"), ("multiprocess_2", "multiprocess, 2 workers")]
         rows = [[label, res[f"tball_iteration_s_{v}"], res["tball_iteration_s_local"] / res[f"tball_iteration_s_{v}"],
-                 res[f"tball_startup_s_{v}"]] for v, label in variants if f"tball_iteration_s_{v}" in res]
+                 res[f"tball_startup_s_{v}"]] for v, label in variants]
         out += table(["(f) T-ball iteration", "s / iteration", "speedup over local", "start-up to first batch (s)"], rows)
         out += (f"\n(f): {res['tball_episodes']} episodes of {res['tball_horizon']} steps (the joint-space skill of "
                 f"`train/tball.py`) and one eNAC update per iteration, median of {res['tball_iterations']}; 2 workers over "
                 f"1: {fmt(res['tball_iteration_speedup_2_over_1_workers'])}x. Where the local 1-thread iteration's time "
-                f"goes: the bare physics of its {res['tball_episodes']} simulations {fmt(res['tball_physics_s'])} s "
+                f"goes: MuJoCo's step of its {res['tball_episodes']} simulations {fmt(res['tball_physics_s'])} s "
                 f"({fmt(res['tball_physics_s_half'])} s for one worker's half), the rest "
                 f"{fmt(res['tball_iteration_s_not_physics'])} s is paid per control step (env, policy, TensorDicts, "
                 f"collector) by every worker whole, which bounds the 2-worker speedup over it at "

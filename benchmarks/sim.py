@@ -32,11 +32,11 @@ episodes (``startup_s_<backend>``, collecting that batch included); TorchRL star
 from a server that imported mpskills once). The last line printed
 is one JSON object; ``collector_over_raw_arm7`` = (c) / (a), ``ray_over_local_arm7`` = (e) / (c) on arm7;
 ``tball_iteration_speedup_2_workers`` = local (default threads) / 2-worker time per T-ball iteration,
-``tball_iteration_speedup_2_over_1_workers`` = 1-worker / 2-worker time. Where (f)'s time goes: the bare physics
-of its episodes on one MuJoCo thread (``tball_physics_s``, and ``_half`` for one of two workers) against the local
-1-thread iteration; the rest (``tball_iteration_s_not_physics``) is per control step, not per episode, so every worker
-pays it whole, and ``tball_speedup_bound_2_workers`` = local 1-thread time / (rest + half the physics) bounds what two
-workers can gain.
+``tball_iteration_speedup_2_over_1_workers`` = 1-worker / 2-worker time. Where (f)'s time goes: the seconds
+inside MuJoCo's batch step (one thread) while its episodes run (``tball_physics_s``, and ``_half`` for one of two
+workers) against the local 1-thread iteration; the rest (``tball_iteration_s_not_physics``) is paid per control
+step, not per episode, so every worker pays it whole, and ``tball_speedup_bound_2_workers`` = local 1-thread time
+/ (rest + half the physics) bounds what two workers can gain.
 """
 
 from __future__ import annotations
@@ -98,10 +98,9 @@ def _policy(env, dynamics: str) -> DMPPolicy:
     return DMPPolicy(dmp, controller, env.dt, env.horizon, dynamics=dynamics)
 
 
-def raw_loop(env, nthread: int = 0) -> None:
-    """The floor: ``horizon`` zero-torque steps of a bare persistent ``mujoco.batch`` of the env's model (on
-    ``nthread`` threads, 0: all cores)."""
-    batch = Batch(env.model, env.num_envs, nthread=nthread, persistent=True)
+def raw_loop(env) -> None:
+    """The floor: ``horizon`` zero-torque steps of a bare persistent ``mujoco.batch`` of the env's model."""
+    batch = Batch(env.model, env.num_envs, persistent=True)
     batch.bind("qpos")[:, env._qadr] = env.q0.numpy()
     batch.forward(stage=mujoco.mjtStage.mjSTAGE_VEL)
     qfrc = batch.bind("qfrc_applied")
@@ -250,13 +249,40 @@ def bench_tball(episodes: int, horizon: int, iterations: int, variants: dict = T
     return out
 
 
+class _TimedSteps:
+    """An env's ``mujoco.batch.Batch`` whose ``step`` calls add up their seconds in ``seconds``."""
+
+    def __init__(self, batch):
+        self.batch, self.seconds = batch, 0.0
+
+    def step(self, *args, **kwargs):
+        begin = time.perf_counter()
+        try:
+            return self.batch.step(*args, **kwargs)
+        finally:
+            self.seconds += time.perf_counter() - begin
+
+    def __getattr__(self, name):
+        return getattr(self.batch, name)
+
+
 def tball_physics(episodes: int, horizon: int, repeats: int) -> dict:
-    """The physics of (f) alone: seconds of ``raw_loop`` over the T-ball scene on one MuJoCo thread, for all
-    ``episodes`` simulations (``tball_physics_s``) and for one of two workers' halves (``tball_physics_s_half``)."""
-    env_fn = tball_skill(horizon)[0]
-    runs = {f"tball_physics_s{suffix}": functools.partial(raw_loop, env_fn(num_envs=n), nthread=1)
-            for suffix, n in (("", episodes), ("_half", episodes // 2))}
-    return _median_times(runs, repeats, warm_up=True)
+    """The physics of (f) alone: seconds inside MuJoCo's batch step (one thread) during ``env.rollout`` of (f)'s
+    exploring policy, for all ``episodes`` simulations (``tball_physics_s``) and for one of two workers' halves
+    (``tball_physics_s_half``); median of ``repeats`` rollouts after one warm-up."""
+    env_fn, policy, _ = tball_skill(horizon)
+    out = {}
+    for suffix, n in (("", episodes), ("_half", episodes // 2)):
+        env = env_fn(num_envs=n, nthread=1, seed=0)
+        env.batch = timed = _TimedSteps(env.batch)
+        seconds = []
+        for _ in range(repeats + 1):
+            timed.seconds = 0.0
+            with torch.no_grad():
+                env.rollout(horizon, policy, break_when_any_done=False)
+            seconds.append(timed.seconds)
+        out[f"tball_physics_s{suffix}"] = statistics.median(seconds[1:])
+    return out
 
 
 def main(argv=None) -> dict:
