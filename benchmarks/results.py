@@ -20,6 +20,7 @@ import importlib.metadata
 import json
 import os
 import platform
+import subprocess
 import sys
 from datetime import datetime, timezone
 from pathlib import Path
@@ -80,6 +81,21 @@ def machine_info() -> dict:
     return info
 
 
+def code_version() -> dict:
+    """The mpskills checkout a result was measured with: ``{"commit": sha, "modified": bool}``; ``{}`` outside git.
+
+    ``modified`` is true when tracked files differed from that commit (uncommitted changes were measured).
+    """
+    root = Path(__file__).resolve().parents[1]
+    try:
+        commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, check=True)
+        status = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=root,
+                                capture_output=True, text=True, check=True)
+    except (OSError, subprocess.CalledProcessError):
+        return {}
+    return {"commit": commit.stdout.strip(), "modified": bool(status.stdout.strip())}
+
+
 def write_result(name: str, figures: dict, *, start: dict | None = None, directory: Path | str | None = None) -> Path:
     """Write ``figures`` with its provenance to ``<directory>/<name>.json`` (atomically) and return the path.
 
@@ -99,6 +115,7 @@ def write_result(name: str, figures: dict, *, start: dict | None = None, directo
         "date": datetime.now(timezone.utc).isoformat(timespec="seconds"),
         "machine": machine,
         "versions": versions(),
+        "code": code_version(),
         "results": figures,
     }
     directory = Path(directory) if directory is not None else RESULTS_DIR

@@ -1,6 +1,7 @@
 """The docs' tables are generated from the committed result files (benchmarks/report.py)."""
 
 import json
+import subprocess
 import sys
 from pathlib import Path
 
@@ -38,6 +39,9 @@ def test_result_round_trip_and_errors(tmp_path):
     assert path == tmp_path / "probe.json"
     record = read_result("probe", directory=tmp_path)
     assert record["results"] == {"x": 1.5} and record["name"] == "probe"
+    head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True)
+    if head.returncode == 0:  # a checkout: the result names the commit it was measured with
+        assert record["code"]["commit"] == head.stdout.strip() and isinstance(record["code"]["modified"], bool)
     with pytest.raises(FileNotFoundError, match="missing.json"):
         read_result("missing", directory=tmp_path)
     with pytest.raises(ValueError, match="name must be a plain file stem"):
