@@ -187,8 +187,12 @@ def sim_table() -> str:
     out = table(header, rows) + "\n" + note
     if "startup_s_local" in res:
         backends = [b for b in ("local", "multiprocess", "ray") if f"startup_s_{b}" in res]
-        out += table(["backend (arm7 collector)", "make_collector -> collector (s)", "-> first batch (s)"],
-                     [[b, res[f"construct_s_{b}"], res[f"startup_s_{b}"]] for b in backends])
+        rate = {"local": "collector", "multiprocess": "multiprocess", "ray": "ray"}
+        batch_s = {b: res["num_envs"] * res["horizon"] / res[f"{rate[b]}_arm7_steps_per_s"] for b in backends}
+        out += table(["backend (arm7 collector)", "make_collector -> collector (s)", "-> first batch (s)",
+                      "first batch - a steady batch (s)"],
+                     [[b, res[f"construct_s_{b}"], res[f"startup_s_{b}"], res[f"startup_s_{b}"] - batch_s[b]]
+                      for b in backends])
         out += (f"\nStart-up: worker processes start by {res['start_method']}; the first batch includes collecting it"
                 + (f"; the Ray cluster itself took {fmt(res['ray_cluster_start_s'])} s to start before" if "ray" in backends
                    else "") + ".\n\n")

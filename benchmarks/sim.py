@@ -23,20 +23,20 @@ workers), so that the workers do not oversubscribe the cores. The controller com
 ``*_torchdyn`` repeats (b) and (c) with the gravity torques of the ``Robot``'s torch rigid-body model
 (``dynamics="robot"``), which adds its cost per step.
 
-Env-steps = simulations x control steps. Each figure is the median of ``--repeats`` timed runs after one
-warm-up, (a)-(c) interleaved round by round so that they share the machine's load, and likewise the variants of
-(f) (``--tball-iterations`` rounds after each collector's first batch). Start-up: seconds from the
-``make_collector`` call to the collector object (``construct_s_<backend>``) and to its first batch of arm7
-episodes (``startup_s_<backend>``, collecting that batch included); TorchRL starts worker processes with
-``--start-method`` (default spawn: every worker imports torch, TorchRL and MuJoCo afresh; forkserver: they fork
-from a server that imported mpskills once). The last line printed
-is one JSON object; ``collector_over_raw_arm7`` = (c) / (a), ``ray_over_local_arm7`` = (e) / (c) on arm7;
+Env-steps = simulations x control steps. Each figure is the median of ``--repeats`` timed runs after one warm-up,
+(a)-(c) interleaved round by round so that they share the machine's load, and likewise the variants of (f)
+(``--tball-iterations`` rounds after each collector's first batch). Start-up: seconds from the ``make_collector``
+call to the collector object (``construct_s_<backend>``) and to its first batch of arm7 episodes
+(``startup_s_<backend>``, collecting that batch included); TorchRL starts worker processes with ``--start-method``
+(default spawn: every worker imports torch, TorchRL and MuJoCo afresh; forkserver: they fork from a server that
+imported mpskills once). The last line printed is one JSON object; ``collector_over_raw_arm7`` = (c) / (a),
+``ray_over_local_arm7`` = (e) / (c) on arm7 (a local collector timed in the same rounds as (e));
 ``tball_iteration_speedup_2_workers`` = local (default threads) / 2-worker time per T-ball iteration,
-``tball_iteration_speedup_2_over_1_workers`` = 1-worker / 2-worker time. Where (f)'s time goes: the seconds
-inside MuJoCo's batch step (one thread) while its episodes run (``tball_physics_s``, and ``_half`` for one of two
-workers) against the local 1-thread iteration; the rest (``tball_iteration_s_not_physics``) is paid per control
-step, not per episode, so every worker pays it whole, and ``tball_speedup_bound_2_workers`` = local 1-thread time
-/ (rest + half the physics) bounds what two workers can gain.
+``tball_iteration_speedup_2_over_1_workers`` = 1-worker / 2-worker time. Where (f)'s time goes: the seconds inside
+MuJoCo's batch step (one thread) while its episodes run (``tball_physics_s``, and ``_half`` for one of two workers)
+against the local 1-thread iteration; the rest (``tball_iteration_s_not_physics``) is paid per control step, not per
+episode, so every worker pays it whole, and ``tball_speedup_bound_2_workers`` = local 1-thread time / (rest + half
+the physics) bounds what two workers can gain.
 """
 
 from __future__ import annotations
@@ -173,7 +173,12 @@ def bench_robot(robot: str, num_envs: int, horizon: int, repeats: int, workers: 
 
 def bench_ray(robot: str, num_envs: int, horizon: int, repeats: int, nodes: int) -> tuple:
     """(e): env-steps/s of the Ray collector with one remote collector per node of a local ``nodes``-node cluster
-    (one CPU each). Returns ``(rate, cluster_s, (construct_s, startup_s))``; the cluster is shut down after."""
+    (one CPU each), interleaved round by round with the local collector (c) of the same episodes.
+
+    Returns ``({"ray": rate, "local": rate}, start-up)``, start-up the seconds to start the cluster
+    (``ray_cluster_start_s``) and from ``make_collector`` to the collector and its first batch; the cluster is
+    shut down after.
+    """
     import ray
     from ray.cluster_utils import Cluster
 
@@ -183,21 +188,26 @@ def bench_ray(robot: str, num_envs: int, horizon: int, repeats: int, nodes: int)
         for _ in range(nodes - 1):
             cluster.add_node(num_cpus=1)
         ray.init(address=cluster.address, log_to_driver=False)
-        cluster_s = time.perf_counter() - begin
+        startup = {"ray_cluster_start_s": time.perf_counter() - begin}
         env_fn = functools.partial(make_env, "via_point", robot=robot, num_envs=num_envs, horizon=horizon,
                                    dynamics_observations=True)
         policy = _policy(env_fn(), "sim")
-        collector, run, *seconds = start(lambda: make_collector(  # RayCollector yields nothing when endless
-            worker_env_fn(env_fn, nodes), policy, num_envs, backend="ray", num_workers=nodes,
-            ray_address=cluster.address, total_batches=repeats + 2))
+        remote, runs = None, {}
         try:
-            rate = _median_rates({"ray": run}, num_envs * horizon, repeats)["ray"]
+            remote, runs["ray"], startup["construct_s_ray"], startup["startup_s_ray"] = start(
+                lambda: make_collector(  # total_batches: RayCollector yields nothing when endless
+                    worker_env_fn(env_fn, nodes), policy, num_envs, backend="ray", num_workers=nodes,
+                    ray_address=cluster.address, total_batches=repeats + 2))
+            local, runs["local"], *_ = start(lambda: make_collector(env_fn, policy, num_envs))
+            rates = _median_rates(runs, num_envs * horizon, repeats)
+            local.shutdown()
         finally:
-            collector.shutdown()
+            if remote is not None:
+                remote.shutdown()
     finally:
         ray.shutdown()
         cluster.shutdown()
-    return rate, cluster_s, tuple(seconds)
+    return rates, startup
 
 
 def tball_skill(horizon: int) -> tuple:
@@ -328,16 +338,15 @@ def main(argv=None) -> dict:
         if not args.json:
             print(f"{robot}: " + ", ".join(f"{k} {v:,.0f} env-steps/s" for k, v in rates.items()), flush=True)
     if args.ray_workers:
-        results["ray_arm7"], summary["ray_cluster_start_s"], (summary["construct_s_ray"], summary["startup_s_ray"]) = (
-            bench_ray("arm7", args.num_envs, args.horizon, args.repeats, args.ray_workers))
+        ray_rates, ray_startup = bench_ray("arm7", args.num_envs, args.horizon, args.repeats, args.ray_workers)
+        results["ray_arm7"] = ray_rates["ray"]
+        summary.update(ray_startup, ray_over_local_arm7=round(ray_rates["ray"] / ray_rates["local"], 3))
     summary.update({f"{k}_steps_per_s": round(v) for k, v in results.items()})
     for robot in args.robots:
         for variant in ("", "_torchdyn"):
             if f"collector{variant}_{robot}" in results:
                 ratio = results[f"collector{variant}_{robot}"] / results[f"raw_{robot}"]
                 summary[f"collector_over_raw{variant}_{robot}"] = round(ratio, 3)
-    if args.ray_workers:
-        summary["ray_over_local_arm7"] = round(results["ray_arm7"] / results["collector_arm7"], 3)
     if args.tball_iterations:
         tball = bench_tball(args.tball_episodes, args.tball_horizon, args.tball_iterations)
         summary.update(tball)
