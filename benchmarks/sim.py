@@ -227,7 +227,8 @@ def tball_skill(horizon: int) -> tuple:
     return env_fn, skill.policy(search), make_learner(search, SimpleNamespace(**{setting: default}))
 
 
-TBALL_VARIANTS = {  # name -> (backend, workers, MuJoCo threads of the env: None = the env's default, all cores)
+# name -> (backend, workers, the local env's MuJoCo threads: None = its default, all cores; workers: worker_env_fn's)
+TBALL_VARIANTS = {
     "local": ("local", 1, None),
     "local_1_thread": ("local", 1, 1),
     "multiprocess_1": ("multiprocess", 1, None),
