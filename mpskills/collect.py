@@ -8,6 +8,7 @@ start perturbation and its exploration from its own key (``mpskills.random``).
 from __future__ import annotations
 
 import multiprocessing
+import sys
 from typing import Callable
 
 from tensordict import TensorDictBase
@@ -157,6 +158,8 @@ def _ray_collector(env_fns, policy, address, init_config, common):
     """
     from torchrl.collectors.distributed import RayCollector
 
+    if common["total_frames"] == -1:  # RayCollector has no endless mode: it collects while frames < total_frames
+        common = dict(common, total_frames=sys.maxsize)
     collector = RayCollector(
         env_fns,
         policy,

@@ -181,6 +181,18 @@ def test_ray_matches_rollout(ray_session, name, num_envs):
                           tolerance=DYNAMICS_TOL)
 
 
+def test_endless_ray_collector_yields_batches(ray_session):
+    """``total_batches=None`` is endless on Ray too (RayCollector collects only while frames < total_frames)."""
+    policy = _policy("via_point")
+    _prepare(policy, 0)
+    collector = make_collector(_env_fn("via_point", 1), policy, B, backend="ray", num_workers=2, seed=SEED)
+    try:
+        batch = next(iter(collector)).clone()
+    finally:
+        collector.shutdown()
+    _assert_same_episodes([batch], _reference("via_point", 1)[:1], tolerance=DYNAMICS_TOL)
+
+
 def test_deterministic_collection_runs_the_mean():
     policy = _policy("via_point")
     collector = make_collector(_env_fn("via_point", 2), policy, 2, total_batches=1,
