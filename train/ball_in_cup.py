@@ -2,64 +2,73 @@
 
 1. Imitation: `DMP.from_demonstration` fits one discrete DMP per joint (`--n-basis` basis functions, no
    amplitude scaling: the swing starts and ends near the same pose) to the demonstration
-   `mpskills/sim/data/ball_in_cup_demo.npz`, a swing that throws the ball over the rim but beside the cup;
-   a computed-torque controller on MuJoCo's mass matrix and bias forces (`dynamics="sim"`: the scene's,
+   `mpskills/sim/data/ball_in_cup_demo.npz`, a swing that throws the ball over the rim but onto the rim's far
+   side; a computed-torque controller on MuJoCo's mass matrix and bias forces (`dynamics="sim"`: the scene's,
    cup and ball included) executes the DMP's reference.
 2. Evaluation of the deterministic policy (the search's mean): the success rate is the fraction of
    catches (ball in the cup at the horizon) over `--eval-episodes` start perturbations of the ball's
-   swing (the same ones at every evaluation), every `--eval-every` learning episodes and at the end.
+   swing (episodes 0 .. N-1 of the seed + 1: the same ones at every evaluation, none of them a learning
+   start), every `--eval-every` learning episodes and at the end.
 3. Episodic exploration over the DMP weights of all seven joints: `theta ~ N(mu, Sigma)` (`GaussianSearch`,
-   diagonal) with the std `sigma_q alpha_z beta_z` per weight (about `sigma_q` radians of joint
-   displacement per basis function). Each iteration runs `--batch` episodes in one batched environment
-   with the parameter vectors the learner itself asks for (`learner.ask`: PoWER's unperturbed mean first,
-   pycma's candidates for CMA-ES) and hands `(theta_i, R_i)` back (`learner.tell`).
+   diagonal), each weight's std moving the rolled-out joint reference by at most `--sigma-q` radians
+   (`rollout_sensitivity_std`: a late basis function needs a far larger weight than an early one, since the
+   forcing term fades with the phase). Each update, the learner asks for `--batch` parameter vectors
+   (`learner.ask`: PoWER's unperturbed mean first, pycma's population for CMA-ES); each runs from `--starts`
+   start perturbations (default 1) and its return is the mean over them (`learner.tell`). The episodes come
+   from `make_collector` (`CandidateSearch` holds the batch's vectors; `--backend multiprocess|ray` over
+   `--workers` gives the same episodes as the default local collection).
    `--method` picks the learner: `power` (default; Kober & Peters' protocol: one rollout per update,
-   importance sampling over the 10 best rollouts so far, exponential return transform), `enac`,
-   `reps`, `cmaes`, `rwr` (10 episodes per update by default, each learner's own default step;
-   docs/experiments/ball_in_cup.md).
+   importance sampling over the 10 best rollouts so far), `enac`, `reps`, `cmaes`, `rwr` (10 rollouts per
+   update by default); `--step` sets the method's step setting (docs/experiments/ball_in_cup.md: the
+   defaults were chosen on seeds 100-101).
 
-The episode budget `--episodes` counts learning rollouts (default 200); evaluation rollouts are reported
-apart. Reported: the final success rate, `first_catch_episode` (the learning episodes done when an exploring
-rollout first caught the ball: that rollout's number for one rollout per update, else the end of its batch)
-and `episodes_to_90` (the learning episodes done at the first evaluation where the deterministic policy
-caught on at least 90 % of the starts). There is no
-`--backend` (collection runs in this process's batched environment; train/common.py offers none).
+The episode budget `--episodes` counts learning rollouts (every start of every candidate; default 200);
+evaluation rollouts are reported apart. Reported: the final success rate, `first_catch_episode` (the learning
+rollouts done when an exploring rollout first caught the ball: that rollout's number for one rollout per
+update, else the end of its batch) and `episodes_to_90` (the learning rollouts done at the first evaluation
+where the deterministic policy caught on at least 90 % of the starts). The learned skill is saved as
+`<logdir>/skill.pt` (`train/evaluate.py <logdir>` replays it).
 """
 
 from __future__ import annotations
 
+import functools
 import sys
 from pathlib import Path
 
-if __package__ in (None, ""):
+if __package__ in (None, ""):  # `python train/ball_in_cup.py` from a checkout: import as the package `train` (PEP 366)
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    __package__ = "train"
 
+import mpskills  # noqa: F401  (first: on a headless machine it selects MuJoCo's offscreen GL before mujoco loads)
 import torch
 
 from mpskills.control import ComputedTorqueController
 from mpskills.learning import CMAES, ENAC, REPS, RWR, PoWER
 from mpskills.logging import render_frames
-from mpskills.policies import DMPPolicy, GaussianSearch, steady_state_std
+from mpskills.policies import CandidateSearch, DMPPolicy, GaussianSearch, rollout_sensitivity_std
 from mpskills.primitives import DMP
 from mpskills.robots import Robot
 from mpskills.sim import load_ball_in_cup_demo, make_env
-from train.common import (Run, evaluate, learner_state, make_parser, positive_float, positive_int,
-                          seed_everything, torch_threads)
+from .common import (Run, add_collector_arguments, evaluate_protocol, learner_state, make_parser, positive_float,
+                     positive_int, seed_everything, torch_threads)
 
-# method -> (learner class, its fixed arguments, default batch, the keyword --step sets); without --step the
-# learner's own default step is used (cmaes: --step scales the initial exploration)
+# method -> (learner class, its fixed arguments, default batch, the keyword --step sets, the default --step (None:
+# the learner's own), chosen on seeds 100-101 (docs/experiments/ball_in_cup.md)); cmaes: --step scales the
+# initial exploration
 METHODS = {
-    "power": (PoWER, {}, 1, "ess_fraction"),
-    "enac": (ENAC, {"ridge": 1e-6}, 10, "kl_bound"),  # ridge: fewer episodes per update than parameters
-    "reps": (REPS, {}, 10, "epsilon"),
-    "cmaes": (CMAES, {}, 10, None),
-    "rwr": (RWR, {}, 10, "ess_fraction"),
+    "power": (PoWER, {}, 1, "ess_fraction", None),
+    "enac": (ENAC, {"ridge": 1e-6}, 10, "kl_bound", None),  # ridge: fewer episodes per update than parameters
+    "reps": (REPS, {}, 10, "epsilon", None),
+    "cmaes": (CMAES, {}, 10, None, None),
+    "rwr": (RWR, {}, 10, "ess_fraction", None),
 }
+SIGMA_Q = 0.02  # rad per basis function, chosen on seeds 100-101
 
 
 def make_learner(method: str, search: GaussianSearch, args):
-    """The learner of `method` on `search`, with `--step` (if given) as its step setting."""
-    cls, fixed, _, keyword = METHODS[method]
+    """The learner of `method` on `search`, with `--step` (if any) as its step setting."""
+    cls, fixed, _, keyword, _ = METHODS[method]
     kwargs = dict(fixed)
     if keyword is not None and args.step is not None:
         kwargs[keyword] = args.step
@@ -68,50 +77,50 @@ def make_learner(method: str, search: GaussianSearch, args):
     return cls(search, **kwargs)
 
 
-class _Asked:
-    """The exploring policy's search: its samples are the parameter vectors the learner asks for (`learner.ask`)."""
-
-    def __init__(self, learner, search: GaussianSearch):
-        self.learner, self.search = learner, search
-
-    @property
-    def mean(self) -> torch.Tensor:
-        return self.search.mean
-
-    def sample(self, n: int, generator: torch.Generator | None = None) -> torch.Tensor:
-        return self.learner.ask(n, generator=generator)
-
-
 def build_parser():
     parser = make_parser("ball_in_cup", __doc__, episodes=200)
     parser.add_argument("--method", choices=sorted(METHODS), default="power", metavar="METHOD",
                         help=f"learner: {', '.join(METHODS)} (default power)")
     parser.add_argument("--batch", type=positive_int, default=None,
-                        help="episodes per update (default per method: "
-                             + ", ".join(f"{m} {b}" for m, (_, _, b, _) in METHODS.items()) + ")")
+                        help="parameter vectors per update (default per method: "
+                             + ", ".join(f"{m} {v[2]}" for m, v in METHODS.items()) + ")")
+    parser.add_argument("--starts", type=positive_int, default=1,
+                        help="start perturbations each parameter vector runs from, its return their mean (default 1)")
     parser.add_argument("--step", type=positive_float, default=None,
-                        help="the method's step setting: " + ", ".join(f"{m} {k}" for m, (_, _, _, k) in METHODS.items()
-                                                                       if k is not None)
-                             + ", cmaes a factor on the initial exploration (default: the learner's own)")
+                        help="the method's step setting: " + ", ".join(f"{m} {v[3]}" for m, v in METHODS.items()
+                                                                       if v[3] is not None)
+                             + ", cmaes a factor on the initial exploration (default per method: "
+                             + ", ".join(f"{m} {v[4] or 'its own'}" for m, v in METHODS.items()) + ")")
     parser.add_argument("--eval-episodes", type=positive_int, default=50,
                         help="perturbed starts the deterministic policy is evaluated on (default 50)")
     parser.add_argument("--eval-every", type=positive_int, default=20,
-                        help="evaluate every N learning episodes (rounded up to whole updates) and at the end (default 20)")
+                        help="evaluate every N learning rollouts (rounded up to whole updates) and at the end (default 20)")
     parser.add_argument("--n-basis", type=positive_int, default=15, help="basis functions per joint (default 15)")
-    parser.add_argument("--sigma-q", type=positive_float, default=0.2,
-                        help="exploration scale in joint radians per basis function (default 0.2, chosen on seeds "
-                             "100-101: docs/experiments/ball_in_cup.md)")
+    parser.add_argument("--sigma-q", type=positive_float, default=SIGMA_Q,
+                        help=f"exploration: each weight's std moves the joint reference by at most this many radians "
+                             f"(default {SIGMA_Q}, chosen on seeds 100-101: docs/experiments/ball_in_cup.md)")
+    add_collector_arguments(parser)
+    parser.add_check(_check_args)
     return parser
 
 
-def main(argv=None) -> dict:
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    args.batch = METHODS[args.method][2] if args.batch is None else args.batch
+def _check_args(parser, args) -> None:
+    """Per-method defaults (batch, step); CMA-ES's population; the budget in whole updates."""
+    if args.batch is None:
+        args.batch = METHODS[args.method][2]
+    if args.step is None:
+        args.step = METHODS[args.method][4]
     if args.method == "cmaes" and args.batch < 2:
         parser.error("argument --batch: cmaes needs a population of at least 2")
-    if args.iterations is None and args.episodes % args.batch:
-        parser.error(f"argument --episodes: {args.episodes} is not a multiple of --batch {args.batch}")
+    per_update = args.batch * args.starts
+    if args.iterations is None and args.episodes % per_update:
+        parser.error(f"argument --episodes: {args.episodes} is not a multiple of --batch x --starts = {per_update}")
+    if args.workers is not None and per_update % args.workers:
+        parser.error(f"argument --workers: {args.workers} does not divide --batch x --starts = {per_update}")
+
+
+def main(argv=None) -> dict:
+    args = build_parser().parse_args(argv)
     with torch_threads(args.threads):
         return _main(args)
 
@@ -121,58 +130,71 @@ def _main(args) -> dict:
     device = args.device
     demo = load_ball_in_cup_demo()
     robot = Robot.load("arm7")
-    sim = dict(device=device, dynamics_observations=True)  # the controller runs on MuJoCo's M and h (cup included)
-    env = make_env("ball_in_cup", robot=robot, num_envs=args.batch, seed=args.seed, **sim)
-    eval_env = make_env("ball_in_cup", robot=robot, num_envs=args.eval_episodes, seed=args.seed + 1, **sim)
+    per_update = args.batch * args.starts
+    env_kwargs = {"dynamics_observations": True}  # the controller runs on MuJoCo's M and h (cup included)
+    # one collector worker's env (a picklable partial: the robot pickles as its description); the collector seeds it
+    env_fn = functools.partial(make_env, "ball_in_cup", robot=robot, num_envs=per_update // (args.workers or 1),
+                               device=device, **env_kwargs)
+    protocol = {"protocol": "final_step", "metric": "catch", "figures": ["success_rate", "catch"],
+                "seed": args.seed + 1, "episodes": args.eval_episodes}
+    eval_env = make_env("ball_in_cup", robot=robot, num_envs=args.eval_episodes, device=device, **env_kwargs)
+    evaluate_policy = functools.partial(evaluate_protocol, protocol, eval_env)
     dmp = DMP.from_demonstration(demo["q"].to(device), demo["dt"], n_basis=args.n_basis, amplitude_scaling=False)
-    controller = ComputedTorqueController(env.robot, kp=400.0, kd=40.0).to(device)
+    controller = ComputedTorqueController(robot, kp=400.0, kd=40.0).to(device)
     generator = torch.Generator(device=device).manual_seed(args.seed)
-    imitation = DMPPolicy(dmp, controller, env.dt, env.horizon, dynamics="sim")
+    imitation = DMPPolicy(dmp, controller, eval_env.dt, eval_env.horizon, dynamics="sim")
     scale = args.step if args.method == "cmaes" and args.step is not None else 1.0
-    search = GaussianSearch(imitation.mean_theta(), scale * steady_state_std(dmp, args.sigma_q))
+    std = rollout_sensitivity_std(dmp, eval_env.horizon, eval_env.dt, args.sigma_q)
+    search = GaussianSearch(imitation.mean_theta(), scale * std)
     learner = make_learner(args.method, search, args)
-    policy = DMPPolicy(dmp, controller, env.dt, env.horizon, search=_Asked(learner, search), generator=generator,
-                       dynamics="sim")
-    deterministic = DMPPolicy(dmp, controller, env.dt, env.horizon, search=search, dynamics="sim")
-    iterations = args.iterations if args.iterations is not None else args.episodes // args.batch
-    eval_every = -(-args.eval_every // args.batch)
+    candidates = CandidateSearch(search, batch_size=per_update)
+    policy = DMPPolicy(dmp, controller, eval_env.dt, eval_env.horizon, search=candidates, dynamics="sim")
+    iterations = args.iterations if args.iterations is not None else args.episodes // per_update
+    eval_every = -(-args.eval_every // per_update)
+    config = {"method": args.method, "batch": args.batch, "starts": args.starts, "step": args.step,
+              "n_basis": args.n_basis, "sigma_q": args.sigma_q, "eval_episodes": args.eval_episodes,
+              "eval_every": eval_every}
     run = Run(args, "ball_in_cup", stateful={"search": search, **learner_state(learner)},
-              generators={"exploration": generator, "starts": env._generator},
-              config={"method": args.method, "batch": args.batch, "step": args.step, "n_basis": args.n_basis,
-                      "sigma_q": args.sigma_q, "eval_episodes": args.eval_episodes, "eval_every": eval_every})
+              generators={"exploration": generator}, config=config, episodes_per_iteration=per_update)
     if run.start == 0:  # label the run in TensorBoard (Text tab) with its method and step setting
-        run.logger.writer.add_text("method", f"{args.method} (batch {args.batch}, step {args.step})", 0)
+        run.logger.log_text("method", f"{args.method} ({args.batch} per update x {args.starts} starts, step "
+                                      f"{args.step})", 0)
 
-    eval_env.set_seed(args.seed + 1)
-    before = evaluate(eval_env, imitation, "catch")
+    before = evaluate_policy(imitation)
+    run.log_baseline({"eval/success_rate": before["success_rate"], "eval/catch_reward": before["catch"]})
     latest = before
-    for iteration in run.iterations(iterations):
-        with torch.no_grad():
-            episodes = env.rollout(env.horizon, policy, break_when_any_done=False)
-        returns = episodes["next", "reward"].sum((1, 2))
-        stats = learner.tell(episodes["theta"][:, 0], returns)
-        catches = episodes["next", "success"][:, -1, 0]
-        scalars = {"return/mean": returns.mean(), "return/max": returns.max(),
-                   "exploration/catches": catches.sum(), "exploration/catch_reward": episodes["next", "catch"][:, -1].mean(),
-                   "exploration/scale": search.stddev.mean(), "episodes": (iteration + 1) * args.batch,
-                   **{f"learner/{k}": v for k, v in stats.items() if k not in ("return_mean", "return_std")}}
-        if (iteration + 1) % eval_every == 0 or iteration + 1 == iterations:
-            eval_env.set_seed(args.seed + 1)
-            latest = evaluate(eval_env, deterministic, "catch")
-            scalars.update({"eval/success_rate": latest["success_rate"], "eval/catch_reward": latest["catch"],
-                            "eval/episodes": (iteration + 1) * args.batch})
-        run.record(iteration, scalars)
-        if run.wants_video(iteration, iterations):
-            _log_catch(run, eval_env, latest["episodes"], iteration)
-        run.logger.log_histograms({"mean": search.mean}, iteration, prefix="search")
+    candidates.set(learner.ask(args.batch, generator=generator).repeat_interleave(args.starts, 0))
+    with run.collector(env_fn, policy, iterations) as batches:
+        for iteration, episodes in zip(run.iterations(iterations), batches):
+            rollout_returns = episodes["next", "reward"].sum((1, 2))
+            returns = rollout_returns.reshape(args.batch, args.starts).mean(1)
+            stats = learner.tell(episodes["theta"][::args.starts, 0], returns)
+            catches = episodes["next", "success"][:, -1, 0]
+            scalars = {"return/mean": rollout_returns.mean(), "return/max": rollout_returns.max(),
+                       "exploration/catches": catches.sum(),
+                       "exploration/catch_reward": episodes["next", "catch"][:, -1].mean(),
+                       "exploration/scale": (search.stddev / std).mean(), "episodes": (iteration + 1) * per_update,
+                       **{f"learner/{k}": v for k, v in stats.items() if k not in ("return_mean", "return_std")}}
+            if (iteration + 1) % eval_every == 0 or iteration + 1 == iterations:
+                latest = evaluate_policy(policy)
+                scalars.update({"eval/success_rate": latest["success_rate"], "eval/catch_reward": latest["catch"],
+                                "eval/episodes": (iteration + 1) * per_update})
+            run.record(iteration, scalars)
+            if iteration + 1 < iterations:  # the next batch's vectors (after the checkpoint: a resume asks again)
+                candidates.set(learner.ask(args.batch, generator=generator).repeat_interleave(args.starts, 0))
+            if run.wants_video(iteration, iterations):
+                _log_catch(run, eval_env, latest["episodes"], run.step(iteration))
+            run.logger.log_histograms({"mean": search.mean}, run.step(iteration), prefix="search")
     first_catch = next((int(e) for e, n in zip(run.history.get("episodes", []), run.history.get("exploration/catches", []))
                         if n > 0), None)
+    run.save_skill(policy, task="ball_in_cup", env_kwargs=env_kwargs, evaluation=protocol)
     result = run.finish({
         "success_rate": latest["success_rate"], "imitation_success_rate": before["success_rate"],
         "catch_reward": latest["catch"], "imitation_catch_reward": before["catch"],
         "first_catch_episode": first_catch, "episodes_to_90": _episodes_to(run.history, 0.9),
-        "episodes": iterations * args.batch, "eval_episodes": args.eval_episodes, "method": args.method,
-        "batch": args.batch, "step": args.step, "sigma_q": args.sigma_q, "n_basis": args.n_basis})
+        "episodes": iterations * per_update, "eval_episodes": args.eval_episodes, "method": args.method,
+        "batch": args.batch, "starts": args.starts, "step": args.step, "sigma_q": args.sigma_q,
+        "n_basis": args.n_basis})
     if not args.json:
         print(f"ball-in-a-cup success rate of the deterministic policy over {args.eval_episodes} starts: imitation "
               f"{before['success_rate']:.0%} -> after {result['episodes']} {args.method} rollouts "
@@ -186,7 +208,7 @@ def _episodes_to(history: dict, level: float) -> int | None:
     return next((int(e) for e, r in evaluated if r >= level), None)
 
 
-def _log_catch(run: Run, env, episodes, iteration: int) -> None:
+def _log_catch(run: Run, env, episodes, step: int) -> None:
     """Ball height over the rim plane and a video of the first evaluation episode of the deterministic policy."""
     import matplotlib
 
@@ -199,13 +221,13 @@ def _log_catch(run: Run, env, episodes, iteration: int) -> None:
     axes.plot(t, rim[:, 2], label="height over the rim plane")
     axes.plot(t, rim[:, :2].norm(dim=-1), label="distance from the cup's axis")
     axes.axhline(0.0, color="k", linewidth=0.5)
-    axes.set(xlabel="t [s]", ylabel="[m]", title=f"ball in the rim frame after iteration {iteration}")
+    axes.set(xlabel="t [s]", ylabel="[m]", title=f"ball in the rim frame after {step} rollouts")
     axes.legend(fontsize=7)
-    run.logger.log_figure("catch/ball", figure, iteration)
+    run.logger.log_figure("catch/ball", figure, step)
     qpos = env.scene_qpos(episodes["q"][0], episodes["ball_pos"][0])
     frames = render_frames(env.model, qpos, width=320, height=240, camera="side", every=2)
     if frames is not None:
-        run.logger.log_video("catch/video", frames, iteration, fps=50)
+        run.logger.log_video("catch/video", frames, step, fps=50)
 
 
 if __name__ == "__main__":

@@ -10,19 +10,27 @@ the ball at 9 m/s (the softness of the constraint, time constant 2 ms at the sce
 capsules would add a dozen free bodies of stiff, small-mass links for a string whose mass (grams) is negligible
 against the ball's; the tendon gives the same slack/taut behaviour with one constraint row. Contacts exist only between the ball and the cup.
 
-Reward (of the form of Kober & Peters 2008, with a small effort term). In the rim frame (origin the centre of the
-rim, z the cup's axis) let `b_k` be the ball's centre after control step `k`. The ball crosses the rim plane
-downward in step `k` when `b_{k-1,z} > 0 >= b_{k,z}`; the crossing point is interpolated linearly,
-`c = b_{k-1} + s (b_k - b_{k-1})`, `s = b_{k-1,z} / (b_{k-1,z} - b_{k,z})`, and `d = ||(c_x, c_y)||` is its
-distance to the cup's centre in the rim plane. With the effort of the step (period `dt`, torque limits `u_max`):
-`r_k = exp(-alpha d^2) [first downward crossing in step k] - c_u sum_j (u_kj / u_max_j)^2 dt`.
+Reward (of the form of Kober & Peters 2008, with a catch term and a small effort term). In the rim frame (origin
+the centre of the rim, z the cup's axis) let `b_k` be the ball's centre after control step `k` and `r_b` its
+radius. The ball reaches the rim plane downward in step `k` when its lowest point crosses it,
+`b_{k-1,z} - r_b > 0 >= b_{k,z} - r_b`: measured there, before the ball can touch the rim, the crossing point
+depends smoothly on the swing and the start (at the ball's centre, after a rim contact, it scatters by
+centimetres between neighbouring starts). The crossing is interpolated linearly, `c = b_{k-1} + s (b_k - b_{k-1})`,
+`s = (b_{k-1,z} - r_b) / (b_{k-1,z} - b_{k,z})`, and `d = ||(c_x, c_y)||` is its distance to the cup's axis.
+With the effort of the step (period `dt`, torque limits `u_max`) and `T` the horizon:
+`r_k = exp(-alpha d^2) [first downward crossing in step k] + c_in [ball in the cup, k = T]
+- c_u sum_j (u_kj / u_max_j)^2 dt`. `alpha = 1000 m^-2` puts `exp(-1)` at `d = 3.2 cm`, between the radius
+within which the ball drops in cleanly (cup radius minus ball radius, 2 cm) and the rim (4 cm); the catch
+term `c_in = 1` pays for keeping the ball (a ball thrown fast at the centre bounces out).
 Success: the ball's centre is inside the cup (below the rim plane, above the bottom, within the inner
 radius of the axis); the episode's success is its value at the horizon.
 
 Start perturbations: at every reset the ball hangs below the anchor on the taut string, displaced by the swing
 angles `a ~ U[-angle_noise, angle_noise]^2` about the world x and y axes and moving with the angular rates
-`a' ~ U[-rate_noise, rate_noise]^2`: with `e = (sin a_1, sin a_2, -sqrt(1 - sin^2 a_1 - sin^2 a_2))` the ball
-starts at `anchor + L e` with velocity `L e'`, so one deterministic swing has a success rate over starts.
+`a' ~ U[-rate_noise, rate_noise]^2` (defaults 0.02 rad and 0.1 rad/s: from 0.05 rad and 0.2 rad/s on, the
+undegraded catching swing of the demonstration generator misses on 7-9 % of the starts, its ball's flight
+bifurcating): with `e = (sin a_1, sin a_2, -sqrt(1 - sin^2 a_1 - sin^2 a_2))` the ball starts at
+`anchor + L e` with velocity `L e'`, so one deterministic swing has a success rate over starts.
 """
 
 from __future__ import annotations
@@ -75,10 +83,10 @@ def build_ball_in_cup_model(robot, scene: str | Path = BALL_IN_CUP_SCENE) -> muj
 
 
 def rim_crossing(before: np.ndarray, after: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Downward crossings of the rim plane between two ball positions in the rim frame -> `(crossed, d)`.
+    """Downward crossings of the plane `z = 0` between two points in the rim frame -> `(crossed, d)`.
 
-    `crossed = b_z > 0 >= a_z`; `d = ||c_xy||` with `c = b + s (a - b)`, `s = b_z / (b_z - a_z)` (see the
-    module docstring; `d` is 0 where nothing crossed). Shapes: `before, after [*batch, 3]` (numpy) -> `[*batch]` each.
+    `crossed = b_z > 0 >= a_z`; `d = ||c_xy||` with `c = b + s (a - b)`, `s = b_z / (b_z - a_z)` (the task
+    passes the ball's lowest points, see the module docstring; `d` is 0 where nothing crossed). Shapes: `before, after [*batch, 3]` (numpy) -> `[*batch]` each.
     """
     b_z, a_z = before[..., 2], after[..., 2]
     crossed = (b_z > 0) & (a_z <= 0)
@@ -99,8 +107,9 @@ def load_ball_in_cup_demo(path: str | Path = _DEMO) -> dict[str, torch.Tensor]:
 class BallInCupTask(BatchedMujocoEnv):
     """Swing the ball on its string up and catch it in the cup on the flange (see the module docstring).
 
-    Args (beyond `BatchedMujocoEnv`'s): `alpha` (m^-2, the width of the catch reward: a crossing 10 cm from
-    the centre earns `exp(-1)` at the default 100), `c_u` (effort weight), `angle_noise` (rad) and
+    Args (beyond `BatchedMujocoEnv`'s): `alpha` (m^-2, the width of the crossing reward: a crossing 3.2 cm from
+    the axis earns `exp(-1)` at the default 1000), `c_in` (the reward of the ball in the cup at the horizon),
+    `c_u` (effort weight), `angle_noise` (rad) and
     `rate_noise` (rad/s), the half-widths of the uniform start perturbation of the ball's swing, `scene`
     (MJCF path). `q0` defaults to the first sample of the shipped demonstration; `horizon` 160 control
     steps of 10 ms (10 substeps of the scene's 1 ms: the string's limit constraint, with a 2 ms time
@@ -111,14 +120,14 @@ class BallInCupTask(BatchedMujocoEnv):
     0 before it), `"crossed"`, `"success"` `[N, 1]` (bool).
     """
 
-    def __init__(self, robot, num_envs: int = 1, *, alpha: float = 100.0, c_u: float = 0.01,
-                 angle_noise: float = 0.05, rate_noise: float = 0.2, scene: str | Path = BALL_IN_CUP_SCENE,
+    def __init__(self, robot, num_envs: int = 1, *, alpha: float = 1000.0, c_in: float = 1.0, c_u: float = 0.01,
+                 angle_noise: float = 0.02, rate_noise: float = 0.1, scene: str | Path = BALL_IN_CUP_SCENE,
                  horizon: int = 160, frame_skip: int = 10, q0=None, **kwargs):
-        if alpha <= 0 or c_u < 0:
-            raise ValueError(f"alpha must be > 0 and c_u >= 0, got {alpha} and {c_u}")
+        if alpha <= 0 or c_in < 0 or c_u < 0:
+            raise ValueError(f"alpha must be > 0 and c_in, c_u >= 0, got {alpha}, {c_in} and {c_u}")
         if angle_noise < 0 or rate_noise < 0:
             raise ValueError(f"angle_noise and rate_noise must be >= 0, got {angle_noise} and {rate_noise}")
-        self.scene, self.alpha, self.c_u = Path(scene), alpha, c_u
+        self.scene, self.alpha, self.c_in, self.c_u = Path(scene), alpha, c_in, c_u
         self.angle_noise, self.rate_noise = angle_noise, rate_noise
         if q0 is None:
             q0 = load_ball_in_cup_demo()["q"][0]
@@ -194,7 +203,8 @@ class BallInCupTask(BatchedMujocoEnv):
                 "success": self._as_mask((inside & ~self._unstable)[:, None])}
 
     def _reward(self, obs: TensorDictBase, action: torch.Tensor) -> torch.Tensor:
-        crossed, d = rim_crossing(self._ball_rim, self._rim_now)
+        lift = np.array([0.0, 0.0, self.ball_radius])  # the ball's lowest point reaches the rim plane
+        crossed, d = rim_crossing(self._ball_rim - lift, self._rim_now - lift)
         first = crossed & ~self._crossed
         catch = np.where(first, np.exp(-self.alpha * d**2), 0.0)
         np.add(self._catch, catch, out=self._catch)  # in place (an attribute assignment costs EnvBase.__setattr__)
@@ -203,4 +213,5 @@ class BallInCupTask(BatchedMujocoEnv):
         obs["catch"] = self._tensor(self._catch[:, None].copy())
         obs["crossed"] = self._as_mask(self._crossed[:, None].copy())
         effort = (action / self._tensor(self._effort)).square().sum(-1) * self.dt
-        return self._tensor(catch) - self.c_u * effort
+        held = obs["success"][:, 0].to(self.dtype) * (self.step_count == self.horizon).to(self.dtype)
+        return self._tensor(catch) + self.c_in * held - self.c_u * effort

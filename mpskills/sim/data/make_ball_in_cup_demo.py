@@ -162,7 +162,7 @@ def main() -> None:
     window = (found["slack"].nanmedian().item(), found["crossing"].nanmedian().item())
     caught = swing(free)[0][0]
     forward = forward_direction(check, caught[round(window[1] / DT)])
-    for delta in np.arange(0.0, 0.15, 0.005):
+    for delta in np.arange(0.0, 0.3, 0.005):
         q = drift(caught, delta * forward, window)
         success = imitation_success(check, controller, q)
         if success < 0.2:
