@@ -102,6 +102,8 @@ HEADLINES: list[tuple[str, str, str | Callable[[dict], object], str, str]] = [
      "docs/benchmarks.md#robot-models"),
     ("local collector / raw mujoco.batch, arm7", "sim", "collector_over_raw_arm7", ">= 0.5",
      "docs/benchmarks.md#simulation"),
+    ("T-ball training iteration (50 episodes + eNAC): local / 2 worker processes", "sim",
+     "tball_iteration_speedup_2_workers", ">= 1.5", "docs/benchmarks.md#simulation"),
     ("learners' defaults / tuned setting, median over problems", "defaults", "defaults_over_tuned_median", ">= 0.95",
      "docs/benchmarks.md#learner-defaults"),
     ("learners' defaults / tuned setting, worst", "defaults", "defaults_over_tuned_min", ">= 0.8",
