@@ -76,10 +76,11 @@ def test_rim_crossing_by_hand():
     np.testing.assert_allclose(d, [math.hypot(0.1, 0.02), 0.0, 0.05], rtol=1e-12)
 
 
-def test_dropped_ball_earns_the_catch_reward_once_and_success_inside_only(arm7, controller):
-    """Drop the ball onto the held cup from 5 cm above the rim, 1.5 cm and 12 cm off its axis: the crossing
-    step's reward is exp(-alpha d^2) minus the effort, once; only the ball that lands in the cup succeeds."""
-    env = BallInCupTask(arm7, num_envs=2, seed=0, c_u=0.0, dynamics_observations=True)
+def test_dropped_ball_earns_the_crossing_reward_once_the_catch_term_at_the_horizon_and_success_inside_only(arm7, controller):
+    """Drop the ball onto the held cup from 5 cm above the rim, 1.5 cm and 12 cm off its axis: the step in which
+    the ball's lowest point reaches the rim plane pays exp(-alpha d^2), once; the last step pays c_in to the ball
+    in the cup; only the ball that lands in the cup succeeds."""
+    env = BallInCupTask(arm7, num_envs=2, seed=0, c_u=0.0, horizon=60, dynamics_observations=True)
     td = env.reset()
     assert not td["success"].any() and not td["crossed"].any()
     offsets = np.array([[0.015, 0.0, 0.05], [0.0, -0.12, 0.05]])
@@ -90,18 +91,25 @@ def test_dropped_ball_earns_the_catch_reward_once_and_success_inside_only(arm7, 
     env.batch.forward()
     env._ball_rim[:] = env._rim_frame(start)
     q0 = env.q0.expand(2, 7)
-    rewards = []
-    for _ in range(60):
+    rewards, heights = [], [torch.from_numpy(env._rim_frame(start)[:, 2])]
+    for _ in range(env.horizon):
         td["action"] = controller(td["q"], td["qd"], q0, 0 * q0, 0 * q0, td["mass_matrix"], td["bias_forces"])
         td = env.step(td)["next"]
         rewards.append(td["reward"][:, 0])
-    rewards = torch.stack(rewards)
-    d = np.linalg.norm(offsets[:, :2], axis=-1)
-    expected = torch.tensor(np.exp(-env.alpha * d**2))
-    torch.testing.assert_close(rewards.sum(0), expected, atol=2e-3, rtol=0)  # the cup stays put within a mm
-    assert ((rewards > 0).sum(0) == 1).all()
+        heights.append(td["ball_rim"][:, 2])
+    rewards, heights = torch.stack(rewards), torch.stack(heights)
     assert td["success"][:, 0].tolist() == [True, False]
-    torch.testing.assert_close(td["catch"][:, 0], rewards.sum(0))
+    d = np.linalg.norm(offsets[:, :2], axis=-1)
+    crossing = torch.tensor(np.exp(-env.alpha * d**2))
+    torch.testing.assert_close(rewards[:-1].sum(0), crossing, atol=2e-3, rtol=0)  # the cup stays put within 0.1 mm
+    torch.testing.assert_close(rewards[-1], torch.tensor([env.c_in, 0.0], dtype=rewards.dtype))
+    paid = rewards[:-1] > 0
+    assert (paid.sum(0) == 1).all()
+    lowest = heights - env.ball_radius  # the crossing step: the ball's lowest point goes through the rim plane
+    step = paid.double().argmax(0)
+    for i in range(2):
+        assert lowest[step[i], i] > 0 >= lowest[step[i] + 1, i] and heights[step[i] + 1, i] > 0
+    torch.testing.assert_close(td["catch"][:, 0], rewards[:-1].sum(0))
 
 
 def test_reset_is_a_swing_perturbation_on_the_taut_string_and_batch_equals_alone(arm7, controller):
@@ -163,16 +171,24 @@ def test_bad_arguments_are_rejected(arm7, tmp_path):
         make_env("ball_in_cup", robot="planar3")
 
 
-@pytest.mark.parametrize("method", ["power", "cmaes"])
-def test_train_tiny_budget(tmp_path, capsys, method):
+@pytest.mark.parametrize("method, extra", [("power", ["--starts", "2"]), ("cmaes", ["--batch", "2"])])
+def test_train_tiny_budget(tmp_path, capsys, method, extra):
     from train.ball_in_cup import main
 
-    batch = ["--batch", "2"] if method == "cmaes" else []
-    result = main(["--method", method, *batch, "--episodes", "2", "--eval-episodes", "2", "--eval-every", "1",
+    result = main(["--method", method, *extra, "--episodes", "4", "--eval-episodes", "2", "--eval-every", "1",
                    "--logdir", str(tmp_path / method), "--video-every", "-1", "--no-progress", "--json"])
     printed = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
-    assert printed["episodes"] == 2 and printed["method"] == method
+    assert printed["episodes"] == 4 and printed["method"] == method and printed["eval_episodes"] == 2
     assert 0.0 <= result["success_rate"] <= 1.0 and (tmp_path / method / "checkpoint.pt").is_file()
+    assert (tmp_path / method / "skill.pt").is_file()
+
+
+def test_train_rejects_a_budget_of_partial_updates(capsys):
+    from train.ball_in_cup import main
+
+    with pytest.raises(SystemExit):
+        main(["--starts", "3", "--episodes", "4"])
+    assert "--batch x --starts = 3" in capsys.readouterr().err
 
 
 def test_train_resumed_power_run_equals_the_uninterrupted_one(tmp_path):
