@@ -33,6 +33,7 @@ evaluation rollouts are reported apart. The learned skill is saved as `<logdir>/
 
 from __future__ import annotations
 
+import argparse
 import copy
 import functools
 import sys
@@ -59,10 +60,10 @@ from .common import (Run, add_collector_arguments, conditional_flags, envs_per_w
 
 # method -> (learner built from the search distribution and args, its step setting, that setting's default)
 METHODS = {
-    "enac": (lambda search, args: ENAC(search, kl_bound=args.kl_bound, ridge=1e-6), "kl_bound", 4.0),
-    "natural_pg": (lambda search, args: NaturalPG(search, kl_bound=args.kl_bound), "kl_bound", 4.0),
-    "reinforce": (lambda search, args: Reinforce(search, kl_bound=args.kl_bound), "kl_bound", 2.0),
-    "fd": (lambda search, args: FiniteDifference(search, kl_bound=args.kl_bound, ridge=1e-6), "kl_bound", 16.0),
+    "enac": (lambda search, args: ENAC(search, kl_bound=_kl_bound(args), ridge=1e-6), "kl_bound", 4.0),
+    "natural_pg": (lambda search, args: NaturalPG(search, kl_bound=_kl_bound(args)), "kl_bound", 4.0),
+    "reinforce": (lambda search, args: Reinforce(search, kl_bound=_kl_bound(args)), "kl_bound", 2.0),
+    "fd": (lambda search, args: FiniteDifference(search, kl_bound=_kl_bound(args), ridge=1e-6), "kl_bound", 16.0),
     "rwr": (lambda search, args: RWR(search, ess_fraction=args.ess_fraction), "ess_fraction", 0.5),
     "power": (lambda search, args: PoWER(search, transform="exponential", ess_fraction=args.ess_fraction),
               "ess_fraction", 0.5),
@@ -73,6 +74,21 @@ JOINT_DEFAULTS = {"sigma_q": 0.08}
 TASK_DEFAULTS = {"sigma_x": 0.01, "sigma_r": 0.02, "singular_threshold": 0.1}
 LEARNED_DEFAULTS = {"osc_states": 2048, "osc_actions": 8, "osc_models": 20, "osc_pretrain": 10, "osc_overlap": 3.0,
                     "osc_tolerance": 0.05}
+
+
+def _kl_bound(args) -> float | None:
+    """The learner's ``kl_bound``: ``--kl-bound adaptive`` is the learner's adapted bound (``None``)."""
+    return None if args.kl_bound == "adaptive" else args.kl_bound
+
+
+def _kl_bound_type(text: str) -> float | str:
+    """argparse type of ``--kl-bound``: a finite number > 0 or ``adaptive``."""
+    if text == "adaptive":
+        return text
+    try:
+        return positive_float(text)
+    except argparse.ArgumentTypeError:
+        raise argparse.ArgumentTypeError(f"expected a finite number > 0 or adaptive, got {text!r}") from None
 
 
 def build_parser():
@@ -118,10 +134,12 @@ def build_parser():
     parser.add_argument("--osc-tolerance", type=positive_float, default=None,
                         help="learned OSC: fits take the states of a swing up to where its flange first leaves the "
                              "reference by more than this, in metres (default 0.05)")
-    for setting, text in (("kl_bound", "KL bound of the gradient steps"),
-                          ("ess_fraction", "effective sample size over --batch that sets the EM temperature")):
+    for setting, text, kind in (("kl_bound", "KL bound of the gradient steps, or adaptive (the learner's adapted "
+                                              "bound)", _kl_bound_type),
+                                ("ess_fraction", "effective sample size over --batch that sets the EM temperature",
+                                 positive_float)):
         defaults = ", ".join(f"{method} {value}" for method, (_, name, value) in METHODS.items() if name == setting)
-        parser.add_argument(f"--{setting.replace('_', '-')}", type=positive_float, default=None,
+        parser.add_argument(f"--{setting.replace('_', '-')}", type=kind, default=None,
                             help=f"{text} (default per method: {defaults})")
     add_collector_arguments(parser)
     parser.add_check(_check_args)
