@@ -302,8 +302,9 @@ def learning_table() -> str:
 
 
 def _tball_runs() -> dict[str, dict]:
-    """The T-ball result files ``tball_*.json`` by name (written by ``benchmarks/experiments.py``)."""
-    names = [p.stem for p in sorted(RESULTS_DIR.glob("tball_*.json"))]
+    """The T-ball result files ``tball_*.json`` by name (written by ``benchmarks/experiments.py``), less the
+    selection runs ``tball_selection_*.json`` (seeds 100-103, table ``tball_selection``)."""
+    names = [p.stem for p in sorted(RESULTS_DIR.glob("tball_*.json")) if not p.stem.startswith("tball_selection_")]
     if not names:
         raise FileNotFoundError("benchmarks/results/tball_*.json")
     return {name: read_result(name)["results"] for name in names}
@@ -339,6 +340,39 @@ def tball_table() -> str:
     header = ["space", "executor", "model", "seeds", "imitation success", "success after learning",
               "mean flight (m), imitation -> after", "wall (s)", "result file"]
     return table(header, rows) + "\n" + provenance(*runs)
+
+
+#: the task-space candidates of the T-ball's selection (docs/experiments/tball.md), in the rule's order of closeness
+#: to the earlier setting; result files ``tball_selection_<candidate>.json``
+TBALL_CANDIDATES = ("kl4", "adaptive", "kl1", "sigma_half", "batch100")
+_TBALL_COMMON_FLAGS = {"--space", "--threads", "--no-progress", "--video-every"}  # the same in every candidate's run
+
+
+def _candidate_flags(args: list[str]) -> str:
+    """The flags of a selection run that differ between candidates (``args`` less ``_TBALL_COMMON_FLAGS``)."""
+    groups: list[list[str]] = []
+    for token in args:
+        if token.startswith("--"):
+            groups.append([token])
+        else:
+            groups[-1].append(token)
+    kept = [" ".join(group) for group in groups if group[0] not in _TBALL_COMMON_FLAGS]
+    return f"`{' '.join(kept)}`" if kept else "(earlier default)"
+
+
+@register("tball_selection")
+def tball_selection_table() -> str:
+    """The task-space T-ball candidates on seeds 100-103: final success per seed, worst and mean (the rule's keys)."""
+    rows, names = [], [f"tball_selection_{candidate}" for candidate in TBALL_CANDIDATES]
+    for candidate, name in zip(TBALL_CANDIDATES, names):
+        res = read_result(name)["results"]
+        rates = [run["success_rate"] for run in res["runs"]]
+        rows.append([f"`{candidate}`", _candidate_flags(res["args"]), ", ".join(map(str, res["seeds"])),
+                     _per_seed(res, "success_rate", "{:.0%}"), f"{min(rates):.0%}", f"{sum(rates) / len(rates):.0%}",
+                     _per_seed(res, "wall_s", "{:.0f}")])
+    header = ["candidate", "flags (with `--space task`)", "seeds", "success after learning", "worst seed", "mean",
+              "wall (s)"]
+    return table(header, rows) + "\n" + provenance(*names)
 
 
 @register("tball_joint_tracking")
@@ -392,19 +426,24 @@ def tball_learned_osc() -> str:
 
 
 def _ball_in_cup_rows(runs: list[dict]) -> list[list]:
-    return [[f"{run['method']} ({run['batch']} per update)", run["seed"], run["sigma_q"], f"{100 * run['imitation_success_rate']:.0f} %",
-             f"{100 * run['success_rate']:.0f} %", run.get("first_catch_episode") or "none",
-             run.get("episodes_to_90") or "not reached", run["episodes"], run["wall_s"]] for run in runs]
+    def protocol(run):
+        starts = run.get("starts", 1)
+        return f"{run['method']} ({run['batch']} per update{f' x {starts} starts' if starts > 1 else ''})"
+
+    return [[protocol(run), run["seed"], run["sigma_q"], "default" if run.get("step") is None else run["step"],
+             f"{100 * run['imitation_success_rate']:.0f} %", f"{100 * run['success_rate']:.0f} %",
+             run.get("first_catch_episode") or "none", run.get("episodes_to_90") or "not reached", run["episodes"],
+             run["wall_s"]] for run in runs]
 
 
-_BALL_IN_CUP_HEADER = ["method", "seed", "sigma_q", "imitation", "after learning", "first catch (rollout)",
+_BALL_IN_CUP_HEADER = ["method", "seed", "sigma_q", "step", "imitation", "after learning", "first catch (rollout)",
                        "rollouts to 90 %", "rollouts", "wall (s)"]
 
 
 @register("ball_in_cup")
 def ball_in_cup_table() -> str:
     """Ball-in-a-cup success of the deterministic policy before and after learning, per method and seed."""
-    names = [p.stem for p in sorted(RESULTS_DIR.glob("ball_in_cup_*.json")) if p.stem != "ball_in_cup_selection"]
+    names = [p.stem for p in sorted(RESULTS_DIR.glob("ball_in_cup_*.json")) if not p.stem.startswith("ball_in_cup_sel")]
     if not names:
         raise FileNotFoundError("benchmarks/results/ball_in_cup_*.json")
     rows = [row for name in names for row in _ball_in_cup_rows(read_result(name)["results"]["runs"])]
@@ -413,7 +452,7 @@ def ball_in_cup_table() -> str:
 
 @register("ball_in_cup_selection")
 def ball_in_cup_selection_table() -> str:
-    """The PoWER runs on seeds 100-101 that chose sigma_q for ball-in-a-cup."""
+    """The runs on seeds 100-101 that chose ball-in-a-cup's sigma_q (PoWER) and each method's step."""
     runs = read_result("ball_in_cup_selection")["results"]["runs"]
     return table(_BALL_IN_CUP_HEADER, _ball_in_cup_rows(runs)) + "\n" + provenance("ball_in_cup_selection")
 
