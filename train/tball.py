@@ -71,7 +71,9 @@ METHODS = {
 N_BASIS = {"joint": 8, "task": 15}  # pose imitation error of the swing: 83 mm with 8 basis functions, 3 mm with 15
 # the defaults of the flags of one setting (parsed as None, so that a flag its setting does not use is refused)
 JOINT_DEFAULTS = {"sigma_q": 0.08}
-TASK_DEFAULTS = {"sigma_x": 0.01, "sigma_r": 0.02, "singular_threshold": 0.1}
+# task-space exploration: chosen on seeds 100-103 from {KL bound 4, adaptive, 1; sigma halved; batch 100}, the highest
+# worst-seed success (docs/experiments/tball.md, "the selection on seeds 100-103")
+TASK_DEFAULTS = {"sigma_x": 0.005, "sigma_r": 0.01, "singular_threshold": 0.1}
 LEARNED_DEFAULTS = {"osc_states": 2048, "osc_actions": 8, "osc_models": 20, "osc_pretrain": 10, "osc_overlap": 3.0,
                     "osc_tolerance": 0.05}
 
@@ -111,9 +113,11 @@ def build_parser():
     parser.add_argument("--sigma-q", type=positive_float, default=None,
                         help="joint space: exploration in joint radians per basis function (default 0.08)")
     parser.add_argument("--sigma-x", type=positive_float, default=None,
-                        help="task space: peak flange displacement per weight in metres (default 0.01)")
+                        help="task space: peak flange displacement per weight in metres (default 0.005: chosen on "
+                             "seeds 100-103 over 0.01, docs/experiments/tball.md)")
     parser.add_argument("--sigma-r", type=positive_float, default=None,
-                        help="task space: peak flange rotation per weight in radians (default 0.02)")
+                        help="task space: peak flange rotation per weight in radians (default 0.01: chosen with "
+                             "--sigma-x)")
     parser.add_argument("--horizon", type=positive_int, default=120,
                         help="control steps of 10 ms per episode (default 120: the swing and the hit)")
     parser.add_argument("--singular-threshold", type=positive_float, default=None,
