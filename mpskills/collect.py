@@ -12,6 +12,7 @@ import sys
 from typing import Callable
 
 from tensordict import TensorDictBase
+from torch import nn
 from torchrl.envs.utils import ExplorationType
 
 BACKENDS = ("local", "multiprocess", "ray")
@@ -43,13 +44,23 @@ class _WorkerEnv:
         return env
 
 
-def _probe(env_fn: Callable) -> tuple[int, int, int]:
-    """``(num_envs, horizon, episode_seed)`` of the environments ``env_fn`` builds."""
+def _probe(env_fn: Callable) -> tuple:
+    """``(num_envs, horizon, episode_seed, device)`` of the environments ``env_fn`` builds."""
     env = env_fn()
     try:
-        return env.batch_size.numel(), env.horizon, env.episode_seed
+        return env.batch_size.numel(), env.horizon, env.episode_seed, env.device
     finally:
         env.close()
+
+
+def _shared_device(policy, env_device) -> dict:
+    """``{"device": env_device}`` when the policy's parameters and buffers all live on the env's device, else ``{}``.
+
+    A TorchRL collector with no device re-casts every step's TensorDict to the env's device (and strips its device for
+    the policy); with the one device they share it does neither. It copies a policy whose tensors live elsewhere onto
+    that device, so the policy keeps the collector's default there."""
+    tensors = [*policy.parameters(), *policy.buffers()] if isinstance(policy, nn.Module) else []
+    return {"device": env_device} if tensors and all(t.device == env_device for t in tensors) else {}
 
 
 def make_collector(
@@ -116,7 +127,7 @@ def make_collector(
                          "'spawn', force=True) or 'forkserver'")
     if isinstance(first_batch, bool) or not isinstance(first_batch, int) or first_batch < 0:
         raise ValueError(f"first_batch must be an int >= 0, got {first_batch!r}")
-    num_envs, horizon, env_seed = _probe(env_fn)
+    num_envs, horizon, env_seed, env_device = _probe(env_fn)
     slots = workers * num_envs
     if not isinstance(episodes_per_batch, int) or episodes_per_batch < 1 or episodes_per_batch % slots:
         raise ValueError(
@@ -138,7 +149,8 @@ def make_collector(
         postproc=EpisodeBatch(horizon),
         **collector_kwargs,
     )
-    local = dict(auto_register_policy_transforms=False, use_buffers=True)
+    shared = {} if "device" in collector_kwargs else _shared_device(policy, env_device)
+    local = dict(auto_register_policy_transforms=False, use_buffers=True, **shared)
     if backend == "local":
         from torchrl.collectors import Collector
 

@@ -169,6 +169,15 @@ class _SkillPolicy(TensorDictModule):
         # "episode"/"episode_key" are optional inputs (None when absent): the env's keys, when there, fix the draws
         super().__init__(module, in_keys=["q", "qd", "time", "episode", "episode_key", *model_inputs], out_keys=out_keys)
 
+    def _write_to_tensordict(self, tensordict, tensors, tensordict_out=None, out_keys=None):
+        """Set the step's output tensors under ``out_keys`` (in place, as ``TensorDictModule`` does), as they are:
+        ``TensorDictModule``'s own passes each through ``TensorDict.from_any``, which looks for pandas on
+        ``sys.path`` (``importlib.util.find_spec``) for every output at every step."""
+        out = tensordict if tensordict_out is None else tensordict_out
+        for key, tensor in zip(self.out_keys_source if out_keys is None else out_keys, tensors, strict=True):
+            out.set(key, tensor)
+        return out
+
     @property
     def primitive(self):
         return self.module.primitive

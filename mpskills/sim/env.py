@@ -47,6 +47,12 @@ def _check_count(name: str, value) -> int:
     return value
 
 
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise cross product ``a x b`` of ``[N, 3]`` arrays: ``np.cross``'s arithmetic without its per-call overhead."""
+    return np.stack([a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1], a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2],
+                     a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]], axis=1)
+
+
 def _robot_name(robot) -> str:
     """The robot's name: its ``name`` attribute, else the model name MuJoCo took from the URDF's ``<robot name>``."""
     return getattr(robot, "name", None) or robot.mj_model.names[: robot.mj_model.names.index(b"\0")].decode()
@@ -359,7 +365,7 @@ class BatchedMujocoEnv(EnvBase):
     def _observe(self) -> TensorDict:
         p = self._xpos[:, self._ee_body]
         cvel = self._cvel[:, self._ee_body]  # [rot; lin] about the subtree com of the root body
-        ee_vel = cvel[:, 3:] + np.cross(cvel[:, :3], p - self._subtree_com[:, self._ee_root])
+        ee_vel = cvel[:, 3:] + _cross(cvel[:, :3], p - self._subtree_com[:, self._ee_root])
         obs = {
             "q": self._tensor(self._qpos[:, self._qadr]),
             "qd": self._tensor(self._qvel[:, self._dof]),
@@ -441,10 +447,10 @@ class BatchedMujocoEnv(EnvBase):
             self._time[self._unstable] = self._steps[self._unstable] * self.dt
         obs = self._observe()
         reward = self._reward(obs, torch.as_tensor(u, device=self.device, dtype=self.dtype))
-        reward = torch.where(self._as_mask(frozen), torch.zeros_like(reward), reward)
-        reward = torch.where(self._as_mask(fresh), torch.full_like(reward, self.unstable_reward), reward)
-        obs.set("reward", reward[:, None])
-        obs.update(self._done_flags(obs))
+        if frozen.any() or fresh.any():  # a frozen simulation earns nothing, one that just diverged unstable_reward
+            reward = torch.where(self._as_mask(frozen), torch.zeros_like(reward), reward)
+            reward = torch.where(self._as_mask(fresh), torch.full_like(reward, self.unstable_reward), reward)
+        obs.update({"reward": reward[:, None], **self._done_flags(obs)})
         return obs
 
     def _as_mask(self, flags: np.ndarray) -> torch.Tensor:

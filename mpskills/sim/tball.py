@@ -157,6 +157,7 @@ class TBallTask(BatchedMujocoEnv):
                                                             ("mocap_pos", "geom_xpos", "geom_xmat"))
         self._ball_start = np.repeat(self._ball_home[None], self.num_envs, axis=0)
         self._closest_gap = np.full(self.num_envs, np.inf)
+        self._effort_tensor = self._tensor(self._effort)
 
     # ---------------------------------------------------------------- reset distribution
     def _reset_scene(self, ids: np.ndarray) -> None:
@@ -203,18 +204,16 @@ class TBallTask(BatchedMujocoEnv):
         pos_t, vel_t = torch.from_numpy(pos), torch.from_numpy(vel)
         landing = landing_point(pos_t, vel_t, self.gravity, self.ball_radius)
         flight = landing - torch.from_numpy(self._ball_start[:, :2])
-        distance = flight @ self.target_direction
-        cos_angle = distance / flight.norm(dim=-1).clamp_min(1e-12)
+        distance, length = flight @ self.target_direction, flight.norm(dim=-1)
+        cos_angle = distance / length.clamp_min(1e-12)
         left_tee = torch.from_numpy(np.linalg.norm(pos - self._ball_start, axis=-1) > self.ball_radius)
-        success = (left_tee & (cos_angle >= math.cos(math.radians(self.sector_deg)))
-                   & (flight.norm(dim=-1) >= self.success_distance))
+        success = left_tee & (cos_angle >= math.cos(math.radians(self.sector_deg))) & (length >= self.success_distance)
         return {"ball_pos": self._tensor(pos), "ball_vel": self._tensor(vel), "landing": landing.to(self.device, self.dtype),
                 "distance": distance[:, None].to(self.device, self.dtype), "success": success[:, None].to(self.device)}
 
     def _reward(self, obs: TensorDictBase, action: torch.Tensor) -> torch.Tensor:
         self._closest_gap = np.minimum(self._closest_gap, self._bat_gap(self._ball_state()[0]))
-        effort = self._tensor(self._effort)
-        reward = -self.c_u * (action / effort).square().sum(-1) * self.dt
-        final = self.step_count == self.horizon
+        reward = -self.c_u * (action / self._effort_tensor).square().sum(-1) * self.dt
+        final = self._as_mask(self._steps == self.horizon)
         miss = self._tensor(np.maximum(self._closest_gap, 0.0))
         return reward + final * (obs["distance"][:, 0] - self.c_miss * miss)
