@@ -307,9 +307,12 @@ class BatchedMujocoEnv(EnvBase):
         self._warnings_seen = self._divergence_warnings()
         if self.dynamics_observations:
             self._mass, self._bias = b.bind("M"), b.bind("qfrc_bias")
-            # M is stored as the lower triangle in CSR order: entry j of row i is (i, M_colind[j])
+            # M is stored as the lower triangle in CSR order: entry k is (row i, column M_colind[k]); the robot's
+            # block [n_dofs, n_dofs] gathers entry (max(a, b), min(a, b)) for its DoFs a, b (0 where M has none)
             rows = np.repeat(np.arange(self.model.nv), self.model.M_rownnz)
-            self._mass_rows, self._mass_cols = rows, self.model.M_colind.copy()
+            entry = {(i, j): k for k, (i, j) in enumerate(zip(rows.tolist(), self.model.M_colind.tolist()))}
+            pairs = np.array([[entry.get((max(a, b), min(a, b)), -1) for b in self._dof] for a in self._dof])
+            self._mass_entry, self._mass_present = pairs.clip(min=0), pairs >= 0
 
     def _make_specs(self) -> None:
         n, d, shape = self.num_envs, self.n_dofs, self.batch_size
@@ -349,11 +352,8 @@ class BatchedMujocoEnv(EnvBase):
 
     # ---------------------------------------------------------------- observation
     def _dynamics(self) -> dict:
-        """The robot's block of MuJoCo's ``M`` (densified from its sparse lower triangle) and ``qfrc_bias``."""
-        full = np.zeros((self.num_envs, self.model.nv, self.model.nv))
-        full[:, self._mass_rows, self._mass_cols] = self._mass
-        full[:, self._mass_cols, self._mass_rows] = self._mass
-        block = full[:, self._dof[:, None], self._dof]
+        """The robot's block of MuJoCo's ``M`` (gathered from its sparse lower triangle) and ``qfrc_bias``."""
+        block = np.where(self._mass_present, self._mass[:, self._mass_entry], 0.0)
         return {"mass_matrix": self._tensor(block), "bias_forces": self._tensor(self._bias[:, self._dof])}
 
     def _divergence_warnings(self) -> np.ndarray:
