@@ -58,12 +58,12 @@ from .common import (Run, add_collector_arguments, evaluate_protocol, learner_st
 # initial exploration
 METHODS = {
     "power": (PoWER, {}, 1, "ess_fraction", None),
-    "enac": (ENAC, {"ridge": 1e-6}, 10, "kl_bound", None),  # ridge: fewer episodes per update than parameters
+    "enac": (ENAC, {"ridge": 1e-6}, 10, "kl_bound", 1.0),  # ridge: fewer episodes per update than parameters
     "reps": (REPS, {}, 10, "epsilon", None),
-    "cmaes": (CMAES, {}, 10, None, None),
-    "rwr": (RWR, {}, 10, "ess_fraction", None),
+    "cmaes": (CMAES, {}, 10, None, 0.5),
+    "rwr": (RWR, {}, 10, "ess_fraction", 0.2),
 }
-SIGMA_Q = 0.02  # rad per basis function, chosen on seeds 100-101
+SIGMA_Q = 0.04  # rad per basis function, chosen on seeds 100-101
 
 
 def make_learner(method: str, search: GaussianSearch, args):
