@@ -342,9 +342,10 @@ def tball_table() -> str:
     return table(header, rows) + "\n" + provenance(*runs)
 
 
-#: the task-space candidates of the T-ball's selection (docs/experiments/tball.md), in the rule's order of closeness
-#: to the earlier setting; result files ``tball_selection_<candidate>.json``
-TBALL_CANDIDATES = ("kl4", "adaptive", "kl1", "sigma_half", "batch100")
+#: the task-space candidates of the T-ball's two selections (docs/experiments/tball.md), each in its rule's order of
+#: closeness to the setting it started from: the analytic OSC's, then the learned OSC's; result files
+#: ``tball_selection_<candidate>.json``
+TBALL_CANDIDATES = ("kl4", "adaptive", "kl1", "sigma_half", "batch100", "learned_sigma_half", "learned_sigma_earlier")
 _TBALL_COMMON_FLAGS = {"--space", "--threads", "--no-progress", "--video-every"}  # the same in every candidate's run
 
 
