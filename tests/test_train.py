@@ -163,6 +163,19 @@ def test_tball_refuses_a_setting_of_another_method():
         tball.main(["--ess-fraction", "0.5"])
 
 
+def test_tball_kl_bound_takes_a_number_or_adaptive(capsys):
+    from train import tball
+
+    parse = tball.build_parser().parse_args
+    assert tball._kl_bound(parse(["--kl-bound", "2.5"])) == 2.5
+    assert tball._kl_bound(parse(["--kl-bound", "adaptive"])) is None  # the learner adapts its own bound
+    assert tball._kl_bound(parse([])) == 4.0
+    for bad in ("0", "-1", "nan", "auto"):
+        with pytest.raises(SystemExit):
+            parse(["--kl-bound", bad])
+        assert "argument --kl-bound: expected a finite number > 0 or adaptive" in capsys.readouterr().err
+
+
 def test_primitives_script_compares_every_method(tmp_path):
     """train/primitives.py on a tiny budget: one TensorBoard run per method, the combined PNG, the JSON line."""
     from train import primitives
