@@ -119,6 +119,8 @@ def test_tball_script_end_to_end_and_resume(tmp_path):
     tball.main(tiny + ["--episodes", "3", "--logdir", str(tmp_path / "cut")])
     resumed = tball.main(tiny + ["--episodes", "6", "--resume", str(tmp_path / "cut")])
     assert resumed["success_rate"] == full["success_rate"] and resumed["distance"] == full["distance"]
+    gains = torch.load(tmp_path / "full" / "checkpoint.pt", weights_only=True)["state"]["controller"]
+    assert gains["kp"].unique().item() == 400.0 and gains["kd"].unique().item() == 40.0  # the controller's gains
     for tag in ("return/mean", "eval/success_rate", "eval/distance"):
         assert _scalars(tmp_path / "cut", tag) == _scalars(tmp_path / "full", tag)
     assert sorted(_scalars(tmp_path / "full", "return/mean")) == [3, 6]  # x-axis: learning episodes

@@ -154,7 +154,7 @@ def _main(args) -> dict:
     config = {"method": args.method, "batch": args.batch, "starts": args.starts, "step": args.step,
               "n_basis": args.n_basis, "sigma_q": args.sigma_q, "eval_episodes": args.eval_episodes,
               "eval_every": eval_every}
-    run = Run(args, "ball_in_cup", stateful={"search": search, **learner_state(learner)},
+    run = Run(args, "ball_in_cup", stateful={"search": search, "controller": controller, **learner_state(learner)},
               generators={"exploration": generator}, config=config, episodes_per_iteration=per_update)
     if run.start == 0:  # label the run in TensorBoard (Text tab) with its method and step setting
         run.logger.log_text("method", f"{args.method} ({args.batch} per update x {args.starts} starts, step "

@@ -105,7 +105,7 @@ def train_method(method: str, args, robot) -> dict:
     search = GaussianSearch(mean, steady_state_std(dmp, args.sigma_q), learn_std=False)
     policy = DMPPolicy(dmp, controller, eval_env.dt, eval_env.horizon, search=search)
     learner = METHODS[method](search, args.kl_bound)
-    stateful = {"search": search, **learner_state(learner)}
+    stateful = {"search": search, "controller": controller, **learner_state(learner)}  # the gains travel too
     run = Run(method_args, f"primitives/{method}", stateful=stateful, episodes_per_iteration=args.batch,
               config={"method": method, "batch": args.batch, "n_basis": args.n_basis, "sigma_q": args.sigma_q,
                       "kl_bound": args.kl_bound, "horizon": args.horizon})

@@ -378,9 +378,8 @@ def _main(args) -> dict:
     make_learner, setting, _ = METHODS[args.algo]
     learner = make_learner(search, args)
     iterations = args.iterations if args.iterations is not None else max(1, args.episodes // args.batch)
-    stateful = {"search": search, **learner_state(learner)}
-    if skill.learned is not None:
-        stateful["learned_osc"] = skill.learned
+    stateful = {"search": search, **learner_state(learner)}  # and the controller, gains included:
+    stateful["learned_osc" if skill.learned is not None else "controller"] = skill.controller
     config = {"algo": args.algo, "batch": args.batch, "n_basis": args.n_basis, setting: getattr(args, setting),
               "eval_episodes": args.eval_episodes, "horizon": args.horizon, "space": args.space,
               "controller": args.controller, "dynamics": args.dynamics,
