@@ -45,13 +45,12 @@ import torch
 
 from mpskills.control import ComputedTorqueController
 from mpskills.learning import CMAES, ENAC, REPS, RWR, PoWER
-from mpskills.logging import render_frames
 from mpskills.policies import CandidateSearch, DMPPolicy, GaussianSearch, rollout_sensitivity_std
 from mpskills.primitives import DMP
 from mpskills.robots import Robot
 from mpskills.sim import load_ball_in_cup_demo, make_env
-from .common import (Run, add_collector_arguments, evaluate_protocol, learner_state, make_parser, positive_float,
-                     positive_int, seed_everything, torch_threads)
+from .common import (Run, add_collector_arguments, episode_frames, evaluate_protocol, learner_state, make_parser,
+                     positive_float, positive_int, seed_everything, torch_threads)
 
 # method -> (learner class, its fixed arguments, default batch, the keyword --step sets, the default --step (None:
 # the learner's own), chosen on seeds 100-101 (docs/experiments/ball_in_cup.md)); cmaes: --step scales the
@@ -224,8 +223,7 @@ def _log_catch(run: Run, env, episodes, step: int) -> None:
     axes.set(xlabel="t [s]", ylabel="[m]", title=f"ball in the rim frame after {step} rollouts")
     axes.legend(fontsize=7)
     run.logger.log_figure("catch/ball", figure, step)
-    qpos = env.scene_qpos(episodes["q"][0], episodes["ball_pos"][0])
-    frames = render_frames(env.model, qpos, width=320, height=240, camera="side", every=2)
+    frames = episode_frames(env, episodes[0])
     if frames is not None:
         run.logger.log_video("catch/video", frames, step, fps=50)
 

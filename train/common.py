@@ -82,12 +82,12 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from tqdm.auto import tqdm
 
 from mpskills.collect import BACKENDS, make_collector
-from mpskills.logging import TensorBoardLogger
+from mpskills.logging import TensorBoardLogger, render_frames
 
 __all__ = [
     "AttributeState", "CHECKPOINT_NAME", "Run", "RunParser", "SKILL_NAME", "SUMMARY_NAME", "add_collector_arguments",
     "capture_rng", "claim_logdir", "conditional_flags", "envs_per_worker", "evaluate", "evaluate_protocol",
-    "evaluate_via_point", "learner_state",
+    "episode_frames", "evaluate_via_point", "learner_state",
     "load_checkpoint", "make_parser", "new_run_directory", "positive_float", "positive_int", "print_summary",
     "restore_rng", "save_checkpoint", "seed_everything", "torch_threads",
 ]
@@ -316,6 +316,21 @@ def evaluate_via_point(env, policy) -> dict:
     return {"return": episodes["next", "reward"][0].sum().item(),
             "via_error": (ee[env.via_step - 1] - env.via_point.to(ee)).norm().item(),
             "goal_error": (ee[-1] - env.goal.to(ee)).norm().item(), "episodes": episodes}
+
+
+def episode_frames(env, episode):
+    """Offscreen frames of one episode `[T]` (`render_frames`: None without OpenGL), 320 x 240, every 2nd step: the
+    whole scene (the task's `scene_qpos(q, ball_pos)` where it has one, robot and ball; else the robot's joints)
+    from its camera "side" where the scene has one."""
+    if hasattr(env, "scene_qpos"):
+        qpos = env.scene_qpos(episode["q"], episode["ball_pos"])
+    elif env.model.nq == env.n_dofs:
+        qpos = episode["q"]
+    else:
+        raise ValueError(f"env: a scene with {env.model.nq} generalised positions besides the robot's {env.n_dofs} "
+                         f"needs a scene_qpos(q, ...) to be rendered")
+    camera = "side" if "side" in [env.model.camera(i).name for i in range(env.model.ncam)] else None
+    return render_frames(env.model, qpos, width=320, height=240, camera=camera, every=2)
 
 
 def evaluate_protocol(protocol: Mapping, env, policy) -> dict:

@@ -23,12 +23,11 @@ if __package__ in (None, ""):  # `python train/evaluate.py` from a checkout: imp
     __package__ = "train"
 
 import mpskills  # noqa: F401  (first: on a headless machine it selects MuJoCo's offscreen GL before mujoco loads)
-import torch
 
-from mpskills.logging import render_frames, save_gif
+from mpskills.logging import save_gif
 from mpskills.policies import load_skill
 
-from .common import SKILL_NAME, SUMMARY_NAME, evaluate_protocol, positive_int, torch_threads
+from .common import SKILL_NAME, SUMMARY_NAME, episode_frames, evaluate_protocol, positive_int, torch_threads
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -62,17 +61,6 @@ def _skills(parser: argparse.ArgumentParser, target: Path) -> dict[str, Path]:
     return found
 
 
-def scene_qpos(env, episode) -> torch.Tensor:
-    """The MuJoCo `qpos` `[T, nq]` of one episode `[T]`: the task's `scene_qpos` (robot and ball) where it has one,
-    else the joints (a scene of the robot alone)."""
-    if hasattr(env, "scene_qpos"):
-        return env.scene_qpos(episode["q"], episode["ball_pos"])
-    if env.model.nq != env.n_dofs:
-        raise ValueError(f"env: a scene with {env.model.nq} generalised positions besides the robot's {env.n_dofs} "
-                         f"needs a scene_qpos(q, ...) to be rendered")
-    return episode["q"]
-
-
 def evaluate_skill(path: Path, *, episodes: int | None = None, seed: int | None = None,
                    video: Path | None = None) -> dict:
     """The figures of the skill file at `path` under its run's evaluation protocol (`episodes`, `seed` override it)
@@ -84,8 +72,7 @@ def evaluate_skill(path: Path, *, episodes: int | None = None, seed: int | None 
     result = evaluate_protocol(protocol, env, skill.policy)
     rollout = result.pop("episodes")
     if video is not None:
-        camera = "side" if "side" in [env.model.camera(i).name for i in range(env.model.ncam)] else None
-        frames = render_frames(env.model, scene_qpos(env, rollout[0]), width=320, height=240, camera=camera, every=2)
+        frames = episode_frames(env, rollout[0])
         if frames is not None:
             save_gif(video, frames, fps=1 / (2 * env.dt))
     return {"skill": str(path), "task": skill.task, "episodes": protocol["episodes"], "seed": protocol["seed"],

@@ -50,13 +50,13 @@ from pytorch_kinematics.transforms import matrix_to_quaternion, quaternion_to_ma
 
 from mpskills.control import ComputedTorqueController, LearnedOSC, MujocoForwardDynamics, OperationalSpaceController
 from mpskills.learning import ENAC, RWR, FiniteDifference, NaturalPG, PoWER, Reinforce
-from mpskills.logging import render_frames
 from mpskills.policies import DMPPolicy, GaussianSearch, TaskSpaceDMPPolicy, rollout_sensitivity_std, steady_state_std
 from mpskills.primitives import DMP, PoseDMP, finite_difference
 from mpskills.robots import Robot
 from mpskills.sim import load_swing_demo, make_env
-from .common import (Run, add_collector_arguments, conditional_flags, envs_per_worker, evaluate, evaluate_protocol,
-                     learner_state, make_parser, positive_float, positive_int, seed_everything, torch_threads)
+from .common import (Run, add_collector_arguments, conditional_flags, envs_per_worker, episode_frames, evaluate,
+                     evaluate_protocol, learner_state, make_parser, positive_float, positive_int, seed_everything,
+                     torch_threads)
 
 # method -> (learner built from the search distribution and args, its step setting, that setting's default)
 METHODS = {
@@ -466,8 +466,7 @@ def _log_swing(run: Run, env, skill: Skill, demo, episodes, iteration: int) -> N
         axes.set(xlabel="t [s]", ylabel="q [rad]", title=f"swing after iteration {iteration} (dotted: DMP reference)")
         axes.legend(fontsize=6, ncol=2)
         run.logger.log_figure("swing/joints", figure, step)
-    qpos = env.scene_qpos(episodes["q"][0], episodes["ball_pos"][0])
-    frames = render_frames(env.model, qpos, width=320, height=240, camera="side", every=2)
+    frames = episode_frames(env, episodes[0])
     if frames is not None:
         run.logger.log_video("swing/video", frames, step, fps=50)
 
