@@ -298,7 +298,7 @@ FAULTS = {  # where each interrupted run is killed
     "checkpoint_write": lambda: kill_on_call(common.os, "replace", 1, before=True,
                                              when=lambda *args, **kwargs: Path(args[1]).name == "checkpoint.pt"),
     "after_iteration": lambda: kill_on_call(common.Run, "record", 1, before=False),
-    "final_video": lambda: kill_on_call(tball, "render_frames", 1, before=True),
+    "final_video": lambda: kill_on_call(common, "render_frames", 1, before=True),  # in episode_frames
     "before_summary": lambda: kill_on_call(common, "_write_atomic", 1, before=True,
                                            when=lambda *args, **kwargs: Path(args[0]).name == "summary.json"),
 }
