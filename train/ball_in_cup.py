@@ -18,7 +18,8 @@
    from `make_collector` (`CandidateSearch` holds the batch's vectors; `--backend multiprocess|ray` over
    `--workers` gives the same episodes as the default local collection).
    `--method` picks the learner: `power` (default; Kober & Peters' protocol: one rollout per update,
-   importance sampling over the 10 best rollouts so far), `enac`, `reps`, `cmaes`, `rwr` (10 rollouts per
+   importance sampling over the 10 best rollouts so far; `--evaluations m` re-runs each vector of that pool from
+   fresh starts until it has m runs, its return their mean), `enac`, `reps`, `cmaes`, `rwr` (10 rollouts per
    update by default); `--step` sets the method's step setting (docs/experiments/ball_in_cup.md: the
    defaults were chosen on seeds 100-101).
 
@@ -73,6 +74,8 @@ def make_learner(method: str, search: GaussianSearch, args):
         kwargs[keyword] = args.step
     if method == "cmaes":
         kwargs.update(popsize=args.batch, seed=args.seed + 1)
+    if method == "power":
+        kwargs.update(evaluations=args.evaluations)
     return cls(search, **kwargs)
 
 
@@ -98,6 +101,9 @@ def build_parser():
     parser.add_argument("--sigma-q", type=positive_float, default=SIGMA_Q,
                         help=f"exploration: each weight's std moves the joint reference by at most this many radians "
                              f"(default {SIGMA_Q}, chosen on seeds 100-101: docs/experiments/ball_in_cup.md)")
+    parser.add_argument("--evaluations", type=positive_int, default=1,
+                        help="power: runs (each from a fresh start) of every vector of the mean's pool before its "
+                             "return, their mean, is final (PoWER's evaluations; default 1, the published PoWER)")
     add_collector_arguments(parser)
     parser.add_check(_check_args)
     return parser
@@ -109,6 +115,8 @@ def _check_args(parser, args) -> None:
         args.batch = METHODS[args.method][2]
     if args.step is None:
         args.step = METHODS[args.method][4]
+    if args.evaluations > 1 and args.method != "power":
+        parser.error(f"argument --evaluations: only power re-runs its pool, not {args.method}")
     if args.method == "cmaes" and args.batch < 2:
         parser.error("argument --batch: cmaes needs a population of at least 2")
     per_update = args.batch * args.starts
@@ -151,7 +159,8 @@ def _main(args) -> dict:
     iterations = args.iterations if args.iterations is not None else args.episodes // per_update
     eval_every = -(-args.eval_every // per_update)
     config = {"method": args.method, "batch": args.batch, "starts": args.starts, "step": args.step,
-              "n_basis": args.n_basis, "sigma_q": args.sigma_q, "eval_episodes": args.eval_episodes,
+              "n_basis": args.n_basis, "sigma_q": args.sigma_q, "evaluations": args.evaluations,
+              "eval_episodes": args.eval_episodes,
               "eval_every": eval_every}
     run = Run(args, "ball_in_cup", stateful={"search": search, "controller": controller, **learner_state(learner)},
               generators={"exploration": generator}, config=config, episodes_per_iteration=per_update)
@@ -193,7 +202,7 @@ def _main(args) -> dict:
         "first_catch_episode": first_catch, "episodes_to_90": _episodes_to(run.history, 0.9),
         "episodes": iterations * per_update, "eval_episodes": args.eval_episodes, "method": args.method,
         "batch": args.batch, "starts": args.starts, "step": args.step, "sigma_q": args.sigma_q,
-        "n_basis": args.n_basis})
+        "evaluations": args.evaluations, "n_basis": args.n_basis})
     if not args.json:
         print(f"ball-in-a-cup success rate of the deterministic policy over {args.eval_episodes} starts: imitation "
               f"{before['success_rate']:.0%} -> after {result['episodes']} {args.method} rollouts "

@@ -34,6 +34,12 @@ class PoWER(_SearchEM):
     One episode per update (how PoWER is normally run) is the plain path: the pool carries the signal. The
     variance is first updated once the pool holds 2 episodes.
 
+    Noisy returns (``evaluations = m > 1``, not in the published PoWER): a return that depends on a random start
+    as well as on ``theta`` ranks the luckiest draws best, and the pool, never re-evaluated, keeps them. With ``m``
+    the kept vectors among the ``n_best`` best that have been run fewer than ``m`` times are asked for again (best
+    first, before any new sample), and each kept return is the mean of its vector's runs ``R_j = (1 / m_j) sum R_jk``.
+    Default ``1``: the published PoWER.
+
     Weights ``u_j``: ``transform=None`` uses the returns themselves, an improper probability (``R > 0``
     required), as published; the default ``"exponential"`` uses ``u_j = exp((R_j - max R) / T)`` over each
     pool with ``T`` fixed or giving an effective sample size ``1 + ess_fraction (n - 1)`` of the pool's ``n``
@@ -49,9 +55,11 @@ class PoWER(_SearchEM):
         variance_bounds: ``(lo, hi)`` relative to the initial variances.
         min_std, max_std: absolute bounds on the standard deviations.
         evaluate_mean: ``ask`` returns the mean as its first row until the first update.
+        evaluations: runs of each vector of the mean's pool before its return is final (default 1: no re-runs).
         theta_key, return_key, reward_key: episode keys (see ``Learner``).
 
-    State (``state_dict``): ``kept_theta`` ``[K, P]``, ``kept_return`` ``[K]`` (best first), ``kept_std`` ``[K, P]``.
+    State (``state_dict``): ``kept_theta`` ``[K, P]``, ``kept_return`` ``[K]`` (best first), ``kept_std`` ``[K, P]``,
+    ``kept_runs`` ``[K]`` (runs of each kept vector).
     Example (one rollout per update, Kober & Peters' protocol: the first ask is the mean itself)::
 
         >>> import torch
@@ -81,10 +89,11 @@ class PoWER(_SearchEM):
         min_std: float = 0.0,
         max_std: float = math.inf,
         evaluate_mean: bool = True,
+        evaluations: int = 1,
         **keys,
     ):
         super().__init__(search, variance_bounds=variance_bounds, min_std=min_std, max_std=max_std, **keys)
-        for name, value in (("n_best", n_best), ("n_best_variance", n_best_variance)):
+        for name, value in (("n_best", n_best), ("n_best_variance", n_best_variance), ("evaluations", evaluations)):
             if not isinstance(value, int) or value < 1:
                 raise ValueError(f"{name} must be a positive int, got {value!r}")
         if transform not in _TRANSFORMS:
@@ -95,19 +104,24 @@ class PoWER(_SearchEM):
             raise ValueError(f"ess_fraction must be in (0, 1), got {ess_fraction}")
         self.n_best, self.n_best_variance, self.transform = n_best, n_best_variance, transform
         self.temperature, self.ess_fraction, self.adapt_variance = temperature, ess_fraction, adapt_variance
-        self.mean_pending = evaluate_mean
+        self.mean_pending, self.evaluations = evaluate_mean, evaluations
         self.kept_theta = search.mean.new_zeros(0, search.n_params)
         self.kept_return = search.mean.new_zeros(0)
         self.kept_std = search.mean.new_zeros(0, search.n_params)
+        self.kept_runs = search.mean.new_zeros(0)
 
     def ask(self, n: int, generator: torch.Generator | None = None) -> torch.Tensor:
-        """``[n, P]`` parameter vectors: the unperturbed mean first until the first update, then ``n`` samples."""
-        if not self.mean_pending:
-            return super().ask(n, generator)
+        """``[n, P]`` parameter vectors: the unperturbed mean first until the first update, else the kept vectors
+        to run again (``evaluations``), then samples."""
         if not isinstance(n, int) or n < 1:
             raise ValueError(f"n must be a positive int, got {n!r}")
-        mean = self.policy.mean.detach()[None]
-        return mean.clone() if n == 1 else torch.cat([mean, super().ask(n - 1, generator)])
+        if self.mean_pending:
+            first = self.policy.mean.detach()[None].clone()
+        else:
+            first = self.kept_theta[: self.n_best][self.kept_runs[: self.n_best] < self.evaluations][:n].clone()
+        if first.shape[0] == n:
+            return first
+        return torch.cat([first, super().ask(n - first.shape[0], generator)])
 
     def _no_signal(self, batch: EpisodeBatch) -> str | None:
         return None  # the pool, not the batch, carries PoWER's signal (checked in _update)
@@ -125,12 +139,21 @@ class PoWER(_SearchEM):
             )
         self.mean_pending = False
         search, mean = self.policy, self.policy.mean.detach()
-        std = search.stddev.detach().expand_as(batch.inputs)
-        theta = torch.cat([self.kept_theta, batch.inputs.detach()])
-        returns = torch.cat([self.kept_return, batch.returns.detach()])
+        inputs, batch_returns = batch.inputs.detach(), batch.returns.detach()
+        kept_return, kept_runs = self.kept_return.clone(), self.kept_runs.clone()
+        rerun = (inputs[:, None] == self.kept_theta[None]).all(-1)  # [B, K]: a run of a kept vector
+        for i, k in rerun.nonzero().tolist():  # the kept return becomes the mean of its vector's runs
+            kept_return[k] = (kept_runs[k] * kept_return[k] + batch_returns[i]) / (kept_runs[k] + 1)
+            kept_runs[k] += 1
+        new = ~rerun.any(1)
+        std = search.stddev.detach().expand_as(inputs[new])
+        theta = torch.cat([self.kept_theta, inputs[new]])
+        returns = torch.cat([kept_return, batch_returns[new]])
         stds = torch.cat([self.kept_std, std])
+        runs = torch.cat([kept_runs, torch.ones_like(batch_returns[new])])
         order = returns.argsort(descending=True, stable=True)[: max(self.n_best, self.n_best_variance)]
         self.kept_theta, self.kept_return, self.kept_std = theta[order], returns[order], stds[order]
+        self.kept_runs = runs[order]
         stats = {"pool_size": float(order.shape[0]), "best_return": self.kept_return[0].item()}
         if order.shape[0] < 2:
             return {**stats, "kl": 0.0}  # only one episode so far (the mean's rollout): nothing to weight
@@ -149,9 +172,10 @@ class PoWER(_SearchEM):
 
     def state_dict(self) -> dict:
         return {**super().state_dict(), "kept_theta": self.kept_theta, "kept_return": self.kept_return,
-                "kept_std": self.kept_std, "mean_pending": self.mean_pending}
+                "kept_std": self.kept_std, "kept_runs": self.kept_runs, "mean_pending": self.mean_pending}
 
     def load_state_dict(self, state) -> None:
         super().load_state_dict(state)
         self.kept_theta, self.kept_return, self.kept_std = state["kept_theta"], state["kept_return"], state["kept_std"]
+        self.kept_runs = state["kept_runs"]
         self.mean_pending = bool(state["mean_pending"])
