@@ -6,7 +6,7 @@ import mujoco
 import pytest
 import torch
 
-from mpskills.control import LearnedOSC, MujocoForwardDynamics, OperationalSpaceController, kmeans
+from mpskills.control import LearnedOSC, MujocoForwardDynamics, OperationalSpaceController, Samples, kmeans
 from mpskills.robots import Robot
 from mpskills.sim import make_env
 from train.osc import main, perturbed_states, track
@@ -103,6 +103,31 @@ def test_forward_dynamics_matches_robot_model(setup):
     M, h = robot.mass_matrix_and_bias_forces(q, qd)
     expected = torch.linalg.solve(M, u - h - robot.joint_damping * qd)
     torch.testing.assert_close(dynamics(q, qd, u), expected, atol=1e-8, rtol=1e-8)
+
+
+def test_a_fit_on_concatenated_batches_is_the_fit_on_one_batch_of_their_states(setup):
+    """``Samples.concatenate`` (a fit on the samples of several fits' states): splitting one batch of states in two and
+    concatenating the halves gives the same fit as the whole batch (to round-off); mismatched batches are refused."""
+    learner, dynamics = setup["learner"], setup["dynamics"]
+    g = torch.Generator().manual_seed(3)
+    whole = learner.collect(*(x[:64] for x in setup["held_out"]), dynamics, 4, generator=g)
+    halves = [Samples(*(field[part] for field in whole[:5])) for part in (slice(0, 40), slice(40, None))]
+    joined = Samples.concatenate(halves)
+    assert all(torch.equal(a, b) for a, b in zip(joined[:5], whole[:5])) and joined.qdd0 is None
+    fits = []
+    for samples in (whole, joined):
+        copy = LearnedOSC(setup["osc"], learner.centres)
+        copy.load_state_dict(learner.state_dict())
+        copy.fit(samples)
+        fits.append(copy.theta)
+    torch.testing.assert_close(fits[1], fits[0], rtol=1e-10, atol=1e-12)
+    with pytest.raises(ValueError, match="batches"):
+        Samples.concatenate([])
+    with pytest.raises(ValueError, match="batches"):  # commands per state differ
+        fewer = halves[1]._replace(u=halves[1].u[:, :2], xdd=halves[1].xdd[:, :2], cost=halves[1].cost[:, :2])
+        Samples.concatenate([halves[0], fewer])
+    with pytest.raises(ValueError, match="batches"):  # one with null-space accelerations, one without
+        Samples.concatenate([halves[0], halves[1]._replace(qdd0=torch.zeros_like(halves[1].q))])
 
 
 def test_kmeans_recovers_separated_clusters():

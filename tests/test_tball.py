@@ -144,7 +144,8 @@ def test_task_space_script_logs_checkpoints_and_resumes(tmp_path, controller):
     tiny = ["--space", "task", "--controller", controller, "--batch", "3", "--eval-episodes", "2", "--eval-every",
             "1", "--n-basis", "4", "--no-progress", "--checkpoint-every", "1", "--horizon", "8"]
     if controller == "learned":  # the analytic controller refuses the learned one's flags
-        tiny += ["--osc-states", "512", "--osc-models", "1", "--osc-actions", "4", "--osc-pretrain", "2"]
+        tiny += ["--osc-states", "512", "--osc-models", "1", "--osc-actions", "4", "--osc-pretrain", "2",
+                 "--osc-memory", "2"]
     with torch_threads(1):
         full = tball.main(tiny + ["--episodes", "6", "--logdir", str(tmp_path / "full"), "--json"])
         tball.main(tiny + ["--episodes", "3", "--logdir", str(tmp_path / "cut"), "--video-every", "-1"])
@@ -158,6 +159,9 @@ def test_task_space_script_logs_checkpoints_and_resumes(tmp_path, controller):
     assert "swing/flange_path" in events.Tags()["images"]
     checkpoint = load_checkpoint(tmp_path / "full")
     assert checkpoint["config"]["space"] == "task" and ("learned_osc" in checkpoint["state"]) == (controller == "learned")
+    if controller == "learned":  # the resumed run refits on the same sample memory: the last 2 fits' states
+        sizes = [len(batch["q"]) for batch in checkpoint["state"]["osc_memory"]["batches"]]
+        assert len(sizes) == 2 and all(0 < size <= 512 for size in sizes)
 
 
 def test_joint_space_run_uses_the_simulators_model_and_rejects_a_learned_controller(arm7):

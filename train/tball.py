@@ -48,7 +48,8 @@ import mujoco
 import torch
 from pytorch_kinematics.transforms import matrix_to_quaternion, quaternion_to_matrix
 
-from mpskills.control import ComputedTorqueController, LearnedOSC, MujocoForwardDynamics, OperationalSpaceController
+from mpskills.control import (ComputedTorqueController, LearnedOSC, MujocoForwardDynamics, OperationalSpaceController,
+                              Samples)
 from mpskills.learning import ENAC, RWR, FiniteDifference, NaturalPG, PoWER, Reinforce
 from mpskills.policies import DMPPolicy, GaussianSearch, TaskSpaceDMPPolicy, rollout_sensitivity_std, steady_state_std
 from mpskills.primitives import DMP, PoseDMP, finite_difference
@@ -75,7 +76,7 @@ JOINT_DEFAULTS = {"sigma_q": 0.08}
 # worst-seed success (docs/experiments/tball.md, "the selection on seeds 100-103")
 TASK_DEFAULTS = {"sigma_x": 0.005, "sigma_r": 0.01, "singular_threshold": 0.1}
 LEARNED_DEFAULTS = {"osc_states": 2048, "osc_actions": 8, "osc_models": 20, "osc_pretrain": 10, "osc_overlap": 3.0,
-                    "osc_tolerance": 0.05}
+                    "osc_tolerance": 0.05, "osc_memory": 1}
 
 
 def _kl_bound(args) -> float | None:
@@ -138,6 +139,9 @@ def build_parser():
     parser.add_argument("--osc-tolerance", type=positive_float, default=None,
                         help="learned OSC: fits take the states of a swing up to where its flange first leaves the "
                              "reference by more than this, in metres (default 0.05)")
+    parser.add_argument("--osc-memory", type=positive_int, default=None,
+                        help="learned OSC: each RWR fit regresses on the samples of the last N fits' states, its own "
+                             "included (default 1)")
     for setting, text, kind in (("kl_bound", "KL bound of the gradient steps, or adaptive (the learner's adapted "
                                               "bound)", _kl_bound_type),
                                 ("ess_fraction", "effective sample size over --batch that sets the EM temperature",
@@ -206,6 +210,7 @@ class Skill:
                 self.learned = LearnedOSC.from_states(self.osc, q, args.osc_models, generator=generator,
                                                       posture_input=True, overlap=args.osc_overlap)
                 self.dynamics = MujocoForwardDynamics(robot, _contact_free(env.model))
+                self.memory = SampleMemory(args.osc_memory)
                 self.controller = self.learned
         self.generator = generator
 
@@ -235,7 +240,7 @@ class Skill:
         xdd_cmd, qdd0 = self._osc_state(q, qd, k, reference)
         samples = self.learned.collect(q, qd, xdd_cmd, self.dynamics, self.args.osc_actions, generator=self.generator,
                                        qdd0=qdd0)
-        return self.learned.fit(samples)
+        return self.learned.fit(self.memory.add(samples))
 
     def _fit_around_swing(self, executed=None) -> dict:
         """One RWR fit on ``--osc-states`` states around the imitated swing, perturbed by 0.05 rad and 30 % of the joint
@@ -318,6 +323,25 @@ class Skill:
         return q[b, k], qd[b, k], k, tuple(r[b, k] for r in policy.episode_reference)
 
 
+class SampleMemory:
+    """The learned controller's last ``size`` RWR sample batches: a fit regresses on their union, so that one draw of
+    states and commands does not decide the controller alone (a checkpoint holds them: ``state_dict``)."""
+
+    def __init__(self, size: int):
+        self.size, self.batches = size, []
+
+    def add(self, samples: Samples) -> Samples:
+        """Keep ``samples`` (dropping the oldest beyond ``size``) and return the union of the kept batches."""
+        self.batches = [*self.batches, samples][-self.size:]
+        return Samples.concatenate(self.batches)
+
+    def state_dict(self) -> dict:
+        return {"batches": [batch._asdict() for batch in self.batches]}
+
+    def load_state_dict(self, state) -> None:
+        self.batches = [Samples(**batch) for batch in state["batches"]]
+
+
 def _cat(a, b):
     """Rows of ``a`` then ``b``: tensors, or tuples of tensors element by element."""
     return tuple(map(_cat, a, b)) if isinstance(a, tuple) else torch.cat([a, b])
@@ -380,6 +404,8 @@ def _main(args) -> dict:
     iterations = args.iterations if args.iterations is not None else max(1, args.episodes // args.batch)
     stateful = {"search": search, **learner_state(learner)}  # and the controller, gains included:
     stateful["learned_osc" if skill.learned is not None else "controller"] = skill.controller
+    if skill.learned is not None:
+        stateful["osc_memory"] = skill.memory
     config = {"algo": args.algo, "batch": args.batch, "n_basis": args.n_basis, setting: getattr(args, setting),
               "eval_episodes": args.eval_episodes, "horizon": args.horizon, "space": args.space,
               "controller": args.controller, "dynamics": args.dynamics,

@@ -80,6 +80,16 @@ class Samples(NamedTuple):
     cost: Tensor
     qdd0: Tensor | None = None  # [S, n] null-space accelerations of the states (LearnedOSC(posture_input=True))
 
+    @classmethod
+    def concatenate(cls, batches) -> "Samples":
+        """The states of several batches in one (a fit on the union of their samples). All batches must carry
+        ``qdd0`` or none; ``A`` must agree."""
+        batches = list(batches)
+        if not batches or len({b.qdd0 is None for b in batches}) != 1 or len({b.u.shape[1:] for b in batches}) != 1:
+            raise ValueError("batches: expected one or more Samples with the same number of commands per state, "
+                             "all with qdd0 or all without")
+        return cls(*(None if field[0] is None else torch.cat(field) for field in zip(*batches)))
+
 
 def kmeans(points: Tensor, k: int, iterations: int = 25, generator: torch.Generator | None = None) -> Tensor:
     """Lloyd's k-means, batched over points: ``k`` centres ``[k, d]`` of ``points`` ``[N, d]`` (random init)."""
@@ -294,12 +304,13 @@ class LearnedOSC(nn.Module):
         return self.task.metric_norm(q.unsqueeze(-2).expand(expand), M.unsqueeze(-3).expand(*expand, q.shape[-1]),
                                      deviation)
 
+    @torch.no_grad()
     def collect(self, q: Tensor, qd: Tensor, xdd_cmd: Tensor, dynamics: MujocoForwardDynamics, n_actions: int,
                 generator: torch.Generator | None = None, qdd0: Tensor | None = None) -> Samples:
         """Sample ``A`` commands per state around ``mu(q, q', x''_cmd[, q''_0])``, simulate one step, relabel
         (:meth:`damped_labels`) and cost them (both with the scene's model, ``dynamics.mass_matrix_and_bias_forces``);
         states with a non-finite command, acceleration or cost, or an exploration covariance that is not numerically
-        positive definite, are left out.
+        positive definite, are left out. The samples are data: no autograd graph.
 
         Shapes: ``q, qd`` ``[S, n]``, ``xdd_cmd`` ``[S, k]``, ``qdd0`` ``[S, n]`` -> :class:`Samples`.
         """
