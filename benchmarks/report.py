@@ -428,8 +428,9 @@ def tball_learned_osc() -> str:
 
 def _ball_in_cup_rows(runs: list[dict]) -> list[list]:
     def protocol(run):
-        starts = run.get("starts", 1)
-        return f"{run['method']} ({run['batch']} per update{f' x {starts} starts' if starts > 1 else ''})"
+        starts, evaluations = run.get("starts", 1), run.get("evaluations", 1)
+        return (f"{run['method']} ({run['batch']} per update{f' x {starts} starts' if starts > 1 else ''}"
+                f"{f', pool re-run to {evaluations} runs' if evaluations > 1 else ''})")
 
     return [[protocol(run), run["seed"], run["sigma_q"], "default" if run.get("step") is None else run["step"],
              f"{100 * run['imitation_success_rate']:.0f} %", f"{100 * run['success_rate']:.0f} %",
@@ -456,6 +457,22 @@ def ball_in_cup_selection_table() -> str:
     """The runs on seeds 100-101 that chose ball-in-a-cup's sigma_q (PoWER) and each method's step."""
     runs = read_result("ball_in_cup_selection")["results"]["runs"]
     return table(_BALL_IN_CUP_HEADER, _ball_in_cup_rows(runs)) + "\n" + provenance("ball_in_cup_selection")
+
+
+_BALL_IN_CUP_POWER_SELECTION = ("ball_in_cup_sel_power_ev1", "ball_in_cup_sel_power_ev2")
+
+
+@register("ball_in_cup_selection_power")
+def ball_in_cup_selection_power_table() -> str:
+    """The runs on seeds 100-103 that chose PoWER's evaluations (re-runs of its pool), and their mean final success."""
+    rows, means = [], []
+    for name in _BALL_IN_CUP_POWER_SELECTION:
+        runs = read_result(name)["results"]["runs"]
+        rows += _ball_in_cup_rows(runs)
+        means.append(f"evaluations {runs[0].get('evaluations', 1)}: "
+                     f"{100 * sum(run['success_rate'] for run in runs) / len(runs):.1f} %")
+    return (table(_BALL_IN_CUP_HEADER, rows) + "\n\nMean final success over the seeds: " + ", ".join(means) + "\n\n"
+            + provenance(*_BALL_IN_CUP_POWER_SELECTION))
 
 
 def render(text: str) -> str:
