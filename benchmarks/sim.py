@@ -15,10 +15,12 @@ At ``num_envs`` simulations and ``horizon`` control steps (frame_skip MuJoCo sub
     joint-space skill of ``train/tball.py`` at its defaults (the imitated swing's DMP executed by computed torque,
     ``GaussianSearch`` exploration), collected through ``make_collector``, plus one ``ENAC`` update on the batch;
     seconds per iteration on the local backend (the env's MuJoCo threads at their default, all cores, and at
-    one) and on the multiprocess backend with 1 and 2 workers.
+    one) and on the multiprocess backend with 1 and 2 workers of one core's worth each (one MuJoCo thread and one
+    torch thread per worker: the strong scaling of the same batch from one core to two). ``--only-tball`` runs (f)
+    alone.
 
-Every worker's env runs ``cores / workers`` MuJoCo threads and one torch thread (TorchRL's default for its
-workers), so that the workers do not oversubscribe the cores. The controller compensates the simulator's own
+In (d) and (e) every worker's env runs ``cores / workers`` MuJoCo threads and one torch thread (TorchRL's default
+for its workers), so that the workers do not oversubscribe the cores. The controller compensates the simulator's own
 ``h(q, q')`` (``dynamics="sim"``, read from the env's ``"bias_forces"``); with ``--torch-dynamics``,
 ``*_torchdyn`` repeats (b) and (c) with the gravity torques of the ``Robot``'s torch rigid-body model
 (``dynamics="robot"``), which adds its cost per step.
@@ -31,12 +33,13 @@ call to the collector object (``construct_s_<backend>``) and to its first batch 
 (default spawn: every worker imports torch, TorchRL and MuJoCo afresh; forkserver: they fork from a server that
 imported mpskills once). The last line printed is one JSON object; ``collector_over_raw_arm7`` = (c) / (a),
 ``ray_over_local_arm7`` = (e) / (c) on arm7 (a local collector timed in the same rounds as (e));
-``tball_iteration_speedup_2_workers`` = local (default threads) / 2-worker time per T-ball iteration,
-``tball_iteration_speedup_2_over_1_workers`` = 1-worker / 2-worker time. Where (f)'s time goes: the seconds inside
-MuJoCo's batch step (one thread) while its episodes run (``tball_physics_s``, and ``_half`` for one of two workers)
-against the local 1-thread iteration; the rest (``tball_iteration_s_not_physics``) is paid per control step, not per
-episode, so every worker pays it whole, and ``tball_speedup_bound_2_workers`` = local 1-thread time / (rest + half
-the physics) bounds what two workers can gain.
+``tball_iteration_speedup_2_workers`` = 1-worker / 2-worker time per T-ball iteration (each worker one core's worth,
+as above: the issue's "T-ball training iteration at 1 and 2 workers"); ``tball_iteration_2_workers_over_local`` =
+the in-process local backend at its default (MuJoCo threaded over all cores) / 2-worker time. Where (f)'s time goes:
+the seconds inside MuJoCo's batch step (one thread) while its episodes run (``tball_physics_s``, and ``_half`` for
+one of two workers) against the local 1-thread iteration; the rest (``tball_iteration_s_not_physics``) is paid per
+control step, not per episode, so every worker pays it whole, and ``tball_speedup_bound_2_workers`` = local
+1-thread time / (rest + half the physics) bounds what two workers can gain.
 """
 
 from __future__ import annotations
@@ -227,12 +230,12 @@ def tball_skill(horizon: int) -> tuple:
     return env_fn, skill.policy(search), make_learner(search, SimpleNamespace(**{setting: default}))
 
 
-# name -> (backend, workers, the local env's MuJoCo threads: None = its default, all cores; workers: worker_env_fn's)
+# name -> (backend, workers, each env's MuJoCo threads: None = the env's default, all cores)
 TBALL_VARIANTS = {
     "local": ("local", 1, None),
     "local_1_thread": ("local", 1, 1),
-    "multiprocess_1": ("multiprocess", 1, None),
-    "multiprocess_2": ("multiprocess", 2, None),
+    "multiprocess_1": ("multiprocess", 1, 1),
+    "multiprocess_2": ("multiprocess", 2, 1),
 }
 
 
@@ -243,12 +246,10 @@ def bench_tball(episodes: int, horizon: int, iterations: int, variants: dict = T
     runs, collectors, out = {}, [], {}
     for name, (backend, workers, nthread) in variants.items():
         env_fn, policy, learner = tball_skill(horizon)
-        env_fn = functools.partial(env_fn, num_envs=episodes)
-        if backend == "local":
-            env_fn = env_fn if nthread is None else functools.partial(env_fn, nthread=nthread)
-            kwargs = {}
-        else:
-            env_fn, kwargs = worker_env_fn(env_fn, workers), {"num_threads": torch.get_num_threads()}
+        if episodes % workers:
+            raise ValueError(f"variants: {name} has {workers} workers, which must divide episodes = {episodes}")
+        env_fn = functools.partial(env_fn, num_envs=episodes // workers, **({} if nthread is None else {"nthread": nthread}))
+        kwargs = {} if backend == "local" else {"num_threads": torch.get_num_threads()}
         collector, next_batch, _, out[f"tball_startup_s_{name}"] = start(lambda: make_collector(
             env_fn, policy, episodes, backend, num_workers=workers, seed=seed, **kwargs))
         collectors.append(collector)
@@ -311,6 +312,7 @@ def main(argv=None) -> dict:
     parser.add_argument("--tball-horizon", type=int, default=120, help="(f): control steps per T-ball episode")
     parser.add_argument("--tball-iterations", type=int, default=5,
                         help="(f): timed iterations per variant, after the first batch (0 skips (f))")
+    parser.add_argument("--only-tball", action="store_true", help="run (f) alone (no robots, workers or Ray)")
     parser.add_argument("--threads", type=int, default=1, help="torch threads of this process (default 1)")
     parser.add_argument("--start-method", choices=("spawn", "forkserver"), default="spawn",
                         help="how worker processes start (default spawn, TorchRL's; forkserver preloads mpskills; "
@@ -318,6 +320,10 @@ def main(argv=None) -> dict:
     parser.add_argument("--results-dir", type=Path, default=None, help="where sim.json goes (default: benchmarks/results)")
     parser.add_argument("--json", action="store_true", help="print only the JSON line")
     args = parser.parse_args(argv)
+    if args.only_tball:
+        if not args.tball_iterations:
+            parser.error("argument --only-tball: (f) needs --tball-iterations > 0")
+        args.robots, args.workers, args.ray_workers = [], 0, 0
     if args.ray_workers and "arm7" not in args.robots:
         parser.error("argument --ray-workers: (e) runs on arm7 and is measured against its (c): add arm7 to --robots")
     if args.workers or args.tball_iterations:
@@ -352,9 +358,9 @@ def main(argv=None) -> dict:
         tball = bench_tball(args.tball_episodes, args.tball_horizon, args.tball_iterations)
         summary.update(tball)
         summary["tball_iteration_speedup_2_workers"] = (
-            tball["tball_iteration_s_local"] / tball["tball_iteration_s_multiprocess_2"])
-        summary["tball_iteration_speedup_2_over_1_workers"] = (
             tball["tball_iteration_s_multiprocess_1"] / tball["tball_iteration_s_multiprocess_2"])
+        summary["tball_iteration_2_workers_over_local"] = (
+            tball["tball_iteration_s_local"] / tball["tball_iteration_s_multiprocess_2"])
         physics = tball_physics(args.tball_episodes, args.tball_horizon, args.tball_iterations)
         summary.update(physics)
         # what is not physics (per-step Python: env, policy, TensorDicts, collector) runs whole in every worker

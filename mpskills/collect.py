@@ -27,7 +27,10 @@ class EpisodeBatch:
 
     def __call__(self, frames: TensorDictBase) -> TensorDictBase:
         episodes = frames.reshape(-1, self.horizon)
-        return episodes[episodes["episode"][:, 0, 0].argsort()]
+        number = episodes["episode"][:, 0, 0]
+        if bool((number[1:] > number[:-1]).all()):  # already in order (one env, or workers holding consecutive slots)
+            return episodes
+        return episodes[number.argsort()]
 
 
 class _WorkerEnv:
@@ -83,7 +86,9 @@ def make_collector(
     ``env_fn()`` builds a fixed-horizon ``BatchedMujocoEnv`` (e.g. ``functools.partial(make_env,
     "via_point", robot="planar3", num_envs=64)``; a picklable callable for the process and Ray backends).
     Worker ``w``'s env holds the global slots ``w N .. w N + N - 1`` of ``S = workers * N`` and every env
-    runs ``k = B / S`` whole episodes per batch, starting from a reset (``reset_at_each_iter``); the
+    runs ``k = B / S`` whole episodes per batch: a batch ends with the last step of its episodes, whose done flags
+    reset every env (TorchRL's reset when done), so the next batch starts at the first step of new episodes
+    without a second reset (``reset_at_each_iter=False``: it would only repeat the reset); the
     frames reshape into episodes and are sorted by their number (the ``EpisodeBatch`` postproc). All
     workers share one key seed, so episode ``e`` starts and explores the same on every backend and for
     every split of ``B`` into workers and envs: with ``ExplorationType.RANDOM`` a batch equals
@@ -143,7 +148,7 @@ def make_collector(
     common = dict(
         frames_per_batch=frames,
         total_frames=-1 if total_batches is None else total_batches * frames,
-        reset_at_each_iter=True,
+        reset_at_each_iter=False,
         split_trajs=False,
         exploration_type=exploration_type,
         postproc=EpisodeBatch(horizon),

@@ -10,7 +10,8 @@ controller. Both are ``_SkillPolicy`` with another executor.
 from __future__ import annotations
 
 import torch
-from tensordict.nn import TensorDictModule
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModule, skip_existing
 from torch import nn
 from torchrl.envs.utils import ExplorationType, exploration_type
 
@@ -61,7 +62,9 @@ class _SkillExecution(nn.Module):
         else:
             width = executor.coupling_width(primitive)
             self.register_buffer("coupling_std", torch.as_tensor(coupling_std, dtype=like.dtype).expand(width).clone())
-        self._reference = None  # the rollout of the running episodes, a tuple of [N, T, ...] tensors
+        # the rollout of the running episodes: its tensors [N, T, d_j] side by side in one [N, T, sum d_j] buffer, so
+        # that one gather reads a step of all of them
+        self._reference = self._widths = self._rows = None
         self._theta = self._coupling = None
 
     def _like(self) -> torch.Tensor:
@@ -104,13 +107,15 @@ class _SkillExecution(nn.Module):
 
     def _store(self, ids, theta, coupling, reference, n_envs: int) -> None:
         """Write the new episodes' rows into the running buffers (allocated on the first batch)."""
-        if self._reference is None or self._reference[0].shape[0] != n_envs:
-            self._reference = [r.new_zeros(n_envs, *r.shape[1:]) for r in reference]
+        packed = torch.cat(reference, -1)
+        if self._reference is None or self._reference.shape[0] != n_envs:
+            self._reference = packed.new_zeros(n_envs, *packed.shape[1:])
+            self._widths = [r.shape[-1] for r in reference]
+            self._rows = torch.arange(n_envs, device=packed.device)
             self._theta = theta.new_zeros(n_envs, theta.shape[-1])
             if coupling is not None:
                 self._coupling = coupling.new_zeros(n_envs, *coupling.shape[1:])
-        for buffer, new in zip(self._reference, reference):
-            buffer[ids] = new.to(buffer)
+        self._reference[ids] = packed.to(self._reference)
         self._theta[ids] = theta
         if coupling is not None:
             self._coupling[ids] = coupling
@@ -123,15 +128,16 @@ class _SkillExecution(nn.Module):
                              f"time {tuple(time.shape)}")
         k = torch.round(time.reshape(-1) / self.dt).long().clamp(0, self.horizon - 1)
         new = k == 0
-        if self._reference is None or self._reference[0].shape[0] != q.shape[0]:
+        if self._reference is None or self._reference.shape[0] != q.shape[0]:
             new = torch.ones_like(new)
-        device = self._like().device  # the episode buffers live with the primitive; q with the env
         if new.any():
+            device = self._like().device  # the episode buffers live with the primitive; q with the env
             ids = new.nonzero().squeeze(-1)
             numbered = [None if x is None else x[ids].reshape(-1).to(device) for x in (episode, episode_key)]
             self._new_episodes(ids.to(device), q[ids], qd[ids], q.shape[0], *numbered)
-        rows, k = torch.arange(q.shape[0], device=device), k.to(device)
-        reference = tuple(r[rows, k].to(q) for r in self._reference)
+        rows, k = self._rows, k.to(self._rows.device)
+        step = self._reference[rows, k]  # [N, sum d_j]: one gather for the whole reference
+        reference = (step if step.dtype == q.dtype and step.device == q.device else step.to(q)).split(self._widths, -1)
         with torch.no_grad():
             action, *shown = self.executor(q, qd, reference, k.to(q.device), dict(zip(self.model_inputs, model)))
         out = [action, self._theta.to(q.device, copy=True), *shown]
@@ -169,6 +175,15 @@ class _SkillPolicy(TensorDictModule):
         # "episode"/"episode_key" are optional inputs (None when absent): the env's keys, when there, fix the draws
         super().__init__(module, in_keys=["q", "qd", "time", "episode", "episode_key", *model_inputs], out_keys=out_keys)
 
+    def forward(self, tensordict: TensorDictBase, *args, **kwargs) -> TensorDictBase:
+        """One step: ``in_keys`` read from ``tensordict`` (absent optional ones as None), ``out_keys`` written into it.
+        Read and written directly: ``TensorDictModule.forward``'s generic path (dispatch on keyword tensors, nested-key
+        unravelling, the skip-existing mode) costs more per step than the step's control law. Other call forms and
+        ``set_skip_existing(True)`` go through it."""
+        if args or kwargs or not isinstance(tensordict, TensorDictBase) or skip_existing():
+            return super().forward(tensordict, *args, **kwargs)
+        return self._write_to_tensordict(tensordict, self.module(*(tensordict.get(key, None) for key in self.in_keys)))
+
     def _write_to_tensordict(self, tensordict, tensors, tensordict_out=None, out_keys=None):
         """Set the step's output tensors under ``out_keys`` (in place, as ``TensorDictModule`` does), as they are:
         ``TensorDictModule``'s own passes each through ``TensorDict.from_any``, which looks for pandas on
@@ -194,7 +209,8 @@ class _SkillPolicy(TensorDictModule):
     def episode_reference(self) -> tuple | None:
         """The primitive's rollout of the episodes last run (a ``Trajectory``-like tuple of ``[N, T, ...]`` tensors,
         e.g. ``(pos, vel, acc)``), None before the first step."""
-        return None if self.module._reference is None else tuple(self.module._reference)
+        module = self.module
+        return None if module._reference is None else tuple(module._reference.split(module._widths, -1))
 
     def unflatten(self, theta: torch.Tensor) -> dict:
         """``theta [*batch, P]`` -> the primitive's rollout overrides, e.g. ``{"weights": [*batch, n_dofs, n_basis]}``."""

@@ -47,10 +47,13 @@ def _check_count(name: str, value) -> int:
     return value
 
 
+_NEXT, _AFTER = [1, 2, 0], [2, 0, 1]
+
+
 def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Row-wise cross product ``a x b`` of ``[N, 3]`` arrays: ``np.cross``'s arithmetic without its per-call overhead."""
-    return np.stack([a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1], a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2],
-                     a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]], axis=1)
+    """Row-wise cross product ``a x b`` of ``[N, 3]`` arrays, ``(a_y b_z - a_z b_y, ...)`` by index permutations:
+    ``np.cross``'s arithmetic without its per-call overhead."""
+    return a[:, _NEXT] * b[:, _AFTER] - a[:, _AFTER] * b[:, _NEXT]
 
 
 def _robot_name(robot) -> str:
@@ -160,6 +163,7 @@ class BatchedMujocoEnv(EnvBase):
         init_noise = _check_number("init_noise", init_noise, low=0.0)
         unstable_reward = _check_number("unstable_reward", unstable_reward, finite=False)
         super().__init__(device=torch.device("cpu") if device is None else device, batch_size=[num_envs])
+        self._cpu = self.device.type == "cpu"
         self.robot = robot
         self.num_envs, self.horizon, self.frame_skip = num_envs, horizon, frame_skip
         self.init_noise, self.unstable_reward, self.dtype = init_noise, unstable_reward, dtype
@@ -173,6 +177,7 @@ class BatchedMujocoEnv(EnvBase):
         self.batch = Batch(self.model, num_envs, nthread=nthread, persistent=True)
         self._bind()
         self.slot_offset, self.total_slots, self._first_round = 0, num_envs, 0
+        self._rows = np.arange(num_envs)
         self._round = np.zeros(num_envs, dtype=np.int64)  # each row's episode count r since seeding
         self._used = np.zeros(num_envs, dtype=bool)  # whether the row's current episode has stepped
         self._keys = torch.zeros(num_envs, dtype=torch.int64)  # of the rows' current episodes (CPU)
@@ -218,7 +223,10 @@ class BatchedMujocoEnv(EnvBase):
     @property
     def episode(self) -> torch.Tensor:
         """Global number ``e = r * total_slots + slot_offset + row`` of each row's current episode ``[N]`` (int64)."""
-        return torch.from_numpy(self._round * self.total_slots + self.slot_offset + np.arange(self.num_envs))
+        return torch.from_numpy(self._episode_numbers())
+
+    def _episode_numbers(self) -> np.ndarray:
+        return self._round * self.total_slots + (self.slot_offset + self._rows)
 
     def assign_slots(self, offset: int, total: int, first_round: int = 0) -> None:
         """Make rows ``0 .. N-1`` the global slots ``offset .. offset + N - 1`` of ``total``, numbering from round
@@ -288,7 +296,7 @@ class BatchedMujocoEnv(EnvBase):
         effort = torch.as_tensor(self.robot.effort_limits, dtype=torch.float64).cpu().numpy()
         if effort.shape != (len(qadr),) or not (effort > 0).all():
             raise ValueError(f"robot.effort_limits must be positive with shape [{len(qadr)}], got {effort}")
-        self._effort = effort
+        self._effort, self._effort_low = effort, -effort
 
     def _default_q0(self, q0) -> torch.Tensor:
         limits = torch.as_tensor(self.robot.joint_limits, dtype=torch.float64).cpu()
@@ -313,6 +321,7 @@ class BatchedMujocoEnv(EnvBase):
             entry = {(i, j): k for k, (i, j) in enumerate(zip(rows.tolist(), self.model.M_colind.tolist()))}
             pairs = np.array([[entry.get((max(a, b), min(a, b)), -1) for b in self._dof] for a in self._dof])
             self._mass_entry, self._mass_present = pairs.clip(min=0), pairs >= 0
+            self._mass_sparse = not self._mass_present.all()
 
     def _make_specs(self) -> None:
         n, d, shape = self.num_envs, self.n_dofs, self.batch_size
@@ -353,14 +362,35 @@ class BatchedMujocoEnv(EnvBase):
     # ---------------------------------------------------------------- observation
     def _dynamics(self) -> dict:
         """The robot's block of MuJoCo's ``M`` (gathered from its sparse lower triangle) and ``qfrc_bias``."""
-        block = np.where(self._mass_present, self._mass[:, self._mass_entry], 0.0)
+        block = self._mass[:, self._mass_entry]
+        if self._mass_sparse:
+            block = np.where(self._mass_present, block, 0.0)
         return {"mass_matrix": self._tensor(block), "bias_forces": self._tensor(self._bias[:, self._dof])}
 
     def _divergence_warnings(self) -> np.ndarray:
         return self.batch.warning[:, _DIVERGENCE_WARNINGS, 1].sum(axis=1)
 
     def _tensor(self, array: np.ndarray) -> torch.Tensor:
-        return torch.from_numpy(array).to(device=self.device, dtype=self.dtype)
+        """``array`` as a tensor of the env's dtype on its device (sharing ``array``'s memory where it already is one)."""
+        tensor = torch.from_numpy(array)
+        return tensor if self._cpu and tensor.dtype == self.dtype else tensor.to(device=self.device, dtype=self.dtype)
+
+    def _device_tensor(self, tensor: torch.Tensor) -> torch.Tensor:
+        """A CPU ``tensor`` on the env's device, a fresh copy either way."""
+        return tensor.clone() if self._cpu else tensor.to(self.device)
+
+    def _tensordict(self, values: dict, checked: dict) -> TensorDict:
+        """``values`` (the env's own, made right) and ``checked`` (what a task's hook returned) as one TensorDict of batch
+        size ``[N]`` on the env's device. Where every ``checked`` value already is a tensor there with leading dimension
+        ``N`` it is built as is, without TensorDict's per-entry validation (``TensorDict._new_unsafe``, as TorchRL's own
+        ``GymLikeEnv`` builds its steps); anything else (a value on another device, a nested dict) goes through the
+        validating constructor, which moves and checks it."""
+        n, device = self.num_envs, self.device
+        values.update(checked)
+        for value in checked.values():
+            if not (isinstance(value, torch.Tensor) and value.ndim and value.shape[0] == n and value.device == device):
+                return TensorDict(values, batch_size=self.batch_size, device=device)
+        return TensorDict._new_unsafe(values, batch_size=self.batch_size, device=device)
 
     def _observe(self) -> TensorDict:
         p = self._xpos[:, self._ee_body]
@@ -372,18 +402,17 @@ class BatchedMujocoEnv(EnvBase):
             "ee_pos": self._tensor(p.copy()),
             "ee_vel": self._tensor(ee_vel),
             "time": self._tensor(self._time[:, None].copy()),
-            "unstable": torch.from_numpy(self._unstable[:, None].copy()).to(self.device),
-            "episode": self.episode[:, None].to(self.device),
-            "episode_key": self._keys[:, None].to(self.device, copy=True),
+            "unstable": self._as_mask(self._unstable[:, None].copy()),
+            "episode": self._as_mask(self._episode_numbers()[:, None]),
+            "episode_key": self._device_tensor(self._keys[:, None]),
         }
         if self.dynamics_observations:
             obs.update(self._dynamics())
-        obs.update(self._task_observations())
-        return TensorDict(obs, batch_size=self.batch_size, device=self.device)
+        return self._tensordict(obs, self._task_observations())
 
     def _done_flags(self, obs: TensorDictBase) -> dict:
-        truncated = self._as_mask(self._steps >= self.horizon)[:, None]
-        terminated = self._terminated(obs)[:, None]
+        truncated = self._as_mask((self._steps >= self.horizon)[:, None])
+        terminated = self._terminated(obs).reshape(self.num_envs, 1)
         return {"done": terminated | truncated, "terminated": terminated, "truncated": truncated}
 
     # ---------------------------------------------------------------- EnvBase API
@@ -402,8 +431,7 @@ class BatchedMujocoEnv(EnvBase):
         if len(ids):
             self._reset_sims(ids)
         obs = self._observe()
-        obs.update(self._done_flags(obs))
-        return obs
+        return self._tensordict(dict(obs.items()), self._done_flags(obs))
 
     def _reset_sims(self, ids: np.ndarray) -> None:
         self._round[ids] += self._used[ids]  # a new episode number only where the last one ran
@@ -421,37 +449,51 @@ class BatchedMujocoEnv(EnvBase):
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         action = tensordict.get("action")
-        if tuple(action.shape) != (self.num_envs, self.n_dofs):
+        if action.shape != (self.num_envs, self.n_dofs):
             raise ValueError(f"action: expected joint torques of shape [num_envs, n_dofs] = [{self.num_envs}, "
                              f"{self.n_dofs}] ({self.n_dofs} joints of {_robot_name(self.robot)}), got "
                              f"{list(action.shape)}")
-        u = np.clip(action.detach().to("cpu", torch.float64).numpy(), -self._effort, self._effort)
+        u = action.detach()
+        u = np.clip((u if u.dtype == torch.float64 and u.device.type == "cpu" else u.to("cpu", torch.float64)).numpy(),
+                    self._effort_low, self._effort)
         self._qfrc[:, self._dof] = u
-        frozen = self._unstable.copy()
-        ids = np.flatnonzero(~frozen) if frozen.any() else None
-        failed = np.zeros(self.num_envs, dtype=bool)
+        # numpy state, changed in place through locals (an attribute assignment costs nn.Module's __setattr__)
+        unstable, steps, warnings_seen = self._unstable, self._steps, self._warnings_seen
+        frozen = unstable.any()  # frozen simulations are not stepped
+        failed = None
         try:
-            self.batch.step(ids, nstep=self.frame_skip, stage=_VEL)
+            self.batch.step(np.flatnonzero(~unstable) if frozen else None, nstep=self.frame_skip, stage=_VEL)
         except SimulationError as error:
-            failed[error.ids] = True
+            failed = error.ids
         warnings = self._divergence_warnings()
-        state_ok = np.isfinite(self._qpos).all(axis=1) & np.isfinite(self._qvel).all(axis=1)
-        fresh = ~frozen & (failed | (warnings > self._warnings_seen) | ~state_ok)
-        self._warnings_seen = warnings
-        if fresh.any():
+        fresh = (warnings > warnings_seen) | ~(np.isfinite(self._qpos).all(1) & np.isfinite(self._qvel).all(1))
+        if failed is not None:
+            fresh[failed] = True
+        if frozen:
+            was_frozen = unstable.copy()
+            fresh &= ~was_frozen
+        warnings_seen[:] = warnings
+        diverged = fresh.any()
+        if diverged:
             self._freeze(np.flatnonzero(fresh))
-        self._unstable |= fresh
-        self._steps += 1
+            unstable |= fresh
+        steps += 1
         self._used[:] = True
-        if self._unstable.any():  # the clock of a frozen simulation goes on
-            self._time[self._unstable] = self._steps[self._unstable] * self.dt
+        if frozen or diverged:  # the clock of a frozen simulation goes on
+            self._time[unstable] = steps[unstable] * self.dt
         obs = self._observe()
-        reward = self._reward(obs, torch.as_tensor(u, device=self.device, dtype=self.dtype))
-        if frozen.any() or fresh.any():  # a frozen simulation earns nothing, one that just diverged unstable_reward
-            reward = torch.where(self._as_mask(frozen), torch.zeros_like(reward), reward)
+        reward = self._reward(obs, self._tensor(u)).reshape(self.num_envs)
+        if frozen or diverged:  # a frozen simulation earns nothing, one that just diverged unstable_reward
+            if frozen:
+                reward = torch.where(self._as_mask(was_frozen), torch.zeros_like(reward), reward)
             reward = torch.where(self._as_mask(fresh), torch.full_like(reward, self.unstable_reward), reward)
-        obs.update({"reward": reward[:, None], **self._done_flags(obs)})
-        return obs
+        return self._tensordict(dict(obs.items()), {"reward": reward[:, None], **self._done_flags(obs)})
+
+    def _step_proc_data(self, next_tensordict_out: TensorDictBase) -> TensorDictBase:
+        """TorchRL's completion of a step's output (reward reshaped to its spec, missing done flags filled in) finds
+        nothing to do here: ``_step`` writes the reward ``[N, 1]`` and all three done flags. Skipped, unless
+        ``run_type_checks`` asks for TorchRL's checks."""
+        return super()._step_proc_data(next_tensordict_out) if self.run_type_checks else next_tensordict_out
 
     def _as_mask(self, flags: np.ndarray) -> torch.Tensor:
         return torch.from_numpy(flags).to(self.device)

@@ -91,14 +91,20 @@ def _quiet_empty_prefix_warning():
         mujoco.set_mju_user_warning(previous)
 
 
-def landing_point(pos: torch.Tensor, vel: torch.Tensor, gravity: float, radius: float) -> torch.Tensor:
+def landing_point(pos, vel, gravity: float, radius: float):
     """Where a ball in free flight at `pos`, `vel` `[*batch, 3]` meets the ground plane -> `[*batch, 2]`.
 
-    `t* = (v_z + sqrt(v_z^2 + 2 g (p_z - r))) / g`, landing `p_xy + v_xy t*` (see the module docstring).
+    `t* = (v_z + sqrt(v_z^2 + 2 g (p_z - r))) / g`, landing `p_xy + v_xy t*` (see the module docstring). Tensors give
+    a tensor, NumPy arrays (the env's per-step path) an array with the same bits: the square root is torch's for both
+    (its vectorised float64 kernel rounds differently from NumPy's in the last bit).
     """
     vz = vel[..., 2]
-    t_land = (vz + (vz.square() + 2 * gravity * (pos[..., 2] - radius)).clamp_min(0).sqrt()) / gravity
-    return pos[..., :2] + vel[..., :2] * t_land[..., None]
+    discriminant = (vz * vz + 2 * gravity * (pos[..., 2] - radius)).clip(min=0)
+    if isinstance(discriminant, torch.Tensor):
+        root = discriminant.sqrt()
+    else:
+        root = torch.from_numpy(discriminant).sqrt().numpy()
+    return pos[..., :2] + vel[..., :2] * ((vz + root) / gravity)[..., None]
 
 
 def load_swing_demo(path: str | Path = _SWING) -> dict[str, torch.Tensor]:
@@ -157,7 +163,7 @@ class TBallTask(BatchedMujocoEnv):
                                                             ("mocap_pos", "geom_xpos", "geom_xmat"))
         self._ball_start = np.repeat(self._ball_home[None], self.num_envs, axis=0)
         self._closest_gap = np.full(self.num_envs, np.inf)
-        self._effort_tensor = self._tensor(self._effort)
+        self._cos_sector = math.cos(math.radians(self.sector_deg))
 
     # ---------------------------------------------------------------- reset distribution
     def _reset_scene(self, ids: np.ndarray) -> None:
@@ -188,10 +194,10 @@ class TBallTask(BatchedMujocoEnv):
     def _bat_gap(self, ball_pos: np.ndarray) -> np.ndarray:
         """Clearance `[N]` between the bat's capsule surface and the ball's surface (negative: overlapping)."""
         centre = self._geom_xpos[:, self._bat_geom]
-        axis = self._geom_xmat[:, self._bat_geom].reshape(-1, 3, 3)[:, :, 2]
+        axis = self._geom_xmat[:, self._bat_geom, 2::3]  # the capsule's axis: the third column of its rotation
         along = np.clip(((ball_pos - centre) * axis).sum(-1), -self._bat_half, self._bat_half)
-        nearest = centre + along[:, None] * axis
-        return np.linalg.norm(ball_pos - nearest, axis=-1) - self._bat_radius - self.ball_radius
+        offset = ball_pos - (centre + along[:, None] * axis)
+        return np.sqrt((offset * offset).sum(-1)) - self._bat_radius - self.ball_radius
 
     def _task_observation_spec(self) -> dict:
         n, f = self.num_envs, dict(dtype=self.dtype, device=self.device)
@@ -201,19 +207,21 @@ class TBallTask(BatchedMujocoEnv):
 
     def _task_observations(self) -> dict:
         pos, vel = self._ball_state()
-        pos_t, vel_t = torch.from_numpy(pos), torch.from_numpy(vel)
-        landing = landing_point(pos_t, vel_t, self.gravity, self.ball_radius)
-        flight = landing - torch.from_numpy(self._ball_start[:, :2])
-        distance, length = flight @ self.target_direction, flight.norm(dim=-1)
-        cos_angle = distance / length.clamp_min(1e-12)
-        left_tee = torch.from_numpy(np.linalg.norm(pos - self._ball_start, axis=-1) > self.ball_radius)
-        success = left_tee & (cos_angle >= math.cos(math.radians(self.sector_deg))) & (length >= self.success_distance)
-        return {"ball_pos": self._tensor(pos), "ball_vel": self._tensor(vel), "landing": landing.to(self.device, self.dtype),
-                "distance": distance[:, None].to(self.device, self.dtype), "success": success[:, None].to(self.device)}
+        landing = landing_point(pos, vel, self.gravity, self.ball_radius)
+        flight = torch.from_numpy(landing - self._ball_start[:, :2])  # d^T (l - s) and |l - s| by torch: the same bits
+        distance, length = (flight @ self.target_direction).numpy(), torch.linalg.vector_norm(flight, dim=-1).numpy()
+        offset = pos - self._ball_start
+        left_tee = np.sqrt((offset * offset).sum(-1)) > self.ball_radius
+        success = left_tee & (distance / np.maximum(length, 1e-12) >= self._cos_sector) & (length >= self.success_distance)
+        return {"ball_pos": self._tensor(pos), "ball_vel": self._tensor(vel), "landing": self._tensor(landing),
+                "distance": self._tensor(distance[:, None]), "success": self._as_mask(success[:, None])}
 
     def _reward(self, obs: TensorDictBase, action: torch.Tensor) -> torch.Tensor:
-        self._closest_gap = np.minimum(self._closest_gap, self._bat_gap(self._ball_state()[0]))
-        reward = -self.c_u * (action / self._effort_tensor).square().sum(-1) * self.dt
-        final = self._as_mask(self._steps == self.horizon)
+        np.minimum(self._closest_gap, self._bat_gap(self._qpos[:, self._ball_q:self._ball_q + 3]), out=self._closest_gap)
+        effort = np.square(action.numpy(force=True) / self._effort)  # the sum by torch, as the whole term was before
+        reward = self._tensor(-self.c_u * torch.from_numpy(effort).sum(-1).numpy() * self.dt)
+        final = self._steps == self.horizon
+        if not final.any():
+            return reward
         miss = self._tensor(np.maximum(self._closest_gap, 0.0))
-        return reward + final * (obs["distance"][:, 0] - self.c_miss * miss)
+        return reward + self._as_mask(final) * (obs["distance"][:, 0] - self.c_miss * miss)
