@@ -19,7 +19,8 @@
    `--workers` gives the same episodes as the default local collection).
    `--method` picks the learner: `power` (default; Kober & Peters' protocol: one rollout per update,
    importance sampling over the 10 best rollouts so far; `--evaluations m` re-runs each vector of that pool from
-   fresh starts until it has m runs, its return their mean), `enac`, `reps`, `cmaes`, `rwr` (10 rollouts per
+   fresh starts until it has m runs, its return their mean; `--variance-pool` the best rollouts its exploration
+   variance is refitted to, default 100 as published), `enac`, `reps`, `cmaes`, `rwr` (10 rollouts per
    update by default); `--step` sets the method's step setting (docs/experiments/ball_in_cup.md: the
    defaults were chosen on seeds 100-101).
 
@@ -75,7 +76,7 @@ def make_learner(method: str, search: GaussianSearch, args):
     if method == "cmaes":
         kwargs.update(popsize=args.batch, seed=args.seed + 1)
     if method == "power":
-        kwargs.update(evaluations=args.evaluations)
+        kwargs.update(evaluations=args.evaluations, n_best_variance=args.variance_pool)
     return cls(search, **kwargs)
 
 
@@ -104,6 +105,11 @@ def build_parser():
     parser.add_argument("--evaluations", type=positive_int, default=1,
                         help="power: runs (each from a fresh start) of every vector of the mean's pool before its "
                              "return, their mean, is final (PoWER's evaluations; default 1, the published PoWER)")
+    parser.add_argument("--variance-pool", type=positive_int, default=100,
+                        help="power: the best rollouts the exploration variance is refitted to (PoWER's n_best_variance; "
+                             "default 100, Kober & Peters' choice 'to avoid rapid convergence to 0'; 10, the mean's "
+                             "pool, lets the exploration shrink as the best rollouts cluster, floored at 0.32 of its "
+                             "initial std)")
     add_collector_arguments(parser)
     parser.add_check(_check_args)
     return parser
@@ -117,6 +123,8 @@ def _check_args(parser, args) -> None:
         args.step = METHODS[args.method][4]
     if args.evaluations > 1 and args.method != "power":
         parser.error(f"argument --evaluations: only power re-runs its pool, not {args.method}")
+    if args.variance_pool != 100 and args.method != "power":
+        parser.error(f"argument --variance-pool: only power keeps a pool, not {args.method}")
     if args.method == "cmaes" and args.batch < 2:
         parser.error("argument --batch: cmaes needs a population of at least 2")
     per_update = args.batch * args.starts
@@ -160,7 +168,7 @@ def _main(args) -> dict:
     eval_every = -(-args.eval_every // per_update)
     config = {"method": args.method, "batch": args.batch, "starts": args.starts, "step": args.step,
               "n_basis": args.n_basis, "sigma_q": args.sigma_q, "evaluations": args.evaluations,
-              "eval_episodes": args.eval_episodes,
+              "variance_pool": args.variance_pool, "eval_episodes": args.eval_episodes,
               "eval_every": eval_every}
     run = Run(args, "ball_in_cup", stateful={"search": search, "controller": controller, **learner_state(learner)},
               generators={"exploration": generator}, config=config, episodes_per_iteration=per_update)
@@ -202,7 +210,7 @@ def _main(args) -> dict:
         "first_catch_episode": first_catch, "episodes_to_90": _episodes_to(run.history, 0.9),
         "episodes": iterations * per_update, "eval_episodes": args.eval_episodes, "method": args.method,
         "batch": args.batch, "starts": args.starts, "step": args.step, "sigma_q": args.sigma_q,
-        "evaluations": args.evaluations, "n_basis": args.n_basis})
+        "evaluations": args.evaluations, "variance_pool": args.variance_pool, "n_basis": args.n_basis})
     if not args.json:
         print(f"ball-in-a-cup success rate of the deterministic policy over {args.eval_episodes} starts: imitation "
               f"{before['success_rate']:.0%} -> after {result['episodes']} {args.method} rollouts "
