@@ -6,7 +6,8 @@
      robot's forward kinematics, executed by operational-space control (pose task, Khatib metric `N = M^-1`,
      null-space posture tracking the joint demonstration): `--controller analytic` (the point-wise optimal law)
      or `--controller learned` (a `LearnedOSC`, trained by immediate-reward RWR on states around the imitated
-     swing before learning starts and refitted on the states every batch visits).
+     swing before learning starts and refitted on the states every batch visits, each fit on the samples of the
+     last `--osc-memory` fits).
    Both executors use the simulator's model of the arm WITH the bat (`M`, `h` of the scene as the env's
    observations `mass_matrix`, `bias_forces`; the learned controller samples the scene's own dynamics);
    `--dynamics robot` gives the analytical ones the `Robot`'s torch model of the bare arm instead (for comparison).
@@ -76,7 +77,7 @@ JOINT_DEFAULTS = {"sigma_q": 0.08}
 # worst-seed success (docs/experiments/tball.md, "the selection on seeds 100-103")
 TASK_DEFAULTS = {"sigma_x": 0.005, "sigma_r": 0.01, "singular_threshold": 0.1}
 LEARNED_DEFAULTS = {"osc_states": 2048, "osc_actions": 8, "osc_models": 20, "osc_pretrain": 10, "osc_overlap": 3.0,
-                    "osc_tolerance": 0.05, "osc_memory": 1}
+                    "osc_tolerance": 0.05, "osc_memory": 3}
 
 
 def _kl_bound(args) -> float | None:
@@ -141,7 +142,7 @@ def build_parser():
                              "reference by more than this, in metres (default 0.05)")
     parser.add_argument("--osc-memory", type=positive_int, default=None,
                         help="learned OSC: each RWR fit regresses on the samples of the last N fits' states, its own "
-                             "included (default 1)")
+                             "included (default 3: chosen on seeds 100-103 over 1 and 2, docs/experiments/tball.md)")
     for setting, text, kind in (("kl_bound", "KL bound of the gradient steps, or adaptive (the learner's adapted "
                                               "bound)", _kl_bound_type),
                                 ("ess_fraction", "effective sample size over --batch that sets the EM temperature",
