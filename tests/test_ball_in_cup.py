@@ -203,52 +203,13 @@ def test_train_resumed_power_run_equals_the_uninterrupted_one(tmp_path):
         assert resumed[key] == full[key]
 
 
-def test_power_evaluations_reruns_the_pool_and_keeps_the_mean_of_its_returns():
-    """PoWER(evaluations=2), the option train/ball_in_cup.py's noisy returns need: each vector of the mean's pool
-    is asked for again until it has 2 runs, its kept return is the mean of the two, and the mean update is
-    Kober & Peters' on those returns (transform None: u = R; W = sigma^-2, one std for all)."""
-    from mpskills.learning import PoWER
+def test_train_variance_pool_reaches_power_and_only_power(capsys):
+    from train.ball_in_cup import build_parser, make_learner
     from mpskills.policies import GaussianSearch
 
-    search = GaussianSearch(torch.zeros(3, dtype=torch.float64), 0.5)
-    learner = PoWER(search, transform=None, evaluations=2, adapt_variance=False)
-    generator = torch.Generator().manual_seed(0)
-    mu0 = search.mean.detach().clone()
-    first = learner.ask(1, generator=generator)  # the unperturbed mean
-    learner.tell(first, torch.tensor([1.0], dtype=torch.float64))
-    again = learner.ask(1, generator=generator)
-    torch.testing.assert_close(again, first, rtol=0, atol=0)  # run again from a fresh start
-    learner.tell(again, torch.tensor([3.0], dtype=torch.float64))
-    assert learner.kept_return.tolist() == [2.0] and learner.kept_runs.tolist() == [2.0]
-    sample = learner.ask(1, generator=generator)  # the mean has its 2 runs: a new sample
-    assert not torch.equal(sample, first)
-    learner.tell(sample, torch.tensor([5.0], dtype=torch.float64))  # now best, 1 run
-    torch.testing.assert_close(learner.ask(1, generator=generator), sample, rtol=0, atol=0)
-    learner.tell(sample, torch.tensor([1.0], dtype=torch.float64))  # mean of 5 and 1: 3
-    assert learner.kept_return.tolist() == [3.0, 2.0] and learner.kept_runs.tolist() == [2.0, 2.0]
-    # Kober & Peters' mean update, mu' = mu + sum u (theta - mu) / sum u: after the sample's first run on the pool
-    # {(sample, 5), (first, 2)}, after its second on {(sample, 3), (first, 2)}
-    mu = mu0 + (5.0 * (sample[0] - mu0) + 2.0 * (first[0] - mu0)) / 7.0
-    expected = mu + (3.0 * (sample[0] - mu) + 2.0 * (first[0] - mu)) / 5.0
-    torch.testing.assert_close(search.mean.detach(), expected, rtol=1e-12, atol=1e-12)
-    with pytest.raises(ValueError, match="evaluations"):
-        PoWER(search, evaluations=0)
-
-
-def test_power_with_one_evaluation_is_the_published_power():
-    """evaluations=1 (the default) never re-runs: the asked vectors and the mean equal those of PoWER's default."""
-    from mpskills.learning import PoWER
-    from mpskills.policies import GaussianSearch
-
-    means = []
-    for kwargs in ({}, {"evaluations": 1}):
-        search = GaussianSearch(torch.zeros(4, dtype=torch.float64), 0.3)
-        learner, generator = PoWER(search, **kwargs), torch.Generator().manual_seed(1)
-        thetas = []
-        for _ in range(30):
-            theta = learner.ask(1, generator=generator)
-            thetas.append(theta)
-            learner.tell(theta, -(theta - 0.4).square().sum(-1))
-        assert len({tuple(t[0].tolist()) for t in thetas}) == 30  # no vector asked twice
-        means.append(search.mean.detach().clone())
-    torch.testing.assert_close(means[0], means[1], rtol=0, atol=0)
+    search = GaussianSearch(torch.zeros(3), 0.1)
+    for argv, pool in (([], 100), (["--variance-pool", "10"], 10)):
+        assert make_learner("power", search, build_parser().parse_args(argv)).n_best_variance == pool
+    with pytest.raises(SystemExit):
+        build_parser().parse_args(["--method", "reps", "--variance-pool", "10"])
+    assert "only power keeps a pool" in capsys.readouterr().err

@@ -65,6 +65,24 @@ def test_power_one_episode_per_update_is_clean_and_learns():
     assert float(search.stddev.min()) >= math.sqrt(0.1) - 1e-12
 
 
+def test_power_variance_pool_of_the_mean_pool_shrinks_the_exploration_to_its_floor():
+    """n_best_variance = n_best (train/ball_in_cup.py --variance-pool 10): the variance is refitted to the spread
+    of the 10 best episodes about the mean, which clusters as they improve, so the std falls to its floor
+    sqrt(0.1) sigma_0 (variance_bounds); Kober & Peters' pool of 100 keeps it near its start. One episode per
+    update on exp(-|theta - 0.5|^2) from 0, sigma_0 = 0.3: after 60 updates the pool of 10 is at the floor in
+    every parameter, the pool of 100 above 0.6 sigma_0 on average (measured 0.82 at 50 updates)."""
+    scales = {}
+    for pool in (10, 100):
+        search = GaussianSearch(torch.zeros(5, dtype=D64), 0.3)
+        learner, gen = PoWER(search, n_best_variance=pool), torch.Generator().manual_seed(0)
+        for _ in range(60):
+            theta = learner.ask(1, generator=gen)
+            learner.tell(theta, torch.exp(-(theta - 0.5).square().sum(-1)))
+        scales[pool] = search.stddev.detach() / 0.3
+    torch.testing.assert_close(scales[10], torch.full((5,), math.sqrt(0.1), dtype=D64), rtol=1e-6, atol=0)
+    assert scales[100].mean() > 0.6
+
+
 def test_power_state_dict_round_trip():
     search = GaussianSearch(torch.zeros(2, dtype=D64), 1.0)
     learner = PoWER(search)
@@ -128,3 +146,48 @@ def test_power_with_a_pool_of_one_updates_onto_its_best_episode():
     stats = learner.tell(thetas, torch.tensor([0.5, 0.1], dtype=torch.float64))
     assert stats["refused"] == 0.0
     torch.testing.assert_close(search.mean.detach(), thetas[0])  # the pool's only episode has all the weight
+
+
+def test_power_evaluations_reruns_the_pool_and_keeps_the_mean_of_its_returns():
+    """PoWER(evaluations=2), the option train/ball_in_cup.py's noisy returns need: each vector of the mean's pool
+    is asked for again until it has 2 runs, its kept return is the mean of the two, and the mean update is
+    Kober & Peters' on those returns (transform None: u = R; W = sigma^-2, one std for all)."""
+    search = GaussianSearch(torch.zeros(3, dtype=D64), 0.5)
+    learner = PoWER(search, transform=None, evaluations=2, adapt_variance=False)
+    generator = torch.Generator().manual_seed(0)
+    mu0 = search.mean.detach().clone()
+    first = learner.ask(1, generator=generator)  # the unperturbed mean
+    learner.tell(first, torch.tensor([1.0], dtype=D64))
+    again = learner.ask(1, generator=generator)
+    torch.testing.assert_close(again, first, rtol=0, atol=0)  # run again from a fresh start
+    learner.tell(again, torch.tensor([3.0], dtype=D64))
+    assert learner.kept_return.tolist() == [2.0] and learner.kept_runs.tolist() == [2.0]
+    sample = learner.ask(1, generator=generator)  # the mean has its 2 runs: a new sample
+    assert not torch.equal(sample, first)
+    learner.tell(sample, torch.tensor([5.0], dtype=D64))  # now best, 1 run
+    torch.testing.assert_close(learner.ask(1, generator=generator), sample, rtol=0, atol=0)
+    learner.tell(sample, torch.tensor([1.0], dtype=D64))  # mean of 5 and 1: 3
+    assert learner.kept_return.tolist() == [3.0, 2.0] and learner.kept_runs.tolist() == [2.0, 2.0]
+    # Kober & Peters' mean update, mu' = mu + sum u (theta - mu) / sum u: after the sample's first run on the pool
+    # {(sample, 5), (first, 2)}, after its second on {(sample, 3), (first, 2)}
+    mu = mu0 + (5.0 * (sample[0] - mu0) + 2.0 * (first[0] - mu0)) / 7.0
+    expected = mu + (3.0 * (sample[0] - mu) + 2.0 * (first[0] - mu)) / 5.0
+    torch.testing.assert_close(search.mean.detach(), expected, rtol=1e-12, atol=1e-12)
+    with pytest.raises(ValueError, match="evaluations"):
+        PoWER(search, evaluations=0)
+
+
+def test_power_with_one_evaluation_is_the_published_power():
+    """evaluations=1 (the default) never re-runs: the asked vectors and the mean equal those of PoWER's default."""
+    means = []
+    for kwargs in ({}, {"evaluations": 1}):
+        search = GaussianSearch(torch.zeros(4, dtype=D64), 0.3)
+        learner, generator = PoWER(search, **kwargs), torch.Generator().manual_seed(1)
+        thetas = []
+        for _ in range(30):
+            theta = learner.ask(1, generator=generator)
+            thetas.append(theta)
+            learner.tell(theta, -(theta - 0.4).square().sum(-1))
+        assert len({tuple(t[0].tolist()) for t in thetas}) == 30  # no vector asked twice
+        means.append(search.mean.detach().clone())
+    torch.testing.assert_close(means[0], means[1], rtol=0, atol=0)
