@@ -91,5 +91,10 @@ def test_sim_tball_times_the_training_scripts_skill():
     seconds = sim.bench_tball(episodes=2, horizon=5, iterations=2, variants={"local": ("local", 1, None)})
     assert set(seconds) == {"tball_startup_s_local", "tball_iteration_s_local"}
     assert all(0 < s < 60 for s in seconds.values())
+    assert all(nthread == 1 for backend, _, nthread in sim.TBALL_VARIANTS.values() if backend == "multiprocess")
+    with pytest.raises(ValueError, match="2 workers, which must divide episodes = 3"):
+        sim.bench_tball(episodes=3, horizon=5, iterations=1, variants={"two": ("multiprocess", 2, 1)})
+    with pytest.raises(SystemExit):
+        sim.main(["--only-tball", "--tball-iterations", "0"])
     physics = sim.tball_physics(episodes=2, horizon=5, repeats=1)
     assert set(physics) == {"tball_physics_s", "tball_physics_s_half"} and all(0 < s < 60 for s in physics.values())

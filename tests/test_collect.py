@@ -229,3 +229,20 @@ def test_collector_errors():
         make_collector(env_fn, policy, 4, first_batch=-1)
     with pytest.raises(ValueError, match="num_workers must be a positive int"):
         make_collector(env_fn, policy, 4, backend="ray", num_workers=0)
+
+
+def test_episode_batch_orders_episodes_by_number():
+    """Frames [envs, k T] -> episodes [B, T] sorted by number: already sorted frames come back as they are, in
+    the same order as the sorting path."""
+    from tensordict import TensorDict
+
+    from mpskills.collect import EpisodeBatch
+
+    def frames(numbers):  # 2 envs, 2 episodes each of T = 3 steps
+        episode = torch.tensor(numbers).reshape(2, 2, 1, 1).expand(2, 2, 3, 1).reshape(2, 6, 1)
+        return TensorDict({"episode": episode, "x": episode.double() * 10}, batch_size=[2, 6])
+
+    ordered, shuffled = EpisodeBatch(3)(frames([0, 1, 2, 3])), EpisodeBatch(3)(frames([0, 2, 1, 3]))
+    for batch in (ordered, shuffled):
+        assert batch["episode"][:, 0, 0].tolist() == [0, 1, 2, 3] and batch.batch_size == (4, 3)
+        assert (batch["x"][:, :, 0] == 10 * batch["episode"][:, :, 0]).all()

@@ -173,3 +173,30 @@ def test_policy_errors(planar3):
     parts = both.unflatten(both.mean_theta())
     torch.testing.assert_close(parts["weights"], dmp.weights.detach())
     torch.testing.assert_close(parts["goal"], dmp.goal.detach())
+
+
+def test_direct_step_matches_tensordict_modules_path(planar3):
+    """The policy's direct read/write of its keys gives what TensorDictModule's generic forward gives, step for step;
+    its packed episode reference is the DMP's rollout of each episode."""
+    import copy
+
+    from tensordict.nn import TensorDictModule
+
+    env = ViaPointTask(planar3, num_envs=4, horizon=6, init_noise=0.05, seed=0, dynamics_observations=True)
+    dmp = _dmp(env, n_basis=4)
+    policy = DMPPolicy(dmp, PDGravityController(planar3, 50.0, 5.0), env.dt, env.horizon, dynamics="sim",
+                       search=GaussianSearch(torch.zeros(12), 0.5))
+    twin = copy.deepcopy(policy)
+    td = env.reset()
+    for _ in range(env.horizon):
+        ours, theirs = policy(td.clone()), TensorDictModule.forward(twin, td.clone())
+        assert set(ours.keys()) == set(theirs.keys())
+        for key in policy.out_keys:
+            assert torch.equal(ours[key], theirs[key]), key
+        td = env.step_and_maybe_reset(ours)[1]
+    pos, vel, acc = policy.episode_reference
+    theta = ours["theta"]
+    expected = dmp.rollout(env.horizon, env.dt, weights=policy.unflatten(theta)["weights"], y0=pos[:, 0],
+                           yd0=vel[:, 0])
+    for got, want in zip((pos, vel, acc), expected):
+        torch.testing.assert_close(got, want, rtol=1e-12, atol=1e-12)  # y0 read back from the rollout itself

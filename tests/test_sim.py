@@ -264,3 +264,77 @@ def test_episode_numbering(robots):
         placed.assign_slots(3, 4)
     with pytest.raises(ValueError, match="first_round must be an int >= 0"):
         placed.assign_slots(0, 4, first_round=-1)
+
+
+def test_step_mdp_is_torchrls(robots):
+    """The env's one-pass step_mdp gives TorchRL's next root: the same keys, the very tensors (no copies), nested root
+    entries shallow-copied; a tensordict with named dimensions goes through TorchRL's own."""
+    from tensordict import TensorDict
+    from torchrl.envs.utils import _StepMDP
+
+    env = make_env("tball", robot=robots["arm7"], num_envs=3, horizon=4, dynamics_observations=True, seed=0)
+    reference = _StepMDP(env, exclude_action=False)
+    td = env.reset().set("action", torch.zeros(3, 7, dtype=torch.float64))
+    td.set(("collector", "traj_ids"), torch.arange(3))
+    out = env.step(td)
+    ours, theirs = env._step_mdp(out), reference(out)
+    assert type(env._step_mdp).__name__ == "_FlatStepMDP"
+    assert set(ours.keys(True, True)) == set(theirs.keys(True, True)) and "reward" not in ours.keys()
+    for key in theirs.keys(True, True):
+        assert ours.get(key) is theirs.get(key), key
+    assert ours["collector"] is not out["collector"]  # a shallow copy, as TorchRL's
+    named = TensorDict(out.to_dict(), batch_size=[3], names=["env"])
+    assert env._step_mdp(named).names == reference(named).names == ["env"]
+
+
+class _Ragged(BatchedMujocoEnv):
+    """Task hooks that return values the env's own TensorDict path does not trust: a nested dict, a bad batch size."""
+
+    def _reward(self, obs, action):
+        return torch.zeros(self.num_envs, dtype=self.dtype)
+
+    def _task_observations(self):
+        n = self.num_envs + self.bad
+        return {"extra": {"flag": torch.ones(n, 1, dtype=torch.bool)}}
+
+
+def test_task_observations_that_are_not_ready_are_validated(robots):
+    env = _Ragged(robots["planar3"], num_envs=2, horizon=2)
+    env.bad = 0
+    out = env.rollout(2, _zeros(env), break_when_any_done=False)  # a nested dict: built by the validating constructor
+    assert out["next", "extra", "flag"].all() and out["next", "extra", "flag"].shape == (2, 2, 1)
+    env.bad = 1
+    with pytest.raises(RuntimeError, match="batch"):  # a wrong batch size: TensorDict's own error, as before
+        env.reset()
+
+
+def test_tball_numpy_observations_are_the_torch_formulas(robots):
+    """The T-ball observations and reward computed in numpy on MuJoCo's arrays have the bits of the torch formulas on
+    the observed state; the bat-ball clearance is MuJoCo's own geom distance (mj_geomDistance)."""
+    from mpskills.sim import landing_point
+
+    env = make_env("tball", robot=robots["arm7"], num_envs=4, horizon=6, seed=0)
+    rng = np.random.default_rng(0)
+    pos, vel = rng.normal(size=(50, 3)), rng.normal(size=(50, 3)) * 4
+    as_torch = landing_point(torch.from_numpy(pos), torch.from_numpy(vel), env.gravity, env.ball_radius)
+    assert np.array_equal(landing_point(pos, vel, env.gravity, env.ball_radius), as_torch.numpy())
+    td = env.reset()
+    torques = torch.tensor([0.0, 30.0, 0.0, 20.0, 0.0, 5.0, 0.0], dtype=torch.float64).expand(4, 7)
+    for _ in range(env.horizon):
+        td = env.step(td.set("action", torques))
+        obs = td["next"]
+        landing = landing_point(obs["ball_pos"], obs["ball_vel"], env.gravity, env.ball_radius)
+        flight = landing - torch.from_numpy(env._ball_start[:, :2])
+        assert torch.equal(obs["landing"], landing)
+        assert torch.equal(obs["distance"][:, 0], flight @ env.target_direction)
+        effort = -env.c_u * (torques / torch.from_numpy(env._effort)).square().sum(-1) * env.dt
+        if env.step_count[0] < env.horizon:
+            assert torch.equal(obs["reward"][:, 0], effort)
+        td = env._step_mdp(td)
+    gap = env._bat_gap(env._qpos[:, env._ball_q:env._ball_q + 3])
+    data = mujoco.MjData(env.model)
+    for i in range(env.num_envs):
+        data.qpos[:], data.qvel[:] = env._qpos[i], env._qvel[i]
+        mujoco.mj_forward(env.model, data)
+        assert gap[i] == pytest.approx(mujoco.mj_geomDistance(env.model, data, env._bat_geom, env._ball_geom, 10.0, None),
+                                       abs=1e-9)

@@ -10,7 +10,7 @@ controller. Both are ``_SkillPolicy`` with another executor.
 from __future__ import annotations
 
 import torch
-from tensordict import TensorDictBase
+from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModule, skip_existing
 from torch import nn
 from torchrl.envs.utils import ExplorationType, exploration_type
@@ -178,11 +178,15 @@ class _SkillPolicy(TensorDictModule):
     def forward(self, tensordict: TensorDictBase, *args, **kwargs) -> TensorDictBase:
         """One step: ``in_keys`` read from ``tensordict`` (absent optional ones as None), ``out_keys`` written into it.
         Read and written directly: ``TensorDictModule.forward``'s generic path (dispatch on keyword tensors, nested-key
-        unravelling, the skip-existing mode) costs more per step than the step's control law. Other call forms and
-        ``set_skip_existing(True)`` go through it."""
-        if args or kwargs or not isinstance(tensordict, TensorDictBase) or skip_existing():
+        unravelling, the skip-existing mode, a validation of every output) costs more per step than the step's control
+        law. Other call forms, other tensordict types and ``set_skip_existing(True)`` go through it."""
+        if args or kwargs or type(tensordict) is not TensorDict or skip_existing():
             return super().forward(tensordict, *args, **kwargs)
-        return self._write_to_tensordict(tensordict, self.module(*(tensordict.get(key, None) for key in self.in_keys)))
+        outputs = self.module(*(tensordict.get(key, None) for key in self.in_keys))
+        for key, value in zip(self.out_keys_source, outputs, strict=True):
+            # the step's own tensors, of batch N on the inputs' device: set without TensorDict's validation
+            tensordict._set_str(key, value, inplace=False, validated=True)
+        return tensordict
 
     def _write_to_tensordict(self, tensordict, tensors, tensordict_out=None, out_keys=None):
         """Set the step's output tensors under ``out_keys`` (in place, as ``TensorDictModule`` does), as they are:

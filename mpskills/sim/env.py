@@ -9,7 +9,7 @@ import mujoco
 import numpy as np
 import torch
 from mujoco.batch import Batch, SimulationError
-from tensordict import TensorDict, TensorDictBase
+from tensordict import TensorDict, TensorDictBase, is_tensor_collection
 from torchrl.data import Binary, Bounded, Composite, Unbounded
 from torchrl.envs import EnvBase
 
@@ -54,6 +54,24 @@ def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Row-wise cross product ``a x b`` of ``[N, 3]`` arrays, ``(a_y b_z - a_z b_y, ...)`` by index permutations:
     ``np.cross``'s arithmetic without its per-call overhead."""
     return a[:, _NEXT] * b[:, _AFTER] - a[:, _AFTER] * b[:, _NEXT]
+
+
+class _FlatStepMDP:
+    """``step_mdp`` of an env whose observation and done keys are flat (see ``BatchedMujocoEnv._step_mdp``): the root's
+    entries less ``dropped`` (nested ones shallow-copied), then ``"next"``'s ``carried`` ones, in one TensorDict;
+    TorchRL's ``fallback`` for a tensordict of another type or with named dimensions."""
+
+    def __init__(self, carried: list, dropped: frozenset, fallback):
+        self.carried, self.dropped, self.fallback = carried, dropped, fallback
+
+    def __call__(self, tensordict: TensorDictBase) -> TensorDictBase:
+        if type(tensordict) is not TensorDict or tensordict._has_names():
+            return self.fallback(tensordict)
+        next_td = tensordict.get("next")
+        values = {key: value if isinstance(value, torch.Tensor) or not is_tensor_collection(value) else value.copy()
+                  for key, value in tensordict.items() if key not in self.dropped}
+        values.update((key, next_td.get(key)) for key in self.carried)
+        return TensorDict._new_unsafe(values, batch_size=tensordict.batch_size, device=tensordict.device)
 
 
 def _robot_name(robot) -> str:
@@ -494,6 +512,22 @@ class BatchedMujocoEnv(EnvBase):
         nothing to do here: ``_step`` writes the reward ``[N, 1]`` and all three done flags. Skipped, unless
         ``run_type_checks`` asks for TorchRL's checks."""
         return super()._step_proc_data(next_tensordict_out) if self.run_type_checks else next_tensordict_out
+
+    @property
+    def _step_mdp(self):
+        """TorchRL's move to the next step's root (``step_mdp``: the root's entries less ``"next"``, the reward, the done
+        flags and ``"_reset"``, nested ones shallow-copied, then ``"next"``'s observations and done flags), in one pass
+        over this env's flat keys: TorchRL's own walks a key tree per entry, which costs more than the step's
+        observations. An env with nested observation, done or state keys keeps TorchRL's."""
+        step_mdp = self._cache.get("flat_step_mdp")
+        if step_mdp is None:
+            carried = [*self._observation_keys_step_mdp, *self._done_keys_step_mdp]
+            step_mdp = super()._step_mdp
+            if all(isinstance(key, str) for key in carried) and not self._state_keys_step_mdp:
+                dropped = frozenset(["next", "_reset", *self._reward_keys_step_mdp, *self._done_keys_step_mdp])
+                step_mdp = _FlatStepMDP(carried, dropped, step_mdp)
+            self._cache["flat_step_mdp"] = step_mdp
+        return step_mdp
 
     def _as_mask(self, flags: np.ndarray) -> torch.Tensor:
         return torch.from_numpy(flags).to(self.device)
