@@ -429,8 +429,10 @@ def tball_learned_osc() -> str:
 def _ball_in_cup_rows(runs: list[dict]) -> list[list]:
     def protocol(run):
         starts, evaluations = run.get("starts", 1), run.get("evaluations", 1)
+        pool = run.get("variance_pool", 100)  # PoWER's n_best_variance; 100 as published
         return (f"{run['method']} ({run['batch']} per update{f' x {starts} starts' if starts > 1 else ''}"
-                f"{f', pool re-run to {evaluations} runs' if evaluations > 1 else ''})")
+                f"{f', pool re-run to {evaluations} runs' if evaluations > 1 else ''}"
+                f"{f', variance of the {pool} best' if pool != 100 else ''})")
 
     return [[protocol(run), run["seed"], run["sigma_q"], "default" if run.get("step") is None else run["step"],
              f"{100 * run['imitation_success_rate']:.0f} %", f"{100 * run['success_rate']:.0f} %",
@@ -459,17 +461,19 @@ def ball_in_cup_selection_table() -> str:
     return table(_BALL_IN_CUP_HEADER, _ball_in_cup_rows(runs)) + "\n" + provenance("ball_in_cup_selection")
 
 
-_BALL_IN_CUP_POWER_SELECTION = ("ball_in_cup_sel_power_ev1", "ball_in_cup_sel_power_ev2")
+_BALL_IN_CUP_POWER_SELECTION = ("ball_in_cup_sel_power_ev1", "ball_in_cup_sel_power_ev2",
+                                "ball_in_cup_sel_power_vp10_ev1", "ball_in_cup_sel_power_vp10_ev2")
 
 
 @register("ball_in_cup_selection_power")
 def ball_in_cup_selection_power_table() -> str:
-    """The runs on seeds 100-103 that chose PoWER's evaluations (re-runs of its pool), and their mean final success."""
+    """The runs on seeds 100-103 that chose PoWER's evaluations (re-runs of its pool) and variance pool, and their mean
+    final success."""
     rows, means = [], []
     for name in _BALL_IN_CUP_POWER_SELECTION:
         runs = read_result(name)["results"]["runs"]
         rows += _ball_in_cup_rows(runs)
-        means.append(f"evaluations {runs[0].get('evaluations', 1)}: "
+        means.append(f"variance pool {runs[0].get('variance_pool', 100)}, evaluations {runs[0].get('evaluations', 1)}: "
                      f"{100 * sum(run['success_rate'] for run in runs) / len(runs):.1f} %")
     return (table(_BALL_IN_CUP_HEADER, rows) + "\n\nMean final success over the seeds: " + ", ".join(means) + "\n\n"
             + provenance(*_BALL_IN_CUP_POWER_SELECTION))
