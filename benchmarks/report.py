@@ -102,7 +102,7 @@ HEADLINES: list[tuple[str, str, str | Callable[[dict], object], str, str]] = [
      "docs/benchmarks.md#robot-models"),
     ("local collector / raw mujoco.batch, arm7", "sim", "collector_over_raw_arm7", ">= 0.5",
      "docs/benchmarks.md#simulation"),
-    ("T-ball training iteration (50 episodes + eNAC): local / 2 worker processes", "sim",
+    ("T-ball training iteration (50 episodes + eNAC): 1 / 2 worker processes of one core each", "sim",
      "tball_iteration_speedup_2_workers", ">= 1.5", "docs/benchmarks.md#simulation"),
     ("learners' defaults / tuned setting, median over problems", "defaults", "defaults_over_tuned_median", ">= 0.95",
      "docs/benchmarks.md#learner-defaults"),
@@ -118,6 +118,8 @@ HEADLINES: list[tuple[str, str, str | Callable[[dict], object], str, str]] = [
      ">= 0.8", "docs/experiments/tball.md"),
     ("ball-in-a-cup, PoWER one rollout per update, 200 rollouts, worst seed", "ball_in_cup_power",
      _min_over_runs("success_rate"), ">= 0.9", "docs/experiments/ball_in_cup.md"),
+    ("ball-in-a-cup, PoWER with its pool re-run (`--evaluations 2`), 200 rollouts, worst seed",
+     "ball_in_cup_power_evaluations2", _min_over_runs("success_rate"), ">= 0.9", "docs/experiments/ball_in_cup.md"),
 ]
 
 
@@ -200,13 +202,15 @@ def sim_table() -> str:
                    else "") + ".\n\n")
     if "tball_iteration_s_local" in res:
         variants = [("local", "local, MuJoCo on all cores (the default)"), ("local_1_thread", "local, 1 MuJoCo thread"),
-                    ("multiprocess_1", "multiprocess, 1 worker"), ("multiprocess_2", "multiprocess, 2 workers")]
+                    ("multiprocess_1", "multiprocess, 1 worker (one core)"),
+                    ("multiprocess_2", "multiprocess, 2 workers (one core each)")]
         rows = [[label, res[f"tball_iteration_s_{v}"], res["tball_iteration_s_local"] / res[f"tball_iteration_s_{v}"],
                  res[f"tball_startup_s_{v}"]] for v, label in variants]
         out += table(["(f) T-ball iteration", "s / iteration", "speedup over local", "start-up to first batch (s)"], rows)
         out += (f"\n(f): {res['tball_episodes']} episodes of {res['tball_horizon']} steps (the joint-space skill of "
                 f"`train/tball.py`) and one eNAC update per iteration, median of {res['tball_iterations']}; 2 workers over "
-                f"1: {fmt(res['tball_iteration_speedup_2_over_1_workers'])}x. Where the local 1-thread iteration's time "
+                f"1: {fmt(res['tball_iteration_speedup_2_workers'])}x, over the local default: "
+                f"{fmt(res['tball_iteration_2_workers_over_local'])}x. Where the local 1-thread iteration's time "
                 f"goes: MuJoCo's step of its {res['tball_episodes']} simulations {fmt(res['tball_physics_s'])} s "
                 f"({fmt(res['tball_physics_s_half'])} s for one worker's half), the rest "
                 f"{fmt(res['tball_iteration_s_not_physics'])} s is paid per control step (env, policy, TensorDicts, "
@@ -345,7 +349,8 @@ def tball_table() -> str:
 #: the task-space candidates of the T-ball's two selections (docs/experiments/tball.md), each in its rule's order of
 #: closeness to the setting it started from: the analytic OSC's, then the learned OSC's; result files
 #: ``tball_selection_<candidate>.json``
-TBALL_CANDIDATES = ("kl4", "adaptive", "kl1", "sigma_half", "batch100", "learned_sigma_half", "learned_sigma_earlier")
+TBALL_CANDIDATES = ("kl4", "adaptive", "kl1", "sigma_half", "batch100", "learned_sigma_half", "learned_sigma_earlier",
+                    "learned_memory2", "learned_memory3")
 _TBALL_COMMON_FLAGS = {"--space", "--threads", "--no-progress", "--video-every"}  # the same in every candidate's run
 
 
