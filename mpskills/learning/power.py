@@ -140,11 +140,12 @@ class PoWER(_SearchEM):
         self.mean_pending = False
         search, mean = self.policy, self.policy.mean.detach()
         inputs, batch_returns = batch.inputs.detach(), batch.returns.detach()
-        kept_return, kept_runs = self.kept_return.clone(), self.kept_runs.clone()
         rerun = (inputs[:, None] == self.kept_theta[None]).all(-1)  # [B, K]: a run of a kept vector
-        for i, k in rerun.nonzero().tolist():  # the kept return becomes the mean of its vector's runs
-            kept_return[k] = (kept_runs[k] * kept_return[k] + batch_returns[i]) / (kept_runs[k] + 1)
-            kept_runs[k] += 1
+        # a re-run kept vector's return becomes the mean of all its runs, R_j = (m_j R_j + sum of new runs) / m'_j
+        counts = rerun.sum(0).to(self.kept_runs)
+        kept_runs = self.kept_runs + counts
+        rerun_mean = (self.kept_runs * self.kept_return + rerun.T.to(batch_returns) @ batch_returns) / kept_runs
+        kept_return = torch.where(counts > 0, rerun_mean, self.kept_return)
         new = ~rerun.any(1)
         std = search.stddev.detach().expand_as(inputs[new])
         theta = torch.cat([self.kept_theta, inputs[new]])

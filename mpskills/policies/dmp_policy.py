@@ -137,7 +137,7 @@ class _SkillExecution(nn.Module):
             self._new_episodes(ids.to(device), q[ids], qd[ids], q.shape[0], *numbered)
         rows, k = self._rows, k.to(self._rows.device)
         step = self._reference[rows, k]  # [N, sum d_j]: one gather for the whole reference
-        reference = (step if step.dtype == q.dtype and step.device == q.device else step.to(q)).split(self._widths, -1)
+        reference = step.to(q).split(self._widths, -1)
         with torch.no_grad():
             action, *shown = self.executor(q, qd, reference, k.to(q.device), dict(zip(self.model_inputs, model)))
         out = [action, self._theta.to(q.device, copy=True), *shown]
@@ -187,15 +187,6 @@ class _SkillPolicy(TensorDictModule):
             # the step's own tensors, of batch N on the inputs' device: set without TensorDict's validation
             tensordict._set_str(key, value, inplace=False, validated=True)
         return tensordict
-
-    def _write_to_tensordict(self, tensordict, tensors, tensordict_out=None, out_keys=None):
-        """Set the step's output tensors under ``out_keys`` (in place, as ``TensorDictModule`` does), as they are:
-        ``TensorDictModule``'s own passes each through ``TensorDict.from_any``, which looks for pandas on
-        ``sys.path`` (``importlib.util.find_spec``) for every output at every step."""
-        out = tensordict if tensordict_out is None else tensordict_out
-        for key, tensor in zip(self.out_keys_source if out_keys is None else out_keys, tensors, strict=True):
-            out.set(key, tensor)
-        return out
 
     @property
     def primitive(self):

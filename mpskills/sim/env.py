@@ -181,7 +181,6 @@ class BatchedMujocoEnv(EnvBase):
         init_noise = _check_number("init_noise", init_noise, low=0.0)
         unstable_reward = _check_number("unstable_reward", unstable_reward, finite=False)
         super().__init__(device=torch.device("cpu") if device is None else device, batch_size=[num_envs])
-        self._cpu = self.device.type == "cpu"
         self.robot = robot
         self.num_envs, self.horizon, self.frame_skip = num_envs, horizon, frame_skip
         self.init_noise, self.unstable_reward, self.dtype = init_noise, unstable_reward, dtype
@@ -241,10 +240,7 @@ class BatchedMujocoEnv(EnvBase):
     @property
     def episode(self) -> torch.Tensor:
         """Global number ``e = r * total_slots + slot_offset + row`` of each row's current episode ``[N]`` (int64)."""
-        return torch.from_numpy(self._episode_numbers())
-
-    def _episode_numbers(self) -> np.ndarray:
-        return self._round * self.total_slots + (self.slot_offset + self._rows)
+        return torch.from_numpy(self._round * self.total_slots + (self.slot_offset + self._rows))
 
     def assign_slots(self, offset: int, total: int, first_round: int = 0) -> None:
         """Make rows ``0 .. N-1`` the global slots ``offset .. offset + N - 1`` of ``total``, numbering from round
@@ -390,12 +386,7 @@ class BatchedMujocoEnv(EnvBase):
 
     def _tensor(self, array: np.ndarray) -> torch.Tensor:
         """``array`` as a tensor of the env's dtype on its device (sharing ``array``'s memory where it already is one)."""
-        tensor = torch.from_numpy(array)
-        return tensor if self._cpu and tensor.dtype == self.dtype else tensor.to(device=self.device, dtype=self.dtype)
-
-    def _device_tensor(self, tensor: torch.Tensor) -> torch.Tensor:
-        """A CPU ``tensor`` on the env's device, a fresh copy either way."""
-        return tensor.clone() if self._cpu else tensor.to(self.device)
+        return torch.from_numpy(array).to(device=self.device, dtype=self.dtype)
 
     def _tensordict(self, values: dict, checked: dict) -> TensorDict:
         """``values`` (the env's own, made right) and ``checked`` (what a task's hook returned) as one TensorDict of batch
@@ -421,8 +412,8 @@ class BatchedMujocoEnv(EnvBase):
             "ee_vel": self._tensor(ee_vel),
             "time": self._tensor(self._time[:, None].copy()),
             "unstable": self._as_mask(self._unstable[:, None].copy()),
-            "episode": self._as_mask(self._episode_numbers()[:, None]),
-            "episode_key": self._device_tensor(self._keys[:, None]),
+            "episode": self.episode[:, None].to(self.device),
+            "episode_key": self._keys[:, None].to(self.device, copy=True),
         }
         if self.dynamics_observations:
             obs.update(self._dynamics())
