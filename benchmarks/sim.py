@@ -312,7 +312,8 @@ def main(argv=None) -> dict:
     parser.add_argument("--tball-horizon", type=int, default=120, help="(f): control steps per T-ball episode")
     parser.add_argument("--tball-iterations", type=int, default=5,
                         help="(f): timed iterations per variant, after the first batch (0 skips (f))")
-    parser.add_argument("--only-tball", action="store_true", help="run (f) alone (no robots, workers or Ray)")
+    parser.add_argument("--only-tball", action="store_true",
+                        help="run (f) alone (no robots, workers or Ray), into sim_tball.json (sim.json keeps the full run)")
     parser.add_argument("--threads", type=int, default=1, help="torch threads of this process (default 1)")
     parser.add_argument("--start-method", choices=("spawn", "forkserver"), default="spawn",
                         help="how worker processes start (default spawn, TorchRL's; forkserver preloads mpskills; "
@@ -376,7 +377,7 @@ def main(argv=None) -> dict:
                    ray_workers=args.ray_workers, tball_episodes=args.tball_episodes, tball_horizon=args.tball_horizon,
                    tball_iterations=args.tball_iterations, torch_threads=torch.get_num_threads(),
                    start_method=args.start_method)
-    write_result("sim", summary, start=machine, directory=args.results_dir)
+    write_result("sim_tball" if args.only_tball else "sim", summary, start=machine, directory=args.results_dir)
     print(json.dumps(summary))
     return summary
 
