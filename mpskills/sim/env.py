@@ -47,30 +47,35 @@ def _check_count(name: str, value) -> int:
     return value
 
 
-_NEXT, _AFTER = [1, 2, 0], [2, 0, 1]
+# the components of a x b: (a_y b_z, a_z b_x, a_x b_y) less (a_z b_y, a_x b_z, a_y b_x)
+_CROSS_A, _CROSS_B = np.array([1, 2, 0, 2, 0, 1]), np.array([2, 0, 1, 1, 2, 0])
 
 
 def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Row-wise cross product ``a x b`` of ``[N, 3]`` arrays, ``(a_y b_z - a_z b_y, ...)`` by index permutations:
-    ``np.cross``'s arithmetic without its per-call overhead."""
-    return a[:, _NEXT] * b[:, _AFTER] - a[:, _AFTER] * b[:, _NEXT]
+    """Row-wise cross product ``a x b`` of ``[N, 3]`` arrays, ``(a_y b_z - a_z b_y, ...)``, its six products in one
+    multiplication: ``np.cross``'s arithmetic without its per-call overhead."""
+    products = a[:, _CROSS_A] * b[:, _CROSS_B]
+    return products[:, :3] - products[:, 3:]
 
 
 class _FlatStepMDP:
     """``step_mdp`` of an env whose observation and done keys are flat (see ``BatchedMujocoEnv._step_mdp``): the root's
-    entries less ``dropped`` (nested ones shallow-copied), then ``"next"``'s ``carried`` ones, in one TensorDict;
-    TorchRL's ``fallback`` for a tensordict of another type or with named dimensions."""
+    entries less ``dropped`` (nested ones shallow-copied), then ``"next"``'s ``carried`` ones (one pass over its
+    entries), in one TensorDict; TorchRL's ``fallback`` for a tensordict of another type, with named dimensions or
+    whose ``"next"`` lacks a carried key."""
 
-    def __init__(self, carried: list, dropped: frozenset, fallback):
+    def __init__(self, carried: frozenset, dropped: frozenset, fallback):
         self.carried, self.dropped, self.fallback = carried, dropped, fallback
 
     def __call__(self, tensordict: TensorDictBase) -> TensorDictBase:
         if type(tensordict) is not TensorDict or tensordict._has_names():
             return self.fallback(tensordict)
-        next_td = tensordict.get("next")
+        carried = {key: value for key, value in tensordict.get("next").items() if key in self.carried}
+        if len(carried) != len(self.carried):
+            return self.fallback(tensordict)
         values = {key: value if isinstance(value, torch.Tensor) or not is_tensor_collection(value) else value.copy()
                   for key, value in tensordict.items() if key not in self.dropped}
-        values.update((key, next_td.get(key)) for key in self.carried)
+        values.update(carried)
         return TensorDict._new_unsafe(values, batch_size=tensordict.batch_size, device=tensordict.device)
 
 
@@ -181,6 +186,8 @@ class BatchedMujocoEnv(EnvBase):
         init_noise = _check_number("init_noise", init_noise, low=0.0)
         unstable_reward = _check_number("unstable_reward", unstable_reward, finite=False)
         super().__init__(device=torch.device("cpu") if device is None else device, batch_size=[num_envs])
+        # whether NumPy's float64 arrays already are observations (then a step converts none: _tensor, _as_mask)
+        self._numpy_native = self.device.type == "cpu" and dtype == torch.float64
         self.robot = robot
         self.num_envs, self.horizon, self.frame_skip = num_envs, horizon, frame_skip
         self.init_noise, self.unstable_reward, self.dtype = init_noise, unstable_reward, dtype
@@ -201,6 +208,7 @@ class BatchedMujocoEnv(EnvBase):
         self._set_seed(seed)
         self._steps = np.zeros(num_envs, dtype=np.int64)
         self._unstable = np.zeros(num_envs, dtype=bool)
+        self._constant_observations()
         self._setup_task()
         self._make_specs()
 
@@ -386,7 +394,8 @@ class BatchedMujocoEnv(EnvBase):
 
     def _tensor(self, array: np.ndarray) -> torch.Tensor:
         """``array`` as a tensor of the env's dtype on its device (sharing ``array``'s memory where it already is one)."""
-        return torch.from_numpy(array).to(device=self.device, dtype=self.dtype)
+        tensor = torch.from_numpy(array)
+        return tensor if self._numpy_native else tensor.to(device=self.device, dtype=self.dtype)
 
     def _tensordict(self, values: dict, checked: dict) -> TensorDict:
         """``values`` (the env's own, made right) and ``checked`` (what a task's hook returned) as one TensorDict of batch
@@ -411,13 +420,18 @@ class BatchedMujocoEnv(EnvBase):
             "ee_pos": self._tensor(p.copy()),
             "ee_vel": self._tensor(ee_vel),
             "time": self._tensor(self._time[:, None].copy()),
-            "unstable": self._as_mask(self._unstable[:, None].copy()),
-            "episode": self.episode[:, None].to(self.device),
-            "episode_key": self._keys[:, None].to(self.device, copy=True),
+            **self._constant,
         }
         if self.dynamics_observations:
             obs.update(self._dynamics())
         return self._tensordict(obs, self._task_observations())
+
+    def _constant_observations(self) -> None:
+        """``"unstable"``, ``"episode"`` and ``"episode_key"``, which change only at a reset or a divergence: made anew
+        then (a step returns the same tensors until the next change, which nothing writes to)."""
+        self._constant = {"unstable": self._as_mask(self._unstable[:, None].copy()),
+                          "episode": self.episode[:, None].to(self.device),
+                          "episode_key": self._keys[:, None].to(self.device, copy=True)}
 
     def _done_flags(self, obs: TensorDictBase) -> dict:
         truncated = self._as_mask((self._steps >= self.horizon)[:, None])
@@ -455,6 +469,7 @@ class BatchedMujocoEnv(EnvBase):
         self._warnings_seen[ids] = self._divergence_warnings()[ids]
         self._steps[ids] = 0
         self._unstable[ids] = False
+        self._constant_observations()
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         action = tensordict.get("action")
@@ -463,8 +478,8 @@ class BatchedMujocoEnv(EnvBase):
                              f"{self.n_dofs}] ({self.n_dofs} joints of {_robot_name(self.robot)}), got "
                              f"{list(action.shape)}")
         u = action.detach()
-        u = np.clip((u if u.dtype == torch.float64 and u.device.type == "cpu" else u.to("cpu", torch.float64)).numpy(),
-                    self._effort_low, self._effort)
+        u = (u if u.dtype == torch.float64 and u.device.type == "cpu" else u.to("cpu", torch.float64)).numpy()
+        u = np.minimum(np.maximum(u, self._effort_low), self._effort)  # np.clip's result, without its Python wrapper
         self._qfrc[:, self._dof] = u
         # numpy state, changed in place through locals (an attribute assignment costs nn.Module's __setattr__)
         unstable, steps, warnings_seen = self._unstable, self._steps, self._warnings_seen
@@ -486,6 +501,7 @@ class BatchedMujocoEnv(EnvBase):
         if diverged:
             self._freeze(np.flatnonzero(fresh))
             unstable |= fresh
+            self._constant_observations()
         steps += 1
         self._used[:] = True
         if frozen or diverged:  # the clock of a frozen simulation goes on
@@ -516,12 +532,13 @@ class BatchedMujocoEnv(EnvBase):
             step_mdp = super()._step_mdp
             if all(isinstance(key, str) for key in carried) and not self._state_keys_step_mdp:
                 dropped = frozenset(["next", "_reset", *self._reward_keys_step_mdp, *self._done_keys_step_mdp])
-                step_mdp = _FlatStepMDP(carried, dropped, step_mdp)
+                step_mdp = _FlatStepMDP(frozenset(carried), dropped, step_mdp)
             self._cache["flat_step_mdp"] = step_mdp
         return step_mdp
 
     def _as_mask(self, flags: np.ndarray) -> torch.Tensor:
-        return torch.from_numpy(flags).to(self.device)
+        mask = torch.from_numpy(flags)
+        return mask if self._numpy_native else mask.to(self.device)
 
     def _freeze(self, ids: np.ndarray) -> None:
         """Reset the diverged simulations ``ids`` to the model's defaults, where they stay."""

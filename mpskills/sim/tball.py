@@ -99,11 +99,11 @@ def landing_point(pos, vel, gravity: float, radius: float):
     (its vectorised float64 kernel rounds differently from NumPy's in the last bit).
     """
     vz = vel[..., 2]
-    discriminant = (vz * vz + 2 * gravity * (pos[..., 2] - radius)).clip(min=0)
+    discriminant = vz * vz + 2 * gravity * (pos[..., 2] - radius)
     if isinstance(discriminant, torch.Tensor):
-        root = discriminant.sqrt()
+        root = discriminant.clip(min=0).sqrt()
     else:
-        root = torch.from_numpy(discriminant).sqrt().numpy()
+        root = torch.from_numpy(np.maximum(discriminant, 0.0)).sqrt().numpy()
     return pos[..., :2] + vel[..., :2] * ((vz + root) / gravity)[..., None]
 
 
@@ -195,7 +195,7 @@ class TBallTask(BatchedMujocoEnv):
         """Clearance `[N]` between the bat's capsule surface and the ball's surface (negative: overlapping)."""
         centre = self._geom_xpos[:, self._bat_geom]
         axis = self._geom_xmat[:, self._bat_geom, 2::3]  # the capsule's axis: the third column of its rotation
-        along = np.clip(((ball_pos - centre) * axis).sum(-1), -self._bat_half, self._bat_half)
+        along = np.minimum(np.maximum(((ball_pos - centre) * axis).sum(-1), -self._bat_half), self._bat_half)
         offset = ball_pos - (centre + along[:, None] * axis)
         return np.sqrt((offset * offset).sum(-1)) - self._bat_radius - self.ball_radius
 
