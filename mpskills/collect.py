@@ -11,9 +11,11 @@ import multiprocessing
 import sys
 from typing import Callable
 
+import torch
 from tensordict import TensorDictBase
 from torch import nn
-from torchrl.envs.utils import ExplorationType
+from torchrl.collectors import Collector
+from torchrl.envs.utils import ExplorationType, _aggregate_end_of_traj, set_exploration_type
 
 BACKENDS = ("local", "multiprocess", "ray")
 
@@ -31,6 +33,76 @@ class EpisodeBatch:
         if bool((number[1:] > number[:-1]).all()):  # already in order (one env, or workers holding consecutive slots)
             return episodes
         return episodes[number.argsort()]
+
+
+def trajectory_ids(first: torch.Tensor, ends: torch.Tensor, pool) -> tuple[torch.Tensor, torch.Tensor]:
+    """TorchRL's ``("collector", "traj_ids")`` of a batch, from its end-of-trajectory flags, in one pass.
+
+    ``first`` ``[*E]``: each env's trajectory id at the batch's first step; ``ends`` ``[*E, T]``: step ``t`` ends its
+    env's trajectory (done, terminated or truncated). As ``torchrl.collectors.Collector`` numbers them step by step,
+    the trajectories that end at step ``t`` are followed by new ids from ``pool`` (a ``_TrajectoryPool``) in env order,
+    after those of step ``t - 1``. Returns ``(ids [*E, T], ids after the last step [*E])``.
+    """
+    ends = ends.movedim(-1, 0)  # [T, *E]: the order in which the pool numbers the new trajectories
+    new = torch.full(ends.shape, -1, dtype=first.dtype, device=first.device)
+    count = int(ends.sum())
+    if count:
+        new[ends] = pool.get_traj_and_increment(count, device=first.device)
+    steps = torch.arange(ends.shape[0], device=ends.device).view(-1, *(1,) * first.ndim)
+    last_end = torch.where(ends, steps, -1).cummax(0).values  # the last step <= t that ended a trajectory, or -1
+    after = torch.where(last_end >= 0, new.gather(0, last_end.clamp(min=0)), first)  # the id after step t
+    return torch.cat([first.unsqueeze(0), after[:-1]]).movedim(0, -1), after[-1]
+
+
+class EpisodeCollector(Collector):
+    """``torchrl.collectors.Collector`` with a lean ``rollout`` for this library's batched envs (every backend's worker).
+
+    Per step it runs only the policy and ``env.step_and_maybe_reset``, and the trajectory ids follow from the batch's
+    done flags at its end (``trajectory_ids``) instead of being updated step by step; a batch holds the same
+    tensors, in the same buffers, as ``Collector``'s (``tests/test_collect.py``). Settings this loop does not
+    cover -- a replay buffer, random frames, an interruptor, device casts between policy, env and storage, compiled
+    policies, dropped observations, no buffers or no trajectory ids -- run ``Collector.rollout`` itself.
+    """
+
+    def _lean(self) -> bool:
+        """Whether the settings are those the lean loop covers."""
+        return (self.replay_buffer is None and self.interruptor is None and bool(self._use_buffers)
+                and self.track_traj_ids and not self._should_use_random_frames()
+                and not (self._cast_to_policy_device or self._cast_to_env_device or self._carrier_has_no_device)
+                and self.storing_device in (None, self.env_device) and not self._compact_next_keys
+                and not (self.compiled_policy or self.cudagraphed_policy)
+                and list(self._carrier.get("collector").keys()) == ["traj_ids"])
+
+    @torch.no_grad()
+    def rollout(self) -> TensorDictBase:
+        if not self._lean():
+            return super().rollout()
+        if self.pre_collect_hook is not None:
+            self.pre_collect_hook()
+        if self.reset_at_each_iter:
+            self._carrier.update(self.env.reset())
+            self._start_new_trajectories()
+        policy, env, carrier = self._wrapped_policy, self.env, self._carrier
+        first = carrier.pop("collector").get("traj_ids")  # filled in at the end
+        steps = []
+        with set_exploration_type(self.exploration_type):
+            for _ in range(self.frames_per_batch):
+                policy_output = policy(carrier)
+                if policy_output is not carrier:
+                    carrier.update(policy_output, keys_to_update=self._policy_output_keys)
+                env_output, next_carrier = env.step_and_maybe_reset(carrier)
+                if env_output is not carrier:
+                    carrier.set("next", env_output.get("next"))
+                steps.append(carrier)
+                carrier = next_carrier
+        final = self._final_rollout  # the batch's buffers [*E, T]
+        torch.stack(steps, final.ndim - 1, out=final.exclude("collector"))
+        ids, last = trajectory_ids(first, _aggregate_end_of_traj(final.get("next"), done_keys=env.done_keys),
+                                   self._traj_pool)
+        final.get(("collector", "traj_ids")).copy_(ids)
+        carrier.set(("collector", "traj_ids"), last)
+        self._carrier = carrier
+        return self._maybe_set_truncated(final)
 
 
 class _WorkerEnv:
@@ -96,9 +168,9 @@ def make_collector(
     way (``tests/test_collect.py``). The policy must draw from the episode keys (``DMPPolicy`` and
     ``TaskSpaceDMPPolicy`` do; an ask/tell learner sets its candidates in ``CandidateSearch``).
 
-    Backends: ``"local"`` (``torchrl.collectors.Collector`` in this process: it runs ``policy`` itself, so
+    Backends: ``"local"`` (an ``EpisodeCollector`` in this process: it runs ``policy`` itself, so
     in-place updates are seen at once), ``"multiprocess"`` (``MultiSyncCollector`` over ``num_workers``
-    processes) and ``"ray"`` (``RayCollector`` with ``num_workers`` one-CPU remote collectors, on
+    ``EpisodeCollector`` processes) and ``"ray"`` (``RayCollector`` with ``num_workers`` one-CPU remote ones, on
     ``ray.init(address=ray_address, **ray_init_config)``: a local cluster by default). The policy's
     weights -- parameters and buffers, e.g. ``CandidateSearch.candidates`` -- reach the workers before
     every batch (``update_at_each_batch`` / ``update_after_each_batch``), i.e. after every learner update;
@@ -155,20 +227,20 @@ def make_collector(
         **collector_kwargs,
     )
     shared = {} if "device" in collector_kwargs else _shared_device(policy, env_device)
-    local = dict(auto_register_policy_transforms=False, use_buffers=True, **shared)
+    worker = dict(auto_register_policy_transforms=False, use_buffers=True)  # each worker's EpisodeCollector
     if backend == "local":
-        from torchrl.collectors import Collector
-
-        return Collector(env_fns[0], policy, **local, **common)
+        return EpisodeCollector(env_fns[0], policy, **worker, **shared, **common)
     if backend == "multiprocess":
         from torchrl.collectors import MultiSyncCollector
 
-        return MultiSyncCollector(env_fns, policy, cat_results=0, update_at_each_batch=True, **local, **common)
-    return _ray_collector(env_fns, policy, ray_address, ray_init_config, common)
+        return MultiSyncCollector(env_fns, policy, cat_results=0, update_at_each_batch=True,
+                                  collector_class=EpisodeCollector, **worker, **shared, **common)
+    return _ray_collector(env_fns, policy, ray_address, ray_init_config, dict(common, **shared), worker)
 
 
-def _ray_collector(env_fns, policy, address, init_config, common):
-    """``RayCollector`` with one one-CPU remote collector per env factory and synchronous batches.
+def _ray_collector(env_fns, policy, address, init_config, common, worker):
+    """``RayCollector`` with one one-CPU remote ``EpisodeCollector`` (``worker``: its settings) per env factory and
+    synchronous batches.
 
     The collector connects to the cluster at ``address`` (``None``: a new local one) unless Ray is
     already initialised in this process, and releases what it started on ``shutdown()``.
@@ -184,7 +256,8 @@ def _ray_collector(env_fns, policy, address, init_config, common):
         sync=True,
         update_after_each_batch=True,
         remote_configs={"num_cpus": 1},
-        collector_kwargs={"auto_register_policy_transforms": False},
+        collector_class=EpisodeCollector,
+        collector_kwargs=worker,
         ray_init_config={"address": address, **(init_config or {})},
         **common,
     )

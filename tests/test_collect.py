@@ -246,3 +246,73 @@ def test_episode_batch_orders_episodes_by_number():
     for batch in (ordered, shuffled):
         assert batch["episode"][:, 0, 0].tolist() == [0, 1, 2, 3] and batch.batch_size == (4, 3)
         assert (batch["x"][:, :, 0] == 10 * batch["episode"][:, :, 0]).all()
+
+
+@pytest.mark.parametrize("name", sorted(TASKS))
+def test_episode_collector_is_torchrl_collector(name):
+    """EpisodeCollector's lean rollout yields TorchRL Collector's batches bitwise, every key incl. the trajectory
+    ids (two episodes per env and batch: ids renewed mid-batch), and leaves the same carrier for the next batch."""
+    from torchrl.collectors import Collector
+
+    from mpskills.collect import EpisodeBatch, EpisodeCollector
+
+    batches = {}
+    for cls in (Collector, EpisodeCollector):
+        policy = _policy(name)
+        _prepare(policy, 0)
+        collector = cls(_env_fn(name, 2, seed=SEED), policy, frames_per_batch=B * HORIZON, total_frames=2 * B * HORIZON,
+                        reset_at_each_iter=False, use_buffers=True, device="cpu", postproc=EpisodeBatch(HORIZON),
+                        auto_register_policy_transforms=False)
+        if cls is EpisodeCollector:
+            assert collector._lean()  # the lean loop runs, not the fallback to Collector.rollout
+        batches[cls] = [batch.clone() for batch in collector]
+        batches[cls, "carrier"] = collector._carrier.clone()
+        collector.shutdown()
+    for ours, theirs in zip(batches[EpisodeCollector], batches[Collector], strict=True):
+        assert set(ours.keys(True, True)) == set(theirs.keys(True, True))
+        for key in theirs.keys(True, True):
+            assert torch.equal(ours[key], theirs[key]), key
+    assert batches[EpisodeCollector][1]["collector", "traj_ids"][:, 0].tolist() == [4, 5, 6, 7]
+    for key in batches[Collector, "carrier"].keys(True, True):
+        assert torch.equal(batches[EpisodeCollector, "carrier"][key], batches[Collector, "carrier"][key]), key
+
+
+def test_episode_collector_falls_back_to_torchrl_rollout():
+    """Settings outside the lean loop (here: no trajectory ids) run Collector.rollout itself."""
+    from mpskills.collect import EpisodeCollector
+
+    policy = _policy("via_point")
+    _prepare(policy, 0)
+    collector = EpisodeCollector(_env_fn("via_point", 2, seed=SEED), policy, frames_per_batch=B * HORIZON,
+                                 total_frames=B * HORIZON, use_buffers=True, device="cpu", track_traj_ids=False,
+                                 auto_register_policy_transforms=False)
+    assert not collector._lean()
+    batch = next(iter(collector))
+    collector.shutdown()
+    assert "collector" not in batch.keys() and batch.batch_size == (2, 2 * HORIZON)
+    _assert_same_episodes([batch.reshape(B, HORIZON)[batch["episode"].reshape(B, HORIZON)[:, 0].argsort()]],
+                          _reference("via_point", 2)[:1])
+
+
+def test_trajectory_ids_number_as_torchrl_does():
+    """trajectory_ids against TorchRL's step-by-step rule (Collector._update_traj_ids: after a step, the envs whose
+    trajectory ended get the pool's next ids in env order), on random end flags of a [3, 2] batch of envs."""
+    from torchrl.collectors.utils import _TrajectoryPool
+
+    from mpskills.collect import trajectory_ids
+
+    T = 9
+    ends = torch.rand(3, 2, T, generator=torch.Generator().manual_seed(0)) < 0.3
+    ours_pool, their_pool = _TrajectoryPool(), _TrajectoryPool()
+    first = ours_pool.get_traj_and_increment(6).view(3, 2)
+    their_pool.get_traj_and_increment(6)
+    ids, last = trajectory_ids(first, ends, ours_pool)
+    running, expected = first.clone(), []
+    for t in range(T):
+        expected.append(running.clone())
+        if ends[..., t].any():
+            running = running.masked_scatter(ends[..., t], their_pool.get_traj_and_increment(int(ends[..., t].sum())))
+    assert torch.equal(ids, torch.stack(expected, -1)) and torch.equal(last, running)
+    assert ours_pool.get_traj_and_increment(1).item() == their_pool.get_traj_and_increment(1).item()
+    none = trajectory_ids(first, torch.zeros_like(ends), ours_pool)  # no trajectory ends: the ids run on
+    assert torch.equal(none[0], first.unsqueeze(-1).expand(3, 2, T)) and torch.equal(none[1], first)

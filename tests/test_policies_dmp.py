@@ -200,3 +200,20 @@ def test_direct_step_matches_tensordict_modules_path(planar3):
                            yd0=vel[:, 0])
     for got, want in zip((pos, vel, acc), expected):
         torch.testing.assert_close(got, want, rtol=1e-12, atol=1e-12)  # y0 read back from the rollout itself
+
+
+def test_step_outputs_keep_their_episodes_theta(planar3):
+    """Every step outputs the running episodes' theta tensor itself (no per-step copy): new episodes replace it, so
+    a step kept from an earlier episode still holds that episode's draw (env.rollout keeps each step until it stacks)."""
+    env = ViaPointTask(planar3, num_envs=3, horizon=2, seed=0, dynamics_observations=True)
+    policy = DMPPolicy(_dmp(env, n_basis=4), PDGravityController(planar3, 50.0, 5.0), env.dt, env.horizon,
+                       search=GaussianSearch(torch.zeros(12), 0.5))
+    first = policy(env.reset())
+    kept = first["theta"].clone()
+    second = policy(env.step(first.clone())["next"])  # step 1 of the same episodes: the same tensor
+    assert second["theta"] is first["theta"]
+    restart = env.reset()
+    restart["time"][1] = env.dt  # episodes 0 and 2 start anew, 1 runs on
+    third = policy(restart)
+    assert torch.equal(first["theta"], kept)  # untouched by the new draws
+    assert torch.equal(third["theta"][1], kept[1]) and not torch.equal(third["theta"][[0, 2]], kept[[0, 2]])

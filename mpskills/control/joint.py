@@ -34,8 +34,7 @@ class _JointController(nn.Module):
         for name, x in (("qd", qd), ("q_ref", q_ref), ("qd_ref", qd_ref)):
             if x.shape[-1] != self.robot.n_dofs:
                 raise ValueError(f"{name} must have shape [*batch, {self.robot.n_dofs}], got {tuple(x.shape)}")
-        kp, kd = self.kp.to(q), self.kd.to(q)
-        return kp * (q_ref - q) + kd * (qd_ref - qd)
+        return self.kp.to(q) * (q_ref - q) + self.kd.to(q) * (qd_ref - qd)  # the buffers themselves in q's dtype
 
 
 class PDGravityController(_JointController):
@@ -95,6 +94,8 @@ class ComputedTorqueController(_JointController):
 
     def __init__(self, robot, kp=100.0, kd=20.0):
         super().__init__(robot, kp, kd)
+        # D [n_dofs], a copy of the robot's that follows .to(dtype/device) with the gains (not saved: the robot's)
+        self.register_buffer("damping", robot.joint_damping.clone(), persistent=False)
 
     def forward(self, q, qd, q_ref, qd_ref, qdd_ref, mass_matrix=None, bias_forces=None):
         if (mass_matrix is None) != (bias_forces is None):
@@ -102,5 +103,4 @@ class ComputedTorqueController(_JointController):
         if mass_matrix is None:
             mass_matrix, bias_forces = self.robot.mass_matrix_and_bias_forces(q, qd)
         qdd = qdd_ref + self._errors(q, qd, q_ref, qd_ref)
-        damping = self.robot.joint_damping.to(q) * qd
-        return (mass_matrix @ qdd.unsqueeze(-1)).squeeze(-1) + bias_forces + damping
+        return (mass_matrix @ qdd.unsqueeze(-1)).squeeze(-1) + bias_forces + self.damping.to(q) * qd

@@ -116,7 +116,8 @@ class _SkillExecution(nn.Module):
             if coupling is not None:
                 self._coupling = coupling.new_zeros(n_envs, *coupling.shape[1:])
         self._reference[ids] = packed.to(self._reference)
-        self._theta[ids] = theta
+        # replaced, not written in place: every step outputs this tensor itself (see forward)
+        self._theta = self._theta.index_put((ids,), theta)
         if coupling is not None:
             self._coupling[ids] = coupling
 
@@ -126,21 +127,23 @@ class _SkillExecution(nn.Module):
         if q.ndim != 2 or time.shape[0] != q.shape[0]:
             raise ValueError(f"expected one step of N episodes: q [N, n_dofs], time [N, 1]; got q {tuple(q.shape)}, "
                              f"time {tuple(time.shape)}")
-        k = torch.round(time.reshape(-1) / self.dt).long().clamp(0, self.horizon - 1)
+        k = torch.round(time.reshape(-1) / self.dt).long().clamp_(0, self.horizon - 1)
         new = k == 0
         if self._reference is None or self._reference.shape[0] != q.shape[0]:
             new = torch.ones_like(new)
-        if new.any():
+        if new.any():  # the one host sync of a step: which episodes start
             device = self._like().device  # the episode buffers live with the primitive; q with the env
             ids = new.nonzero().squeeze(-1)
             numbered = [None if x is None else x[ids].reshape(-1).to(device) for x in (episode, episode_key)]
             self._new_episodes(ids.to(device), q[ids], qd[ids], q.shape[0], *numbered)
+        # on one device (and dtype) every .to() below returns its tensor itself
         rows, k = self._rows, k.to(self._rows.device)
-        step = self._reference[rows, k]  # [N, sum d_j]: one gather for the whole reference
-        reference = step.to(q).split(self._widths, -1)
+        step = self._reference[rows, k].to(q)  # [N, sum d_j]: one gather for the whole reference
         with torch.no_grad():
-            action, *shown = self.executor(q, qd, reference, k.to(q.device), dict(zip(self.model_inputs, model)))
-        out = [action, self._theta.to(q.device, copy=True), *shown]
+            action, *shown = self.executor(q, qd, step.split_with_sizes(self._widths, -1), k,
+                                           dict(zip(self.model_inputs, model)))
+        # theta [N, P]: the running episodes' own tensor (replaced, never changed in place, when episodes start)
+        out = [action, self._theta.to(q.device), *shown]
         if self.coupling_std is not None:
             coupling = self._coupling[rows, k].to(q.device)
             out += [coupling, diag_normal_log_prob(coupling, 0.0, self.coupling_std.to(coupling))]
