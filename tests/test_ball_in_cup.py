@@ -213,3 +213,17 @@ def test_train_variance_pool_reaches_power_and_only_power(capsys):
     with pytest.raises(SystemExit):
         build_parser().parse_args(["--method", "reps", "--variance-pool", "10"])
     assert "only power keeps a pool" in capsys.readouterr().err
+
+
+def test_train_pool_window_reaches_power_and_only_power(capsys):
+    from train.ball_in_cup import build_parser, make_learner
+    from mpskills.policies import GaussianSearch
+
+    search = GaussianSearch(torch.zeros(3), 0.1)
+    for argv, window in (([], None), (["--pool-window", "40"], 40)):
+        assert make_learner("power", search, build_parser().parse_args(argv)).window == window
+    for argv, message in ((["--method", "rwr", "--pool-window", "40"], "only power keeps a pool"),
+                          (["--pool-window", "9"], "smaller than PoWER's pool of 10")):
+        with pytest.raises(SystemExit):
+            build_parser().parse_args(argv)
+        assert message in capsys.readouterr().err

@@ -191,3 +191,60 @@ def test_power_with_one_evaluation_is_the_published_power():
         assert len({tuple(t[0].tolist()) for t in thetas}) == 30  # no vector asked twice
         means.append(search.mean.detach().clone())
     torch.testing.assert_close(means[0], means[1], rtol=0, atol=0)
+
+
+def test_power_window_forgets_a_lucky_return_after_window_episodes():
+    """PoWER(window=W): the pools hold the best of the last W episodes told. One episode far better than all
+    later ones (a start's luck) holds the mean's pool of one for good in the published PoWER; with W = 3 it
+    leaves after 3 more episodes and the mean moves onto the best of the last 3 (n_best 1: the mean is that
+    episode's vector)."""
+    thetas = torch.tensor([[0.0, 0.0], [1.0, 0.0], [0.0, 1.0], [2.0, 2.0], [3.0, 1.0], [1.0, 3.0]], dtype=D64)
+    returns = torch.tensor([0.5, 9.0, 0.1, 0.4, 0.3, 0.2], dtype=D64)  # episode 2 (index 1) is the lucky one
+    means = {}
+    for window in (None, 3):
+        search = GaussianSearch(torch.zeros(2, dtype=D64), 1.0)
+        learner = PoWER(search, n_best=1, n_best_variance=3, window=window, evaluate_mean=False,
+                        adapt_variance=False)
+        for theta, ret in zip(thetas, returns):
+            learner.tell(theta[None], ret[None])
+        means[window] = search.mean.detach().clone()
+        if window == 3:  # episodes 4, 5, 6 remain (born 4..6), best first
+            assert learner.kept_born.tolist() == [4.0, 5.0, 6.0] and learner.told == 6
+            torch.testing.assert_close(learner.kept_return, returns[3:], rtol=0, atol=0)
+    torch.testing.assert_close(means[None], thetas[1], rtol=0, atol=0)  # the lucky episode, kept for good
+    torch.testing.assert_close(means[3], thetas[3], rtol=0, atol=0)  # the best of the last 3
+    with pytest.raises(ValueError, match="window"):
+        PoWER(GaussianSearch(torch.zeros(2, dtype=D64), 1.0), window=5)  # fewer than the mean's pool of 10
+
+
+def test_power_window_keeps_a_rerun_vector_by_the_age_of_its_first_run():
+    """With evaluations=2 and window=3, a re-run does not renew a vector's age: the mean's first run (episode 1)
+    and its re-run (episode 2) keep it born at 1, so after episodes 3 and 4 it is forgotten."""
+    search = GaussianSearch(torch.zeros(2, dtype=D64), 0.5)
+    learner = PoWER(search, n_best=2, window=3, evaluations=2, transform=None, adapt_variance=False)
+    generator = torch.Generator().manual_seed(0)
+    for ret in (5.0, 5.0, 1.0, 1.5, 2.0, 2.5):
+        theta = learner.ask(1, generator=generator)
+        learner.tell(theta, torch.tensor([ret], dtype=D64))
+        assert learner.kept_born.min() > learner.told - 3 and learner.kept_runs.max() <= 2
+    assert learner.told == 6 and 5.0 not in learner.kept_return.tolist()
+
+
+def test_power_window_state_dict_round_trip_resumes_the_same_pools():
+    """A learner restored from state_dict() mid-run asks and updates as the uninterrupted one (window's clock)."""
+    def run(resume_at):
+        search = GaussianSearch(torch.zeros(3, dtype=D64), 0.4)
+        learner, generator = PoWER(search, window=12), torch.Generator().manual_seed(2)
+        for step in range(30):
+            if step == resume_at:
+                state, search_state = learner.state_dict(), search.state_dict()
+                search = GaussianSearch(torch.zeros(3, dtype=D64), 0.4)
+                search.load_state_dict(search_state)
+                learner = PoWER(search, window=12)
+                learner.load_state_dict(state)
+            theta = learner.ask(1, generator=generator)
+            learner.tell(theta, torch.exp(-(theta - 0.3).square().sum(-1)))
+        return search.mean.detach(), learner.kept_born
+    (mean_a, born_a), (mean_b, born_b) = run(None), run(17)
+    torch.testing.assert_close(mean_a, mean_b, rtol=0, atol=0)
+    assert torch.equal(born_a, born_b) and born_a.min() > 30 - 12

@@ -20,7 +20,8 @@
    `--method` picks the learner: `power` (default; Kober & Peters' protocol: one rollout per update,
    importance sampling over the 10 best rollouts so far; `--evaluations m` re-runs each vector of that pool from
    fresh starts until it has m runs, its return their mean; `--variance-pool` the best rollouts its exploration
-   variance is refitted to, default 100 as published), `enac`, `reps`, `cmaes`, `rwr` (10 rollouts per
+   variance is refitted to, default 100 as published; `--pool-window W` keeps in both pools only the best of the
+   last W rollouts, so that a return high by its start's luck is forgotten; default: all, as published), `enac`, `reps`, `cmaes`, `rwr` (10 rollouts per
    update by default); `--step` sets the method's step setting (docs/experiments/ball_in_cup.md: the
    defaults were chosen on seeds 100-101).
 
@@ -76,7 +77,7 @@ def make_learner(method: str, search: GaussianSearch, args):
     if method == "cmaes":
         kwargs.update(popsize=args.batch, seed=args.seed + 1)
     if method == "power":
-        kwargs.update(evaluations=args.evaluations, n_best_variance=args.variance_pool)
+        kwargs.update(evaluations=args.evaluations, n_best_variance=args.variance_pool, window=args.pool_window)
     return cls(search, **kwargs)
 
 
@@ -110,6 +111,9 @@ def build_parser():
                              "default 100, Kober & Peters' choice 'to avoid rapid convergence to 0'; 10, the mean's "
                              "pool, lets the exploration shrink as the best rollouts cluster, floored at 0.32 of its "
                              "initial std)")
+    parser.add_argument("--pool-window", type=positive_int, default=None, metavar="W",
+                        help="power: the pools hold the best of the last W rollouts only (PoWER's window; default: of "
+                             "all rollouts, the published PoWER), so a return high by the luck of its start is forgotten")
     add_collector_arguments(parser)
     parser.add_check(_check_args)
     return parser
@@ -125,6 +129,10 @@ def _check_args(parser, args) -> None:
         parser.error(f"argument --evaluations: only power re-runs its pool, not {args.method}")
     if args.variance_pool != 100 and args.method != "power":
         parser.error(f"argument --variance-pool: only power keeps a pool, not {args.method}")
+    if args.pool_window is not None and args.method != "power":
+        parser.error(f"argument --pool-window: only power keeps a pool, not {args.method}")
+    if args.pool_window is not None and args.pool_window < 10:
+        parser.error(f"argument --pool-window: {args.pool_window} is smaller than PoWER's pool of 10")
     if args.method == "cmaes" and args.batch < 2:
         parser.error("argument --batch: cmaes needs a population of at least 2")
     per_update = args.batch * args.starts
@@ -168,7 +176,7 @@ def _main(args) -> dict:
     eval_every = -(-args.eval_every // per_update)
     config = {"method": args.method, "batch": args.batch, "starts": args.starts, "step": args.step,
               "n_basis": args.n_basis, "sigma_q": args.sigma_q, "evaluations": args.evaluations,
-              "variance_pool": args.variance_pool, "eval_episodes": args.eval_episodes,
+              "variance_pool": args.variance_pool, "pool_window": args.pool_window, "eval_episodes": args.eval_episodes,
               "eval_every": eval_every}
     run = Run(args, "ball_in_cup", stateful={"search": search, "controller": controller, **learner_state(learner)},
               generators={"exploration": generator}, config=config, episodes_per_iteration=per_update)
@@ -210,7 +218,8 @@ def _main(args) -> dict:
         "first_catch_episode": first_catch, "episodes_to_90": _episodes_to(run.history, 0.9),
         "episodes": iterations * per_update, "eval_episodes": args.eval_episodes, "method": args.method,
         "batch": args.batch, "starts": args.starts, "step": args.step, "sigma_q": args.sigma_q,
-        "evaluations": args.evaluations, "variance_pool": args.variance_pool, "n_basis": args.n_basis})
+        "evaluations": args.evaluations, "variance_pool": args.variance_pool, "pool_window": args.pool_window,
+        "n_basis": args.n_basis})
     if not args.json:
         print(f"ball-in-a-cup success rate of the deterministic policy over {args.eval_episodes} starts: imitation "
               f"{before['success_rate']:.0%} -> after {result['episodes']} {args.method} rollouts "

@@ -40,6 +40,12 @@ class PoWER(_SearchEM):
     first, before any new sample), and each kept return is the mean of its vector's runs ``R_j = (1 / m_j) sum R_jk``.
     Default ``1``: the published PoWER.
 
+    Forgetting (``window = W``, not in the published PoWER): the pools hold the best episodes among the last ``W``
+    told (re-runs count as episodes; a kept vector's age is that of its first run), so a return that was high by the
+    luck of its start leaves the pools after ``W`` episodes instead of holding the mean for good: the all-time pool
+    is elitist, and an elitist search on noisy returns stalls on its luckiest draws (the (mu + lambda) against
+    (mu, lambda) selection of evolution strategies under noise). Default ``None``: every episode so far, as published.
+
     Weights ``u_j``: ``transform=None`` uses the returns themselves, an improper probability (``R > 0``
     required), as published; the default ``"exponential"`` uses ``u_j = exp((R_j - max R) / T)`` over each
     pool with ``T`` fixed or giving an effective sample size ``1 + ess_fraction (n - 1)`` of the pool's ``n``
@@ -56,10 +62,12 @@ class PoWER(_SearchEM):
         min_std, max_std: absolute bounds on the standard deviations.
         evaluate_mean: ``ask`` returns the mean as its first row until the first update.
         evaluations: runs of each vector of the mean's pool before its return is final (default 1: no re-runs).
+        window: the pools hold the best of the last ``window`` episodes told (default None: of all, as published).
         theta_key, return_key, reward_key: episode keys (see ``Learner``).
 
     State (``state_dict``): ``kept_theta`` ``[K, P]``, ``kept_return`` ``[K]`` (best first), ``kept_std`` ``[K, P]``,
-    ``kept_runs`` ``[K]`` (runs of each kept vector).
+    ``kept_runs`` ``[K]`` (runs of each kept vector), ``kept_born`` ``[K]`` (the episode count at each kept vector's
+    first run, from 1), ``told`` (episodes told so far).
     Example (one rollout per update, Kober & Peters' protocol: the first ask is the mean itself)::
 
         >>> import torch
@@ -90,12 +98,15 @@ class PoWER(_SearchEM):
         max_std: float = math.inf,
         evaluate_mean: bool = True,
         evaluations: int = 1,
+        window: int | None = None,
         **keys,
     ):
         super().__init__(search, variance_bounds=variance_bounds, min_std=min_std, max_std=max_std, **keys)
         for name, value in (("n_best", n_best), ("n_best_variance", n_best_variance), ("evaluations", evaluations)):
             if not isinstance(value, int) or value < 1:
                 raise ValueError(f"{name} must be a positive int, got {value!r}")
+        if window is not None and (not isinstance(window, int) or window < max(n_best, 2)):
+            raise ValueError(f"window must be None or an int >= max(n_best, 2) = {max(n_best, 2)}, got {window!r}")
         if transform not in _TRANSFORMS:
             raise ValueError(f"transform must be one of {_TRANSFORMS}, got {transform!r}")
         if temperature is not None and not temperature > 0:
@@ -104,11 +115,13 @@ class PoWER(_SearchEM):
             raise ValueError(f"ess_fraction must be in (0, 1), got {ess_fraction}")
         self.n_best, self.n_best_variance, self.transform = n_best, n_best_variance, transform
         self.temperature, self.ess_fraction, self.adapt_variance = temperature, ess_fraction, adapt_variance
-        self.mean_pending, self.evaluations = evaluate_mean, evaluations
+        self.mean_pending, self.evaluations, self.window = evaluate_mean, evaluations, window
         self.kept_theta = search.mean.new_zeros(0, search.n_params)
         self.kept_return = search.mean.new_zeros(0)
         self.kept_std = search.mean.new_zeros(0, search.n_params)
         self.kept_runs = search.mean.new_zeros(0)
+        self.kept_born = search.mean.new_zeros(0)
+        self.told = 0
 
     def ask(self, n: int, generator: torch.Generator | None = None) -> torch.Tensor:
         """``[n, P]`` parameter vectors: the unperturbed mean first until the first update, else the kept vectors
@@ -152,9 +165,14 @@ class PoWER(_SearchEM):
         returns = torch.cat([kept_return, batch_returns[new]])
         stds = torch.cat([self.kept_std, std])
         runs = torch.cat([kept_runs, torch.ones_like(batch_returns[new])])
-        order = returns.argsort(descending=True, stable=True)[: max(self.n_best, self.n_best_variance)]
+        born = torch.cat([self.kept_born, (self.told + 1 + new.nonzero()[:, 0]).to(self.kept_born)])  # episode numbers
+        self.told += inputs.shape[0]
+        order = returns.argsort(descending=True, stable=True)
+        if self.window is not None:  # forget the episodes older than the last `window`
+            order = order[born[order] > self.told - self.window]
+        order = order[: max(self.n_best, self.n_best_variance)]
         self.kept_theta, self.kept_return, self.kept_std = theta[order], returns[order], stds[order]
-        self.kept_runs = runs[order]
+        self.kept_runs, self.kept_born = runs[order], born[order]
         stats = {"pool_size": float(order.shape[0]), "best_return": self.kept_return[0].item()}
         if order.shape[0] < 2:
             return {**stats, "kl": 0.0}  # only one episode so far (the mean's rollout): nothing to weight
@@ -173,10 +191,11 @@ class PoWER(_SearchEM):
 
     def state_dict(self) -> dict:
         return {**super().state_dict(), "kept_theta": self.kept_theta, "kept_return": self.kept_return,
-                "kept_std": self.kept_std, "kept_runs": self.kept_runs, "mean_pending": self.mean_pending}
+                "kept_std": self.kept_std, "kept_runs": self.kept_runs, "kept_born": self.kept_born, "told": self.told,
+                "mean_pending": self.mean_pending}
 
     def load_state_dict(self, state) -> None:
         super().load_state_dict(state)
         self.kept_theta, self.kept_return, self.kept_std = state["kept_theta"], state["kept_return"], state["kept_std"]
-        self.kept_runs = state["kept_runs"]
+        self.kept_runs, self.kept_born, self.told = state["kept_runs"], state["kept_born"], int(state["told"])
         self.mean_pending = bool(state["mean_pending"])
