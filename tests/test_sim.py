@@ -285,6 +285,31 @@ def test_step_mdp_is_torchrls(robots):
     assert ours["collector"] is not out["collector"]  # a shallow copy, as TorchRL's
     named = TensorDict(out.to_dict(), batch_size=[3], names=["env"])
     assert env._step_mdp(named).names == reference(named).names == ["env"]
+    del out["next", "ball_pos"]  # a "next" without a carried key: TorchRL's own, which keeps the root's entry
+    ours, theirs = env._step_mdp(out), reference(out)
+    assert set(ours.keys(True, True)) == set(theirs.keys(True, True)) and ours["ball_pos"] is theirs["ball_pos"]
+
+
+def test_episode_observations_change_only_at_a_reset(robots):
+    """"episode", "episode_key" and "unstable" are made at a reset (or a divergence): an episode's steps share them,
+    and a renumbering (assign_slots) shows at the next reset, where number and key change together."""
+    env = ViaPointTask(robots["planar3"], num_envs=2, horizon=3, seed=5)
+    zero = _zeros(env)
+    td = env.reset()
+    observed = [td]
+    for _ in range(2):
+        td = env.step(zero(td))
+        observed.append(td["next"])
+        td = env._step_mdp(td)
+    for key in ("episode", "episode_key", "unstable"):
+        assert all(obs[key] is observed[0][key] for obs in observed), key
+    env.assign_slots(2, 4)  # slots 2, 3 of 4 from round 0: the running episodes keep their numbers and keys
+    running = env.step(zero(td))["next"]
+    assert running["episode"][:, 0].tolist() == [0, 1]
+    assert torch.equal(running["episode_key"][:, 0], episode_keys(5, torch.tensor([0, 1])))
+    fresh = env.reset()  # the row had stepped since the renumbering: its round 1, episodes 1 * 4 + 2, 1 * 4 + 3
+    assert fresh["episode"][:, 0].tolist() == [6, 7]
+    assert torch.equal(fresh["episode_key"][:, 0], episode_keys(5, torch.tensor([6, 7])))
 
 
 class _Ragged(BatchedMujocoEnv):

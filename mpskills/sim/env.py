@@ -460,12 +460,13 @@ class BatchedMujocoEnv(EnvBase):
         self._round[ids] += self._used[ids]  # a new episode number only where the last one ran
         self._used[ids] = False
         self._keys[ids] = episode_keys(self.episode_seed, self.episode[ids])
-        self.batch.reset(ids, stage=mujoco.mjtStage.mjSTAGE_NONE)
+        sims = None if len(ids) == self.num_envs else ids  # all of them: MuJoCo's batch need not check the ids
+        self.batch.reset(sims, stage=mujoco.mjtStage.mjSTAGE_NONE)
         q, qd = self._initial_state(ids)
         self._qpos[np.ix_(ids, self._qadr)] = q.numpy()
         self._qvel[np.ix_(ids, self._dof)] = qd.numpy()
         self._reset_scene(ids)
-        self.batch.forward(ids, stage=_VEL)
+        self.batch.forward(sims, stage=_VEL)
         self._warnings_seen[ids] = self._divergence_warnings()[ids]
         self._steps[ids] = 0
         self._unstable[ids] = False
