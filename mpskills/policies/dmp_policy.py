@@ -185,7 +185,8 @@ class _SkillPolicy(TensorDictModule):
         law. Other call forms, other tensordict types and ``set_skip_existing(True)`` go through it."""
         if args or kwargs or type(tensordict) is not TensorDict or skip_existing():
             return super().forward(tensordict, *args, **kwargs)
-        outputs = self.module(*(tensordict.get(key, None) for key in self.in_keys))
+        # the in_keys are flat strings: read without get's key unravelling (7 us -> 1 us a step for 7 keys)
+        outputs = self.module(*[tensordict._get_str(key, None) for key in self.in_keys])
         for key, value in zip(self.out_keys_source, outputs, strict=True):
             # the step's own tensors, of batch N on the inputs' device: set without TensorDict's validation
             tensordict._set_str(key, value, inplace=False, validated=True)
