@@ -290,6 +290,29 @@ def test_step_mdp_is_torchrls(robots):
     assert set(ours.keys(True, True)) == set(theirs.keys(True, True)) and ours["ball_pos"] is theirs["ball_pos"]
 
 
+def test_step_and_maybe_reset_is_torchrls(robots):
+    """The env's step_and_maybe_reset (next set unvalidated) gives TorchRL's: the stepped tensordict and the next root,
+    every key equal, through two horizons' resets; a partial-step mask goes through TorchRL's own."""
+    from torchrl.envs import EnvBase
+
+    make = lambda: make_env("tball", robot=robots["arm7"], num_envs=3, horizon=3, dynamics_observations=True,  # noqa: E731
+                            seed=0)
+    ours_env, their_env = make(), make()
+    ours, theirs = ours_env.reset(), their_env.reset()
+    torques = torch.tensor([0.0, 30.0, 0.0, 20.0, 0.0, 5.0, 0.0], dtype=torch.float64).expand(3, 7)
+    for step in range(8):
+        if step == 7:
+            for td in (ours, theirs):
+                td.set("_step", torch.ones(3, dtype=torch.bool))
+        stepped, ours = ours_env.step_and_maybe_reset(ours.set("action", torques))
+        reference, theirs = EnvBase._step_and_maybe_reset(their_env, theirs.set("action", torques))
+        for a, b in ((stepped, reference), (ours, theirs)):
+            assert set(a.keys(True, True)) == set(b.keys(True, True))
+            for key in b.keys(True, True):
+                assert torch.equal(a[key], b[key]), key
+    assert ours_env.step_count.tolist() == [2, 2, 2]  # two resets, after steps 3 and 6
+
+
 def test_episode_observations_change_only_at_a_reset(robots):
     """"episode", "episode_key" and "unstable" are made at a reset (or a divergence): an episode's steps share them,
     and a renumbering (assign_slots) shows at the next reset, where number and key change together."""

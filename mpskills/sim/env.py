@@ -508,12 +508,26 @@ class BatchedMujocoEnv(EnvBase):
         if frozen or diverged:  # the clock of a frozen simulation goes on
             self._time[unstable] = steps[unstable] * self.dt
         obs = self._observe()
-        reward = self._reward(obs, self._tensor(u)).reshape(self.num_envs)
+        reward = self._reward(obs, self._tensor(u)).reshape(self.num_envs, 1)
         if frozen or diverged:  # a frozen simulation earns nothing, one that just diverged unstable_reward
             if frozen:
-                reward = torch.where(self._as_mask(was_frozen), torch.zeros_like(reward), reward)
-            reward = torch.where(self._as_mask(fresh), torch.full_like(reward, self.unstable_reward), reward)
-        return self._tensordict(dict(obs.items()), {"reward": reward[:, None], **self._done_flags(obs)})
+                reward = torch.where(self._as_mask(was_frozen[:, None]), torch.zeros_like(reward), reward)
+            reward = torch.where(self._as_mask(fresh[:, None]), torch.full_like(reward, self.unstable_reward), reward)
+        return self._tensordict(dict(obs.items()), {"reward": reward, **self._done_flags(obs)})
+
+    def _step_and_maybe_reset(self, tensordict: TensorDictBase) -> tuple[TensorDictBase, TensorDictBase]:
+        """TorchRL's ``step_and_maybe_reset`` (``step``, ``step_mdp``, the reset of the rows that are done), where the
+        generic ``step`` has nothing to do but set ``"next"``: a TensorDict on the env's device with neither a
+        partial-step mask ``"_step"`` nor a preset ``"next"`` gets ``_step``'s output (built on the env's batch size and
+        device) as ``"next"`` unvalidated; anything else, and an env with type checks or post-``step_mdp`` hooks, goes
+        through TorchRL's own."""
+        if (type(tensordict) is not TensorDict or tensordict.device != self.device or self.run_type_checks
+                or "_step" in tensordict.keys() or "next" in tensordict.keys() or self._post_step_mdp_hooks is not None
+                or self.__dict__.get("_torchrl_native_autoreset", False)):
+            return super()._step_and_maybe_reset(tensordict)
+        self._assert_tensordict_shape(tensordict)
+        tensordict._set_str("next", self._step(tensordict), validated=True, inplace=False)
+        return tensordict, self.maybe_reset(self._step_mdp(tensordict))
 
     def _step_proc_data(self, next_tensordict_out: TensorDictBase) -> TensorDictBase:
         """TorchRL's completion of a step's output (reward reshaped to its spec, missing done flags filled in) finds
