@@ -313,6 +313,15 @@ def test_step_and_maybe_reset_is_torchrls(robots):
     assert ours_env.step_count.tolist() == [2, 2, 2]  # two resets, after steps 3 and 6
 
 
+def test_arrays_become_tensors_of_the_env_dtype(robots):
+    """_tensor: a float64 array of a CPU float64 env as it is (its memory shared), any other array or env converted."""
+    env, env32 = (ViaPointTask(robots["planar3"], num_envs=2, dtype=dtype) for dtype in (torch.float64, torch.float32))
+    array = np.arange(3.0)
+    assert env._tensor(array).dtype == torch.float64 and np.shares_memory(env._tensor(array).numpy(), array)
+    assert env._tensor(array.astype(np.float32)).dtype == env._tensor(np.arange(3)).dtype == torch.float64
+    assert env32._tensor(array).dtype == torch.float32 and torch.equal(env32._tensor(array), torch.arange(3.0))
+
+
 def test_episode_observations_change_only_at_a_reset(robots):
     """"episode", "episode_key" and "unstable" are made at a reset (or a divergence): an episode's steps share them,
     and a renumbering (assign_slots) shows at the next reset, where number and key change together."""

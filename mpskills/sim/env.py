@@ -186,7 +186,7 @@ class BatchedMujocoEnv(EnvBase):
         init_noise = _check_number("init_noise", init_noise, low=0.0)
         unstable_reward = _check_number("unstable_reward", unstable_reward, finite=False)
         super().__init__(device=torch.device("cpu") if device is None else device, batch_size=[num_envs])
-        # whether NumPy's float64 arrays already are observations (then a step converts none: _tensor, _as_mask)
+        # whether NumPy's float64 arrays already are observations (then _tensor and _as_mask convert none)
         self._numpy_native = self.device.type == "cpu" and dtype == torch.float64
         self.robot = robot
         self.num_envs, self.horizon, self.frame_skip = num_envs, horizon, frame_skip
@@ -395,7 +395,9 @@ class BatchedMujocoEnv(EnvBase):
     def _tensor(self, array: np.ndarray) -> torch.Tensor:
         """``array`` as a tensor of the env's dtype on its device (sharing ``array``'s memory where it already is one)."""
         tensor = torch.from_numpy(array)
-        return tensor if self._numpy_native else tensor.to(device=self.device, dtype=self.dtype)
+        if self._numpy_native and array.dtype == np.float64:
+            return tensor
+        return tensor.to(device=self.device, dtype=self.dtype)
 
     def _tensordict(self, values: dict, checked: dict) -> TensorDict:
         """``values`` (the env's own, made right) and ``checked`` (what a task's hook returned) as one TensorDict of batch
