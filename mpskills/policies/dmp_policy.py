@@ -249,7 +249,7 @@ class DMPPolicy(_SkillPolicy):
 
     - episodic (``search``, a ``GaussianSearch`` over ``theta``): ``theta_i ~ N(mu, Sigma)`` once per
       episode, ``theta`` the primitive's flat parameters (``get_parameters()``/``unflatten(theta)`` of
-      ``mpskills.primitives``: for a DMP the weights row-major ``[n_dofs * n_basis]``, then the goal if listed); written as ``"theta"`` ``[N, P]`` at every step (constant within an episode);
+      ``mpskills.primitives``: for a DMP the weights row-major ``[n_dofs * n_basis]``, then the goal if listed); written as ``"theta"`` ``[N, P]`` at every step (constant within an episode: the same tensor, to be read, not written to);
       without ``search`` ``"theta"`` is the DMP's own parameters;
     - per-step (``coupling_std`` ``sigma``, scalar or ``[n_dofs]``): white Gaussian noise on the DMP's
       coupling term, ``tau z' = alpha_z (beta_z (g - y) - z) + f(x) + C_k``, ``C_k ~ N(0, sigma^2 I)``;
