@@ -111,7 +111,8 @@ class BatchedMujocoEnv(EnvBase):
     episodes ``t B .. t B + B - 1`` at its ``t``-th repetition, however the slots are split over envs and
     workers. A reset of a row that has not stepped since its last reset keeps the row's episode number
     (the episode never ran). The observations ``"episode"`` (``e``) and ``"episode_key"``
-    (``mpskills.random.episode_keys(seed, e)``), ``[N, 1]`` int64, carry them to the policy, which draws
+    (``mpskills.random.episode_keys(seed, e)``), ``[N, 1]`` int64, fixed at the row's reset (a renumbering
+    shows at the next one), carry them to the policy, which draws
     the episode's exploration from the key; the start perturbation is drawn from it too
     (``_start_normal``/``_start_uniform``), so an episode is the same wherever it runs. ``set_seed(seed)``
     sets the key seed and restarts the numbering (an unseeded env draws a non-deterministic seed); the
