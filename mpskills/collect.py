@@ -82,8 +82,9 @@ class EpisodeCollector(Collector):
         if self.reset_at_each_iter:
             self._carrier.update(self.env.reset())
             self._start_new_trajectories()
-        policy, env, carrier = self._wrapped_policy, self.env, self._carrier
-        first = carrier.pop("collector").get("traj_ids")  # filled in at the end
+        policy, env = self._wrapped_policy, self.env
+        first = self._carrier.get(("collector", "traj_ids"))
+        carrier = self._carrier.exclude("collector")  # the steps go without their trajectory ids, set at the end
         steps = []
         with set_exploration_type(self.exploration_type):
             for _ in range(self.frames_per_batch):
