@@ -27,8 +27,8 @@ for its workers), so that the workers do not oversubscribe the cores. The contro
 
 Env-steps = simulations x control steps. Each figure is the median of ``--repeats`` timed runs after one warm-up,
 (a)-(c) interleaved round by round so that they share the machine's load, and likewise the variants of (f)
-(``--tball-iterations`` rounds after each collector's first batch). Start-up: seconds from the ``make_collector``
-call to the collector object (``construct_s_<backend>``) and to its first batch of arm7 episodes
+(``--tball-iterations`` rounds after each collector's first batch and one untimed round). Start-up: seconds from
+the ``make_collector`` call to the collector object (``construct_s_<backend>``) and to its first batch of arm7 episodes
 (``startup_s_<backend>``, collecting that batch included); TorchRL starts worker processes with ``--start-method``
 (default spawn: every worker imports torch, TorchRL and MuJoCo afresh; forkserver: they fork from a server that
 imported mpskills once). The last line printed is one JSON object; ``collector_over_raw_arm7`` = (c) / (a),
@@ -241,8 +241,9 @@ TBALL_VARIANTS = {
 
 def bench_tball(episodes: int, horizon: int, iterations: int, variants: dict = TBALL_VARIANTS, seed: int = 0) -> dict:
     """(f): seconds per T-ball training iteration (collect ``episodes`` episodes, one eNAC update) of each of
-    ``variants`` (as ``TBALL_VARIANTS``), median over ``iterations`` rounds after each collector's first batch, the
-    variants interleaved round by round; and each variant's start-up (to its first batch)."""
+    ``variants`` (as ``TBALL_VARIANTS``), median over ``iterations`` rounds after each collector's first batch and one
+    untimed round (a worker's first batches after its start run slower), the variants interleaved round by round; and
+    each variant's start-up (to its first batch)."""
     runs, collectors, out = {}, [], {}
     for name, (backend, workers, nthread) in variants.items():
         env_fn, policy, learner = tball_skill(horizon)
@@ -254,7 +255,7 @@ def bench_tball(episodes: int, horizon: int, iterations: int, variants: dict = T
             env_fn, policy, episodes, backend, num_workers=workers, seed=seed, **kwargs))
         collectors.append(collector)
         runs[name] = lambda next_batch=next_batch, learner=learner: learner.update(next_batch())
-    for name, seconds in _median_times(runs, iterations, warm_up=False).items():
+    for name, seconds in _median_times(runs, iterations, warm_up=True).items():
         out[f"tball_iteration_s_{name}"] = seconds
     for collector in collectors:
         shutdown(collector)
@@ -310,10 +311,12 @@ def main(argv=None) -> dict:
                         help="also time (b), (c) with the Robot's torch dynamics in the controller (slow)")
     parser.add_argument("--tball-episodes", type=int, default=50, help="(f): episodes per T-ball iteration")
     parser.add_argument("--tball-horizon", type=int, default=120, help="(f): control steps per T-ball episode")
-    parser.add_argument("--tball-iterations", type=int, default=5,
-                        help="(f): timed iterations per variant, after the first batch (0 skips (f))")
+    parser.add_argument("--tball-iterations", type=int, default=10,
+                        help="(f): timed iterations per variant, after the first batch and one untimed round (0 skips "
+                             "(f))")
     parser.add_argument("--only-tball", action="store_true",
-                        help="run (f) alone (no robots, workers or Ray), into sim_tball.json (sim.json keeps the full run)")
+                        help="run (f) alone (no robots, workers or Ray), into sim_tball.json (sim.json keeps the full "
+                             "run)")
     parser.add_argument("--threads", type=int, default=1, help="torch threads of this process (default 1)")
     parser.add_argument("--start-method", choices=("spawn", "forkserver"), default="spawn",
                         help="how worker processes start (default spawn, TorchRL's; forkserver preloads mpskills; "
