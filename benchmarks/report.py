@@ -435,9 +435,11 @@ def _ball_in_cup_rows(runs: list[dict]) -> list[list]:
     def protocol(run):
         starts, evaluations = run.get("starts", 1), run.get("evaluations", 1)
         pool = run.get("variance_pool", 100)  # PoWER's n_best_variance; 100 as published
+        window = run.get("pool_window")  # PoWER's window: None (every rollout told) as published
         return (f"{run['method']} ({run['batch']} per update{f' x {starts} starts' if starts > 1 else ''}"
                 f"{f', pool re-run to {evaluations} runs' if evaluations > 1 else ''}"
-                f"{f', variance of the {pool} best' if pool != 100 else ''})")
+                f"{f', variance of the {pool} best' if pool != 100 else ''}"
+                f"{f', pools of the last {window} rollouts' if window else ''})")
 
     return [[protocol(run), run["seed"], run["sigma_q"], "default" if run.get("step") is None else run["step"],
              f"{100 * run['imitation_success_rate']:.0f} %", f"{100 * run['success_rate']:.0f} %",
@@ -467,18 +469,22 @@ def ball_in_cup_selection_table() -> str:
 
 
 _BALL_IN_CUP_POWER_SELECTION = ("ball_in_cup_sel_power_ev1", "ball_in_cup_sel_power_ev2",
-                                "ball_in_cup_sel_power_vp10_ev1", "ball_in_cup_sel_power_vp10_ev2")
+                                "ball_in_cup_sel_power_vp10_ev1", "ball_in_cup_sel_power_vp10_ev2",
+                                "ball_in_cup_sel_power_w100", "ball_in_cup_sel_power_w40",
+                                "ball_in_cup_sel_power_w40_ev2")
 
 
 @register("ball_in_cup_selection_power")
 def ball_in_cup_selection_power_table() -> str:
-    """The runs on seeds 100-103 that chose PoWER's evaluations (re-runs of its pool) and variance pool, and their mean
-    final success."""
+    """The runs on seeds 100-103 that chose PoWER's evaluations (re-runs of its pool), variance pool and pool window,
+    and their mean final success."""
     rows, means = [], []
     for name in _BALL_IN_CUP_POWER_SELECTION:
         runs = read_result(name)["results"]["runs"]
         rows += _ball_in_cup_rows(runs)
-        means.append(f"variance pool {runs[0].get('variance_pool', 100)}, evaluations {runs[0].get('evaluations', 1)}: "
+        window = runs[0].get("pool_window")
+        means.append(f"variance pool {runs[0].get('variance_pool', 100)}, evaluations {runs[0].get('evaluations', 1)}"
+                     f"{f', window {window}' if window else ''}: "
                      f"{100 * sum(run['success_rate'] for run in runs) / len(runs):.1f} %")
     return (table(_BALL_IN_CUP_HEADER, rows) + "\n\nMean final success over the seeds: " + ", ".join(means) + "\n\n"
             + provenance(*_BALL_IN_CUP_POWER_SELECTION))
