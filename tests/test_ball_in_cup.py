@@ -227,3 +227,17 @@ def test_train_pool_window_reaches_power_and_only_power(capsys):
         with pytest.raises(SystemExit):
             build_parser().parse_args(argv)
         assert message in capsys.readouterr().err
+
+
+def test_train_variance_floor_reaches_power_and_only_power(capsys):
+    from train.ball_in_cup import build_parser, make_learner
+    from mpskills.policies import GaussianSearch
+
+    search = GaussianSearch(torch.zeros(3), 0.1)
+    for argv, bounds in (([], (0.1, 10.0)), (["--variance-floor", "0.01"], (0.01, 10.0))):
+        assert make_learner("power", search, build_parser().parse_args(argv)).variance_bounds == bounds
+    for argv, message in ((["--method", "cmaes", "--variance-floor", "0.01"], "only power's exploration"),
+                          (["--variance-floor", "20"], "above PoWER's ceiling of 10")):
+        with pytest.raises(SystemExit):
+            build_parser().parse_args(argv)
+        assert message in capsys.readouterr().err

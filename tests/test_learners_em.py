@@ -50,6 +50,22 @@ def test_power_variance_stays_within_its_bounds_of_the_initial_variance():
     torch.testing.assert_close(far.policy.stddev.square(), torch.full((2,), 10.0, dtype=D64), rtol=1e-12, atol=0)
 
 
+def test_power_lower_variance_floor_keeps_a_fitted_variance_the_default_floor_clips():
+    """variance_bounds = (0.01, 10) (train/ball_in_cup.py --variance-floor 0.01): the mean (R = 1) and (0.5, 0.25)
+    (R = 3), sigma_0 = 1, returns as weights: sigma'^2 = 3 (0.25, 0.0625) / 4 = (0.1875, 0.046875) about the old
+    mean 0; the default floor 0.1 lifts the second to 0.1, the floor 0.01 keeps it, and stops (1e-4, 0)-close
+    points at 0.01 sigma_0^2."""
+    theta, returns = torch.tensor([[0.0, 0.0], [0.5, 0.25]], dtype=D64), torch.tensor([1.0, 3.0], dtype=D64)
+    for bounds, variance in (((0.1, 10.0), [0.1875, 0.1]), ((0.01, 10.0), [0.1875, 0.046875])):
+        search = GaussianSearch(torch.zeros(2, dtype=D64), 1.0)
+        PoWER(search, transform=None, variance_bounds=bounds).tell(theta, returns)
+        torch.testing.assert_close(search.stddev.square(), torch.tensor(variance, dtype=D64), rtol=1e-12, atol=0)
+    search = GaussianSearch(torch.zeros(2, dtype=D64), torch.tensor([1.0, 2.0], dtype=D64))
+    PoWER(search, transform=None, variance_bounds=(0.01, 10.0)).tell(
+        torch.tensor([[1e-4, 0.0], [0.0, 1e-4]], dtype=D64), torch.tensor([1.0, 1.0 + 1e-3], dtype=D64))
+    torch.testing.assert_close(search.stddev.square(), torch.tensor([0.01, 0.04], dtype=D64), rtol=1e-12, atol=0)
+
+
 def test_power_one_episode_per_update_is_clean_and_learns():
     target = torch.tensor([1.0, -2.0, 0.5], dtype=D64)
     search = GaussianSearch(torch.zeros(3, dtype=D64), 1.0)

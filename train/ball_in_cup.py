@@ -21,7 +21,9 @@
    importance sampling over the 10 best rollouts so far; `--evaluations m` re-runs each vector of that pool from
    fresh starts until it has m runs, its return their mean; `--variance-pool` the best rollouts its exploration
    variance is refitted to, default 100 as published; `--pool-window W` keeps in both pools only the best of the
-   last W rollouts, so that a return high by its start's luck is forgotten; default: all, as published), `enac`, `reps`, `cmaes`, `rwr` (10 rollouts per
+   last W rollouts, so that a return high by its start's luck is forgotten; default: all, as published;
+   `--variance-floor F` the exploration variance's floor as a fraction of its start, default 0.1 as in Kober's
+   code), `enac`, `reps`, `cmaes`, `rwr` (10 rollouts per
    update by default); `--step` sets the method's step setting (docs/experiments/ball_in_cup.md: the
    defaults were chosen on seeds 100-101).
 
@@ -77,7 +79,8 @@ def make_learner(method: str, search: GaussianSearch, args):
     if method == "cmaes":
         kwargs.update(popsize=args.batch, seed=args.seed + 1)
     if method == "power":
-        kwargs.update(evaluations=args.evaluations, n_best_variance=args.variance_pool, window=args.pool_window)
+        kwargs.update(evaluations=args.evaluations, n_best_variance=args.variance_pool, window=args.pool_window,
+                      variance_bounds=(args.variance_floor, 10.0))
     return cls(search, **kwargs)
 
 
@@ -114,6 +117,11 @@ def build_parser():
     parser.add_argument("--pool-window", type=positive_int, default=None, metavar="W",
                         help="power: the pools hold the best of the last W rollouts only (PoWER's window; default: of "
                              "all rollouts, the published PoWER), so a return high by the luck of its start is forgotten")
+    parser.add_argument("--variance-floor", type=positive_float, default=0.1, metavar="F",
+                        help="power: the exploration variance's floor, a fraction of its initial value (PoWER's lower "
+                             "variance bound; default 0.1, Kober's code: the std stays at 0.32 of its start or more); "
+                             "with --variance-pool 10 a lower floor lets the exploration shrink on as the best "
+                             "rollouts cluster")
     add_collector_arguments(parser)
     parser.add_check(_check_args)
     return parser
@@ -131,6 +139,10 @@ def _check_args(parser, args) -> None:
         parser.error(f"argument --variance-pool: only power keeps a pool, not {args.method}")
     if args.pool_window is not None and args.method != "power":
         parser.error(f"argument --pool-window: only power keeps a pool, not {args.method}")
+    if args.variance_floor != 0.1 and args.method != "power":
+        parser.error(f"argument --variance-floor: only power's exploration has this floor, not {args.method}")
+    if args.variance_floor > 10.0:
+        parser.error(f"argument --variance-floor: {args.variance_floor} is above PoWER's ceiling of 10")
     if args.pool_window is not None and args.pool_window < 10:
         parser.error(f"argument --pool-window: {args.pool_window} is smaller than PoWER's pool of 10")
     if args.method == "cmaes" and args.batch < 2:
@@ -176,7 +188,8 @@ def _main(args) -> dict:
     eval_every = -(-args.eval_every // per_update)
     config = {"method": args.method, "batch": args.batch, "starts": args.starts, "step": args.step,
               "n_basis": args.n_basis, "sigma_q": args.sigma_q, "evaluations": args.evaluations,
-              "variance_pool": args.variance_pool, "pool_window": args.pool_window, "eval_episodes": args.eval_episodes,
+              "variance_pool": args.variance_pool, "pool_window": args.pool_window,
+              "variance_floor": args.variance_floor, "eval_episodes": args.eval_episodes,
               "eval_every": eval_every}
     run = Run(args, "ball_in_cup", stateful={"search": search, "controller": controller, **learner_state(learner)},
               generators={"exploration": generator}, config=config, episodes_per_iteration=per_update)
@@ -219,7 +232,7 @@ def _main(args) -> dict:
         "episodes": iterations * per_update, "eval_episodes": args.eval_episodes, "method": args.method,
         "batch": args.batch, "starts": args.starts, "step": args.step, "sigma_q": args.sigma_q,
         "evaluations": args.evaluations, "variance_pool": args.variance_pool, "pool_window": args.pool_window,
-        "n_basis": args.n_basis})
+        "variance_floor": args.variance_floor, "n_basis": args.n_basis})
     if not args.json:
         print(f"ball-in-a-cup success rate of the deterministic policy over {args.eval_episodes} starts: imitation "
               f"{before['success_rate']:.0%} -> after {result['episodes']} {args.method} rollouts "
