@@ -436,9 +436,11 @@ def _ball_in_cup_rows(runs: list[dict]) -> list[list]:
         starts, evaluations = run.get("starts", 1), run.get("evaluations", 1)
         pool = run.get("variance_pool", 100)  # PoWER's n_best_variance; 100 as published
         window = run.get("pool_window")  # PoWER's window: None (every rollout told) as published
+        floor = run.get("variance_floor", 0.1)  # PoWER's lower variance bound, a fraction of the initial variance
         return (f"{run['method']} ({run['batch']} per update{f' x {starts} starts' if starts > 1 else ''}"
                 f"{f', pool re-run to {evaluations} runs' if evaluations > 1 else ''}"
                 f"{f', variance of the {pool} best' if pool != 100 else ''}"
+                f"{f', variance floor {floor:g}' if floor != 0.1 else ''}"
                 f"{f', pools of the last {window} rollouts' if window else ''})")
 
     return [[protocol(run), run["seed"], run["sigma_q"], "default" if run.get("step") is None else run["step"],
@@ -488,6 +490,30 @@ def ball_in_cup_selection_power_table() -> str:
                      f"{100 * sum(run['success_rate'] for run in runs) / len(runs):.1f} %")
     return (table(_BALL_IN_CUP_HEADER, rows) + "\n\nMean final success over the seeds: " + ", ".join(means) + "\n\n"
             + provenance(*_BALL_IN_CUP_POWER_SELECTION))
+
+
+# the 8-seed selection of PoWER's exploration floor: candidate -> its result files (seeds 100-103 and 104-107 apart
+# for the published PoWER, whose first four runs are the earlier selections')
+_BALL_IN_CUP_FLOOR_SELECTION = {
+    "published": ("ball_in_cup_sel_power_ev1", "ball_in_cup_sel_power_ev1_s104"),
+    "variance pool 10, floor 0.01": ("ball_in_cup_sel_power_vp10_floor001",),
+    "variance pool 10, floor 0.01, window 40": ("ball_in_cup_sel_power_vp10_floor001_w40",),
+}
+
+
+@register("ball_in_cup_selection_floor")
+def ball_in_cup_selection_floor_table() -> str:
+    """The runs on seeds 100-107 that compared PoWER's exploration floor with the published PoWER (rule in
+    ``ball_in_cup_sel_floor_rule.json``), and each candidate's mean final success."""
+    rows, means, names = [], [], []
+    for candidate, files in _BALL_IN_CUP_FLOOR_SELECTION.items():
+        runs = [run for name in files for run in read_result(name)["results"]["runs"]]
+        rows += _ball_in_cup_rows(runs)
+        names += files
+        means.append(f"{candidate}: {100 * sum(run['success_rate'] for run in runs) / len(runs):.1f} % "
+                     f"(seeds {min(run['seed'] for run in runs)}-{max(run['seed'] for run in runs)})")
+    return (table(_BALL_IN_CUP_HEADER, rows) + "\n\nMean final success over the seeds: " + ", ".join(means) + "\n\n"
+            + provenance(*names))
 
 
 def render(text: str) -> str:
