@@ -504,7 +504,7 @@ _BALL_IN_CUP_FLOOR_SELECTION = {
 @register("ball_in_cup_selection_floor")
 def ball_in_cup_selection_floor_table() -> str:
     """The runs on seeds 100-107 that compared PoWER's exploration floor with the published PoWER (rule in
-    ``ball_in_cup_sel_floor_rule.json``), and each candidate's mean final success."""
+    ``benchmarks/rules/ball_in_cup_sel_floor_rule.json``), and each candidate's mean final success."""
     rows, means, names = [], [], []
     for candidate, files in _BALL_IN_CUP_FLOOR_SELECTION.items():
         runs = [run for name in files for run in read_result(name)["results"]["runs"]]
