@@ -290,8 +290,10 @@ def test_episode_collector_falls_back_to_torchrl_rollout():
     batch = next(iter(collector))
     collector.shutdown()
     assert "collector" not in batch.keys() and batch.batch_size == (2, 2 * HORIZON)
+    # the cached reference may have run under another torch thread count (earlier tests set it, TorchRL's process
+    # shutdown raises it), which changes the DMP rollout's GEMM rounding: the dynamics to DYNAMICS_TOL, draws bitwise
     _assert_same_episodes([batch.reshape(B, HORIZON)[batch["episode"].reshape(B, HORIZON)[:, 0].argsort()]],
-                          _reference("via_point", 2)[:1])
+                          _reference("via_point", 2)[:1], tolerance=DYNAMICS_TOL)
 
 
 def test_trajectory_ids_number_as_torchrl_does():
