@@ -127,20 +127,20 @@ def build_parser():
     return parser
 
 
+# PoWER's options (their defaults: the published PoWER) -> why another method refuses them
+_POWER_ONLY = {"evaluations": " re-runs its pool", "variance_pool": " keeps a pool", "pool_window": " keeps a pool",
+               "variance_floor": "'s exploration has this floor"}
+
+
 def _check_args(parser, args) -> None:
     """Per-method defaults (batch, step); CMA-ES's population; the budget in whole updates."""
     if args.batch is None:
         args.batch = METHODS[args.method][2]
     if args.step is None:
         args.step = METHODS[args.method][4]
-    if args.evaluations > 1 and args.method != "power":
-        parser.error(f"argument --evaluations: only power re-runs its pool, not {args.method}")
-    if args.variance_pool != 100 and args.method != "power":
-        parser.error(f"argument --variance-pool: only power keeps a pool, not {args.method}")
-    if args.pool_window is not None and args.method != "power":
-        parser.error(f"argument --pool-window: only power keeps a pool, not {args.method}")
-    if args.variance_floor != 0.1 and args.method != "power":
-        parser.error(f"argument --variance-floor: only power's exploration has this floor, not {args.method}")
+    for dest, why in _POWER_ONLY.items():
+        if args.method != "power" and getattr(args, dest) != parser.get_default(dest):
+            parser.error(f"argument --{dest.replace('_', '-')}: only power{why}, not {args.method}")
     if args.variance_floor > 10.0:
         parser.error(f"argument --variance-floor: {args.variance_floor} is above PoWER's ceiling of 10")
     if args.pool_window is not None and args.pool_window < 10:
