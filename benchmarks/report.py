@@ -441,7 +441,8 @@ def _ball_in_cup_rows(runs: list[dict]) -> list[list]:
                 f"{f', pool re-run to {evaluations} runs' if evaluations > 1 else ''}"
                 f"{f', variance of the {pool} best' if pool != 100 else ''}"
                 f"{f', variance floor {floor:g}' if floor != 0.1 else ''}"
-                f"{f', pools of the last {window} rollouts' if window else ''})")
+                f"{f', pools of the last {window} rollouts' if window else ''}"
+                f"{', learning from the ball hanging still' if run.get('learning_starts') == 'still' else ''})")
 
     return [[protocol(run), run["seed"], run["sigma_q"], "default" if run.get("step") is None else run["step"],
              f"{100 * run['imitation_success_rate']:.0f} %", f"{100 * run['success_rate']:.0f} %",

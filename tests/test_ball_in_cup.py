@@ -241,3 +241,22 @@ def test_train_variance_floor_reaches_power_and_only_power(capsys):
         with pytest.raises(SystemExit):
             build_parser().parse_args(argv)
         assert message in capsys.readouterr().err
+
+
+def test_train_still_learning_starts_hang_the_ball_still_and_leave_the_evaluation_perturbed(arm7, capsys):
+    """`--learning-starts still`: every learning episode starts with the ball at rest straight below the cup's anchor
+    (Kober & Peters' protocol); the default keeps the task's perturbed starts; several starts per vector are refused."""
+    from train.ball_in_cup import build_parser, learning_env_fn
+
+    for argv, still in (([], False), (["--learning-starts", "still"], True)):
+        env = learning_env_fn(build_parser().parse_args(argv + ["--batch", "4"]), arm7, {"dynamics_observations": True})()
+        env.set_seed(4)
+        td = env.reset()
+        offset = td["ball_pos"].numpy() - env._site_xpos[:, env._anchor]
+        assert env.num_envs == 4
+        hanging = np.abs(offset[:, :2]).max() == 0.0 and np.abs(td["ball_vel"].numpy()).max() == 0.0
+        assert hanging == still
+        np.testing.assert_allclose(offset[:, 2], -env.string_length, atol=1e-12 if still else 1e-3)
+    with pytest.raises(SystemExit):
+        build_parser().parse_args(["--learning-starts", "still", "--starts", "2"])
+    assert "with --learning-starts still every start is the same" in capsys.readouterr().err

@@ -14,7 +14,9 @@
    (`rollout_sensitivity_std`: a late basis function needs a far larger weight than an early one, since the
    forcing term fades with the phase). Each update, the learner asks for `--batch` parameter vectors
    (`learner.ask`: PoWER's unperturbed mean first, pycma's population for CMA-ES); each runs from `--starts`
-   start perturbations (default 1) and its return is the mean over them (`learner.tell`). The episodes come
+   start perturbations (default 1) and its return is the mean over them (`learner.tell`);
+   `--learning-starts still` starts every learning rollout with the ball hanging still (Kober & Peters' protocol;
+   the evaluation keeps the perturbed starts). The episodes come
    from `make_collector` (`CandidateSearch` holds the batch's vectors; `--backend multiprocess|ray` over
    `--workers` gives the same episodes as the default local collection).
    `--method` picks the learner: `power` (default; Kober & Peters' protocol: one rollout per update,
@@ -68,6 +70,8 @@ METHODS = {
     "rwr": (RWR, {}, 10, "ess_fraction", 0.2),
 }
 SIGMA_Q = 0.04  # rad per basis function, chosen on seeds 100-101
+# --learning-starts -> the learning env's start perturbation (BallInCupTask's half-widths; none given: the task's own)
+LEARNING_STARTS = {"perturbed": {}, "still": {"angle_noise": 0.0, "rate_noise": 0.0}}
 
 
 def make_learner(method: str, search: GaussianSearch, args):
@@ -84,6 +88,13 @@ def make_learner(method: str, search: GaussianSearch, args):
     return cls(search, **kwargs)
 
 
+def learning_env_fn(args, robot, env_kwargs: dict):
+    """One collector worker's learning env (a picklable partial: the robot pickles as its description; the collector
+    seeds it), of `--batch x --starts / --workers` simulations, its starts as `--learning-starts` says."""
+    return functools.partial(make_env, "ball_in_cup", robot=robot, num_envs=args.batch * args.starts // (args.workers or 1),
+                             device=args.device, **env_kwargs, **LEARNING_STARTS[args.learning_starts])
+
+
 def build_parser():
     parser = make_parser("ball_in_cup", __doc__, episodes=200)
     parser.add_argument("--method", choices=sorted(METHODS), default="power", metavar="METHOD",
@@ -93,6 +104,11 @@ def build_parser():
                              + ", ".join(f"{m} {v[2]}" for m, v in METHODS.items()) + ")")
     parser.add_argument("--starts", type=positive_int, default=1,
                         help="start perturbations each parameter vector runs from, its return their mean (default 1)")
+    parser.add_argument("--learning-starts", choices=LEARNING_STARTS, default="perturbed",
+                        help="where the learning rollouts start: 'perturbed' (default: the task's start perturbations, "
+                             "as the evaluation) or 'still' (the ball hanging still below the cup, as in Kober & "
+                             "Peters' experiment, so a rollout's return depends on its parameters only); the "
+                             "evaluation always runs the perturbed starts")
     parser.add_argument("--step", type=positive_float, default=None,
                         help="the method's step setting: " + ", ".join(f"{m} {v[3]}" for m, v in METHODS.items()
                                                                        if v[3] is not None)
@@ -145,6 +161,8 @@ def _check_args(parser, args) -> None:
         parser.error(f"argument --variance-floor: {args.variance_floor} is above PoWER's ceiling of 10")
     if args.pool_window is not None and args.pool_window < 10:
         parser.error(f"argument --pool-window: {args.pool_window} is smaller than PoWER's pool of 10")
+    if args.learning_starts == "still" and args.starts > 1:
+        parser.error("argument --starts: with --learning-starts still every start is the same")
     if args.method == "cmaes" and args.batch < 2:
         parser.error("argument --batch: cmaes needs a population of at least 2")
     per_update = args.batch * args.starts
@@ -167,9 +185,7 @@ def _main(args) -> dict:
     robot = Robot.load("arm7")
     per_update = args.batch * args.starts
     env_kwargs = {"dynamics_observations": True}  # the controller runs on MuJoCo's M and h (cup included)
-    # one collector worker's env (a picklable partial: the robot pickles as its description); the collector seeds it
-    env_fn = functools.partial(make_env, "ball_in_cup", robot=robot, num_envs=per_update // (args.workers or 1),
-                               device=device, **env_kwargs)
+    env_fn = learning_env_fn(args, robot, env_kwargs)
     protocol = {"protocol": "final_step", "metric": "catch", "figures": ["success_rate", "catch"],
                 "seed": args.seed + 1, "episodes": args.eval_episodes}
     eval_env = make_env("ball_in_cup", robot=robot, num_envs=args.eval_episodes, device=device, **env_kwargs)
@@ -186,7 +202,8 @@ def _main(args) -> dict:
     policy = DMPPolicy(dmp, controller, eval_env.dt, eval_env.horizon, search=candidates, dynamics="sim")
     iterations = args.iterations if args.iterations is not None else args.episodes // per_update
     eval_every = -(-args.eval_every // per_update)
-    config = {"method": args.method, "batch": args.batch, "starts": args.starts, "step": args.step,
+    config = {"method": args.method, "batch": args.batch, "starts": args.starts,
+              "learning_starts": args.learning_starts, "step": args.step,
               "n_basis": args.n_basis, "sigma_q": args.sigma_q, "evaluations": args.evaluations,
               "variance_pool": args.variance_pool, "pool_window": args.pool_window,
               "variance_floor": args.variance_floor, "eval_episodes": args.eval_episodes,
@@ -230,7 +247,8 @@ def _main(args) -> dict:
         "catch_reward": latest["catch"], "imitation_catch_reward": before["catch"],
         "first_catch_episode": first_catch, "episodes_to_90": _episodes_to(run.history, 0.9),
         "episodes": iterations * per_update, "eval_episodes": args.eval_episodes, "method": args.method,
-        "batch": args.batch, "starts": args.starts, "step": args.step, "sigma_q": args.sigma_q,
+        "batch": args.batch, "starts": args.starts, "learning_starts": args.learning_starts, "step": args.step,
+        "sigma_q": args.sigma_q,
         "evaluations": args.evaluations, "variance_pool": args.variance_pool, "pool_window": args.pool_window,
         "variance_floor": args.variance_floor, "n_basis": args.n_basis})
     if not args.json:
