@@ -306,3 +306,23 @@ def test_packaging_lists_every_package_and_an_entry_point_per_script():
         module, function = target.split(":")
         assert module == "mpskills_train" and callable(getattr(train, function)), name
         assert (root / "train" / f"{function.removesuffix('_cli')}.py").is_file(), name
+
+
+def test_evaluate_counts_the_success_rate_exactly():
+    """45 successes of 50 are a rate of exactly 0.9 (float64 k / N), which a `>= 0.9` target counts as reached; the
+    float32 mean was 0.89999998 and counted as a miss (ball-in-a-cup's `episodes_to_90`)."""
+    from tensordict import TensorDict
+
+    from train.ball_in_cup import _episodes_to
+    from train.common import evaluate
+
+    class Episodes:  # the env's rollout as evaluate reads it: final-step "success" and the metric [N, T, 1]
+        horizon = 2
+
+        def rollout(self, steps, policy, break_when_any_done):
+            success = (torch.arange(50) < 45).reshape(50, 1, 1).expand(50, steps, 1)
+            return TensorDict({"next": {"success": success, "catch": success.float()}}, batch_size=[50, steps])
+
+    result = evaluate(Episodes(), None, "catch")
+    assert result["success_rate"] == 0.9 and torch.tensor(45 / 50, dtype=torch.float32).item() < 0.9
+    assert _episodes_to({"eval/episodes": [20, 40], "eval/success_rate": [0.88, result["success_rate"]]}, 0.9) == 40

@@ -300,11 +300,13 @@ def _deterministic_episodes(env, policy):
 def evaluate(env, policy, metric: str) -> dict:
     """The deterministic policy on the env's `num_envs` starts: `success_rate`, the mean final `metric`, `episodes`.
 
-    The task's `"success"` and `metric` observations `[N, 1]` are read at the last step of the episodes.
+    The task's `"success"` and `metric` observations `[N, 1]` are read at the last step of the episodes. The success
+    rate is the count of successes over `N` in float64, so that e.g. 45 of 50 is 0.9 and passes a `>= 0.9` test (in
+    float32 it is 0.89999998).
     """
     episodes = _deterministic_episodes(env, policy)
     last = episodes["next"][:, -1]
-    return {"success_rate": last["success"].float().mean().item(), metric: last[metric].mean().item(),
+    return {"success_rate": last["success"].double().mean().item(), metric: last[metric].mean().item(),
             "episodes": episodes}
 
 
