@@ -493,21 +493,25 @@ def ball_in_cup_selection_power_table() -> str:
             + provenance(*_BALL_IN_CUP_POWER_SELECTION))
 
 
-# the 8-seed selection of PoWER's exploration floor: candidate -> its result files (seeds 100-103 and 104-107 apart
-# for the published PoWER, whose first four runs are the earlier selections')
+# the 8-seed selections against the published PoWER: candidate -> its result files (seeds 100-103 and 104-107 apart
+# for the published PoWER, whose first four runs are the earlier selections'); rules in benchmarks/rules/
+_PUBLISHED_POWER = ("ball_in_cup_sel_power_ev1", "ball_in_cup_sel_power_ev1_s104")
 _BALL_IN_CUP_FLOOR_SELECTION = {
-    "published": ("ball_in_cup_sel_power_ev1", "ball_in_cup_sel_power_ev1_s104"),
+    "published": _PUBLISHED_POWER,
     "variance pool 10, floor 0.01": ("ball_in_cup_sel_power_vp10_floor001",),
     "variance pool 10, floor 0.01, window 40": ("ball_in_cup_sel_power_vp10_floor001_w40",),
 }
+_BALL_IN_CUP_STILL_SELECTION = {
+    "published (perturbed learning starts)": _PUBLISHED_POWER,
+    "learning from the ball hanging still": ("ball_in_cup_sel_power_still", "ball_in_cup_sel_power_still_s104"),
+}
 
 
-@register("ball_in_cup_selection_floor")
-def ball_in_cup_selection_floor_table() -> str:
-    """The runs on seeds 100-107 that compared PoWER's exploration floor with the published PoWER (rule in
-    ``benchmarks/rules/ball_in_cup_sel_floor_rule.json``), and each candidate's mean final success."""
+def _selection_against_published(candidates: dict) -> str:
+    """The runs of each candidate of an 8-seed selection (``candidates``: name -> result files) and their mean final
+    success."""
     rows, means, names = [], [], []
-    for candidate, files in _BALL_IN_CUP_FLOOR_SELECTION.items():
+    for candidate, files in candidates.items():
         runs = [run for name in files for run in read_result(name)["results"]["runs"]]
         rows += _ball_in_cup_rows(runs)
         names += files
@@ -515,6 +519,20 @@ def ball_in_cup_selection_floor_table() -> str:
                      f"(seeds {min(run['seed'] for run in runs)}-{max(run['seed'] for run in runs)})")
     return (table(_BALL_IN_CUP_HEADER, rows) + "\n\nMean final success over the seeds: " + ", ".join(means) + "\n\n"
             + provenance(*names))
+
+
+@register("ball_in_cup_selection_floor")
+def ball_in_cup_selection_floor_table() -> str:
+    """The runs on seeds 100-107 that compared PoWER's exploration floor with the published PoWER (rule in
+    ``benchmarks/rules/ball_in_cup_sel_floor_rule.json``), and each candidate's mean final success."""
+    return _selection_against_published(_BALL_IN_CUP_FLOOR_SELECTION)
+
+
+@register("ball_in_cup_selection_still")
+def ball_in_cup_selection_still_table() -> str:
+    """The runs on seeds 100-107 that compared learning from the ball hanging still with the published PoWER on the
+    task's perturbed starts (rule in ``benchmarks/rules/ball_in_cup_sel_still_rule.json``), and their mean success."""
+    return _selection_against_published(_BALL_IN_CUP_STILL_SELECTION)
 
 
 def render(text: str) -> str:
