@@ -203,6 +203,25 @@ def test_train_resumed_power_run_equals_the_uninterrupted_one(tmp_path):
         assert resumed[key] == full[key]
 
 
+def test_train_resume_of_an_older_checkpoint_is_a_clear_error(tmp_path):
+    """A checkpoint an older mpskills wrote -- without a setting added since (here `learning_starts`) or without a
+    state entry PoWER keeps since (here `kept_born`) -- is refused with a message naming what it lacks."""
+    from train.ball_in_cup import main
+    from train.common import load_checkpoint, save_checkpoint
+
+    tiny = ["--eval-episodes", "2", "--eval-every", "2", "--video-every", "-1", "--no-progress", "--checkpoint-every", "1"]
+    main(tiny + ["--episodes", "2", "--logdir", str(tmp_path / "cut")])
+    checkpoint = load_checkpoint(tmp_path / "cut")
+    for older, message in (({**checkpoint, "config": {k: v for k, v in checkpoint["config"].items() if k != "learning_starts"}},
+                            r"predates the settings \['learning_starts'\]"),
+                           ({**checkpoint, "state": {**checkpoint["state"], "learner": {
+                               k: v for k, v in checkpoint["state"]["learner"].items() if k != "kept_born"}}},
+                            "state of 'learner' lacks the entry 'kept_born'")):
+        save_checkpoint(tmp_path / "cut" / "checkpoint.pt", older)
+        with pytest.raises(ValueError, match=message):
+            main(tiny + ["--episodes", "4", "--resume", str(tmp_path / "cut")])
+
+
 def test_train_variance_pool_reaches_power_and_only_power(capsys):
     from train.ball_in_cup import build_parser, make_learner
     from mpskills.policies import GaussianSearch

@@ -613,13 +613,19 @@ class Run:
         saved = checkpoint["config"]
         if saved != self.config:
             changed = sorted(k for k in set(saved) | set(self.config) if saved.get(k) != self.config.get(k))
+            predates = sorted(set(self.config) - set(saved))
             raise ValueError(f"resume: the checkpoint was made with other settings ({', '.join(changed)}: "
-                             f"{ {k: saved.get(k) for k in changed} } vs now { {k: self.config.get(k) for k in changed} })")
+                             f"{ {k: saved.get(k) for k in changed} } vs now { {k: self.config.get(k) for k in changed} })"
+                             + (f"; it predates the settings {predates} (an older mpskills wrote it)" if predates else ""))
         missing = sorted(set(self.stateful) - set(checkpoint["state"]))
         if missing:
             raise ValueError(f"resume: the checkpoint has no state for {missing}")
         for name, obj in self.stateful.items():
-            obj.load_state_dict(checkpoint["state"][name])
+            try:
+                obj.load_state_dict(checkpoint["state"][name])
+            except KeyError as error:
+                raise ValueError(f"resume: the checkpoint's state of {name!r} lacks the entry {error} (an older "
+                                 f"mpskills wrote it, or another {name})") from None
         restore_rng(checkpoint["rng"], self.generators)
         self.start = self.completed = int(checkpoint["iteration"])
         self.history = {tag: list(values) for tag, values in checkpoint["history"].items()}
