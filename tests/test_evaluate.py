@@ -43,6 +43,18 @@ def test_tball_run_replays_to_its_summary_in_a_new_process(tmp_path):
     assert (other["seed"], other["episodes"]) == (7, 1) and "matches_summary" not in other
 
 
+def test_ball_in_cup_run_replays_to_its_summary(tmp_path):
+    """The ball-in-a-cup protocol names its figures as the summary does (the metric "catch" is "catch_reward"
+    there), so a run's replay is compared figure by figure and matches."""
+    from train import ball_in_cup, evaluate
+
+    summary = ball_in_cup.main(["--episodes", "2", "--eval-episodes", "4", "--eval-every", "1", "--no-progress",
+                                "--video-every", "-1", "--logdir", str(tmp_path / "run")])
+    report = evaluate.main([str(tmp_path / "run"), "--json"])
+    assert report["figures"] == {key: summary[key] for key in ("success_rate", "catch_reward")}
+    assert report["matches_summary"] is True and (report["episodes"], report["seed"]) == (4, 1)
+
+
 def test_primitives_comparison_replays_each_method(tmp_path, capsys):
     """train/primitives.py's directory holds one run per method: each replays to its summary; --video needs one."""
     from train import evaluate, primitives

@@ -91,8 +91,9 @@ def make_learner(method: str, search: GaussianSearch, args):
 def learning_env_fn(args, robot, env_kwargs: dict):
     """One collector worker's learning env (a picklable partial: the robot pickles as its description; the collector
     seeds it), of `--batch x --starts / --workers` simulations, its starts as `--learning-starts` says."""
-    return functools.partial(make_env, "ball_in_cup", robot=robot, num_envs=args.batch * args.starts // (args.workers or 1),
-                             device=args.device, **env_kwargs, **LEARNING_STARTS[args.learning_starts])
+    num_envs = args.batch * args.starts // (args.workers or 1)
+    return functools.partial(make_env, "ball_in_cup", robot=robot, num_envs=num_envs, device=args.device, **env_kwargs,
+                             **LEARNING_STARTS[args.learning_starts])
 
 
 def build_parser():
@@ -186,7 +187,8 @@ def _main(args) -> dict:
     per_update = args.batch * args.starts
     env_kwargs = {"dynamics_observations": True}  # the controller runs on MuJoCo's M and h (cup included)
     env_fn = learning_env_fn(args, robot, env_kwargs)
-    protocol = {"protocol": "final_step", "metric": "catch", "figures": ["success_rate", "catch"],
+    protocol = {"protocol": "final_step", "metric": "catch",  # the figures under the summary's names
+                "figures": {"success_rate": "success_rate", "catch_reward": "catch"},
                 "seed": args.seed + 1, "episodes": args.eval_episodes}
     eval_env = make_env("ball_in_cup", robot=robot, num_envs=args.eval_episodes, device=device, **env_kwargs)
     evaluate_policy = functools.partial(evaluate_protocol, protocol, eval_env)
@@ -215,7 +217,7 @@ def _main(args) -> dict:
                                       f"{args.step})", 0)
 
     before = evaluate_policy(imitation)
-    run.log_baseline({"eval/success_rate": before["success_rate"], "eval/catch_reward": before["catch"]})
+    run.log_baseline({"eval/success_rate": before["success_rate"], "eval/catch_reward": before["catch_reward"]})
     latest = before
     candidates.set(learner.ask(args.batch, generator=generator).repeat_interleave(args.starts, 0))
     with run.collector(env_fn, policy, iterations) as batches:
@@ -231,7 +233,8 @@ def _main(args) -> dict:
                        **{f"learner/{k}": v for k, v in stats.items() if k not in ("return_mean", "return_std")}}
             if (iteration + 1) % eval_every == 0 or iteration + 1 == iterations:
                 latest = evaluate_policy(policy)
-                scalars.update({"eval/success_rate": latest["success_rate"], "eval/catch_reward": latest["catch"],
+                scalars.update({"eval/success_rate": latest["success_rate"],
+                                "eval/catch_reward": latest["catch_reward"],
                                 "eval/episodes": (iteration + 1) * per_update})
             run.record(iteration, scalars)
             if iteration + 1 < iterations:  # the next batch's vectors (after the checkpoint: a resume asks again)
@@ -244,7 +247,7 @@ def _main(args) -> dict:
     run.save_skill(policy, task="ball_in_cup", env_kwargs=env_kwargs, evaluation=protocol)
     result = run.finish({
         "success_rate": latest["success_rate"], "imitation_success_rate": before["success_rate"],
-        "catch_reward": latest["catch"], "imitation_catch_reward": before["catch"],
+        "catch_reward": latest["catch_reward"], "imitation_catch_reward": before["catch_reward"],
         "first_catch_episode": first_catch, "episodes_to_90": _episodes_to(run.history, 0.9),
         "episodes": iterations * per_update, "eval_episodes": args.eval_episodes, "method": args.method,
         "batch": args.batch, "starts": args.starts, "learning_starts": args.learning_starts, "step": args.step,

@@ -337,9 +337,11 @@ def episode_frames(env, episode):
 
 def evaluate_protocol(protocol: Mapping, env, policy) -> dict:
     """The figures of an evaluation protocol (what `Run.save_skill` stores as the skill's `metadata["evaluation"]`):
-    `{"protocol": "final_step" (evaluate, with "metric") | "via_point" (evaluate_via_point), "figures": [names]}`;
-    returns those figures and the `episodes`. `env` is the protocol's task env with `"episodes"` simulations; it
-    is seeded with the protocol's `"seed"` first, so every evaluation runs the same episodes."""
+    `{"protocol": "final_step" (evaluate, with "metric") | "via_point" (evaluate_via_point), "figures": names}`;
+    returns those figures and the `episodes`. `names` lists the evaluation's own keys, or maps each figure's name in
+    the run's summary to the key it is (`{"catch_reward": "catch"}`: the summary's name for the metric `"catch"`),
+    so that the figures come back under the summary's names. `env` is the protocol's task env with `"episodes"`
+    simulations; it is seeded with the protocol's `"seed"` first, so every evaluation runs the same episodes."""
     env.set_seed(protocol["seed"])
     if protocol["protocol"] == "final_step":
         result = evaluate(env, policy, protocol["metric"])
@@ -347,7 +349,9 @@ def evaluate_protocol(protocol: Mapping, env, policy) -> dict:
         result = evaluate_via_point(env, policy)
     else:
         raise ValueError(f"protocol: expected 'final_step' or 'via_point', got {protocol['protocol']!r}")
-    return {**{name: result[name] for name in protocol["figures"]}, "episodes": result["episodes"]}
+    names = protocol["figures"]
+    names = names if isinstance(names, Mapping) else {name: name for name in names}
+    return {**{figure: result[key] for figure, key in names.items()}, "episodes": result["episodes"]}
 
 
 # ----------------------------------------------------------------------------------------------- RNG
@@ -614,9 +618,10 @@ class Run:
         if saved != self.config:
             changed = sorted(k for k in set(saved) | set(self.config) if saved.get(k) != self.config.get(k))
             predates = sorted(set(self.config) - set(saved))
+            older = f"; it predates the settings {predates} (an older mpskills wrote it)" if predates else ""
             raise ValueError(f"resume: the checkpoint was made with other settings ({', '.join(changed)}: "
                              f"{ {k: saved.get(k) for k in changed} } vs now { {k: self.config.get(k) for k in changed} })"
-                             + (f"; it predates the settings {predates} (an older mpskills wrote it)" if predates else ""))
+                             + older)
         missing = sorted(set(self.stateful) - set(checkpoint["state"]))
         if missing:
             raise ValueError(f"resume: the checkpoint has no state for {missing}")
