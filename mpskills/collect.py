@@ -64,6 +64,12 @@ class EpisodeCollector(Collector):
     policies, dropped observations, no buffers or no trajectory ids -- run ``Collector.rollout`` itself.
     """
 
+    def __repr__(self) -> str:
+        """One line: Ray names a remote actor's log lines by the first line of its repr and prints the rest as output,
+        and TorchRL's many-line repr (env, policy, buffers) made every Ray worker log twenty lines at its start."""
+        return (f"{type(self).__name__}(env={type(self.env).__name__}[{self.env.batch_size.numel()}], "
+                f"policy={type(self.policy).__name__}, frames_per_batch={self.frames_per_batch})")
+
     def _lean(self) -> bool:
         """Whether the settings are those the lean loop covers."""
         return (self.replay_buffer is None and self.interruptor is None and bool(self._use_buffers)

@@ -265,6 +265,9 @@ def test_episode_collector_is_torchrl_collector(name):
                         auto_register_policy_transforms=False)
         if cls is EpisodeCollector:
             assert collector._lean()  # the lean loop runs, not the fallback to Collector.rollout
+            # one line (Ray prefixes a remote worker's log lines with its repr's first line and prints the rest)
+            assert repr(collector) == (f"EpisodeCollector(env={type(collector.env).__name__}[2], policy=DMPPolicy, "
+                                       f"frames_per_batch={B * HORIZON // 2})")
         batches[cls] = [batch.clone() for batch in collector]
         batches[cls, "carrier"] = collector._carrier.clone()
         collector.shutdown()
