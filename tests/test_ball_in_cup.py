@@ -212,11 +212,12 @@ def test_train_resume_of_an_older_checkpoint_is_a_clear_error(tmp_path):
     tiny = ["--eval-episodes", "2", "--eval-every", "2", "--video-every", "-1", "--no-progress", "--checkpoint-every", "1"]
     main(tiny + ["--episodes", "2", "--logdir", str(tmp_path / "cut")])
     checkpoint = load_checkpoint(tmp_path / "cut")
-    for older, message in (({**checkpoint, "config": {k: v for k, v in checkpoint["config"].items() if k != "learning_starts"}},
-                            r"predates the settings \['learning_starts'\]"),
-                           ({**checkpoint, "state": {**checkpoint["state"], "learner": {
-                               k: v for k, v in checkpoint["state"]["learner"].items() if k != "kept_born"}}},
-                            "state of 'learner' lacks the entry 'kept_born'")):
+    config, learner = checkpoint["config"], checkpoint["state"]["learner"]
+    without_setting = {**checkpoint, "config": {k: v for k, v in config.items() if k != "learning_starts"}}
+    without_state = {**checkpoint, "state": {**checkpoint["state"],
+                                             "learner": {k: v for k, v in learner.items() if k != "kept_born"}}}
+    for older, message in ((without_setting, r"predates the settings \['learning_starts'\]"),
+                           (without_state, "state of 'learner' lacks the entry 'kept_born'")):
         save_checkpoint(tmp_path / "cut" / "checkpoint.pt", older)
         with pytest.raises(ValueError, match=message):
             main(tiny + ["--episodes", "4", "--resume", str(tmp_path / "cut")])
@@ -268,7 +269,8 @@ def test_train_still_learning_starts_hang_the_ball_still_and_leave_the_evaluatio
     from train.ball_in_cup import build_parser, learning_env_fn
 
     for argv, still in (([], False), (["--learning-starts", "still"], True)):
-        env = learning_env_fn(build_parser().parse_args(argv + ["--batch", "4"]), arm7, {"dynamics_observations": True})()
+        args = build_parser().parse_args(argv + ["--batch", "4"])
+        env = learning_env_fn(args, arm7, {"dynamics_observations": True})()
         env.set_seed(4)
         td = env.reset()
         offset = td["ball_pos"].numpy() - env._site_xpos[:, env._anchor]
