@@ -223,41 +223,29 @@ def test_train_resume_of_an_older_checkpoint_is_a_clear_error(tmp_path):
             main(tiny + ["--episodes", "4", "--resume", str(tmp_path / "cut")])
 
 
-def test_train_variance_pool_reaches_power_and_only_power(capsys):
+# PoWER's script options: flag -> (the learner attribute it sets, (argv, value) pairs from the default on, refused
+# argv and the error's text)
+_POWER_OPTIONS = {
+    "--variance-pool": ("n_best_variance", [([], 100), (["--variance-pool", "10"], 10)],
+     [(["--method", "reps", "--variance-pool", "10"], "only power keeps a pool")]),
+    "--pool-window": ("window", [([], None), (["--pool-window", "40"], 40)],
+     [(["--method", "rwr", "--pool-window", "40"], "only power keeps a pool"),
+      (["--pool-window", "9"], "smaller than PoWER's pool of 10")]),
+    "--variance-floor": ("variance_bounds", [([], (0.1, 10.0)), (["--variance-floor", "0.01"], (0.01, 10.0))],
+     [(["--method", "cmaes", "--variance-floor", "0.01"], "only power's exploration"),
+      (["--variance-floor", "20"], "above PoWER's ceiling of 10")]),
+}
+
+
+@pytest.mark.parametrize("attribute, values, refused", _POWER_OPTIONS.values(), ids=_POWER_OPTIONS)
+def test_train_power_option_reaches_power_and_only_power(capsys, attribute, values, refused):
     from train.ball_in_cup import build_parser, make_learner
     from mpskills.policies import GaussianSearch
 
     search = GaussianSearch(torch.zeros(3), 0.1)
-    for argv, pool in (([], 100), (["--variance-pool", "10"], 10)):
-        assert make_learner("power", search, build_parser().parse_args(argv)).n_best_variance == pool
-    with pytest.raises(SystemExit):
-        build_parser().parse_args(["--method", "reps", "--variance-pool", "10"])
-    assert "only power keeps a pool" in capsys.readouterr().err
-
-
-def test_train_pool_window_reaches_power_and_only_power(capsys):
-    from train.ball_in_cup import build_parser, make_learner
-    from mpskills.policies import GaussianSearch
-
-    search = GaussianSearch(torch.zeros(3), 0.1)
-    for argv, window in (([], None), (["--pool-window", "40"], 40)):
-        assert make_learner("power", search, build_parser().parse_args(argv)).window == window
-    for argv, message in ((["--method", "rwr", "--pool-window", "40"], "only power keeps a pool"),
-                          (["--pool-window", "9"], "smaller than PoWER's pool of 10")):
-        with pytest.raises(SystemExit):
-            build_parser().parse_args(argv)
-        assert message in capsys.readouterr().err
-
-
-def test_train_variance_floor_reaches_power_and_only_power(capsys):
-    from train.ball_in_cup import build_parser, make_learner
-    from mpskills.policies import GaussianSearch
-
-    search = GaussianSearch(torch.zeros(3), 0.1)
-    for argv, bounds in (([], (0.1, 10.0)), (["--variance-floor", "0.01"], (0.01, 10.0))):
-        assert make_learner("power", search, build_parser().parse_args(argv)).variance_bounds == bounds
-    for argv, message in ((["--method", "cmaes", "--variance-floor", "0.01"], "only power's exploration"),
-                          (["--variance-floor", "20"], "above PoWER's ceiling of 10")):
+    for argv, value in values:
+        assert getattr(make_learner("power", search, build_parser().parse_args(argv)), attribute) == value
+    for argv, message in refused:
         with pytest.raises(SystemExit):
             build_parser().parse_args(argv)
         assert message in capsys.readouterr().err
