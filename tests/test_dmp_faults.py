@@ -50,6 +50,40 @@ def test_large_span_demo_is_amplitude_scaled_exactly():
     torch.testing.assert_close(dmp.rollout(501, dt, goal=new, yd0=rest).pos, expected, rtol=0, atol=1e-10)
 
 
+@pytest.mark.parametrize("shift", [1e-3, 1e-6, 1e-9, 0.0])
+def test_a_goal_at_the_start_stops_the_forcing_continuously(shift):
+    """A scaled DoF generalises by `y0 + (g' - y0) / (g - y0) (y - y0)` (yd0 = 0) for a goal `g'` as close to the
+    start as you like: a goal at the start holds still (was: the unscaled forcing below |g' - y0| = 1e-8, a
+    0.6 excursion of this 0.5-span demonstration)."""
+    demo, dt = _returning_stroke(0.5)
+    dmp = DMP.from_demonstration(demo, dt, 30)
+    y0, g, rest = demo[0], demo[-1], torch.zeros(1, dtype=F64)
+    expected = y0 + shift / (g - y0) * (dmp.rollout(501, dt, yd0=rest).pos - y0)
+    torch.testing.assert_close(dmp.rollout(501, dt, goal=y0 + shift, yd0=rest).pos, expected, rtol=0, atol=1e-10)
+    quaternion = QuaternionDMP.from_demonstration(_rotation_demo(), 0.005, 20)
+    start = quaternion.y0.detach()
+    held = quaternion.rollout(201, 0.005, goal=start, omega0=torch.zeros(3, dtype=F64)).quat
+    torch.testing.assert_close(held, start.expand_as(held), rtol=0, atol=1e-12)
+
+
+def test_a_primitive_made_with_its_goal_at_its_start_is_unscaled_there():
+    dmp = DMP(2, 6, weights=torch.ones(2, 6, dtype=F64), goal=torch.tensor([0.5, 0.0], dtype=F64))
+    assert dmp.amplitude_scaled.tolist() == [True, False]
+    assert not bool(DMP(2, 6).amplitude_scaled.any()) and not bool(QuaternionDMP(4).amplitude_scaled.any())
+    unscaled = DMP(2, 6, weights=torch.ones(2, 6, dtype=F64), goal=torch.tensor([0.5, 0.0], dtype=F64),
+                   amplitude_scaling=False)
+    start = torch.tensor([0.1, -0.2], dtype=F64)  # a measured start, as a policy's start_from_state gives
+    torch.testing.assert_close(dmp.rollout(50, 0.01, y0=start).pos[:, 1], unscaled.rollout(50, 0.01, y0=start).pos[:, 1])
+
+
+def _rotation_demo() -> torch.Tensor:
+    """A 0.8 rad turn about a tilted axis, minimum jerk over 1 s: `[201, 4]`."""
+    s = torch.linspace(0, 1, 201, dtype=F64)[:, None]
+    axis = torch.tensor([1.0, 2.0, -0.5], dtype=F64) / math.sqrt(5.25)
+    half = 0.4 * (10 * s**3 - 15 * s**4 + 6 * s**5)
+    return torch.cat([torch.cos(half), torch.sin(half) * axis], -1)
+
+
 def test_quaternion_axes_with_a_small_span_are_unscaled():
     t = torch.linspace(0, 1, 201, dtype=F64)[:, None]
     half_angle = torch.cat([0.4 * torch.sin(math.pi * t), 0.3 * t, 0 * t], -1) / 2  # axis 0 returns, 1 moves

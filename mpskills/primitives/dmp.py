@@ -116,8 +116,12 @@ class _DiscretePrimitive(FlatParameters, nn.Module):
     dividing the forcing target by a span much smaller than the movement itself (a loop, a stroke that
     returns) gives huge weights that a new goal then multiplies into a huge movement. The other axes are
     left unscaled (factor 1, with one warning), so such a demonstration generalises to a new goal by its
-    attractor alone. The choice is the boolean buffer `amplitude_scaled [*batch, n_axes]`; an axis whose span
-    is at most `min_amplitude` (1e-8) is never scaled.
+    attractor alone. The choice is the boolean buffer `amplitude_scaled [*batch, n_axes]`, made when the
+    primitive gets its goal and start: imitation decides by the rule above, the constructor scales the axes
+    whose span between the given (or default) goal and start exceeds `min_amplitude` (1e-8), so that a
+    primitive made with `goal == y0` (the defaults) drives its forcing by its weights alone. A scaled axis
+    multiplies its forcing by the span of each rollout, overrides included, continuously down to zero: a goal
+    at the start gives no forcing (the movement stays at its start), as the transformation system prescribes.
     """
 
     min_amplitude = 1e-8
@@ -205,10 +209,14 @@ class _DiscretePrimitive(FlatParameters, nn.Module):
         return self._features_at(t, tau).to(self._parameter_like().dtype)
 
     def amplitude(self, span: torch.Tensor) -> torch.Tensor:
-        """Amplitude factor of the forcing term per axis: the span `s` where `amplitude_scaled` and `|s| >
-        min_amplitude`, else 1. Shapes: `span [*batch, n_axes]` -> `[*batch, n_axes]`."""
-        scaled = self.amplitude_scaled & (span.abs() > self.min_amplitude)
-        return torch.where(scaled, span, torch.ones_like(span))
+        """Amplitude factor of the forcing term per axis: the span `s` where `amplitude_scaled`, else 1.
+        Shapes: `span [*batch, n_axes]` -> `[*batch, n_axes]`."""
+        return torch.where(self.amplitude_scaled, span, torch.ones_like(span))
+
+    def _scale_axes_of(self, span: torch.Tensor) -> None:
+        """`amplitude_scaled` of a primitive made with the span `span [*batch, n_axes]` between its goal and
+        start: the axes whose span exceeds `min_amplitude`, if `amplitude_scaling`."""
+        self.amplitude_scaled = (span.abs() > self.min_amplitude) & self.amplitude_scaling
 
     def _resolve_tau(self, tau) -> torch.Tensor:
         if tau is None:
@@ -273,7 +281,8 @@ class DMP(_DiscretePrimitive):
     carried from block to block).
 
     Amplitude scaling (`amplitude_scaling=True`, the default) multiplies the forcing by `g - y0`, per DoF, with
-    the imitation rule of `_DiscretePrimitive` for demonstrations whose goal lies close to their start.
+    the imitation rule of `_DiscretePrimitive` for demonstrations whose goal lies close to their start (and
+    not on the DoFs a DMP is made with `goal == y0`, e.g. the default zeros).
 
     Parameters (`nn.Parameter`): `weights [*batch, n_dofs, n_basis]`, `goal [*batch, n_dofs]`,
     `y0 [*batch, n_dofs]`; buffers: `yd0 [*batch, n_dofs]` (initial velocity), `tau []` (temporal scale, the
@@ -321,6 +330,7 @@ class DMP(_DiscretePrimitive):
         self.goal = nn.Parameter(self._check_param(goal, "goal", (self.n_dofs,), factory))
         self.y0 = nn.Parameter(self._check_param(y0, "y0", (self.n_dofs,), factory))
         self.register_buffer("yd0", self._check_param(yd0, "yd0", (self.n_dofs,), factory))
+        self._scale_axes_of(self.goal.detach() - self.y0.detach())
         self._basis_cache: OrderedDict = OrderedDict()
 
     def extra_repr(self) -> str:

@@ -110,6 +110,7 @@ class QuaternionDMP(_DiscretePrimitive):
         self.y0 = nn.Parameter(self._check_quat(y0, "y0", factory))
         self.register_buffer("omega0", self._check_param(omega0, "omega0", (3,), factory))
         self.register_buffer("goal_origin", self.goal.detach().clone())
+        self._scale_axes_of(2 * quat_log(quat_multiply(self.goal.detach(), quat_conjugate(self.y0.detach()))))
 
     def extra_repr(self) -> str:
         return (f"n_basis={self.n_basis}, batch_shape={tuple(self.batch_shape)}, tau={float(self._tau):.4g}, "
