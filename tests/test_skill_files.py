@@ -258,6 +258,23 @@ def test_map_location_and_dtype_follow_the_stored_tensors(tmp_path, planar3):
         loaded.make_env()
 
 
+def test_a_float32_skill_replays_the_original_bitwise(tmp_path, planar3):
+    """A float32 skill (imitated DMP, search, computed torque made float32 with .to) acts as the original after
+    load: the controller's joint damping, a buffer left out of its state, is float32 again (was float64: actions
+    off by ~1e-8)."""
+    s = torch.linspace(0, 1, 30)[:, None]
+    dmp = DMP.from_demonstration(torch.tensor([0.3, -0.4, 0.5]) * (10 * s**3 - 15 * s**4 + 6 * s**5), 0.01, 6)
+    controller = ComputedTorqueController(planar3).to(torch.float32)
+    policy = DMPPolicy(dmp, controller, 0.01, 20, search=GaussianSearch(dmp.get_parameters(), 0.05))
+    skill = load_skill(policy.save(tmp_path / "f32.pt", task="via_point", env_kwargs={"horizon": 20}))
+    assert skill.policy.controller.damping.dtype == torch.float32
+    expected = _rollout(make_env("via_point", robot=planar3, num_envs=2, seed=4, horizon=20), policy, explore=True)
+    episodes = _rollout(skill.make_env(num_envs=2, seed=4), skill.policy, explore=True)
+    assert torch.isfinite(expected["action"]).all()
+    for key in ("action", "theta"):
+        assert torch.equal(episodes[key], expected[key]), key
+
+
 def _variants(planar3, arm7):
     """Skills beside the T-ball's: a rhythmic DMP through PD + gravity with a learnable full-covariance search; an
     ask/tell learner's candidates; a position DMP through the identity-metric OSC without null space."""

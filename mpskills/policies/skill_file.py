@@ -341,7 +341,14 @@ def _lookup(registry: dict, entry: dict, what: str) -> type:
 
 
 def _restored(module: torch.nn.Module, state: dict) -> torch.nn.Module:
-    """``module`` with the tensors of ``state`` as its own (their dtypes and devices) and its extra state set."""
+    """``module`` with the tensors of ``state`` as its own (their dtypes and devices) and its extra state set.
+
+    What the state leaves out (a non-persistent buffer, e.g. ``ComputedTorqueController.damping``) follows the
+    stored tensors' device, and their dtype where they share one, as it followed the saved module's ``.to()``."""
+    floats = [value for value in state.values() if isinstance(value, torch.Tensor) and value.is_floating_point()]
+    if floats:
+        dtypes = {value.dtype for value in floats}
+        module.to(device=floats[0].device, dtype=dtypes.pop() if len(dtypes) == 1 else None)
     module.load_state_dict(state, assign=True)
     return module
 
