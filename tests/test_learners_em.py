@@ -7,7 +7,7 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from mpskills.learning import PoWER, REPS, reps_temperature
+from mpskills.learning import RWR, PoWER, REPS, reps_temperature
 from mpskills.policies import GaussianSearch
 
 D64 = torch.float64
@@ -264,3 +264,21 @@ def test_power_window_state_dict_round_trip_resumes_the_same_pools():
     (mean_a, born_a), (mean_b, born_b) = run(None), run(17)
     torch.testing.assert_close(mean_a, mean_b, rtol=0, atol=0)
     assert torch.equal(born_a, born_b) and born_a.min() > 30 - 12
+
+
+@pytest.mark.parametrize("learner_class", [RWR, REPS, PoWER])
+def test_full_covariance_keeps_its_floor_in_every_direction_and_reaches_the_optimum(learner_class):
+    """Full search on R = -||theta - 1||^2 (P = 2, std 0.1, 10 episodes per update, defaults). A fit on ~2 effective
+    samples is near-singular: with only its marginals bounded, RWR's and REPS's searches explored along a line and
+    stalled (||mu - 1||^2 = 1.1-1.4 of 2 after 40 updates, seeds 0-1) and RWR's seed 2 crashed in the Cholesky factor.
+    The floor holds in every direction (Sigma - diag(0.1 sigma_0^2) is positive semi-definite) and the mean reaches
+    the optimum, as the diagonal search's does."""
+    floor = 0.1 * 0.1**2  # variance_bounds[0] * sigma_0^2
+    for seed in range(3):
+        search = GaussianSearch(torch.zeros(2, dtype=D64), 0.1, covariance="full")
+        learner, generator = learner_class(search), torch.Generator().manual_seed(seed)
+        for _ in range(40):
+            thetas = learner.ask(10, generator)
+            assert learner.tell(thetas, -(thetas - 1.0).square().sum(-1))["refused"] == 0.0
+            assert torch.linalg.eigvalsh(search.covariance_matrix.detach()).min() >= floor * (1 - 1e-9)
+        assert (search.mean.detach() - 1.0).square().sum() < 1e-2

@@ -268,7 +268,9 @@ class _SearchEM(Learner):
     Term 3 of the reward-weighted bound: the new search distribution is set in closed form, each standard
     deviation kept within ``[sqrt(lo), sqrt(hi)]`` times its *initial* value for ``variance_bounds = (lo, hi)``
     (relative to the exploration the user chose, so the rule holds at any parameter scale) and within the
-    absolute ``[min_std, max_std]``.
+    absolute ``[min_std, max_std]``. A full covariance keeps the relative bounds in every direction, not only
+    along the axes (``lo Sigma_0 <= Sigma <= hi Sigma_0``, ``Sigma_0 = diag(sigma_0^2)``: the eigenvalues of
+    ``Sigma_0^-1/2 Sigma Sigma_0^-1/2`` clipped to ``[lo, hi]``), then its marginals are bounded as a diagonal one's.
     """
 
     def __init__(self, search, *, variance_bounds, min_std, max_std, **keys):
@@ -300,8 +302,15 @@ class _SearchEM(Learner):
             if value is not None and not bool(torch.isfinite(value).all()):
                 raise _RefusedUpdate(f"the new {name} is not finite")
         if covariance is not None:
-            std = covariance.diagonal().clamp_min(0.0).sqrt()
             lower, upper = self._std_bounds()
+            if search.covariance == "full":
+                # the bounds in every direction, not only along the axes: the eigenvalues of
+                # diag(sigma_0)^-1 Sigma diag(sigma_0)^-1 clipped to [lo, hi] (a fit on few effective samples is
+                # near-singular: with the marginals alone bounded, it explores along a line and stalls)
+                frame = self.initial_std[:, None] * self.initial_std[None, :]
+                eigenvalues, vectors = torch.linalg.eigh(covariance / frame)
+                covariance = (vectors * eigenvalues.clamp(*self.variance_bounds)) @ vectors.mT * frame
+            std = covariance.diagonal().clamp_min(0.0).sqrt()
             bounded = std.clamp(lower, upper)
             rescale = torch.where(std > 0, bounded / std, torch.zeros_like(std))
             # D Sigma D rescales the marginals; a collapsed (zero-variance) direction restarts at the bound

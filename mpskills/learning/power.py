@@ -26,7 +26,7 @@ class PoWER(_SearchEM):
         ``sigma'_h^2 = sum_{j in B_sigma} u_j (theta_jh - mu_h)^2 / sum_{j in B_sigma} u_j``,
         bounded to ``[lo, hi] sigma_{0h}^2`` with ``variance_bounds = (lo, hi)`` (default ``(0.1, 10)``,
         Kober's code: the std stays within ``[0.32, 3.2]`` of its initial value); a full covariance is refitted
-        as ``sum u d d^T / sum u`` with its marginals bounded the same way.
+        as ``sum u d d^T / sum u`` with the variance along every direction bounded the same way.
 
     Kober & Peters evaluate the *initial mean* first (the unperturbed policy); it enters the pool like any
     episode, so the mean only moves to a sample that did better. Here ``ask(n)`` returns the mean as row 0
