@@ -169,6 +169,16 @@ def test_policy_errors(planar3):
         DMPPolicy(dmp, controller, env.dt, 5, dynamics="oracle")
     with pytest.raises(ValueError, match="theta: expected shape"):
         DMPPolicy(dmp, controller, env.dt, 5).unflatten(torch.zeros(3, 7))
+    # refused when made, naming the argument (were errors at the first step about y0, q_ref or the coupling term)
+    with pytest.raises(ValueError, match="dmp: expected n_dofs = the robot's 3, got a DMP of 2"):
+        DMPPolicy(DMP(2, 4, goal=torch.ones(2)), controller, env.dt, 5)
+    for bad in (float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="dt must be finite and > 0"):
+            DMPPolicy(dmp, controller, bad, 5)
+        with pytest.raises(ValueError, match="coupling_std must be finite and > 0"):
+            DMPPolicy(dmp, controller, env.dt, 5, coupling_std=bad)
+    with pytest.raises(ValueError, match=r"coupling_std: expected a scalar or \[3\]"):
+        DMPPolicy(dmp, controller, env.dt, 5, coupling_std=[0.1, 0.2])
     both = DMPPolicy(dmp, controller, env.dt, 5, parameters=("weights", "goal"))
     parts = both.unflatten(both.mean_theta())
     torch.testing.assert_close(parts["weights"], dmp.weights.detach())

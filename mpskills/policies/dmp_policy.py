@@ -17,7 +17,7 @@ from torchrl.envs.utils import ExplorationType, exploration_type
 
 from mpskills.random import STREAM_COUPLING, keyed_normal
 
-from .normal import diag_normal_log_prob
+from .normal import diag_normal_log_prob, positive_std
 
 _DETERMINISTIC = (ExplorationType.DETERMINISTIC, ExplorationType.MODE, ExplorationType.MEAN)
 _DYNAMICS = ("robot", "sim")
@@ -155,14 +155,17 @@ class _SkillPolicy(TensorDictModule):
 
     def __init__(self, primitive, executor, dt, horizon, *, search, coupling_std, parameters, start_from_state,
                  generator, dynamics):
-        if dt <= 0 or int(horizon) != horizon or horizon < 1:
-            raise ValueError(f"dt must be > 0 and horizon a positive int, got {dt} and {horizon}")
+        if not 0 < float(dt) < float("inf") or int(horizon) != horizon or horizon < 1:
+            raise ValueError(f"dt must be finite and > 0 and horizon a positive int, got {dt} and {horizon}")
         if search is not None and coupling_std is not None:
             raise ValueError("pass either search (episodic exploration) or coupling_std (per-step), not both")
         if getattr(primitive, "batch_shape", ()) != ():
             raise ValueError(f"primitive must have no batch shape (one for all episodes), got {tuple(primitive.batch_shape)}")
-        if coupling_std is not None and (torch.as_tensor(coupling_std) <= 0).any():
-            raise ValueError(f"coupling_std must be > 0, got {coupling_std}")
+        if coupling_std is not None:
+            shape, width = positive_std(coupling_std, "coupling_std").shape, executor.coupling_width(primitive)
+            if len(shape) > 1 or len(shape) == 1 and shape[0] != width:
+                raise ValueError(f"coupling_std: expected a scalar or [{width}] (the coupling term's width), got shape "
+                                 f"{tuple(shape)}")
         if dynamics not in _DYNAMICS:
             raise ValueError(f"dynamics must be one of {_DYNAMICS}, got {dynamics!r}")
         model_inputs = getattr(executor.controller, "model_inputs", ()) if dynamics == "sim" else ()
@@ -282,6 +285,9 @@ class DMPPolicy(_SkillPolicy):
     def __init__(self, dmp, controller, dt: float, horizon: int, *, search=None, coupling_std=None,
                  parameters=None, start_from_state: bool = True, generator: torch.Generator | None = None,
                  dynamics: str = "robot"):
+        robot = getattr(controller, "robot", None)
+        if robot is not None and getattr(dmp, "n_dofs", robot.n_dofs) != robot.n_dofs:
+            raise ValueError(f"dmp: expected n_dofs = the robot's {robot.n_dofs}, got a DMP of {dmp.n_dofs} DoFs")
         super().__init__(dmp, _JointExecutor(controller), dt, horizon, search=search, coupling_std=coupling_std,
                          parameters=parameters, start_from_state=start_from_state, generator=generator,
                          dynamics=dynamics)
