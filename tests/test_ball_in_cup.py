@@ -163,6 +163,16 @@ def test_bad_arguments_are_rejected(arm7, tmp_path):
         BallInCupTask(arm7, alpha=0.0)
     with pytest.raises(ValueError, match="angle_noise"):
         BallInCupTask(arm7, angle_noise=-0.1)
+    # NaN passed the old `x < 0` checks, and so did an angle_noise from pi/4 on, where sin^2 a_1 + sin^2 a_2 > 1
+    # makes the start a NaN that MuJoCo silently replaced by the scene's defaults (arm at zero, ball elsewhere)
+    for name, value in (("alpha", math.nan), ("c_in", math.inf), ("c_u", math.nan), ("angle_noise", math.nan),
+                        ("angle_noise", math.pi / 4), ("rate_noise", math.nan)):
+        with pytest.raises(ValueError, match=name):
+            BallInCupTask(arm7, **{name: value})
+    # just below pi/4 every corner of the perturbation is a start on the taut string (|ball - anchor| = L)
+    env = BallInCupTask(arm7, num_envs=8, seed=0, angle_noise=0.78)
+    offset = env.reset()["ball_pos"].numpy() - env._site_xpos[:, env._anchor]
+    np.testing.assert_allclose(np.linalg.norm(offset, axis=-1), env.string_length, atol=1e-12)
     with pytest.raises(FileNotFoundError, match="scene"):
         build_ball_in_cup_model(arm7, tmp_path / "missing.xml")
     with pytest.raises(FileNotFoundError, match="demonstration"):

@@ -6,6 +6,7 @@ import mujoco
 import numpy as np
 import pytest
 import torch
+from mujoco.batch import Batch
 from torchrl.envs.utils import check_env_specs
 
 from mpskills.random import episode_keys
@@ -225,6 +226,27 @@ def test_subclass_extension_points(robots):
         BatchedMujocoEnv(robots["planar3"], num_envs=1).rollout(1)
     with pytest.raises(ValueError, match="q0"):
         Hold(robots["planar3"], q0=[0.0, 1.0])
+
+
+def test_a_start_state_that_is_not_finite_is_refused_at_the_reset(robots):
+    """``mujoco.batch`` replaces a NaN state by the model's defaults at the forward pass (a warning, nothing else), so an
+    episode from a broken reset distribution ran from the default configuration unflagged; the env refuses it instead."""
+
+    class BadStart(ViaPointTask):
+        def _initial_state(self, ids):
+            q, qd = super()._initial_state(ids)
+            q[ids == 1] = math.nan
+            return q, qd
+
+    robot = robots["planar3"]
+    batch = Batch(robot.mj_model, 2, nthread=1, persistent=True)
+    qpos = batch.bind("qpos")
+    qpos[1] = math.nan
+    batch.forward(None, stage=mujoco.mjtStage.mjSTAGE_VEL)  # the silent replacement the check prevents
+    assert np.array_equal(qpos[1], robot.mj_model.qpos0) and batch.warning[1, mujoco.mjtWarning.mjWARN_BADQPOS, 1] == 1
+    env = BadStart(robot, num_envs=3, seed=0)
+    with pytest.raises(ValueError, match=r"reset: the start state of rows \[1\] is not finite"):
+        env.reset()
 
 
 def test_timestep_and_frame_skip(robots):

@@ -118,6 +118,11 @@ def test_bad_arguments_are_rejected(arm7, tmp_path):
         TBallTask(arm7, sector_deg=0.0)
     with pytest.raises(ValueError, match="success_distance"):
         TBallTask(arm7, success_distance=-1.0)
+    # NaN passed the old `x <= 0` / `x < 0` checks (a NaN tee_noise put every ball at NaN), weights were not checked
+    for name, value in (("success_distance", math.nan), ("tee_noise", math.nan), ("tee_noise", math.inf),
+                        ("c_u", -1.0), ("c_miss", math.nan), ("target_angle_deg", math.nan), ("sector_deg", math.nan)):
+        with pytest.raises(ValueError, match=name):
+            TBallTask(arm7, **{name: value})
     with pytest.raises(FileNotFoundError, match="scene"):
         build_tball_model(arm7, tmp_path / "missing.xml")
     with pytest.raises(FileNotFoundError, match="swing demonstration"):

@@ -35,6 +35,7 @@ bifurcating): with `e = (sin a_1, sin a_2, -sqrt(1 - sin^2 a_1 - sin^2 a_2))` th
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import mujoco
@@ -44,7 +45,7 @@ from tensordict import TensorDictBase
 from torchrl.data import Binary, Unbounded
 
 from mpskills.robots.robot import URDF_DIR
-from mpskills.sim.env import BatchedMujocoEnv
+from mpskills.sim.env import BatchedMujocoEnv, _check_number
 from mpskills.sim.tball import _quiet_empty_prefix_warning
 
 __all__ = ["BALL_IN_CUP_SCENE", "BallInCupTask", "build_ball_in_cup_model", "load_ball_in_cup_demo", "rim_crossing"]
@@ -109,7 +110,7 @@ class BallInCupTask(BatchedMujocoEnv):
 
     Args (beyond `BatchedMujocoEnv`'s): `alpha` (m^-2, the width of the crossing reward: a crossing 3.2 cm from
     the axis earns `exp(-1)` at the default 1000), `c_in` (the reward of the ball in the cup at the horizon),
-    `c_u` (effort weight), `angle_noise` (rad) and
+    `c_u` (effort weight), `angle_noise` (rad, below pi/4) and
     `rate_noise` (rad/s), the half-widths of the uniform start perturbation of the ball's swing, `scene`
     (MJCF path). `q0` defaults to the first sample of the shipped demonstration; `horizon` 160 control
     steps of 10 ms (10 substeps of the scene's 1 ms: the string's limit constraint, with a 2 ms time
@@ -123,12 +124,13 @@ class BallInCupTask(BatchedMujocoEnv):
     def __init__(self, robot, num_envs: int = 1, *, alpha: float = 1000.0, c_in: float = 1.0, c_u: float = 0.01,
                  angle_noise: float = 0.02, rate_noise: float = 0.1, scene: str | Path = BALL_IN_CUP_SCENE,
                  horizon: int = 160, frame_skip: int = 10, q0=None, **kwargs):
-        if alpha <= 0 or c_in < 0 or c_u < 0:
-            raise ValueError(f"alpha must be > 0 and c_in, c_u >= 0, got {alpha}, {c_in} and {c_u}")
-        if angle_noise < 0 or rate_noise < 0:
-            raise ValueError(f"angle_noise and rate_noise must be >= 0, got {angle_noise} and {rate_noise}")
-        self.scene, self.alpha, self.c_in, self.c_u = Path(scene), alpha, c_in, c_u
-        self.angle_noise, self.rate_noise = angle_noise, rate_noise
+        self.scene, self.alpha = Path(scene), _check_number("alpha", alpha, low=0.0, strict=True)
+        self.c_in, self.c_u = _check_number("c_in", c_in, low=0.0), _check_number("c_u", c_u, low=0.0)
+        # the start direction e needs sin^2 a_1 + sin^2 a_2 < 1 at every swing angle: |a_i| < pi / 4
+        self.angle_noise = _check_number("angle_noise", angle_noise, low=0.0)
+        if self.angle_noise >= math.pi / 4:
+            raise ValueError(f"angle_noise must be < pi / 4 rad (the ball hangs below the anchor), got {angle_noise!r}")
+        self.rate_noise = _check_number("rate_noise", rate_noise, low=0.0)
         if q0 is None:
             q0 = load_ball_in_cup_demo()["q"][0]
         super().__init__(robot, num_envs, horizon=horizon, frame_skip=frame_skip, q0=q0, **kwargs)

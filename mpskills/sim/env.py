@@ -118,6 +118,9 @@ class BatchedMujocoEnv(EnvBase):
     sets the key seed and restarts the numbering (an unseeded env draws a non-deterministic seed); the
     numbering is the module's extra state, so ``state_dict()``/``load_state_dict()`` checkpoint and resume it.
 
+    A start state that is not finite (``_initial_state`` or ``_reset_scene`` made a NaN) raises a ``ValueError`` at
+    the reset: MuJoCo would replace it by the model's defaults, and the episode would run from there unflagged.
+
     Instability: a simulation whose state becomes non-finite, that raises a MuJoCo divergence warning
     (bad qpos/qvel/qacc/ctrl) or a ``SimulationError`` gets ``"unstable"`` set and reward
     ``unstable_reward`` at that step; it is then reset to the model's defaults and frozen there (not
@@ -469,6 +472,10 @@ class BatchedMujocoEnv(EnvBase):
         self._qpos[np.ix_(ids, self._qadr)] = q.numpy()
         self._qvel[np.ix_(ids, self._dof)] = qd.numpy()
         self._reset_scene(ids)
+        finite = np.isfinite(self._qpos[ids]).all(1) & np.isfinite(self._qvel[ids]).all(1)
+        if not finite.all():  # MuJoCo would silently replace such a start by the model's defaults
+            raise ValueError(f"reset: the start state of rows {ids[~finite].tolist()} is not finite; "
+                             f"{type(self).__name__}'s _initial_state/_reset_scene or its start noise made it")
         self.batch.forward(sims, stage=_VEL)
         self._warnings_seen[ids] = self._divergence_warnings()[ids]
         self._steps[ids] = 0

@@ -39,7 +39,7 @@ from tensordict import TensorDictBase
 from torchrl.data import Binary, Unbounded
 
 from mpskills.robots.robot import URDF_DIR
-from mpskills.sim.env import BatchedMujocoEnv
+from mpskills.sim.env import BatchedMujocoEnv, _check_number
 
 __all__ = ["TBALL_SCENE", "TBallTask", "build_tball_model", "landing_point", "load_swing_demo"]
 
@@ -132,14 +132,15 @@ class TBallTask(BatchedMujocoEnv):
     def __init__(self, robot, num_envs: int = 1, *, target_angle_deg: float = 90.0, sector_deg: float = 20.0,
                  success_distance: float = 3.0, tee_noise: float = 0.01, c_u: float = 0.01, c_miss: float = 1.0,
                  scene: str | Path = TBALL_SCENE, horizon: int = 120, frame_skip: int = 5, q0=None, **kwargs):
-        if not 0 < sector_deg <= 180:
+        sector_deg = _check_number("sector_deg", sector_deg, low=0.0, strict=True)
+        if sector_deg > 180:
             raise ValueError(f"sector_deg must lie in (0, 180], got {sector_deg}")
-        if success_distance <= 0 or tee_noise < 0:
-            raise ValueError(f"success_distance must be > 0 and tee_noise >= 0, got {success_distance}, {tee_noise}")
         self.scene = Path(scene)
-        self.sector_deg, self.success_distance, self.tee_noise = sector_deg, success_distance, tee_noise
-        self.c_u, self.c_miss = c_u, c_miss
-        angle = math.radians(target_angle_deg)
+        self.sector_deg = sector_deg
+        self.success_distance = _check_number("success_distance", success_distance, low=0.0, strict=True)
+        self.tee_noise = _check_number("tee_noise", tee_noise, low=0.0)
+        self.c_u, self.c_miss = _check_number("c_u", c_u, low=0.0), _check_number("c_miss", c_miss, low=0.0)
+        angle = math.radians(_check_number("target_angle_deg", target_angle_deg))
         self.target_direction = torch.tensor([math.cos(angle), math.sin(angle)], dtype=torch.float64)
         if q0 is None:
             q0 = load_swing_demo()["q"][0]
