@@ -115,6 +115,21 @@ def test_figure8_env_rejects_non_finite_and_out_of_range_numbers(kwargs, name):
         make_env("figure8", robot="planar3", **kwargs)
 
 
+def test_numpy_integer_counts_are_counts_and_a_non_floating_dtype_is_refused():
+    """np.int64 (a sweep over np.arange) was refused as "horizon must be a positive int, got np.int64(50)"; an integer
+    dtype was accepted and rounded every observation to whole radians and metres."""
+    as_int = make_env("via_point", robot="planar3", num_envs=2, horizon=4, frame_skip=2, seed=0)
+    as_numpy = make_env("via_point", robot="planar3", num_envs=np.int64(2), horizon=np.int64(4),
+                        frame_skip=np.int32(2), seed=0)
+    assert type(as_numpy.horizon) is int and as_numpy.batch_size == (2,) and as_numpy.dt == as_int.dt
+    zeros = lambda td: td.set("action", torch.zeros(2, 3, dtype=F64))  # noqa: E731
+    torch.testing.assert_close(as_numpy.rollout(4, zeros)["next", "q"], as_int.rollout(4, zeros)["next", "q"],
+                               rtol=0, atol=0)
+    for dtype in (torch.int64, torch.bool, "float32"):
+        with pytest.raises(ValueError, match="dtype must be a floating torch.dtype"):
+            make_env("via_point", robot="planar3", dtype=dtype)
+
+
 def test_init_noise_zero_still_resets_to_home():
     """The reference of the NaN case: a finite init_noise resets to the home configuration, not to q = 0."""
     env = make_env("via_point", robot="planar3", init_noise=0.0)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import copy
 import math
+import numbers
 
 import mujoco
 import numpy as np
@@ -41,10 +42,10 @@ def _check_number(name: str, value, *, low: float = -math.inf, strict: bool = Fa
 
 
 def _check_count(name: str, value) -> int:
-    """`value` if it is a positive int, else ValueError naming `name`."""
-    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+    """`value` as an int if it is a positive integer (a NumPy one too), else ValueError naming `name`."""
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < 1:
         raise ValueError(f"{name} must be a positive int, got {value!r}")
-    return value
+    return int(value)
 
 
 # the components of a x b: (a_y b_z, a_z b_x, a_x b_y) less (a_z b_y, a_x b_z, a_y b_x)
@@ -185,8 +186,10 @@ class BatchedMujocoEnv(EnvBase):
         nthread: int = 0,
         seed: int | None = None,
     ):
-        for name, value in (("num_envs", num_envs), ("horizon", horizon), ("frame_skip", frame_skip)):
-            _check_count(name, value)
+        num_envs, horizon, frame_skip = (_check_count(name, value) for name, value in
+                                         (("num_envs", num_envs), ("horizon", horizon), ("frame_skip", frame_skip)))
+        if not (isinstance(dtype, torch.dtype) and dtype.is_floating_point):
+            raise ValueError(f"dtype must be a floating torch.dtype, got {dtype!r}")
         init_noise = _check_number("init_noise", init_noise, low=0.0)
         unstable_reward = _check_number("unstable_reward", unstable_reward, finite=False)
         super().__init__(device=torch.device("cpu") if device is None else device, batch_size=[num_envs])
