@@ -201,6 +201,19 @@ def test_train_rejects_a_budget_of_partial_updates(capsys):
     assert "--batch x --starts = 3" in capsys.readouterr().err
 
 
+def test_train_workers_split_the_rollouts_of_an_update(arm7, capsys):
+    """An update runs --batch x --starts rollouts, which --workers must divide (not --batch alone: --batch 1 --starts 2
+    --workers 2 was refused with '--batch 1 episodes do not split evenly over 2 workers')."""
+    from train.ball_in_cup import build_parser, learning_env_fn
+
+    for argv, per_worker in ((["--starts", "2"], 1), (["--method", "enac", "--batch", "5", "--starts", "2"], 5)):
+        args = build_parser().parse_args([*argv, "--episodes", "10", "--backend", "multiprocess", "--workers", "2"])
+        assert learning_env_fn(args, arm7, {}).keywords["num_envs"] == per_worker
+    with pytest.raises(SystemExit):
+        build_parser().parse_args(["--starts", "3", "--episodes", "6", "--backend", "multiprocess", "--workers", "2"])
+    assert "argument --workers: --batch x --starts = 3 episodes do not split evenly over 2" in capsys.readouterr().err
+
+
 def test_train_resumed_power_run_equals_the_uninterrupted_one(tmp_path):
     """One rollout per update: a run cut after 2 rollouts and resumed to 4 ends where the 4-rollout run ends."""
     from train.ball_in_cup import main

@@ -140,8 +140,15 @@ def build_parser():
                              "with --variance-pool 10 a lower floor lets the exploration shrink on as the best "
                              "rollouts cluster")
     add_collector_arguments(parser)
+    # an update runs every start of every vector: the budget and the workers split --batch x --starts rollouts
+    parser.per_iteration = ("--batch x --starts =", lambda args: _batch(args) * args.starts)
     parser.add_check(_check_args)
     return parser
+
+
+def _batch(args) -> int:
+    """`--batch`, or the method's default."""
+    return METHODS[args.method][2] if args.batch is None else args.batch
 
 
 # PoWER's options (their defaults: the published PoWER) -> why another method refuses them
@@ -150,9 +157,9 @@ _POWER_ONLY = {"evaluations": " re-runs its pool", "variance_pool": " keeps a po
 
 
 def _check_args(parser, args) -> None:
-    """Per-method defaults (batch, step); CMA-ES's population; the budget in whole updates."""
-    if args.batch is None:
-        args.batch = METHODS[args.method][2]
+    """Per-method defaults (batch, step); CMA-ES's population (the parser checks the budget and the workers against
+    `per_iteration`)."""
+    args.batch = _batch(args)
     if args.step is None:
         args.step = METHODS[args.method][4]
     for dest, why in _POWER_ONLY.items():
@@ -166,11 +173,6 @@ def _check_args(parser, args) -> None:
         parser.error("argument --starts: with --learning-starts still every start is the same")
     if args.method == "cmaes" and args.batch < 2:
         parser.error("argument --batch: cmaes needs a population of at least 2")
-    per_update = args.batch * args.starts
-    if args.iterations is None and args.episodes % per_update:
-        parser.error(f"argument --episodes: {args.episodes} is not a multiple of --batch x --starts = {per_update}")
-    if args.workers is not None and per_update % args.workers:
-        parser.error(f"argument --workers: {args.workers} does not divide --batch x --starts = {per_update}")
 
 
 def main(argv=None) -> dict:

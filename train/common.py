@@ -110,11 +110,21 @@ class RunParser(argparse.ArgumentParser):
     - collection (`add_collector_arguments`): `--workers` only with a multiprocess or ray backend (default
       2 there) and dividing `--batch`, `--ray-address` only with ray;
     - then the script's own checks (`add_check`), e.g. `conditional_flags`.
+
+    A script whose iteration is not `--batch` episodes sets `per_iteration = (label, episodes(args))`, e.g.
+    `("--batch x --starts =", lambda args: args.batch * args.starts)`: the budget and the workers are checked
+    against it.
     """
 
     def __init__(self, *args, **kwargs):
         super().__init__(*args, **kwargs)
         self._checks: list[Callable[[RunParser, argparse.Namespace], None]] = []
+        self.per_iteration: tuple[str, Callable[[argparse.Namespace], int | None]] = (
+            "--batch", lambda args: getattr(args, "batch", None))
+
+    def _episodes_per_iteration(self, args: argparse.Namespace) -> tuple[str, int | None]:
+        label, episodes = self.per_iteration
+        return label, episodes(args)
 
     def add_check(self, check: Callable[["RunParser", argparse.Namespace], None]) -> None:
         """Run `check(parser, args)` after parsing (it calls `parser.error` or completes `args`)."""
@@ -140,9 +150,9 @@ class RunParser(argparse.ArgumentParser):
             args.workers = 2
         if args.ray_address is not None and args.backend != "ray":
             self.error(f"argument --ray-address: a Ray cluster's address needs --backend ray (got {args.backend})")
-        batch = getattr(args, "batch", None)
+        label, batch = self._episodes_per_iteration(args)
         if args.workers is not None and isinstance(batch, int) and batch % args.workers:
-            self.error(f"argument --workers: --batch {batch} episodes do not split evenly over {args.workers} workers")
+            self.error(f"argument --workers: {label} {batch} episodes do not split evenly over {args.workers} workers")
 
     def _check_run_directory(self, args: argparse.Namespace) -> None:
         if args.resume is not None:
@@ -160,12 +170,12 @@ class RunParser(argparse.ArgumentParser):
                 self.error(f"argument {problem}")
 
     def _check_budget(self, args: argparse.Namespace) -> None:
-        batch, episodes = getattr(args, "batch", None), getattr(args, "episodes", None)
+        (label, batch), episodes = self._episodes_per_iteration(args), getattr(args, "episodes", None)
         if args.iterations is not None or episodes is None or not isinstance(batch, int) or batch < 1:
             return
         if args.episodes % batch:
             below, above = batch * (args.episodes // batch), batch * (args.episodes // batch + 1)
-            self.error(f"argument --episodes: {args.episodes} is not a multiple of --batch {batch} (episodes per "
+            self.error(f"argument --episodes: {args.episodes} is not a multiple of {label} {batch} (episodes per "
                        f"iteration); use e.g. --episodes {f'{below} or {above}' if below else above}")
 
 
