@@ -239,8 +239,8 @@ class Robot:
         """Load a shipped robot by name (``"planar3"``, ``"arm7"``) or any URDF by path.
 
         `ee_link` defaults to the URDF's only leaf link (``"ee_link"`` for the shipped robots).
-        Raises ValueError for an unknown name, a non-serial chain or a moving link without inertial, and
-        FileNotFoundError for a missing file.
+        Raises ValueError for an unknown name, a non-serial chain, a moving link without inertial or an ``<inertial>``
+        without ``<mass>`` or ``<inertia>``, and FileNotFoundError for a missing file.
         """
         return cls(_resolve(name_or_path), ee_link=ee_link, kinematics=kinematics)
 
@@ -353,7 +353,12 @@ class Robot:
                 owner = parent_joint[owner].parent
             if owner not in bodies:  # rigidly attached to the base: no effect on the dynamics
                 continue
-            pose = self.urdf.get_transform(link.name, owner) @ link.inertial.origin
+            for element, value in (("mass", link.inertial.mass), ("inertia", link.inertial.inertia)):
+                if value is None:
+                    raise ValueError(f"urdf_path: {str(self.urdf_path)!r}: link {link.name!r} has an <inertial> "
+                                     f"without <{element}>; URDF requires <mass> and <inertia> in every <inertial>")
+            origin = np.eye(4) if link.inertial.origin is None else link.inertial.origin  # URDF: default identity
+            pose = self.urdf.get_transform(link.name, owner) @ origin
             rot = pose[:3, :3]
             bodies[owner].append((link.inertial.mass, pose[:3, 3], rot @ link.inertial.inertia @ rot.T))
         merged = []
