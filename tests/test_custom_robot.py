@@ -10,6 +10,7 @@ import pytest
 import torch
 
 from mpskills.robots import Robot
+from mpskills.sim import make_env
 
 DT = torch.float64
 URDF = Path(__file__).parent / "data" / "arm7_custom.urdf"
@@ -64,6 +65,18 @@ def test_kinematics_and_dynamics_match_mujoco_batched_in_float64_and_float32(rob
             assert error <= tol * ref[key].abs().max(), (key, dtype, float(error))
     pk_jac = robot.pk_chain().jacobian(q.reshape(16, -1))
     assert (pk_jac - ref["J"]).abs().max() <= 1e-12
+
+
+def test_joint_limits_are_the_range_mujoco_enforces(robot):
+    """A <limit> without lower/upper (roll1) leaves the joint unlimited in MuJoCo, as a continuous joint (roll2): both are
+    +-inf, not NaN; the others are MuJoCo's range; the via-point env's default start is then finite."""
+    model = robot.mj_model
+    assert not model.jnt_limited[[4, 6]].any() and model.jnt_limited[[0, 1, 2, 3, 5]].all()
+    expected = np.where(model.jnt_limited[:, None].astype(bool), model.jnt_range, [-np.inf, np.inf])
+    np.testing.assert_array_equal(robot.joint_limits.numpy(), expected)
+    assert robot.joint_limits[2].tolist() == [-0.05, 0.1]  # the prismatic joint's, in metres
+    assert robot.effort_limits[6] == float("inf") and robot.effort_limits[:6].isfinite().all()
+    assert torch.isfinite(make_env("via_point", robot=robot).q0).all()
 
 
 @pytest.mark.parametrize("missing", ["mass", "inertia"])

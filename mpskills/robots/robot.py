@@ -165,8 +165,9 @@ class Robot:
 
     Views of the same file:
       - ``urdf`` (yourdfpy): ``joint_names`` (the movable joints, base to tip), ``joint_limits [n_dofs, 2]``
-        (lower, upper; +-inf for a continuous joint), ``velocity_limits``, ``effort_limits`` ``[n_dofs]`` (inf
-        where the URDF gives none), ``joint_damping`` ``[n_dofs]`` (0 where none), all exact float64 CPU
+        (lower, upper as the simulation enforces them: +-inf for a continuous joint and for one whose ``<limit>``
+        does not give lower < upper, which MuJoCo leaves unlimited), ``velocity_limits``, ``effort_limits``
+        ``[n_dofs]`` (inf where the URDF gives none), ``joint_damping`` ``[n_dofs]`` (0 where none), all exact float64 CPU
         tensors (``.to(q)`` before mixing them with ``q``); ``moving_links`` (child link of each movable
         joint), ``link_offsets`` (each chain link's moving link and fixed 4x4 offset);
       - ``mj_model`` (MuJoCo, compiled from the URDF by ``mujoco.MjSpec``, contacts between the two links of
@@ -225,8 +226,9 @@ class Robot:
         self.mj_model = self._compile_mujoco()
 
         limits = [joint.limit for joint in joints]
-        self.joint_limits = self._tensor([[-np.inf, np.inf] if j.type == "continuous" else [lim.lower, lim.upper]
-                                          for j, lim in zip(joints, limits)])
+        # the range MuJoCo enforces: it leaves a joint unlimited unless its URDF gives lower < upper (missing ones are 0)
+        limited = self.mj_model.jnt_limited.astype(bool)[:, None]
+        self.joint_limits = self._tensor(np.where(limited, self.mj_model.jnt_range, [-np.inf, np.inf]))
         self.effort_limits = self._tensor([np.inf if lim is None or lim.effort is None else lim.effort for lim in limits])
         self.velocity_limits = self._tensor([np.inf if lim is None or lim.velocity is None else lim.velocity
                                              for lim in limits])

@@ -1,9 +1,9 @@
 <?xml version="1.0"?>
 <!-- A 7-DoF test arm that nobody tuned the library for (tests/test_custom_robot.py): a plain URDF without a <mujoco>
      block, links listed out of order (the base link is not the first), a prismatic joint (m), a continuous joint
-     without <limit> (no effort limit), an <inertial> without <origin> (the link frame), rotated inertial frames, an
-     unnormalised axis, a mid-chain fixed link with mass and a fixed camera off the chain (so ee_link must be named).
-     -->
+     without <limit> (no effort limit), a revolute joint whose <limit> gives no lower/upper (MuJoCo leaves it
+     unlimited), an <inertial> without <origin> (the link frame), rotated inertial frames, an unnormalised axis, a
+     mid-chain fixed link with mass and a fixed camera off the chain (so ee_link must be named). -->
 <robot name="arm7_custom">
   <link name="upper"><inertial><origin xyz="0.2 0 0" rpy="0.1 0 0.2"/><mass value="3"/>
     <inertia ixx="0.004" ixy="0.0002" ixz="0" iyy="0.045" iyz="0" izz="0.045"/></inertial></link>
@@ -39,7 +39,7 @@
     <axis xyz="0 1 0"/><limit lower="-2.5" upper="2.5" effort="60" velocity="3"/><dynamics damping="0.3"/></joint>
   <joint name="cover_fix" type="fixed"><parent link="fore"/><child link="fore_cover"/><origin xyz="0.3 0 0" rpy="0.2 0 0"/></joint>
   <joint name="roll1" type="revolute"><parent link="fore_cover"/><child link="w1"/><origin xyz="0.02 0 0" rpy="-0.2 0 0"/>
-    <axis xyz="1 0 0"/><limit lower="-3" upper="3" effort="20" velocity="5"/><dynamics damping="0.1"/></joint>
+    <axis xyz="1 0 0"/><limit effort="20" velocity="5"/><dynamics damping="0.1"/></joint>
   <joint name="wpitch" type="revolute"><parent link="w1"/><child link="w2"/><origin xyz="0.08 0 0"/>
     <axis xyz="0 1 0"/><limit lower="-2" upper="2" effort="15" velocity="5"/><dynamics damping="0.05"/></joint>
   <joint name="roll2" type="continuous"><parent link="w2"/><child link="w3"/><origin xyz="0.06 0 0"/>
