@@ -214,6 +214,34 @@ def test_train_workers_split_the_rollouts_of_an_update(arm7, capsys):
     assert "argument --workers: --batch x --starts = 3 episodes do not split evenly over 2" in capsys.readouterr().err
 
 
+def test_train_video_shows_the_policy_of_its_iteration(tmp_path, monkeypatch):
+    """--video-every 1 with evaluations every 2 updates: the video after update 1 showed the last evaluation's episodes
+    (the imitation's), labelled with update 1's step. Reference: the run evaluating after every update, whose video
+    there is its evaluation's."""
+    from train import ball_in_cup
+
+    shown, evaluations, evaluate = {}, [], ball_in_cup.evaluate_protocol
+
+    def log_catch(run, env, episodes, step):
+        shown.setdefault(run.logdir.name, {})[step] = episodes["next", "ball_rim"].clone()
+
+    def evaluate_protocol(*args):
+        evaluations.append(evaluate(*args))
+        return evaluations[-1]
+
+    monkeypatch.setattr(ball_in_cup, "_log_catch", log_catch)
+    monkeypatch.setattr(ball_in_cup, "evaluate_protocol", evaluate_protocol)
+    tiny = ["--method", "enac", "--batch", "2", "--episodes", "4", "--eval-episodes", "2", "--video-every", "1",
+            "--no-progress"]
+    ball_in_cup.main(tiny + ["--eval-every", "4", "--logdir", str(tmp_path / "sparse")])
+    imitation = evaluations[0]["episodes"]["next", "ball_rim"]
+    ball_in_cup.main(tiny + ["--eval-every", "2", "--logdir", str(tmp_path / "every")])
+    assert sorted(shown["sparse"]) == sorted(shown["every"]) == [2, 4]
+    for step in (2, 4):
+        assert torch.equal(shown["sparse"][step], shown["every"][step]), step
+    assert not torch.allclose(shown["sparse"][2], imitation)  # update 1 moved the policy
+
+
 def test_train_resumed_power_run_equals_the_uninterrupted_one(tmp_path):
     """One rollout per update: a run cut after 2 rollouts and resumed to 4 ends where the 4-rollout run ends."""
     from train.ball_in_cup import main

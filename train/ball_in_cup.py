@@ -233,16 +233,20 @@ def _main(args) -> dict:
                        "exploration/catch_reward": episodes["next", "catch"][:, -1].mean(),
                        "exploration/scale": (search.stddev / std).mean(), "episodes": (iteration + 1) * per_update,
                        **{f"learner/{k}": v for k, v in stats.items() if k not in ("return_mean", "return_std")}}
-            if (iteration + 1) % eval_every == 0 or iteration + 1 == iterations:
+            evaluated = (iteration + 1) % eval_every == 0 or iteration + 1 == iterations
+            if evaluated:
                 latest = evaluate_policy(policy)
                 scalars.update({"eval/success_rate": latest["success_rate"],
                                 "eval/catch_reward": latest["catch_reward"],
                                 "eval/episodes": (iteration + 1) * per_update})
             run.record(iteration, scalars)
+            video = run.wants_video(iteration, iterations)
+            # a video shows this update's policy: off the evaluation schedule it is evaluated for the video only
+            shown = evaluate_policy(policy) if video and not evaluated else latest
             if iteration + 1 < iterations:  # the next batch's vectors (after the checkpoint: a resume asks again)
                 candidates.set(learner.ask(args.batch, generator=generator).repeat_interleave(args.starts, 0))
-            if run.wants_video(iteration, iterations):
-                _log_catch(run, eval_env, latest["episodes"], run.step(iteration))
+            if video:
+                _log_catch(run, eval_env, shown["episodes"], run.step(iteration))
             run.logger.log_histograms({"mean": search.mean}, run.step(iteration), prefix="search")
     first_catch = next((int(e) for e, n in zip(run.history.get("episodes", []), run.history.get("exploration/catches", []))
                         if n > 0), None)

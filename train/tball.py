@@ -439,12 +439,14 @@ def _main(args) -> dict:
                        "exploration/scale": search.stddev.mean(), "episodes": (iteration + 1) * args.batch,
                        **{f"learner/{k}": v for k, v in stats.items() if k not in ("return_mean", "return_std")},
                        **{f"learned_osc/{k}": v for k, v in osc_stats.items()}}
-            if (iteration + 1) % args.eval_every == 0 or iteration + 1 == iterations:
+            evaluated = (iteration + 1) % args.eval_every == 0 or iteration + 1 == iterations
+            if evaluated:
                 latest = evaluate_policy(policy)
                 scalars.update({"eval/success_rate": latest["success_rate"], "eval/distance": latest["distance"]})
             run.record(iteration, scalars)
-            if run.wants_video(iteration, iterations):
-                _log_swing(run, eval_env, skill, demo, latest["episodes"], iteration)
+            if run.wants_video(iteration, iterations):  # this iteration's policy, evaluated for the video if off schedule
+                shown = latest if evaluated else evaluate_policy(policy)
+                _log_swing(run, eval_env, skill, demo, shown["episodes"], iteration)
             run.logger.log_histograms({"mean": search.mean}, run.step(iteration), prefix="search")
     run.save_skill(policy, task="tball", env_kwargs=env_kwargs, evaluation=protocol)
     result = run.finish({"success_rate": latest["success_rate"], "imitation_success_rate": before["success_rate"],
