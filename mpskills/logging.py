@@ -147,9 +147,9 @@ def render_frames(model, qpos, *, width: int = 320, height: int = 240, camera: s
     backend = getattr(getattr(mujoco, "GLContext", None), "__module__", None)  # what MuJoCo chose on import
     if backend == "mujoco.glfw" and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
         # MuJoCo's GLFW context crashes the process (not an exception) without a display
-        warnings.warn("offscreen rendering unavailable: no display and MUJOCO_GL was not set when mujoco was imported; "
-                      "set MUJOCO_GL=osmesa (or egl) before importing mujoco, or install libosmesa6, to log videos",
-                      RuntimeWarning)
+        warnings.warn("offscreen rendering unavailable: MuJoCo chose GLFW when it was imported (MUJOCO_GL unset or "
+                      "glfw) and there is no display; set MUJOCO_GL=osmesa (or egl) before importing mujoco, or install "
+                      "libosmesa6, to log videos", RuntimeWarning)
         return None
     try:
         renderer = mujoco.Renderer(model, height=height, width=width)

@@ -99,6 +99,8 @@ def test_forward_dynamics_nan_row_gives_nan_in_that_row_only():
     ({"timestep": float("inf")}, "timestep"), ({"timestep": 0.0}, "timestep"),
     ({"unstable_reward": float("nan")}, "unstable_reward"), ({"via_time": float("nan")}, "via_time"),
     ({"c_u": float("nan")}, "c_u"), ({"c_p": -1.0}, "c_p"), ({"horizon": 0}, "horizon"),
+    # 0.004 s lies in (0, T] but rounds to step 0 of dt = 0.01 s: the message names the steps and their times
+    ({"via_time": 0.004}, r"via_time must round to a control step 1 \.\. 100 of dt = 0\.01 s"),
 ])
 def test_via_point_env_rejects_non_finite_and_out_of_range_numbers(kwargs, name):
     with pytest.raises(ValueError, match=name):

@@ -101,8 +101,9 @@ def test_render_without_opengl_warns_instead_of_crashing(monkeypatch):
 
 
 def test_render_without_display_or_backend_warns_instead_of_aborting(monkeypatch):
-    """MuJoCo on its GLFW backend (MUJOCO_GL unset when it was imported) and no display: GLFW would abort the
-    process, so render_frames declines with a warning."""
+    """MuJoCo on its GLFW backend (MUJOCO_GL unset or glfw when it was imported) and no display: GLFW would abort the
+    process, so render_frames declines with a warning (which said "MUJOCO_GL was not set" also to whoever had set
+    MUJOCO_GL=glfw)."""
     class GLFWContext:  # what mujoco.GLContext is when MuJoCo chose GLFW
         __module__ = "mujoco.glfw"
 
@@ -110,7 +111,8 @@ def test_render_without_display_or_backend_warns_instead_of_aborting(monkeypatch
         monkeypatch.delenv(name, raising=False)
     monkeypatch.setattr(mujoco, "GLContext", GLFWContext, raising=False)
     model = mujoco.MjModel.from_xml_string(_SCENE)
-    with pytest.warns(RuntimeWarning, match="MUJOCO_GL was not set"):
+    monkeypatch.setenv("MUJOCO_GL", "glfw")
+    with pytest.warns(RuntimeWarning, match=r"MuJoCo chose GLFW when it was imported \(MUJOCO_GL unset or glfw\)"):
         assert render_frames(model, [[0.0]]) is None
 
 

@@ -79,8 +79,9 @@ class ViaPointTask(BatchedMujocoEnv):
         super().__init__(robot, num_envs, horizon=horizon, q0=q0, **kwargs)
         self.via_time = 0.5 * horizon * self.dt if via_time is None else _check_number("via_time", via_time)
         self.via_step = round(self.via_time / self.dt)
-        if not 1 <= self.via_step <= horizon:
-            raise ValueError(f"via_time must lie in (0, {horizon * self.dt}] s, got {self.via_time}")
+        if not 1 <= self.via_step <= horizon:  # the via point is checked at the control step nearest to via_time
+            raise ValueError(f"via_time must round to a control step 1 .. {horizon} of dt = {self.dt:g} s, i.e. lie in "
+                             f"about [{0.5 * self.dt:g}, {(horizon + 0.5) * self.dt:g}) s, got {self.via_time}")
         if effort == "acceleration":
             self._qacc = self.batch.bind("qacc")
 
