@@ -1,6 +1,8 @@
-"""A robot nobody tuned the library for (tests/data/arm7_custom.urdf): its model against MuJoCo's own quantities."""
+"""A robot nobody tuned the library for (tests/data/arm7_custom.urdf): its model against MuJoCo's own quantities, and
+the controllers with their default gains on it, in the figure-8 and via-point environments."""
 
 import copy
+import math
 import pickle
 from pathlib import Path
 
@@ -8,12 +10,15 @@ import mujoco
 import numpy as np
 import pytest
 import torch
+from torchrl.envs.utils import step_mdp
 
+from mpskills.control import ComputedTorqueController, MujocoForwardDynamics, OperationalSpaceController
 from mpskills.robots import Robot
 from mpskills.sim import make_env
 
 DT = torch.float64
 URDF = Path(__file__).parent / "data" / "arm7_custom.urdf"
+Q0 = torch.tensor([-0.74, 0.68, 0.04, -0.08, -0.14, 0.79, 0.65], dtype=DT)  # well away from singularities and limits
 
 
 @pytest.fixture(scope="module")
@@ -102,3 +107,71 @@ def test_pickle_and_deepcopy_rebuild_the_custom_robot_from_its_path(robot):
         outputs = (*copied.forward_kinematics(q), *copied.jacobian_and_dot_qdot(q, qd),
                    *copied.mass_matrix_and_bias_forces(q, qd))
         assert all(torch.equal(a, b) for a, b in zip(outputs, expected))
+
+
+def test_default_rest_posture_is_finite_and_the_command_meets_the_task_in_mujoco(robot):
+    """Default q_rest: mid-range, 0 for the unlimited joints (was NaN: the mean of -inf and inf); with it the posture
+    controller's command realises the commanded task acceleration in MuJoCo's forward dynamics (constraints off)."""
+    osc = OperationalSpaceController(robot, null_space="posture", clip_torques=False)
+    lo, hi = robot.joint_limits.unbind(-1)
+    expected = torch.where(torch.isfinite(lo) & torch.isfinite(hi), (lo + hi) / 2, torch.zeros_like(lo))
+    torch.testing.assert_close(osc.q_rest, expected, atol=0, rtol=0)
+    q, qd = Q0 + 0.1 * _states(robot, (8,), seed=2)[1], _states(robot, (8,), seed=3)[1]
+    x_ref = robot.forward_kinematics(q)[0] + 0.02
+    zero = torch.zeros(8, 3, dtype=DT)
+    u = osc(q, qd, x_ref, zero, zero)
+    model = copy.copy(robot.mj_model)
+    model.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_CONSTRAINT
+    qdd = MujocoForwardDynamics(robot, model)(q, qd, u)
+    kin = osc.kinematics(q, qd)
+    achieved = (kin.J @ qdd.unsqueeze(-1)).squeeze(-1) + kin.dJqd
+    commanded = osc.desired_acceleration(kin, x_ref, zero, zero)
+    assert (achieved - commanded).abs().max() <= 1e-8 * commanded.abs().max()
+    with pytest.raises(ValueError, match="q_rest: expected a finite configuration"):
+        OperationalSpaceController(robot, null_space="posture", q_rest=torch.full((7,), float("nan")))
+
+
+def _figure8_rms(env, controller, task):
+    """RMS tracking error (m) after the first half second of one closed-loop run, and whether any simulation diverged."""
+    td, errors, unstable = env.reset(), [], False
+    rot_ref = env.robot.forward_kinematics(env.q0)[1].expand(env.num_envs, 3, 3)
+    for _ in range(env.horizon):
+        x, xd, xdd = td["x_ref"], td["xd_ref"], td["xdd_ref"]
+        if task == "pose":  # a fixed orientation while the position traces the figure 8
+            xd, xdd = (torch.cat([v, torch.zeros_like(v)], -1) for v in (xd, xdd))
+            td["action"] = controller(td["q"], td["qd"], x, xd, xdd, rot_ref)
+        else:
+            td["action"] = controller(td["q"], td["qd"], x, xd, xdd)
+        td = env.step(td)
+        errors.append((td["next", "ee_pos"] - td["next", "x_ref"]).norm(dim=-1))
+        unstable |= bool(td["next", "unstable"].any())
+        td = step_mdp(td)
+    time = torch.arange(1, env.horizon + 1) * env.dt
+    return float(torch.stack(errors, 1)[:, time > 0.5].square().mean().sqrt()), unstable
+
+
+@pytest.mark.parametrize("task", ["position", "pose"])
+def test_operational_space_defaults_track_the_figure8(robot, task):
+    """Default gains and rest posture (null_space="posture") on the custom arm: 1 s of the figure 8 (x-z plane, 0.1 m)
+    tracked to < 2 mm RMS after 0.5 s without divergence (measured 0.6 / 0.2 mm; with the NaN rest posture the first
+    step diverged)."""
+    env = make_env("figure8", robot=robot, num_envs=1, q0=Q0, horizon=100)
+    rms, unstable = _figure8_rms(env, OperationalSpaceController(robot, task=task, null_space="posture"), task)
+    assert not unstable and rms < 2e-3
+
+
+def test_computed_torque_defaults_track_a_joint_sine(robot):
+    """ComputedTorqueController(kp=100, kd=20) on the via-point env: a 0.5 Hz sine (0.3 rad, 0.03 m on the slide)
+    around Q0 is tracked to < 0.06 rad / m on every joint after 0.5 s (measured 0.03, on the light last link)."""
+    env = make_env("via_point", robot=robot, num_envs=1, q0=Q0, horizon=100)
+    controller, amplitude, w = ComputedTorqueController(robot), torch.full((7,), 0.3, dtype=DT), math.pi
+    amplitude[2] = 0.03
+    td, errors = env.reset(), []
+    for _ in range(env.horizon):
+        t = td["time"]
+        td["action"] = controller(td["q"], td["qd"], Q0 + amplitude * (w * t).sin(), amplitude * w * (w * t).cos(),
+                                  -amplitude * w**2 * (w * t).sin())
+        td = env.step(td)
+        errors.append((td["next", "q"] - Q0 - amplitude * (w * td["next", "time"]).sin()).abs())
+        td = step_mdp(td)
+    assert torch.stack(errors, 1)[:, 50:].max() < 0.06

@@ -84,7 +84,8 @@ class OperationalSpaceController(nn.Module):
 
     Null space: ``null_space=None`` is the paper's law (``u0 = 0``; self-motion is then uncontrolled and gravity acts
     in it); ``"posture"`` sets ``u0 = M q''_0 - F - D q' = M q''_0 + h`` with the joint-space posture PD acceleration
-    ``q''_0 = kp_null (q_rest - q) - kd_null q'`` (or toward a moving posture reference passed per call: see
+    ``q''_0 = kp_null (q_rest - q) - kd_null q'`` (``q_rest`` by default the middle of each joint's limits, 0 for an
+    unlimited one; or toward a moving posture reference passed per call: see
     :meth:`null_space_acceleration`), projected into the null space of the task in the metric N; a
     callable ``(q, q') -> q''_0`` gives any other null-space acceleration. ``u0`` compensates the bias forces ``h``
     but leaves the joints' viscous damping ``D q'`` (``robot.joint_damping``) acting in the null space: cancelling it
@@ -166,11 +167,11 @@ class OperationalSpaceController(nn.Module):
         self.register_buffer("kp", kp)
         self.register_buffer("kd", 2.0 * kp.sqrt() if kd is None else _gain(kd, k, "kd"))
         limits = torch.as_tensor(robot.joint_limits, dtype=torch.float64)
-        if q_rest is None:
-            q_rest = limits.mean(dim=-1)
+        if q_rest is None:  # mid-range; 0 for an unlimited (continuous) joint, whose mean of -inf and inf is NaN
+            q_rest = torch.where(limits.isfinite().all(dim=-1), limits.mean(dim=-1), 0.0)
         q_rest = torch.as_tensor(q_rest, dtype=torch.float64)
-        if q_rest.shape != (robot.n_dofs,):
-            raise ValueError(f"q_rest: expected shape ({robot.n_dofs},), got {tuple(q_rest.shape)}")
+        if q_rest.shape != (robot.n_dofs,) or not torch.isfinite(q_rest).all():
+            raise ValueError(f"q_rest: expected a finite configuration of shape ({robot.n_dofs},), got {q_rest!r}")
         self.register_buffer("q_rest", q_rest)
         self.register_buffer("effort_limits", torch.as_tensor(robot.effort_limits, dtype=torch.float64))
 
