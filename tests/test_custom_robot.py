@@ -12,7 +12,7 @@ import pytest
 import torch
 from torchrl.envs.utils import step_mdp
 
-from mpskills.control import ComputedTorqueController, MujocoForwardDynamics, OperationalSpaceController
+from mpskills.control import ComputedTorqueController, LearnedOSC, MujocoForwardDynamics, OperationalSpaceController
 from mpskills.robots import Robot
 from mpskills.sim import make_env
 
@@ -175,3 +175,19 @@ def test_computed_torque_defaults_track_a_joint_sine(robot):
         errors.append((td["next", "q"] - Q0 - amplitude * (w * td["next", "time"]).sin()).abs())
         td = step_mdp(td)
     assert torch.stack(errors, 1)[:, 50:].max() < 0.06
+
+
+def test_learned_osc_without_effort_limits_asks_for_init_std(robot):
+    """The default initial exploration 0.25 * effort_limits is infinite for roll2 (no effort limit): sampling says so
+    and names the joint (it used to drop every state and refuse every fit in silence); with init_std it samples."""
+    osc = OperationalSpaceController(robot, null_space="posture")
+    q, qd = Q0 + 0.05 * _states(robot, (16,), seed=4)[1], _states(robot, (16,), seed=5)[1]
+    xdd = torch.randn(16, 3, generator=torch.Generator().manual_seed(6), dtype=DT)
+    dynamics = MujocoForwardDynamics(robot)
+    with pytest.raises(ValueError, match=r"init_std: .*without effort limit \['roll2'\]"):
+        LearnedOSC(osc, q[:4]).collect(q, qd, xdd, dynamics, 4)
+    samples = LearnedOSC(osc, q[:4], init_std=2.0).collect(q, qd, xdd, dynamics, 4)
+    assert samples.u.shape == (16, 4, 7)
+    for bad in (0.0, float("inf"), torch.ones(3)):
+        with pytest.raises(ValueError, match="init_std: expected finite values > 0"):
+            LearnedOSC(osc, q[:4], init_std=bad)

@@ -133,7 +133,8 @@ class LearnedOSC(nn.Module):
     (``mpskills.learning.temperature_for_ess``). ``Sigma_k`` is the reward- and field-weighted covariance of the
     residuals (plus ``min_std^2 I``): the achieved task acceleration explains the task-space part of a command, so
     the residuals, and with them the exploration, concentrate in the task's null space, where the reward
-    discriminates.
+    discriminates. Before the first fit ``Sigma_k = diag(init_std^2)``, by default ``init_std = 0.25 *
+    robot.effort_limits`` (a robot with a joint without effort limit needs ``init_std``).
 
     Consistency of the local models: the set of commands that achieve a task acceleration is affine (convex) at a
     state, but inverse solutions of different states do not average into a solution, so the global problem is not
@@ -190,7 +191,10 @@ class LearnedOSC(nn.Module):
             spacing = torch.tensor(1.0, dtype=torch.float64)
         self.register_buffer("bandwidth", overlap * spacing)
         effort = torch.as_tensor(task.robot.effort_limits, dtype=torch.float64)
-        std = 0.25 * effort if init_std is None else torch.as_tensor(init_std, dtype=torch.float64).expand(n)
+        std = 0.25 * effort if init_std is None else torch.as_tensor(init_std, dtype=torch.float64)
+        if init_std is not None and (std.shape not in ((), (n,)) or not (torch.isfinite(std).all() and (std > 0).all())):
+            raise ValueError(f"init_std: expected finite values > 0 (a scalar or [{n}]), got {init_std!r}")
+        std = std.expand(n)
         self.register_buffer("theta", torch.zeros(centres.shape[0], self.n_features, n, dtype=torch.float64))
         self.register_buffer("covariance", torch.diag_embed(std.square()).expand(centres.shape[0], n, n).clone())
 
@@ -314,6 +318,12 @@ class LearnedOSC(nn.Module):
 
         Shapes: ``q, qd`` ``[S, n]``, ``xdd_cmd`` ``[S, k]``, ``qdd0`` ``[S, n]`` -> :class:`Samples`.
         """
+        if not torch.isfinite(self.covariance).all():  # checked here, not at construction: a skill file sets it later
+            unlimited = [name for name, e in zip(self.task.robot.joint_names, self.task.robot.effort_limits.tolist())
+                         if e == float("inf")]
+            raise ValueError(f"init_std: the exploration covariance is not finite (the default init_std, 0.25 * "
+                             f"robot.effort_limits, is infinite for the joints without effort limit {unlimited}); "
+                             f"pass init_std, the initial exploration std of the torques")
         S, n = q.shape
         noise = torch.randn(S, n_actions, n, generator=generator, dtype=q.dtype, device=q.device)
         root, failed = torch.linalg.cholesky_ex(self.exploration(q))  # an overflowing covariance fails: dropped below
