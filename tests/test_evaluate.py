@@ -73,3 +73,34 @@ def test_primitives_comparison_replays_each_method(tmp_path, capsys):
         with pytest.raises(SystemExit):
             evaluate.main(argv)
         assert f"argument {flag}:" in capsys.readouterr().err
+
+
+def test_a_skill_saved_outside_a_training_script_replays_its_return(tmp_path, arm7, capsys):
+    """A user's own skill file (a task, no evaluation protocol) crashed with KeyError 'evaluation'; it replays its mean
+    return (and the task's success rate) on --episodes starts of --seed. Reference: env.rollout of the policy, summed."""
+    import torch
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    from mpskills.control import ComputedTorqueController
+    from mpskills.policies import DMPPolicy
+    from mpskills.primitives import DMP
+    from mpskills.sim import load_swing_demo, make_env
+    from train import evaluate
+
+    env = make_env("tball", robot=arm7, num_envs=2, seed=3, horizon=30, dynamics_observations=True)
+    demo = load_swing_demo()
+    dmp = DMP.from_demonstration(demo["q"], demo["dt"], n_basis=8)
+    policy = DMPPolicy(dmp, ComputedTorqueController(arm7, kp=400.0, kd=40.0), env.dt, env.horizon, dynamics="sim")
+    policy.save(tmp_path / "mine.pt", task="tball", env_kwargs={"horizon": 30, "dynamics_observations": True})
+    policy.save(tmp_path / "no_task.pt")
+    with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
+        episodes = env.rollout(env.horizon, policy, break_when_any_done=False)
+    report = evaluate.main([str(tmp_path / "mine.pt"), "--episodes", "2", "--seed", "3"])
+    assert report["figures"] == {"return": episodes["next", "reward"].sum((1, 2)).mean().item(),
+                                 "success_rate": episodes["next", "success"][:, -1].double().mean().item()}
+    default = evaluate.main([str(tmp_path / "mine.pt")])
+    assert (default["episodes"], default["seed"]) == (1, 0) and "matches_summary" not in default
+    with pytest.raises(SystemExit):
+        evaluate.main([str(tmp_path / "no_task.pt")])
+    err = capsys.readouterr().err
+    assert "argument RUN_OR_SKILL:" in err and "saved without a task" in err

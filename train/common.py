@@ -87,6 +87,7 @@ from mpskills.logging import TensorBoardLogger, render_frames
 __all__ = [
     "AttributeState", "CHECKPOINT_NAME", "Run", "RunParser", "SKILL_NAME", "SUMMARY_NAME", "add_collector_arguments",
     "capture_rng", "claim_logdir", "conditional_flags", "envs_per_worker", "evaluate", "evaluate_protocol",
+    "evaluate_return",
     "episode_frames", "evaluate_via_point", "learner_state",
     "load_checkpoint", "make_parser", "new_run_directory", "positive_float", "positive_int", "print_summary",
     "restore_rng", "save_checkpoint", "seed_everything", "torch_threads",
@@ -330,6 +331,16 @@ def evaluate_via_point(env, policy) -> dict:
             "goal_error": (ee[-1] - env.goal.to(ee)).norm().item(), "episodes": episodes}
 
 
+def evaluate_return(env, policy) -> dict:
+    """The deterministic policy on the env's `num_envs` starts: the mean `return` (summed reward), the `success_rate`
+    where the task observes `"success"` (at the last step, as `evaluate`), and the `episodes`."""
+    episodes = _deterministic_episodes(env, policy)
+    result = {"return": episodes["next", "reward"].sum((-2, -1)).mean().item(), "episodes": episodes}
+    if "success" in episodes["next"].keys():
+        result["success_rate"] = episodes["next", "success"][:, -1].double().mean().item()
+    return result
+
+
 def episode_frames(env, episode):
     """Offscreen frames of one episode `[T]` (`render_frames`: None without OpenGL), 320 x 240, every 2nd step: the
     whole scene (the task's `scene_qpos(q, ball_pos)` where it has one, robot and ball; else the robot's joints)
@@ -347,7 +358,8 @@ def episode_frames(env, episode):
 
 def evaluate_protocol(protocol: Mapping, env, policy) -> dict:
     """The figures of an evaluation protocol (what `Run.save_skill` stores as the skill's `metadata["evaluation"]`):
-    `{"protocol": "final_step" (evaluate, with "metric") | "via_point" (evaluate_via_point), "figures": names}`;
+    `{"protocol": "final_step" (evaluate, with "metric") | "via_point" (evaluate_via_point) | "return"
+    (evaluate_return), "figures": names}`;
     returns those figures and the `episodes`. `names` lists the evaluation's own keys, or maps each figure's name in
     the run's summary to the key it is (`{"catch_reward": "catch"}`: the summary's name for the metric `"catch"`),
     so that the figures come back under the summary's names. `env` is the protocol's task env with `"episodes"`
@@ -357,8 +369,10 @@ def evaluate_protocol(protocol: Mapping, env, policy) -> dict:
         result = evaluate(env, policy, protocol["metric"])
     elif protocol["protocol"] == "via_point":
         result = evaluate_via_point(env, policy)
+    elif protocol["protocol"] == "return":
+        result = evaluate_return(env, policy)
     else:
-        raise ValueError(f"protocol: expected 'final_step' or 'via_point', got {protocol['protocol']!r}")
+        raise ValueError(f"protocol: expected 'final_step', 'via_point' or 'return', got {protocol['protocol']!r}")
     names = protocol["figures"]
     names = names if isinstance(names, Mapping) else {name: name for name in names}
     return {**{figure: result[key] for figure, key in names.items()}, "episodes": result["episodes"]}

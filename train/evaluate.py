@@ -4,7 +4,9 @@
 `train/primitives.py` the comparison's directory, whose methods' directories each hold one), or a skill file.
 The skill file carries its task, the task's env settings and the run's evaluation protocol (the evaluation
 env's seed and number of episodes, and which figures it computes: `train.common.evaluate_protocol`), so the
-figures printed here are those of the run's `summary.json`, equal to the last bit on CPU; for a run directory
+figures printed here are those of the run's `summary.json`, equal to the last bit on CPU (a skill saved with a task
+but without a protocol, outside a training script, gets its mean return and, where the task has one, its success
+rate, on `--episodes` starts, default 1, of `--seed`, default 0); for a run directory
 each figure is compared with the summary's (`matches_summary`). `--episodes` and `--seed` evaluate on other
 starts instead (then nothing is compared). `--video out.gif` renders the first evaluation episode offscreen
 (it needs OpenGL: `MUJOCO_GL=osmesa` on a headless machine, which `import mpskills` selects when OSMesa is
@@ -28,6 +30,11 @@ from mpskills.logging import save_gif
 from mpskills.policies import load_skill
 
 from .common import SKILL_NAME, SUMMARY_NAME, episode_frames, evaluate_protocol, positive_int, torch_threads
+
+
+# the protocol of a skill saved outside a training script (no metadata["evaluation"]): its mean return, and its success
+# rate where the task has one, on the first start of seed 0
+DEFAULT_PROTOCOL = {"protocol": "return", "figures": ["return"], "seed": 0, "episodes": 1}
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -66,9 +73,14 @@ def evaluate_skill(path: Path, *, episodes: int | None = None, seed: int | None 
     """The figures of the skill file at `path` under its run's evaluation protocol (`episodes`, `seed` override it)
     and, with `video`, its first episode written there as a GIF (skipped with a warning without OpenGL)."""
     skill = load_skill(path)
-    protocol = dict(skill.metadata["evaluation"])
+    if skill.task is None:
+        raise ValueError(f"{path}: the skill was saved without a task (save(..., task=...)), so there is no env to "
+                         f"replay it on")
+    protocol = dict(skill.metadata.get("evaluation", DEFAULT_PROTOCOL))
     protocol.update({key: value for key, value in (("episodes", episodes), ("seed", seed)) if value is not None})
     env = skill.make_env(num_envs=protocol["episodes"])
+    if "evaluation" not in skill.metadata and "success" in env.observation_spec.keys():
+        protocol["figures"] = [*protocol["figures"], "success_rate"]
     result = evaluate_protocol(protocol, env, skill.policy)
     rollout = result.pop("episodes")
     if video is not None:
@@ -90,7 +102,10 @@ def main(argv=None) -> dict:
     results = {}
     with torch_threads(args.threads):
         for name, path in skills.items():
-            result = evaluate_skill(path, episodes=args.episodes, seed=args.seed, video=args.video)
+            try:
+                result = evaluate_skill(path, episodes=args.episodes, seed=args.seed, video=args.video)
+            except ValueError as error:
+                parser.error(f"argument RUN_OR_SKILL: {error}")
             summary_path = path.parent / SUMMARY_NAME
             if compare and summary_path.is_file():
                 summary = json.loads(summary_path.read_text())
