@@ -44,6 +44,33 @@ def test_pose_dmp_combines_position_and_rotation_scales():
     torch.testing.assert_close(peak, torch.full_like(peak, 1.0), rtol=5e-2, atol=0)
 
 
+def test_a_goal_rotation_is_scaled_by_its_own_derivative():
+    """With the goal explored, each std is `1 / max_t |d y_t / d theta_i|` (scaled), the derivative taken exactly by
+    autograd: the goal rotation vector's too, though the weights are large (was: stepped by 1e-3 x the largest
+    weight, here ~820 rad, its std came out up to ~500x too large)."""
+    t = torch.linspace(0, 1, 50, dtype=torch.float64)[:, None]
+    s = 10 * t**3 - 15 * t**4 + 6 * t**5
+    pos = torch.cat([0.3 * s, 0.1 * s**2, 0.05 * torch.sin(3 * t)], -1)
+    half = torch.cat([1.2 * s, -0.4 * s, 0.3 * torch.sin(6 * t)], -1) / 2
+    quat = torch.cat([torch.cos(half.norm(dim=-1, keepdim=True)), torch.sinc(half.norm(dim=-1, keepdim=True) / torch.pi) * half], -1)
+    pose = PoseDMP.from_demonstration(pos, quat, 0.02, 5)
+    pose.parameter_names = ("weights", "goal")
+
+    def path(theta):  # pos / scale and 2 quat / rotation_scale, [T, 7]
+        out = pose.rollout(50, 0.02, **pose.unflatten(theta))
+        return torch.cat([out.pos / 0.01, 2 * out.quat / 0.05], -1)
+
+    theta = pose.get_parameters()
+    exact = []
+    for i in range(theta.shape[0] - 6, theta.shape[0]):  # the goal: position, then rotation
+        tangent = torch.zeros_like(theta)
+        tangent[i] = 1.0
+        derivative = torch.autograd.functional.jvp(path, theta, tangent)[1]  # d path / d theta_i: [T, 7]
+        exact.append(1 / derivative.norm(dim=-1).amax())
+    std = rollout_sensitivity_std(pose, 50, 0.02, 0.01, 0.05)
+    torch.testing.assert_close(std[-6:], torch.stack(exact), rtol=1e-3, atol=0)
+
+
 @pytest.mark.parametrize("kwargs, name", [({"scale": 0.0}, "scale"), ({"scale": float("nan")}, "scale"),
                                           ({"n_steps": 2.5}, "n_steps"), ({"dt": -1.0}, "dt"),
                                           ({"rotation_scale": 0.0}, "rotation_scale")])

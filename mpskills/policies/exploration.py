@@ -18,7 +18,8 @@ def rollout_sensitivity_std(primitive, n_steps: int, dt: float, scale: float, ro
     For parameter ``theta_i`` of ``primitive.get_parameters()`` and the rollout's path ``y_t`` (``pos`` of a ``DMP`` or
     ``PoseDMP``; the rotation angle of ``quat``, ``2 |d quat|``, of a ``QuaternionDMP`` or ``PoseDMP``), by one
     batched rollout of ``P + 1`` parameter vectors (finite differences: exact for the weights and goal of a DMP,
-    whose rollout is affine in them),
+    whose rollout is affine in them; steps: ``1e-3 max(|theta_i|, 1)`` for each goal coordinate,
+    ``1e-3 max(max_j |w_j|, 1)`` for every weight),
     ``std_i = 1 / max_t sqrt(|d y_t / d theta_i|^2 / scale^2 + |2 d quat_t / d theta_i|^2 / rotation_scale^2)``,
     i.e. one standard deviation of ``theta_i`` changes the reference by at most ``scale`` (output units: rad of a
     joint, m of a position) and ``rotation_scale`` (rad; defaults to ``scale``). This is the "natural scale" of a
@@ -34,15 +35,19 @@ def rollout_sensitivity_std(primitive, n_steps: int, dt: float, scale: float, ro
     theta = primitive.get_parameters()
     if theta.ndim != 1:
         raise ValueError(f"primitive: expected one primitive (parameters [P]), got parameters {tuple(theta.shape)}")
-    step = 1e-3 * theta.abs().max().clamp_min(1.0)
-    thetas = torch.cat([theta[None], theta + step * torch.eye(theta.shape[0], dtype=theta.dtype, device=theta.device)])
+    # the weights share one step, 1e-3 x their largest magnitude (at least 1e-3); each goal coordinate takes 1e-3 x
+    # its own: a goal rotation vector (0 at the start) would otherwise turn by the weights' step, far outside the
+    # range where the orientation's rollout is linear in it
+    step = torch.cat([1e-3 * (block.abs().max() if name == "weights" else block.abs()).clamp_min(1.0).expand_as(block)
+                      for name, block in zip(primitive.parameter_names, theta.split(primitive._block_sizes()))])
+    thetas = torch.cat([theta[None], theta + torch.diag(step)])
     with torch.no_grad():
         out = primitive.rollout(n_steps, dt, **primitive.unflatten(thetas))
     squared = torch.zeros(theta.shape[0], n_steps, dtype=theta.dtype, device=theta.device)
     if hasattr(out, "pos"):
-        squared += ((out.pos[1:] - out.pos[:1]) / step).square().sum(-1) / scale**2
+        squared += ((out.pos[1:] - out.pos[:1]) / step[:, None, None]).square().sum(-1) / scale**2
     if hasattr(out, "quat"):
-        squared += (2 * (out.quat[1:] - out.quat[:1]) / step).square().sum(-1) / rotation_scale**2
+        squared += (2 * (out.quat[1:] - out.quat[:1]) / step[:, None, None]).square().sum(-1) / rotation_scale**2
     peak = squared.sqrt().amax(-1)
     return 1.0 / peak.clamp_min(torch.finfo(peak.dtype).tiny)
 
