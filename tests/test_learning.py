@@ -1,5 +1,6 @@
 """Learners against analytic references: linear-Gaussian policies with quadratic rewards (closed-form J, grad, F)."""
 
+import math
 import warnings
 
 import numpy as np
@@ -212,6 +213,37 @@ def test_kl_bounded_step_moves_the_policy_by_the_bound():
     stats = NaturalPG(policy, kl_bound=0.05).update(problem.episodes(policy, 64, torch.Generator().manual_seed(0)))
     # with a fixed std the KL is exactly quadratic in the mean, so the second-order bound is met (up to damping)
     assert abs(stats["kl"] - 0.05) < 1e-3 and stats["refused"] == 0.0
+
+
+@pytest.mark.parametrize("covariance", ["diag", "full"])
+def test_kl_bounded_step_keeps_the_exact_kl_within_the_bound_when_the_std_is_learnt(covariance):
+    """NaturalPG on a learnt-std search, R = -||theta - 1||^2, 10 episodes, defaults: alpha = sqrt(2 eps / d^T F d)
+    bounds the KL only to second order, and the KL is far from quadratic in log std and L. The first update of seed 0
+    moved the search by KL 12.9 for eps = 3.13 (diag) and 67.6 for 6.26 (full); over 40 updates the full search of
+    seed 6 went from ||mu - 1||^2 = 2 to 9.3, one std 180 times its start. The step is halved until its exact KL
+    (torch.distributions) is within 1.5 eps; a step of the mean alone (KL exactly quadratic) is not touched."""
+    def distribution(search):
+        mean, scale_tril = search.mean.detach().clone(), search.scale_tril.detach().clone()
+        return torch.distributions.MultivariateNormal(mean, scale_tril=scale_tril)
+
+    for learn_std in (True, False):
+        for seed in range(4):
+            search = GaussianSearch(torch.zeros(2, dtype=D64), 0.1, covariance=covariance, learn_std=learn_std)
+            learner, before = NaturalPG(search), distribution(search)
+            thetas = search.sample(10, torch.Generator().manual_seed(seed))
+            stats = learner.tell(thetas, -(thetas - 1.0).square().sum(-1))
+            exact, bound = torch.distributions.kl_divergence(before, distribution(search)), math.exp(learner._log_kl)
+            assert stats["refused"] == 0.0 and stats["kl"] == pytest.approx(float(exact), rel=1e-9)
+            if learn_std:
+                assert float(exact) <= 1.5 * bound
+            else:
+                assert float(exact) == pytest.approx(bound, rel=1e-9)
+    search = GaussianSearch(torch.zeros(2, dtype=D64), 0.1, covariance=covariance, learn_std=True)
+    learner, generator = NaturalPG(search), torch.Generator().manual_seed(6)
+    for _ in range(40):
+        thetas = learner.ask(10, generator)
+        learner.tell(thetas, -(thetas - 1.0).square().sum(-1))
+    assert (search.mean.detach() - 1.0).square().sum() < 0.1 and search.stddev.max() < 0.3
 
 
 # -- EM learners -------------------------------------------------------------------------------------------------

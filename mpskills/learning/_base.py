@@ -21,6 +21,8 @@ KL_PER_PARAMETER = 1.0
 _KL_RANGE = (1e-6, 2.0)
 #: Evolution path of the adapted KL bound: memory ``1 / c`` updates, gain of ``log eps`` per unit of ``|p|^2 - 1``.
 _PATH_RATE, _PATH_GAIN = 0.3, 0.5
+#: The KL-bounded step is halved (at most ``_BACKTRACKS`` times) while its exact KL exceeds ``_KL_SLACK`` eps.
+_KL_SLACK, _BACKTRACKS = 1.5, 20
 
 #: Returns whose spread is below this many machine epsilons of their magnitude carry no signal (round-off).
 _ROUND_OFF = 64
@@ -50,7 +52,9 @@ class Learner:
     Step size (gradient learners): with ``lr`` the fixed step ``theta += lr * d`` where ``d`` is computed from
     *standardised* returns ``(R - mean R) / std R`` (so ``lr`` does not depend on the return scale); otherwise
     the step that moves the trajectory distribution by ``KL ~= kl_bound``, ``alpha = sqrt(2 eps / d^T F d)``
-    (invariant to the return scale and, through ``F``, to the parameter scale).
+    (invariant to the return scale and, through ``F``, to the parameter scale), halved while the step's exact KL
+    exceeds ``1.5 eps`` (the KL is quadratic in a Gaussian's mean, not in its log std or in a non-linear mean: with
+    ``learn_std`` the second-order step overshot ``eps`` 4- to 10-fold on a quadratic), as TRPO's line search does.
 
     Default ``kl_bound = None``: the bound adapts, as CMA-ES adapts its step size (cumulative step-size
     adaptation, Hansen & Ostermeier 2001), on the Fisher-whitened step directions ``u_t = d_t / sqrt(d_t^T F d_t)``:
@@ -188,9 +192,25 @@ class Learner:
         delta = alpha * direction
         if not bool(torch.isfinite(delta).all()):
             raise _RefusedUpdate("the parameter step is not finite")
+
+        def step_kl():
+            new = function.distribution_parameters(function.detached_params(), batch.inputs)
+            return function.mean_kl(tuple(old), new, batch.inputs)
+
         function.add_(delta)
-        new = function.distribution_parameters(function.detached_params(), batch.inputs)
-        kl = function.mean_kl(tuple(old), new, batch.inputs)
+        kl = step_kl()
+        if self.lr is None:
+            # alpha bounds the KL to second order; where the KL is not quadratic in theta (a learnt std, a mean
+            # non-linear in theta) the exact KL can be orders larger: halve the step until it is within 1.5 eps
+            halvings = 0
+            while not bool(kl <= _KL_SLACK * kl_bound):
+                if halvings == _BACKTRACKS:
+                    raise _RefusedUpdate(f"the step's KL {float(kl):.3g} exceeds {_KL_SLACK} x the bound "
+                                         f"{kl_bound:.3g} after {_BACKTRACKS} halvings")
+                halvings += 1
+                alpha, delta = alpha / 2, delta / 2
+                function.add_(-delta)
+                kl = step_kl()
         return {"step_size": float(alpha), "direction_norm": direction.norm().item(), "kl": kl.item()}
 
     def _adapted_kl(self, unit: torch.Tensor, f_unit: torch.Tensor, fisher) -> float:
