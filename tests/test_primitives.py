@@ -281,6 +281,13 @@ def test_bad_rollout_arguments_raise():
         dmp.rollout(0, 0.01)
     with pytest.raises(ValueError, match="dt"):
         dmp.rollout(10, -0.01)
+    times = torch.linspace(0, 1, 10)  # sample times instead of one step: was "only one element tensors can be ..."
+    with pytest.raises(ValueError, match=r"dt: expected one positive finite time step .* a Tensor of shape \(10,\)"):
+        dmp.rollout(10, times)
+    with pytest.raises(ValueError, match="dt: expected one positive finite time step"):
+        DMP.from_demonstration(torch.rand(10, 3), times, 4)
+    with pytest.raises(ValueError, match="dt: expected one positive finite time step"):
+        QuaternionDMP.from_demonstration(torch.tensor([[1.0, 0.0, 0.0, 0.0]]).expand(10, 4), None, 4)
     with pytest.raises(ValueError, match="tau"):
         dmp.rollout(10, 0.01, tau=0.0)
     with pytest.raises(ValueError, match="tau"):

@@ -176,9 +176,15 @@ class _DiscretePrimitive(FlatParameters, nn.Module):
     @staticmethod
     def _check_steps(n_steps, dt) -> tuple[int, float]:
         n_steps = _check_count(n_steps, "n_steps")
-        if not 0 < float(dt) < float("inf"):
+        try:
+            step = float(dt)
+        except (TypeError, ValueError, RuntimeError):  # e.g. the sample times of a demonstration
+            got = f"a {type(dt).__name__} of shape {tuple(dt.shape)}" if hasattr(dt, "shape") else repr(dt)
+            raise ValueError(f"dt: expected one positive finite time step (samples are uniformly spaced), got {got}"
+                             ) from None
+        if not 0 < step < float("inf"):
             raise ValueError(f"dt: expected a positive finite time step, got {dt!r}")
-        return n_steps, float(dt)
+        return n_steps, step
 
     # ------------------------------------------------------------------ canonical system and forcing term
     def phase(self, t: torch.Tensor, tau=None) -> torch.Tensor:
