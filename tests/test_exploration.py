@@ -3,7 +3,7 @@
 import pytest
 import torch
 
-from mpskills.policies import rollout_sensitivity_std
+from mpskills.policies import rollout_sensitivity_std, steady_state_std
 from mpskills.primitives import DMP, PoseDMP
 
 
@@ -79,3 +79,14 @@ def test_bad_arguments_name_themselves(kwargs, name):
     args = {"n_steps": 10, "dt": 0.01, "scale": 0.1, **kwargs}
     with pytest.raises(ValueError, match=name):
         rollout_sensitivity_std(dmp, **args)
+
+
+def test_steady_state_std_refuses_dofs_whose_weights_do_nothing():
+    """A scaled DoF whose goal is set to its start has no forcing: refused, naming it (was an inf std)."""
+    dmp = DMP(2, 4, goal=[0.5, -2.0], y0=[0.0, 0.0], dtype=torch.float64)
+    torch.testing.assert_close(steady_state_std(dmp, 0.1), (0.1 * 25 * 6.25 / torch.tensor([0.5, 2.0], dtype=torch.float64)
+                                                            ).repeat_interleave(4))
+    dmp.parameter_names = ("goal",)
+    dmp.set_parameters(torch.tensor([0.5, 0.0], dtype=torch.float64))
+    with pytest.raises(ValueError, match=r"dmp: DoFs \[1\] are amplitude-scaled and have goal == y0"):
+        steady_state_std(dmp, 0.1)

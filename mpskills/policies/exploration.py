@@ -64,5 +64,9 @@ def steady_state_std(dmp, scale: float) -> torch.Tensor:
     Shapes: returns ``[n_dofs * n_basis]`` with the DMP's dtype/device.
     """
     _check_positive("scale", scale)
-    per_dof = scale * dmp.alpha_z * dmp.beta_z / dmp.amplitude(dmp.goal - dmp.y0).detach().abs()
+    amplitude = dmp.amplitude(dmp.goal - dmp.y0).detach().abs()
+    if not bool((amplitude > 0).all()):
+        raise ValueError(f"dmp: DoFs {torch.nonzero(amplitude == 0).flatten().tolist()} are amplitude-scaled and have "
+                         "goal == y0: their weights have no effect (no forcing), so no std of them moves the attractor")
+    per_dof = scale * dmp.alpha_z * dmp.beta_z / amplitude
     return per_dof[:, None].expand(dmp.n_dofs, dmp.n_basis).reshape(-1)
