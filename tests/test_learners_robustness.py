@@ -79,6 +79,22 @@ def test_float32_and_list_returns_are_cast(name):
 
 
 @pytest.mark.parametrize("name", list(LEARNERS))
+def test_list_returns_keep_the_precision_of_the_policy_dtype(name):
+    """Returns 1e4 - 1e-3 ||theta - 0.3||^2 told as a Python list to a float64 search give the update of the float64
+    tensor, bitwise: the list was read as float32 first (ulp 1e-3 at 1e4), which erased the signal (every learner's
+    30-update run on a 2-D quadratic had 8-25 updates refused as 'no signal' and ended 40-1000x farther from the
+    optimum)."""
+    searches = []
+    for as_list in (False, True):
+        search, learner, thetas = _setup(name)
+        returns = 1e4 - 1e-3 * (thetas - 0.3).square().sum(-1)
+        assert learner.tell(thetas.tolist(), returns.tolist() if as_list else returns)["refused"] == 0.0
+        searches.append(search.state_dict())
+    for key, value in searches[0].items():
+        assert torch.equal(value, searches[1][key]), key
+
+
+@pytest.mark.parametrize("name", list(LEARNERS))
 def test_bad_shapes_and_zero_episodes_name_the_argument(name):
     search, learner, thetas = _setup(name)
     with pytest.raises(ValueError, match="thetas"):

@@ -244,7 +244,7 @@ class Learner:
         Lists and arrays are converted; zero episodes or mismatched shapes raise a ValueError naming the argument.
         """
         thetas = torch.as_tensor(thetas, dtype=self.dtype)
-        returns = torch.as_tensor(returns).to(self.dtype)
+        returns = torch.as_tensor(returns, dtype=self.dtype)  # a list straight to the policy's dtype, not via float32
         if thetas.ndim != 2 or thetas.shape[0] == 0:
             raise ValueError(f"thetas must be [n >= 1, P], got shape {tuple(thetas.shape)}")
         if returns.shape != thetas.shape[:1]:
