@@ -85,7 +85,7 @@ def test_joint_limits_are_the_range_mujoco_enforces(robot):
 
 
 @pytest.mark.parametrize("missing", ["mass", "inertia"])
-def test_an_inertial_without_mass_or_inertia_is_refused_naming_the_link(tmp_path, missing):
+def test_an_inertial_without_mass_or_inertia_is_refused(tmp_path, missing):
     text = URDF.read_text()
     inertial = ('<inertial><mass value="0.3"/>\n    <inertia ixx="0.0003" ixy="0" ixz="0" iyy="0.0004" iyz="0" '
                 'izz="0.0005"/></inertial>')  # fore_cover's
@@ -94,8 +94,36 @@ def test_an_inertial_without_mass_or_inertia_is_refused_naming_the_link(tmp_path
                                                      'izz="0.0005"/>'}[missing]
     path = tmp_path / "broken.urdf"
     path.write_text(text.replace(inertial, inertial.replace(element, "")))
-    with pytest.raises(ValueError, match=f"link 'fore_cover' has an <inertial> without <{missing}>"):
+    with pytest.raises(ValueError, match=f"MuJoCo cannot compile .*missing element: '{missing}'"):
         Robot.load(path, ee_link="tcp")
+
+
+W3_INERTIA = '<inertia ixx="0.0001" ixy="0" ixz="0" iyy="0.0002" iyz="0" izz="0.0002"/>'
+
+
+@pytest.mark.parametrize("compiler", ['boundmass="0.6" boundinertia="0.001"', 'balanceinertia="true"'])
+def test_compiler_options_that_change_the_inertias_reach_the_torch_model(tmp_path, robot, compiler):
+    """The <mujoco> block's boundmass/boundinertia, and balanceinertia (which MuJoCo's error for an inertia violating
+    the triangle inequality recommends), change the inertias MuJoCo simulates: M and h follow them (to 1e-10), where
+    the URDF's own inertials were off by up to 1.3 / 5e-4 in M and 20 / 0.017 N m in h."""
+    text = URDF.read_text().replace('<robot name="arm7_custom">',
+                                    f'<robot name="arm7_custom"><mujoco><compiler {compiler}/></mujoco>')
+    if "balanceinertia" in compiler:  # w3: ixx > iyy + izz
+        assert text.count(W3_INERTIA) == 1
+        text = text.replace(W3_INERTIA, W3_INERTIA.replace('ixx="0.0001"', 'ixx="0.001"'))
+        unbalanced = tmp_path / "unbalanced.urdf"
+        unbalanced.write_text(text.replace(f"<mujoco><compiler {compiler}/></mujoco>", ""))
+        with pytest.raises(ValueError, match="use 'balanceinertia' to fix"):
+            Robot.load(unbalanced, ee_link="tcp")
+    path = tmp_path / "compiled.urdf"
+    path.write_text(text)
+    changed = Robot.load(path, ee_link="tcp")
+    q, qd = _states(changed, (8,), seed=7)
+    ref = _mujoco(changed, q, qd)
+    mass, bias = changed.mass_matrix_and_bias_forces(q, qd)
+    assert (mass - ref["M"]).abs().max() <= 1e-10 * ref["M"].abs().max()
+    assert (bias - ref["h"]).abs().max() <= 1e-10 * ref["h"].abs().max()
+    assert (mass - robot.mass_matrix(q)).abs().max() > 1e-4  # the option acted
 
 
 def test_pickle_and_deepcopy_rebuild_the_custom_robot_from_its_path(robot):

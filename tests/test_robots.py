@@ -329,7 +329,8 @@ def test_bad_names_paths_and_shapes_raise(tmp_path):
     no_inertial.write_text(_GENERAL_URDF.replace('<inertial><origin xyz="0.03 0 0"/><mass value="0.3"/>\n    '
                                                  '<inertia ixx="0.0002" ixy="0" ixz="0" iyy="0.0004" iyz="0" '
                                                  'izz="0.0004"/></inertial>', ''))
-    with pytest.raises(ValueError, match="'hand' has no <inertial>"):
+    with pytest.raises(ValueError, match="MuJoCo cannot compile .*mass and inertia of moving bodies must be larger "
+                                         "than mjMINVAL\nElement name 'hand'"):
         Robot.load(no_inertial)
     branched = tmp_path / "branched.urdf"
     branched.write_text(_GENERAL_URDF.replace("</robot>", '<joint name="extra" type="fixed"><parent link="arm"/>'

@@ -183,7 +183,7 @@ class Robot:
     whole flattened batch, and ``J'`` by ``torch.func.jvp`` of it); both agree to ~1e-15 (tested).
 
     ``gravity`` (float64 ``[3]``, from ``mj_model.opt.gravity``) enters :meth:`bias_forces`; the inertial
-    parameters are ``constants()[1]``.
+    parameters are ``constants()[1]``, read from ``mj_model`` (as the ``<mujoco>`` block's compiler options left them).
 
     Every method takes ``q`` (and ``qd``) of shape ``[*batch, n_dofs]``, any leading shape, and returns
     tensors of q's dtype and device; all are differentiable with respect to ``q`` and ``qd``. Poses and
@@ -219,11 +219,11 @@ class Robot:
         self._check_joints(joints)
         self.moving_links = [joint.child for joint in joints]
         self._chain_joints_all = chain
-        self._constants = (ChainConstants.from_joints(chain), self._link_inertials(joints))
+        self.mj_model = self._compile_mujoco()
+        self._constants = (ChainConstants.from_joints(chain), self._link_inertials())
         self._constants_cache: dict[tuple[torch.dtype, torch.device], tuple[ChainConstants, LinkInertials]] = {}
         self._pk_chains: dict[tuple[torch.dtype, torch.device], pk.SerialChain] = {}
         self.link_offsets = self._link_offsets(chain)
-        self.mj_model = self._compile_mujoco()
 
         limits = [joint.limit for joint in joints]
         # the range MuJoCo enforces: it leaves a joint unlimited unless its URDF gives lower < upper (missing ones are 0)
@@ -241,8 +241,8 @@ class Robot:
         """Load a shipped robot by name (``"planar3"``, ``"arm7"``) or any URDF by path.
 
         `ee_link` defaults to the URDF's only leaf link (``"ee_link"`` for the shipped robots).
-        Raises ValueError for an unknown name, a non-serial chain, a moving link without inertial or an ``<inertial>``
-        without ``<mass>`` or ``<inertia>``, and FileNotFoundError for a missing file.
+        Raises ValueError for an unknown name, a non-serial chain, a file MuJoCo cannot compile (e.g. a moving link
+        without mass, an ``<inertial>`` without ``<mass>`` or ``<inertia>``), and FileNotFoundError for a missing file.
         """
         return cls(_resolve(name_or_path), ee_link=ee_link, kinematics=kinematics)
 
@@ -343,33 +343,28 @@ class Robot:
                              f"{self.joint_names}")
         return model
 
-    def _link_inertials(self, joints: list) -> LinkInertials:
-        """Inertials of the moving links in their joint frames, fixed descendants merged in (parallel axes)."""
-        parent_joint = {joint.child: joint for joint in self.urdf.robot.joints}
-        bodies: dict[str, list[tuple[float, np.ndarray, np.ndarray]]] = {name: [] for name in self.moving_links}
-        for link in self.urdf.robot.links:
-            if link.inertial is None:
+    def _link_inertials(self) -> LinkInertials:
+        """Inertials of the moving links in their joint (body) frames as MuJoCo simulates them, fixed descendants merged.
+
+        Read from the compiled model, not the URDF's ``<inertial>`` elements: the ``<mujoco>`` block's compiler options
+        (``balanceinertia``, ``boundmass``/``boundinertia``, ``inertiafromgeom``) may change them, and ``M``, ``h`` are
+        MuJoCo's. A body welded to a moving link joins it by the parallel-axis theorem; one welded to the base is left out.
+        """
+        model, data = self.mj_model, mujoco.MjData(self.mj_model)
+        mujoco.mj_kinematics(model, data)  # at qpos0: the welds' relative poses do not depend on q
+        moving = {model.body(name).id: i for i, name in enumerate(self.moving_links)}
+        bodies: list[list[tuple[float, np.ndarray, np.ndarray]]] = [[] for _ in moving]
+        for body in range(1, model.nbody):
+            owner = body
+            while owner and owner not in moving:
+                owner = int(model.body_parentid[owner])
+            if not owner or model.body_mass[body] == 0.0:  # welded to the base, or massless
                 continue
-            owner = link.name
-            while owner in parent_joint and parent_joint[owner].type == "fixed":
-                owner = parent_joint[owner].parent
-            if owner not in bodies:  # rigidly attached to the base: no effect on the dynamics
-                continue
-            for element, value in (("mass", link.inertial.mass), ("inertia", link.inertial.inertia)):
-                if value is None:
-                    raise ValueError(f"urdf_path: {str(self.urdf_path)!r}: link {link.name!r} has an <inertial> "
-                                     f"without <{element}>; URDF requires <mass> and <inertia> in every <inertial>")
-            origin = np.eye(4) if link.inertial.origin is None else link.inertial.origin  # URDF: default identity
-            pose = self.urdf.get_transform(link.name, owner) @ origin
-            rot = pose[:3, :3]
-            bodies[owner].append((link.inertial.mass, pose[:3, 3], rot @ link.inertial.inertia @ rot.T))
-        merged = []
-        for name in self.moving_links:
-            if not bodies[name] or sum(m for m, _, _ in bodies[name]) <= 0.0:
-                raise ValueError(f"urdf_path: {str(self.urdf_path)!r}: moving link {name!r} has no <inertial> with "
-                                 "positive mass; expected mass and inertia on every link a joint moves")
-            mass, com, inertia = (np.stack(x) for x in zip(*bodies[name]))
-            merged.append(combine_inertials(mass.astype(np.float64), com, inertia))
+            frame = data.xmat[owner].reshape(3, 3).T  # base -> owner's body frame
+            rot = frame @ data.ximat[body].reshape(3, 3)  # principal axes of the body's inertia in the owner's frame
+            bodies[moving[owner]].append((model.body_mass[body], frame @ (data.xipos[body] - data.xpos[owner]),
+                                          rot @ np.diag(model.body_inertia[body]) @ rot.T))
+        merged = [combine_inertials(*(np.stack(x) for x in zip(*parts))) for parts in bodies]  # MuJoCo: every one has mass
         return LinkInertials(*(torch.as_tensor(np.stack(x), dtype=torch.float64) for x in zip(*merged)))
 
     # ---------------------------------------------------------------- input handling
