@@ -70,6 +70,14 @@ def test_search_errors_name_the_argument():
         search.sample(0)
     with pytest.raises(ValueError, match="covariance"):
         search.set_parameters(covariance=torch.zeros(3))
+    # an inf variance was taken (log_std = inf: every draw inf or NaN); a singular full one raised torch's LinAlgError
+    with pytest.raises(ValueError, match="covariance must have positive finite variances"):
+        search.set_parameters(covariance=torch.tensor([1.0, float("inf")]))
+    full = GaussianSearch(torch.zeros(2), 1.0, covariance="full")
+    for bad in (torch.ones(2, 2), torch.full((2, 2), float("nan")), torch.tensor([[1.0, 0.0], [0.0, float("inf")]])):
+        with pytest.raises(ValueError, match="covariance must be a finite symmetric positive-definite"):
+            full.set_parameters(covariance=bad)
+    assert torch.equal(full.covariance_matrix, torch.eye(2))  # untouched by the refused updates
 
 
 def test_gaussian_policy_matches_normal_and_supports_functional_call():

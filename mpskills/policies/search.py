@@ -195,13 +195,17 @@ class GaussianSearch(nn.Module):
             raise ValueError(f"covariance must be [P] or [P, P] with P={self.n_params}, got {tuple(covariance.shape)}")
         if covariance.ndim == 1 or self.covariance == "diag":
             variances = covariance if covariance.ndim == 1 else covariance.diagonal()
-            if not bool((variances > 0).all()):
-                raise ValueError("covariance must have positive variances")
+            if not bool((variances > 0).all()) or not bool(torch.isfinite(variances).all()):
+                raise ValueError("covariance must have positive finite variances")
             self.log_std.copy_(0.5 * variances.log())
             if self.covariance == "full":
                 self.scale_offdiag.zero_()
             return
-        scale_tril = torch.linalg.cholesky(covariance)
+        scale_tril, info = torch.linalg.cholesky_ex(covariance)
+        if int(info) != 0 or not bool(torch.isfinite(scale_tril).all()):
+            where = f" at order {int(info)}" if int(info) else ""
+            raise ValueError(f"covariance must be a finite symmetric positive-definite [P, P] matrix (its Cholesky "
+                             f"factorisation fails{where})")
         self.log_std.copy_(scale_tril.diagonal().log())
         self.scale_offdiag.copy_(torch.tril(scale_tril, -1))
 
