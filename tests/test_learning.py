@@ -348,6 +348,31 @@ def test_regression_learners_need_enough_episodes_or_ridge():
                 assert learner_cls(search, **ridge).tell(thetas, returns)["refused"] == 0.0
 
 
+@pytest.mark.parametrize("learner_cls", [ENAC, FiniteDifference])
+def test_float32_regression_with_fewer_episodes_than_unknowns_is_solved(learner_cls):
+    """A float32 search, P = 200, 20 episodes per update, default ridge 1e-6: the update was refused as 'singular
+    (rank-deficient features); pass ridge > 0' (4 of 10 ENAC updates, 6 of 10 FD ones; every one at P = 500 with 50
+    episodes), the relative ridge being below float32's resolution of the rank-20 Gram matrix. The system is now solved
+    in float64; reference: numpy's least squares on the ridge-augmented rows in float64."""
+    search = GaussianSearch(torch.zeros(200, dtype=torch.float32), 0.1)
+    learner, generator = learner_cls(search), torch.Generator().manual_seed(0)
+    for _ in range(5):
+        thetas = learner.ask(20, generator)
+        returns = -(thetas - 1.0).square().sum(-1)
+        features = (thetas - search.mean.detach() if learner_cls is FiniteDifference
+                    else learner.function.compatible_features(thetas)).double().numpy()
+        solve = learner.natural_gradient if learner_cls is ENAC else lambda td: (learner.gradient(td),)
+        estimate = solve(TensorDict({"theta": thetas, "return": returns}, batch_size=[20]))[0]
+        ridge = 1e-6 * np.square(features).sum(0).mean()
+        design = np.block([[features, np.ones((20, 1))], [np.sqrt(ridge) * np.eye(200), np.zeros((200, 1))]])
+        expected = np.linalg.lstsq(design, np.concatenate([returns.double().numpy(), np.zeros(200)]), rcond=None)[0][:-1]
+        assert estimate.dtype == torch.float32
+        np.testing.assert_allclose(estimate.double().numpy(), expected, rtol=0, atol=1e-5 * np.abs(expected).max())
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")
+            assert learner.tell(thetas, returns)["refused"] == 0.0
+
+
 def test_episode_validation_and_ask_on_step_policies():
     search = GaussianSearch(torch.zeros(3, dtype=D64), 1.0)
     with pytest.raises(ValueError, match="theta"):

@@ -260,7 +260,9 @@ def _regression_with_offset(features: torch.Tensor, targets: torch.Tensor, ridge
     Solves the normal equations ``(X^T X + lambda diag(1, .., 1, 0)) [beta; c] = X^T R`` (``X = [Phi, 1]``; the
     constant is not shrunk) by Cholesky: deterministic, so a seeded run is bitwise reproducible in any process.
     ``ridge`` is relative to the features' scale: ``lambda = ridge * tr(Phi^T Phi) / F``. With ``ridge = 0`` it
-    needs ``N >= F + 1`` samples (ValueError naming ``learner`` otherwise); a singular system is refused.
+    needs ``N >= F + 1`` samples (ValueError naming ``learner`` otherwise); a singular system is refused. The system
+    is formed and solved in float64 (except on MPS, which has none) and the result cast back: the ridge's
+    ``lambda`` is ``1e-6`` of the features' scale, below float32's resolution of a rank-deficient Gram matrix.
 
     Shapes: ``features`` ``[N, F]``, ``targets`` ``[N]``.
     """
@@ -270,6 +272,9 @@ def _regression_with_offset(features: torch.Tensor, targets: torch.Tensor, ridge
             f"{learner} needs at least P + 1 = {f + 1} episodes per update for its regression, got {n}; "
             "collect more episodes or pass ridge > 0 for the ridge-regularised estimate"
         )
+    dtype = features.dtype
+    work = dtype if features.device.type == "mps" else torch.promote_types(dtype, torch.float64)
+    features, targets = features.to(work), targets.to(work)
     design = torch.cat([features, features.new_ones(n, 1)], -1)
     gram = design.mT @ design
     penalty = torch.ones(f + 1, dtype=design.dtype, device=design.device)
@@ -277,8 +282,9 @@ def _regression_with_offset(features: torch.Tensor, targets: torch.Tensor, ridge
     gram = gram + ridge * gram.diagonal()[:-1].mean() * torch.diag(penalty)
     factor, info = torch.linalg.cholesky_ex(gram)
     if int(info) != 0:
-        raise _RefusedUpdate(f"{learner}'s regression is singular (rank-deficient features); pass ridge > 0")
-    solution = torch.cholesky_solve((design.mT @ targets)[:, None], factor)[:, 0]
+        advice = "pass ridge > 0" if ridge == 0 else f"pass a larger ridge than {ridge:g}"
+        raise _RefusedUpdate(f"{learner}'s regression is singular (rank-deficient features); {advice}")
+    solution = torch.cholesky_solve((design.mT @ targets)[:, None], factor)[:, 0].to(dtype)
     return solution[:-1], solution[-1]
 
 
