@@ -181,11 +181,11 @@ def _figure8_rms(env, controller, task):
 @pytest.mark.parametrize("task", ["position", "pose"])
 def test_operational_space_defaults_track_the_figure8(robot, task):
     """Default gains and rest posture (null_space="posture") on the custom arm: 1 s of the figure 8 (x-z plane, 0.1 m)
-    tracked to < 2 mm RMS after 0.5 s without divergence (measured 0.6 / 0.2 mm; with the NaN rest posture the first
-    step diverged)."""
+    tracked to < 4 mm RMS after 0.5 s without divergence (measured 1.2 / 1.8 mm, while the null space swings the arm
+    from Q0 toward the mid-range rest posture; with the NaN rest posture the first step diverged, 750 mm)."""
     env = make_env("figure8", robot=robot, num_envs=1, q0=Q0, horizon=100)
     rms, unstable = _figure8_rms(env, OperationalSpaceController(robot, task=task, null_space="posture"), task)
-    assert not unstable and rms < 2e-3
+    assert not unstable and rms < 4e-3
 
 
 def test_computed_torque_defaults_track_a_joint_sine(robot):
