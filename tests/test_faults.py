@@ -274,6 +274,37 @@ def test_resuming_a_finished_run_reports_its_summary_unchanged(tmp_path):
     assert extended.start == 4 and len(extended.history["loss"]) == 6 and longer != summary
 
 
+def test_an_unfinished_run_resumes_only_to_more_iterations_and_only_in_its_own_script(tmp_path, monkeypatch, capsys):
+    """A run of 6 iterations interrupted after its checkpoint at 4, resumed with --iterations 4 (or 3), had no iteration
+    left, and its script reported the figures it held from before learning as the final ones (train/tball.py: the
+    imitation's distance, with the learned skill saved beside them). Resumed to 6 it ends as the uninterrupted run.
+    A checkpoint of another script was called one that 'predates the settings' of this one."""
+    original = Run.record
+
+    def record(self, iteration, scalars):
+        if iteration == 4:
+            raise KeyboardInterrupt
+        original(self, iteration, scalars)
+
+    monkeypatch.setattr(Run, "record", record)
+    with pytest.raises(KeyboardInterrupt):
+        _toy(["--logdir", str(tmp_path / "cut"), "--iterations", "6"])
+    monkeypatch.undo()
+    assert load_checkpoint(tmp_path / "cut")["iteration"] == 4 and "summary" not in load_checkpoint(tmp_path / "cut")
+    for total in ("3", "4"):
+        with pytest.raises(ValueError, match="has done 4 iterations .* did not finish; it continues only to more"):
+            _toy(["--resume", str(tmp_path / "cut"), "--iterations", total])
+    assert _toy(["--resume", str(tmp_path / "cut"), "--iterations", "6"])[1]["weight"] == \
+        _toy(["--logdir", str(tmp_path / "full"), "--iterations", "6"])[1]["weight"]
+    with pytest.raises(ValueError, match="resume: the checkpoint is a run of 'toy', not of 'other'"):
+        Run(make_parser("other", None).parse_args(["--resume", str(tmp_path / "cut")]), "other", stateful={})
+    from train import primitives  # a comparison's resume takes only a comparison's directory
+
+    with pytest.raises(SystemExit):
+        primitives.build_parser().parse_args(["--resume", str(tmp_path / "cut")])
+    assert "argument --resume: " in capsys.readouterr().err and not (tmp_path / "cut" / "enac").exists()
+
+
 # -------------------------------------------------------------------------------- kill -9 and resume
 
 _DRIVER = r"""

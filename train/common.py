@@ -639,6 +639,9 @@ class Run:
 
     def _restore(self, checkpoint: Mapping) -> None:
         saved = checkpoint["config"]
+        if saved.get("experiment") != self.experiment:  # another script's run: its settings are not older, but others
+            raise ValueError(f"resume: the checkpoint is a run of {saved.get('experiment')!r}, not of "
+                             f"{self.experiment!r}")
         if saved != self.config:
             changed = sorted(k for k in set(saved) | set(self.config) if saved.get(k) != self.config.get(k))
             predates = sorted(set(self.config) - set(saved))
@@ -692,6 +695,7 @@ class Run:
         before every batch). The start-up time goes to stderr and the Text tab (`collector`). The collector is
         shut down when the block ends, also on an error; none is started if no iteration is left.
         """
+        self._check_total(total)
         remaining = total - self.start
         if remaining <= 0:
             yield iter(())
@@ -709,6 +713,15 @@ class Run:
             yield iter(collector)
         finally:
             collector.shutdown()
+
+    def _check_total(self, total: int) -> None:
+        """A resumed run that had not finished continues to more than the iterations it has done: with no iteration
+        left its script would report the figures of the policy before learning as the final ones (a finished run
+        reports its saved summary instead)."""
+        if self.finished is None and 0 < total <= self.start:
+            raise ValueError(f"resume: the run in {self.logdir} has done {self.start} iterations "
+                             f"({self.start * self.episodes_per_iteration} episodes) but did not finish; it continues "
+                             f"only to more (asked: {total} iterations, {total * self.episodes_per_iteration} episodes)")
 
     def save_skill(self, policy, *, task: str, env_kwargs: Mapping, evaluation: Mapping) -> Path:
         """Save the learned skill as `<logdir>/skill.pt` (`policy.save`, a skill file that runs no code on load) with
@@ -728,6 +741,7 @@ class Run:
 
     def iterations(self, total: int, *, postfix: str | None = "return/mean") -> Iterator[int]:
         """Iteration indices `start..total-1` with a progress bar showing the latest `postfix` scalar."""
+        self._check_total(total)
         self._postfix = postfix
         self._total = total
         with tqdm(range(self.start, total), initial=self.start, total=total, desc=self.experiment,

@@ -72,7 +72,20 @@ def build_parser():
     parser.add_argument("--tolerance", type=positive_float, default=0.05,
                         help="via-point/goal tolerance in m (default 0.05)")
     add_collector_arguments(parser)
+    parser.add_check(_check_resume)
     return parser
+
+
+def _check_resume(parser, args) -> None:
+    """`--resume` names a comparison's directory: one holding `<method>/checkpoint.pt` of some method and no run of its
+    own (a method's directory, or another script's run, would get a whole new comparison written into it)."""
+    if args.resume is None:
+        return
+    if not args.resume.is_dir() or (args.resume / CHECKPOINT_NAME).is_file() or not any(
+            (args.resume / method / CHECKPOINT_NAME).is_file() for method in METHODS):
+        parser.error(f"argument --resume: {args.resume} is not a directory of train/primitives.py (one holding "
+                     f"<method>/{CHECKPOINT_NAME} for methods of {sorted(METHODS)}); a method's run resumes with its "
+                     f"comparison's directory")
 
 
 FIGURES = ("return", "via_error", "goal_error")
