@@ -52,9 +52,12 @@ class PDGravityController(_JointController):
 
     @classmethod
     def from_bandwidth(cls, robot, q, omega: float = 10.0, zeta: float = 1.0) -> "PDGravityController":
-        """Gains that give each joint, with the others still, natural frequency ``omega`` and damping ``zeta``.
+        """Gains giving each joint, the others still, natural frequency ``omega`` and the controller's damping ratio ``zeta``.
 
-        ``K_p = omega^2 diag M(q)``, ``K_d = 2 zeta omega diag M(q)`` at the configuration ``q`` ``[n_dofs]``.
+        ``K_p = omega^2 diag M(q)``, ``K_d = 2 zeta omega diag M(q)`` at the configuration ``q`` ``[n_dofs]``. The joint's
+        own viscous damping ``D`` (``robot.joint_damping``, which MuJoCo applies) adds ``D_i / (2 omega M_ii)`` to the
+        ratio: at arm7's home configuration and ``omega = 10`` it is 0.01-0.03 on the first four joints, 0.7-0.95 on
+        joints 5-6 and ~10 on the light last joint (``D / M_77`` ~ 200/s).
         """
         if omega <= 0 or zeta < 0:
             raise ValueError(f"omega must be > 0 and zeta >= 0, got {omega} and {zeta}")
