@@ -3,6 +3,7 @@ solve_ivp, demonstration reproduction (and against movement_primitives' Cartesia
 goals, temporal scaling, unit norm, batching, gradients, sign continuity and error paths."""
 
 import math
+import warnings
 
 import numpy as np
 import pytest
@@ -237,3 +238,16 @@ def test_bad_arguments_raise():
         dmp.rollout(10, float("inf"))
     with pytest.raises(ValueError, match="theta"):
         dmp.unflatten(torch.zeros(14))
+
+
+def test_a_rollout_beyond_the_stability_limit_of_its_integration_warns():
+    """The attractor is explicit in the scheme: at dt / tau = 0.2 a 0.05 rad step converges to the goal, at 0.3 it
+    diverges (was silent), and the linearised scheme's spectral radius crosses 1 in between."""
+    goal = quat_exp(torch.tensor([0.0, 0.0, 0.05], dtype=F64))
+    dmp = QuaternionDMP(5, goal=goal, dtype=F64)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert float(_angle(dmp.rollout(200, 0.2).quat[-1], goal)) < 1e-9
+    with pytest.warns(UserWarning, match=r"dt / tau = 0.3 is beyond the stability limit"):
+        assert float(_angle(dmp.rollout(134, 0.3).quat[-1], goal)) > 0.1
+    assert dmp._step_growth(0.23) < 1 < dmp._step_growth(0.25)

@@ -3,6 +3,8 @@ differentiable torch module."""
 
 from __future__ import annotations
 
+import math
+import warnings
 from typing import NamedTuple
 
 import torch
@@ -61,7 +63,9 @@ class QuaternionDMP(_DiscretePrimitive):
     `q_{k+1} = exp(dt / 2 * omega_k) * q_k`, `omega_k = (1 / dt) int eta / tau dt` over the step, so every
     sample is a unit quaternion up to round-off. The state is carried as the error quaternion
     `g * conj(q_k)` (one product per step); `omega_dot[k]` is the system's angular acceleration at the sample,
-    `(alpha_z (beta_z e_k - eta_k) + f(x(t_k)) + C_k) / tau^2`.
+    `(alpha_z (beta_z e_k - eta_k) + f(x(t_k)) + C_k) / tau^2`. The attractor being explicit, the scheme is
+    stable only for `dt / tau` below ~0.24 (default gains; `_step_growth`, the spectral radius of the scheme
+    linearised at the goal): beyond it a rollout warns, as its orientation diverges instead of converging.
 
     Parameters (`nn.Parameter`): `weights [*batch, 3, n_basis]`, `goal [*batch, 4]`, `y0 [*batch, 4]`; buffers:
     `omega0 [*batch, 3]` (initial angular velocity), `tau []`, `amplitude_scaled [*batch, 3]`, `goal_origin`.
@@ -181,9 +185,27 @@ class QuaternionDMP(_DiscretePrimitive):
                 self.y0 if y0 is None else self._check_quat_override(y0, names[1], self.y0),
                 self.omega0 if omega0 is None else self._check_override(omega0, "omega0", (3,)))
 
+    def _step_growth(self, h: float) -> float:
+        """Spectral radius of one step of the class docstring's scheme at `dt / tau = h`, linearised at the goal
+        (no forcing): the state `(e_k, e_{k-1}, eta_k)` of one axis maps to `(e_{k+1}, e_k, eta_{k+1})` with
+        `eta*_k = beta_z (3/2 e_k - 1/2 e_{k-1})`, `eta_{k+1} = eta*_k + (eta_k - eta*_k) d`,
+        `e_{k+1} = e_k - h (eta*_k + (eta_k - eta*_k) m)`, `d = exp(-alpha_z h)`, `m = (1 - d) / (alpha_z h)`."""
+        decay = math.exp(-self.alpha_z * h)
+        mean = (1 - decay) / (self.alpha_z * h)
+        fixed = torch.tensor([1.5 * self.beta_z, -0.5 * self.beta_z, 0.0], dtype=torch.float64)
+        eta = torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64)
+        first = torch.tensor([1.0, 0.0, 0.0], dtype=torch.float64)
+        step = torch.stack([first - h * (fixed * (1 - mean) + eta * mean), first, fixed * (1 - decay) + eta * decay])
+        return float(torch.linalg.eigvals(step).abs().max())
+
     def _integrate(self, canonical, n_steps, dt, tau, w, g, q0, omega0, coupling) -> OrientationTrajectory:
         """Step the discrete system of the class docstring, on the phase and kernels of `canonical` (this module,
         or the position DMP of a `PoseDMP`)."""
+        h = dt / float(tau.detach())
+        if self._step_growth(h) > 1:
+            warnings.warn(f"dt / tau = {h:.3g} is beyond the stability limit (~0.24 for alpha_z = 25) of the "
+                          "orientation's integration: its rollout diverges instead of converging to the goal; "
+                          "use a smaller dt", stacklevel=3)
         dtype = w.dtype
         tau = tau.to(dtype)
         span = 2 * quat_log(quat_multiply(g, quat_conjugate(q0)))  # 2 log(g * conj(q0)): [*batch, 3]
