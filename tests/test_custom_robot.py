@@ -137,6 +137,25 @@ def test_pickle_and_deepcopy_rebuild_the_custom_robot_from_its_path(robot):
         assert all(torch.equal(a, b) for a, b in zip(outputs, expected))
 
 
+def test_a_urdf_named_other_than_dot_urdf_loads_and_copies(tmp_path, robot):
+    """Robot(path) took a URDF saved as .xml, but Robot.load, and so its own pickle and deepcopy, refused it."""
+    path = tmp_path / "arm7_custom.xml"
+    path.write_text(URDF.read_text())
+    loaded = Robot.load(path, ee_link="tcp")
+    copied = copy.deepcopy(Robot(path, ee_link="tcp"))
+    assert copied.description()["urdf"] == str(path.resolve())
+    q = _states(robot, (4,), seed=8)[0]
+    assert torch.equal(copied.mass_matrix(q), robot.mass_matrix(q)) and torch.equal(loaded.jacobian(q), robot.jacobian(q))
+    with pytest.raises(FileNotFoundError, match="missing.xml"):
+        Robot.load(tmp_path / "missing.xml")
+    with pytest.raises(ValueError, match="expected one of .* or a path to a URDF file"):
+        Robot.load("arm6")
+    mjcf = tmp_path / "scene.xml"
+    mjcf.write_text("<mujoco/>")
+    with pytest.raises(ValueError, match="has root element <mujoco>; expected <robot>"):
+        Robot.load(mjcf)
+
+
 def test_default_rest_posture_is_finite_and_the_command_meets_the_task_in_mujoco(robot):
     """Default q_rest: mid-range, 0 for the unlimited joints (was NaN: the mean of -inf and inf); with it the posture
     controller's command realises the commanded task acceleration in MuJoCo's forward dynamics (constraints off)."""

@@ -108,15 +108,16 @@ _KINEMATICS = ("native", "pytorch_kinematics")
 
 
 def _resolve(name_or_path: str | Path) -> Path:
-    """Path of a shipped robot name or of a URDF file; raises ValueError / FileNotFoundError."""
+    """Path of a shipped robot name or of a URDF file (any suffix, as ``Robot(path)`` takes: the parse checks the
+    ``<robot>`` root); ValueError for a bare name that is not shipped, FileNotFoundError for a missing file."""
     if str(name_or_path) in ROBOT_NAMES:
         return URDF_DIR / f"{name_or_path}.urdf"
     path = Path(name_or_path)
-    if path.suffix.lower() != ".urdf":
-        raise ValueError(f"name_or_path: expected one of {ROBOT_NAMES} or a path to a .urdf file, got {name_or_path!r}")
-    if not path.is_file():
-        raise FileNotFoundError(f"name_or_path: URDF file {str(path)!r} does not exist")
-    return path
+    if path.is_file():
+        return path
+    if not path.suffix and len(path.parts) == 1:
+        raise ValueError(f"name_or_path: expected one of {ROBOT_NAMES} or a path to a URDF file, got {name_or_path!r}")
+    raise FileNotFoundError(f"name_or_path: URDF file {str(path)!r} does not exist")
 
 
 def _parse_urdf(path: Path) -> yourdfpy.URDF:
