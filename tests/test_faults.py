@@ -247,6 +247,24 @@ def test_existing_logdir_is_an_argparse_error_unless_resume_or_overwrite(tmp_pat
     assert (tmp_path / "notes" / "thesis.tex").read_text() == "precious"
 
 
+def test_overwrite_replaces_a_run_not_a_directory_of_runs(tmp_path, capsys):
+    """`--logdir runs/toy` (the default runs' parent, not empty: the error suggested --overwrite) with --overwrite
+    deleted every run below it; only a comparison (train/primitives.py: one run per method below) is replaced whole."""
+    from train import primitives
+
+    for name in ("20261218-120000", "20261218-130000"):
+        _toy(["--logdir", str(tmp_path / "runs" / "toy" / name)])
+    with pytest.raises(SystemExit):
+        _toy(["--logdir", str(tmp_path / "runs" / "toy"), "--overwrite"])
+    err = capsys.readouterr().err
+    assert "argument --overwrite: " in err and "holds no run of its own" in err
+    assert all(load_checkpoint(tmp_path / "runs" / "toy" / name)["iteration"] == 4
+               for name in ("20261218-120000", "20261218-130000"))
+    _toy(["--logdir", str(tmp_path / "comparison" / "enac")])  # a comparison's method run
+    args = primitives.build_parser().parse_args(["--logdir", str(tmp_path / "comparison"), "--overwrite"])
+    assert args.overwrite and args.logdir == tmp_path / "comparison"
+
+
 def test_default_run_directories_are_unique_within_one_second(tmp_path, monkeypatch):
     directories = [new_run_directory("toy", root=tmp_path) for _ in range(5)]
     assert len(set(directories)) == 5 and all(d.is_dir() and not any(d.iterdir()) for d in directories)

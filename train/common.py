@@ -105,7 +105,8 @@ class RunParser(argparse.ArgumentParser):
     - `--resume` must name a checkpoint, not be combined with `--overwrite`, and `--logdir` (if given)
       must be the resumed run's directory;
     - a new run's `--logdir` must not hold files unless `--overwrite` (which only replaces a directory
-      that holds a run: a checkpoint, a summary or TensorBoard events);
+      that holds a run: a checkpoint, a summary or TensorBoard events; in its folders too where `nested_runs`,
+      a comparison's one run per method, so that `--logdir runs/tball --overwrite` cannot delete every run there);
     - a script with `--batch` episodes per iteration: `--episodes` (when it sets the number of
       iterations) must be a positive multiple of `--batch`, so the run does exactly that budget;
     - collection (`add_collector_arguments`): `--workers` only with a multiprocess or ray backend (default
@@ -122,6 +123,7 @@ class RunParser(argparse.ArgumentParser):
         self._checks: list[Callable[[RunParser, argparse.Namespace], None]] = []
         self.per_iteration: tuple[str, Callable[[argparse.Namespace], int | None]] = (
             "--batch", lambda args: getattr(args, "batch", None))
+        self.nested_runs = False  # True: a run directory holds one run per method in its folders (a comparison)
 
     def _episodes_per_iteration(self, args: argparse.Namespace) -> tuple[str, int | None]:
         label, episodes = self.per_iteration
@@ -160,13 +162,13 @@ class RunParser(argparse.ArgumentParser):
             if args.overwrite:
                 self.error("argument --overwrite: not allowed with --resume (which continues the run)")
             run_directory = _run_directory(args.resume)
-            if not (args.resume.is_file() or _holds_run(args.resume, CHECKPOINT_NAME)):
+            if not (args.resume.is_file() or _holds_run(args.resume, CHECKPOINT_NAME, nested=self.nested_runs)):
                 self.error(f"argument --resume: no checkpoint file at {args.resume}")
             if args.logdir is not None and args.logdir.resolve() != run_directory.resolve():
                 self.error(f"argument --logdir: a resumed run logs into its own directory {run_directory}; "
                            f"got {args.logdir} (omit --logdir)")
         elif args.logdir is not None:
-            problem = _logdir_problem(args.logdir, args.overwrite)
+            problem = _logdir_problem(args.logdir, args.overwrite, self.nested_runs)
             if problem is not None:
                 self.error(f"argument {problem}")
 
@@ -508,17 +510,17 @@ def new_run_directory(experiment: str, root: str | os.PathLike = "runs") -> Path
             candidate = base.with_name(f"{base.name}-{suffix}")
 
 
-def _holds_run(directory: Path, *names: str) -> bool:
-    """Whether `directory` or a directory right below it (one run per method) holds a run's file: one of
-    `names` (default: checkpoint, summary, TensorBoard events)."""
+def _holds_run(directory: Path, *names: str, nested: bool = False) -> bool:
+    """Whether `directory` (or, if `nested`, a directory right below it: a comparison's one run per method) holds a
+    run's file: one of `names` (default: checkpoint, summary, TensorBoard events)."""
     if not directory.is_dir():
         return False
     patterns = names or (CHECKPOINT_NAME, SUMMARY_NAME, "events.out.tfevents.*")
-    folders = [directory, *(child for child in directory.iterdir() if child.is_dir())]
+    folders = [directory, *(child for child in directory.iterdir() if child.is_dir() and nested)]
     return any(any(folder.glob(pattern)) for folder in folders for pattern in patterns)
 
 
-def _logdir_problem(logdir: Path, overwrite: bool) -> str | None:
+def _logdir_problem(logdir: Path, overwrite: bool, nested: bool = False) -> str | None:
     """Why `logdir` cannot take a new run (`"--flag: reason"`), or None."""
     if logdir.exists() and not logdir.is_dir():
         return f"--logdir: {logdir} is a file, not a directory"
@@ -527,22 +529,23 @@ def _logdir_problem(logdir: Path, overwrite: bool) -> str | None:
     if not overwrite:
         return (f"--logdir: {logdir} is not empty; continue its run with --resume {logdir}, replace it with "
                 f"--overwrite, or choose another directory")
-    if not _holds_run(logdir):
-        return (f"--overwrite: {logdir} holds no run ({CHECKPOINT_NAME}, {SUMMARY_NAME} or TensorBoard events); "
-                f"refusing to delete its files")
+    if not _holds_run(logdir, nested=nested):  # e.g. runs/<experiment>, whose runs lie in folders below it
+        return (f"--overwrite: {logdir} holds no run of its own ({CHECKPOINT_NAME}, {SUMMARY_NAME} or TensorBoard "
+                f"events); refusing to delete its files")
     return None
 
 
-def claim_logdir(logdir: str | os.PathLike | None, experiment: str, *, overwrite: bool = False) -> Path:
+def claim_logdir(logdir: str | os.PathLike | None, experiment: str, *, overwrite: bool = False,
+                 nested: bool = False) -> Path:
     """The directory of a new run: `logdir`, created if missing, or `new_run_directory(experiment)` if None.
 
     A `logdir` that holds files raises ValueError (naming --logdir) unless `overwrite`, which deletes
-    them first, and only if it holds a run (see `RunParser`).
+    them first, and only if it holds a run (`nested`: or its folders do, a comparison's; see `RunParser`).
     """
     if logdir is None:
         return new_run_directory(experiment)
     logdir = Path(logdir)
-    problem = _logdir_problem(logdir, overwrite)
+    problem = _logdir_problem(logdir, overwrite, nested)
     if problem is not None:
         raise ValueError(problem)
     if overwrite and logdir.is_dir():

@@ -72,6 +72,7 @@ def build_parser():
     parser.add_argument("--tolerance", type=positive_float, default=0.05,
                         help="via-point/goal tolerance in m (default 0.05)")
     add_collector_arguments(parser)
+    parser.nested_runs = True  # <logdir>/<method> holds each method's run
     parser.add_check(_check_resume)
     return parser
 
@@ -172,7 +173,7 @@ def _main(args) -> dict:
     if args.resume is not None:
         args.logdir = args.resume
     else:
-        args.logdir = claim_logdir(args.logdir, "primitives", overwrite=args.overwrite)
+        args.logdir = claim_logdir(args.logdir, "primitives", overwrite=args.overwrite, nested=True)
     robot = Robot.load("planar3")
     results = {method: train_method(method, args, robot) for method in args.methods}
     png = args.logdir / "learning_curves.png"
