@@ -22,14 +22,23 @@ BACKENDS = ("local", "multiprocess", "ray")
 
 class EpisodeBatch:
     """Collector ``postproc``: frames ``[*workers, envs, k T]`` (each env ran k whole episodes) -> episodes ``[B, T]``
-    sorted by their global number ``"episode"``, so that row ``i`` of batch ``t`` is episode ``t B + i``."""
+    sorted by their global number ``"episode"``, so that row ``i`` of batch ``t`` is episode ``t B + i``.
+
+    A row holding more than one episode number (an episode the task's ``_terminated`` ended before the horizon, and
+    the next one that began in its row) raises a ``ValueError``: the batches are fixed-horizon episodes."""
 
     def __init__(self, horizon: int):
         self.horizon = horizon
 
     def __call__(self, frames: TensorDictBase) -> TensorDictBase:
         episodes = frames.reshape(-1, self.horizon)
-        number = episodes["episode"][:, 0, 0]
+        numbers = episodes["episode"][..., 0]
+        if not bool((numbers == numbers[:, :1]).all()):
+            row = int((numbers != numbers[:, :1]).any(1).nonzero()[0, 0])
+            raise ValueError(f"episodes: a row of {self.horizon} steps holds the episodes "
+                             f"{numbers[row].unique().tolist()}: an episode ended before the horizon (the task's "
+                             f"_terminated), and make_collector's batches hold fixed-horizon episodes")
+        number = numbers[:, 0]
         if bool((number[1:] > number[:-1]).all()):  # already in order (one env, or workers holding consecutive slots)
             return episodes
         return episodes[number.argsort()]

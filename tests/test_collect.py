@@ -248,6 +248,29 @@ def test_episode_batch_orders_episodes_by_number():
         assert (batch["x"][:, :, 0] == 10 * batch["episode"][:, :, 0]).all()
 
 
+def test_an_episode_that_ends_before_the_horizon_is_refused():
+    """A task with a terminal condition (the env's ``_terminated`` hook) resets a row mid-batch: each [T] row of the
+    batch then held the end of one episode and the start of the next (rows [0, 0, 0, 2, 2, 2] as env.rollout shows),
+    handed to a learner as one episode."""
+    from mpskills.sim import ViaPointTask
+
+    class Early(ViaPointTask):
+        def _terminated(self, obs):
+            return obs["time"][:, 0] >= 2.5 * self.dt
+
+    env_fn = functools.partial(Early, make_env("via_point", robot="planar3").robot, num_envs=2, horizon=HORIZON,
+                               dynamics_observations=True)
+    policy = _policy("via_point")
+    rows = env_fn().rollout(HORIZON, policy, break_when_any_done=False)["episode"][:, :, 0]
+    assert rows.tolist() == [[0, 0, 0, 2, 2, 2], [1, 1, 1, 3, 3, 3]]
+    collector = make_collector(env_fn, policy, 4, seed=SEED, total_batches=1)
+    try:
+        with pytest.raises(ValueError, match=r"a row of 6 steps holds the episodes \[0, 2\]: an episode ended"):
+            next(iter(collector))
+    finally:
+        collector.shutdown()
+
+
 @pytest.mark.parametrize("name", sorted(TASKS))
 def test_episode_collector_is_torchrl_collector(name):
     """EpisodeCollector's lean rollout yields TorchRL Collector's batches bitwise, every key incl. the trajectory
