@@ -124,3 +124,35 @@ def test_cmaes_ask_tell_on_a_quadratic_mirrors_pycma(covariance):
     final = float(quadratic.returns(search.mean.detach()[None])[0])
     assert start < -20 and final > -1e-6, (start, final)  # pycma's own optimum to 1e-6 of the start's 22
     assert isinstance(learner.es, cma.CMAEvolutionStrategy)
+
+
+def test_cmaes_draws_from_its_own_seeded_generator(tmp_path):
+    """Two CMAES(seed=3) on a 4-D Rosenbrock, run interleaved with np.random draws between their asks, each give
+    pycma's own loop with seed=3 run alone (to 1e-12). pycma's seed option seeds numpy's global generator, which the
+    other learner and the np.random calls advanced too: the interleaved runs ended ~0.1 from the lone one. The
+    generator's state survives state_dict -> torch.save -> torch.load(weights_only=True) -> load_state_dict."""
+    cma = pytest.importorskip("cma")
+
+    def rosenbrock(x):
+        return (100 * (x[..., 1:] - x[..., :-1] ** 2) ** 2 + (1 - x[..., :-1]) ** 2).sum(-1)
+
+    std = np.array([0.05, 0.2, 1.0, 0.1])
+    sigma0 = float(np.exp(np.log(std).mean()))
+    es = cma.CMAEvolutionStrategy(np.zeros(4), sigma0, {"seed": 3, "CMA_stds": std / sigma0, "verbose": -9,
+                                                        "CMA_diagonal": True})
+    for _ in range(30):
+        x = es.ask()
+        es.tell(x, [float(rosenbrock(torch.as_tensor(xi))) for xi in x])
+    searches = [GaussianSearch(torch.zeros(4, dtype=D64), torch.as_tensor(std)) for _ in range(2)]
+    learners = [CMAES(search, seed=3) for search in searches]
+    for _ in range(30):
+        for learner in learners:
+            np.random.rand(3)
+            thetas = learner.ask()
+            learner.tell(thetas, -rosenbrock(thetas))
+    for search in searches:  # to round-off: pycma takes its own sampled arrays back in the reference loop
+        np.testing.assert_allclose(search.mean.detach().numpy(), es.mean, rtol=1e-12, atol=0)
+    torch.save(learners[0].state_dict(), tmp_path / "cmaes.pt")
+    first = learners[0].ask()
+    learners[0].load_state_dict(torch.load(tmp_path / "cmaes.pt", weights_only=True))
+    torch.testing.assert_close(learners[0].ask(), first, rtol=0, atol=0)

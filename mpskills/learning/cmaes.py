@@ -30,14 +30,18 @@ class CMAES(Learner):
     (``n`` defaults to pycma's population size ``4 + floor(3 ln P)``); ``tell``/``update`` pass
     ``f_i = -R_i`` (pycma minimises) and then mirror pycma's state into the search: ``mu = m``,
     ``Sigma = sigma^2 D C D`` (``D`` the ``CMA_stds`` scaling). Invariant to the returns' scale and offset
-    (rank-based). Randomness comes from pycma's own ``seed`` (the ``generator`` of ``ask`` is not used).
+    (rank-based). Randomness comes from the learner's own ``numpy.random.RandomState(seed)``, given to pycma as its
+    ``randn`` (the ``generator`` of ``ask`` is not used): the same draws as pycma's ``seed`` option, which however
+    seeds numpy's *global* generator, so that another CMAES or any ``np.random`` call between two asks changed them.
+    Its state is in ``state_dict()``; pycma's own (mean, step size, paths, covariance) is not, so a CMAES built
+    again from a saved search restarts pycma at the search's mean and stds.
 
     An update without signal (all returns equal) is refused like every learner's (pycma is not told).
 
     Args:
         search: the ``GaussianSearch`` to improve (its scale is a buffer or a parameter; both are set).
         popsize: pycma's ``popsize`` (None: its default).
-        seed: pycma's ``seed`` (a positive int).
+        seed: the seed of the learner's sampler (a positive int).
         options: further ``cma.CMAOptions``.
         theta_key, return_key, reward_key: episode keys (see ``Learner``).
     """
@@ -53,9 +57,25 @@ class CMAES(Learner):
             raise ValueError(f"popsize must be an int >= 2 or None, got {popsize!r}")
         std = search.stddev.detach().to("cpu", torch.float64).numpy()
         sigma0 = float(np.exp(np.log(std).mean()))
-        opts = {"seed": seed, "CMA_stds": std / sigma0, "verbose": -9, "CMA_diagonal": search.covariance == "diag",
+        self.random = np.random.RandomState(seed)
+        # seed nan: pycma leaves numpy's global generator alone and draws from randn
+        opts = {"seed": np.nan, "randn": self.random.randn, "CMA_stds": std / sigma0, "verbose": -9,
+                "CMA_diagonal": search.covariance == "diag",
                 **({} if popsize is None else {"popsize": popsize}), **(options or {})}
         self.es = cma.CMAEvolutionStrategy(search.mean.detach().to("cpu", torch.float64).numpy(), sigma0, opts)
+
+    def state_dict(self) -> dict:
+        """The adapted KL bound's state (see ``Learner``) and the sampler's ``random_state`` (plain tensors and numbers)."""
+        _, keys, position, has_gauss, cached = self.random.get_state()
+        return {**super().state_dict(), "random_state": {"keys": torch.from_numpy(keys.astype(np.int64)),
+                                                         "pos": int(position), "has_gauss": int(has_gauss),
+                                                         "cached_gaussian": float(cached)}}
+
+    def load_state_dict(self, state) -> None:
+        super().load_state_dict(state)
+        random = state["random_state"]
+        self.random.set_state(("MT19937", random["keys"].numpy().astype(np.uint32), int(random["pos"]),
+                               int(random["has_gauss"]), float(random["cached_gaussian"])))
 
     @property
     def popsize(self) -> int:
