@@ -238,3 +238,21 @@ def test_learned_osc_without_effort_limits_asks_for_init_std(robot):
     for bad in (0.0, float("inf"), torch.ones(3)):
         with pytest.raises(ValueError, match="init_std: expected finite values > 0"):
             LearnedOSC(osc, q[:4], init_std=bad)
+
+
+def test_learned_osc_leaves_out_states_beyond_the_joint_limits(robot):
+    """Beyond the slide's 0.1 m limit MuJoCo's q'' holds the limit's constraint force, which the command does not
+    explain (up to 780 m/s^2 here): collect leaves those states out (relabelled, they kept LearnedOSC on this arm from ever tracking the
+    figure 8 with train/osc.py's perturbed states: 673 mm after 16 iterations of 2048 states; 0.74 mm without)."""
+    g = torch.Generator().manual_seed(9)
+    q, qd = Q0 + 0.02 * torch.randn(16, 7, generator=g, dtype=DT), torch.randn(16, 7, generator=g, dtype=DT)
+    q[8:, 2] = 0.12
+    u = 5.0 * torch.randn(16, 7, generator=g, dtype=DT)
+    dynamics = MujocoForwardDynamics(robot)
+    free = robot.forward_dynamics(q, qd, u - robot.joint_damping * qd)  # rigid body and MuJoCo's joint damping
+    error = (dynamics(q, qd, u) - free).abs().amax(-1)
+    # beyond it the one-sided limit force acts unless the free motion already leaves the limit (here 7 of 8 states)
+    assert error[:8].max() < 1e-8 * free.abs().max() and (error[8:] > 10.0).sum() == 7
+    learner = LearnedOSC(OperationalSpaceController(robot, null_space="posture"), q[:4], init_std=2.0)
+    xdd = torch.randn(16, 3, generator=g, dtype=DT)
+    assert torch.equal(learner.collect(q, qd, xdd, dynamics, 4, generator=g).q, q[:8])

@@ -314,7 +314,9 @@ class LearnedOSC(nn.Module):
         """Sample ``A`` commands per state around ``mu(q, q', x''_cmd[, q''_0])``, simulate one step, relabel
         (:meth:`damped_labels`) and cost them (both with the scene's model, ``dynamics.mass_matrix_and_bias_forces``);
         states with a non-finite command, acceleration or cost, or an exploration covariance that is not numerically
-        positive definite, are left out. The samples are data: no autograd graph.
+        positive definite, are left out, and so are states outside the robot's joint limits, where MuJoCo's limit
+        constraint force is part of ``q''`` and the command no longer explains it (a perturbed path near a short
+        prismatic range). The samples are data: no autograd graph.
 
         Shapes: ``q, qd`` ``[S, n]``, ``xdd_cmd`` ``[S, k]``, ``qdd0`` ``[S, n]`` -> :class:`Samples`.
         """
@@ -337,8 +339,9 @@ class LearnedOSC(nn.Module):
         cost = self.cost(q, qd, u, qdd0, model)
         xdd = self.damped_labels(q, qd, xdd, qdd0, model)
         # a state whose commands overflow (a model extrapolated far from its data) teaches nothing: dropped
+        lower, upper = self.task.robot.joint_limits.to(q).unbind(-1)
         keep = (torch.isfinite(cost).all(-1) & torch.isfinite(xdd).flatten(1).all(-1) & torch.isfinite(u).flatten(1).all(-1)
-                & (failed == 0))
+                & (failed == 0) & ((q >= lower) & (q <= upper)).all(-1))
         return Samples(q[keep], qd[keep], u[keep], xdd[keep], cost[keep], None if qdd0 is None else qdd0[keep])
 
     @torch.no_grad()
