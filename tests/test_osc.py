@@ -218,6 +218,18 @@ def test_float32_follows_inputs():
     x = osc.robot.forward_kinematics(q)[0]
     u = osc(q, qd, x, torch.zeros_like(x), torch.zeros_like(x))
     assert u.dtype == torch.float32 and torch.isfinite(u).all()
+    # float64 references (e.g. of a float64 trajectory) with a float32 state: cast, the same command (was a
+    # RuntimeError 'expected scalar type Float but found Double' from the solve); pose task with rot_ref too
+    x64, v64 = (x + 0.01).double(), torch.full((4, 3), 0.1, dtype=DT)
+    torch.testing.assert_close(osc(q, qd, x64, v64, v64), osc(q, qd, x64.float(), v64.float(), v64.float()), rtol=0, atol=0)
+    arm = _robot("arm7")
+    pose = OperationalSpaceController(arm, task="pose", null_space="posture")
+    q7, qd7 = (x.float() for x in _random_states(arm, 4, seed=7)[:2])
+    pos, rot = arm.forward_kinematics(q7.double())
+    w64 = torch.full((4, 6), 0.1, dtype=DT)
+    u64 = pose(q7, qd7, pos, w64, w64, rot)
+    assert u64.dtype == torch.float32
+    torch.testing.assert_close(u64, pose(q7, qd7, pos.float(), w64.float(), w64.float(), rot.float()), rtol=0, atol=0)
 
 
 def test_rotation_error_is_rotation_vector():

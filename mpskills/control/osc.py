@@ -113,7 +113,8 @@ class OperationalSpaceController(nn.Module):
 
     Shapes: ``q, qd`` ``[*batch, n_dofs]``; position task ``x_ref, xd_ref, xdd_ref`` ``[*batch, 3]``; pose task
     ``x_ref`` ``[*batch, 3]``, ``rot_ref`` ``[*batch, 3, 3]``, ``xd_ref, xdd_ref`` ``[*batch, 6]``; ``mass_matrix``
-    ``[*batch, n, n]``, ``bias_forces`` ``[*batch, n]``; output ``[*batch, n_dofs]`` torques.
+    ``[*batch, n, n]``, ``bias_forces`` ``[*batch, n]``; output ``[*batch, n_dofs]`` torques in the dtype and on the
+    device of ``q`` (references and model inputs are cast to them).
     Example (the commanded task acceleration is met: check through the robot's forward dynamics)::
 
         >>> import torch
@@ -219,11 +220,11 @@ class OperationalSpaceController(nn.Module):
         """``x_ref - x`` of the selected rows (rotation-vector orientation error for a pose task)."""
         if x_ref.shape != kin.pos.shape:
             raise ValueError(f"x_ref: expected shape {tuple(kin.pos.shape)}, got {tuple(x_ref.shape)}")
-        error = x_ref - kin.pos
+        error = x_ref.to(kin.pos) - kin.pos  # references in the state's dtype and device, as the command
         if self.task == "pose":
             if rot_ref is None or rot_ref.shape != kin.rot.shape:
                 raise ValueError(f"rot_ref: a pose task needs a reference rotation of shape {tuple(kin.rot.shape)}")
-            error = torch.cat([error, rotation_error(rot_ref, kin.rot)], dim=-1)
+            error = torch.cat([error, rotation_error(rot_ref.to(kin.rot), kin.rot)], dim=-1)
         return error[..., list(self.axes)]
 
     def desired_acceleration(
@@ -240,6 +241,7 @@ class OperationalSpaceController(nn.Module):
                              f"got {tuple(xd_ref.shape)}, {tuple(xdd_ref.shape)}")
         rows = list(self.axes)
         kp, kd = self.kp.to(kin.xd), self.kd.to(kin.xd)
+        xd_ref, xdd_ref = xd_ref.to(kin.xd), xdd_ref.to(kin.xd)
         return xdd_ref[..., rows] + kd * (xd_ref[..., rows] - kin.xd) + kp * self._task_error(kin, x_ref, rot_ref)
 
     def inverse_metric_root(self, q: Tensor, M: Tensor) -> Tensor:
