@@ -228,7 +228,7 @@ def test_learned_osc_without_effort_limits_asks_for_init_std(robot):
     """The default initial exploration 0.25 * effort_limits is infinite for roll2 (no effort limit): sampling says so
     and names the joint (it used to drop every state and refuse every fit in silence); with init_std it samples."""
     osc = OperationalSpaceController(robot, null_space="posture")
-    q, qd = Q0 + 0.05 * _states(robot, (16,), seed=4)[1], _states(robot, (16,), seed=5)[1]
+    q, qd = Q0 + 0.01 * _states(robot, (16,), seed=4)[1], _states(robot, (16,), seed=5)[1]  # inside the limits
     xdd = torch.randn(16, 3, generator=torch.Generator().manual_seed(6), dtype=DT)
     dynamics = MujocoForwardDynamics(robot)
     with pytest.raises(ValueError, match=r"init_std: .*without effort limit \['roll2'\]"):
