@@ -79,7 +79,11 @@ class OperationalSpaceController(nn.Module):
     which for ``u0 = 0`` is the paper's law ``u = N^-1/2 (J M^-1 N^-1/2)^+ (b - J M^-1 F)``. ``N = M^-1``
     (``metric="inertia"``) gives Khatib's controller ``u = J^T Lambda (b - J M^-1 F)``, ``Lambda = (J M^-1 J^T)^-1``;
     ``N = M^-2`` (``"inertia_sq"``) and ``N = I`` (``"identity"``) are the paper's other examples; a callable
-    ``N(q) -> [*batch, n, n]`` (symmetric positive definite) gives any other metric. ``N^-1/2`` is taken as the
+    ``N(q) -> [*batch, n, n]`` (symmetric positive definite) gives any other metric. The task rows are met in every
+    metric, but only ``N = M^-1`` leaves the self-motion dynamically decoupled: with ``N = I`` the null-space torque
+    (posture term included) is the smallest, not the one that realises ``q''_0``, and on light distal links the
+    self-motion can diverge (figure 8 with the posture term: arm7 6.2 mm RMS against 0.27 mm with ``N = M^-1``;
+    tests/data/arm7_custom.urdf diverges within 0.35 s, at a 10 or a 2 ms control period). ``N^-1/2`` is taken as the
     Cholesky factor ``L`` of ``N^-1`` (``L L^T = N^-1``): the law is invariant to the choice of square root.
 
     Null space: ``null_space=None`` is the paper's law (``u0 = 0``; self-motion is then uncontrolled and gravity acts
