@@ -4,6 +4,7 @@ reproducibility across processes, and an import of mpskills.learning that loads 
 import subprocess
 import sys
 import textwrap
+import warnings
 
 import numpy as np
 import pytest
@@ -126,33 +127,65 @@ def test_cmaes_ask_tell_on_a_quadratic_mirrors_pycma(covariance):
     assert isinstance(learner.es, cma.CMAEvolutionStrategy)
 
 
-def test_cmaes_draws_from_its_own_seeded_generator(tmp_path):
+def test_cmaes_draws_from_its_own_seeded_generator():
     """Two CMAES(seed=3) on a 4-D Rosenbrock, run interleaved with np.random draws between their asks, each give
     pycma's own loop with seed=3 run alone (to 1e-12). pycma's seed option seeds numpy's global generator, which the
-    other learner and the np.random calls advanced too: the interleaved runs ended ~0.1 from the lone one. The
-    generator's state survives state_dict -> torch.save -> torch.load(weights_only=True) -> load_state_dict."""
+    other learner and the np.random calls advanced too: the interleaved runs ended ~0.1 from the lone one."""
     cma = pytest.importorskip("cma")
-
-    def rosenbrock(x):
-        return (100 * (x[..., 1:] - x[..., :-1] ** 2) ** 2 + (1 - x[..., :-1]) ** 2).sum(-1)
-
     std = np.array([0.05, 0.2, 1.0, 0.1])
     sigma0 = float(np.exp(np.log(std).mean()))
     es = cma.CMAEvolutionStrategy(np.zeros(4), sigma0, {"seed": 3, "CMA_stds": std / sigma0, "verbose": -9,
                                                         "CMA_diagonal": True})
     for _ in range(30):
         x = es.ask()
-        es.tell(x, [float(rosenbrock(torch.as_tensor(xi))) for xi in x])
+        es.tell(x, [float(_rosenbrock(torch.as_tensor(xi))) for xi in x])
     searches = [GaussianSearch(torch.zeros(4, dtype=D64), torch.as_tensor(std)) for _ in range(2)]
     learners = [CMAES(search, seed=3) for search in searches]
     for _ in range(30):
         for learner in learners:
             np.random.rand(3)
             thetas = learner.ask()
-            learner.tell(thetas, -rosenbrock(thetas))
+            learner.tell(thetas, -_rosenbrock(thetas))
     for search in searches:  # to round-off: pycma takes its own sampled arrays back in the reference loop
         np.testing.assert_allclose(search.mean.detach().numpy(), es.mean, rtol=1e-12, atol=0)
-    torch.save(learners[0].state_dict(), tmp_path / "cmaes.pt")
-    first = learners[0].ask()
-    learners[0].load_state_dict(torch.load(tmp_path / "cmaes.pt", weights_only=True))
-    torch.testing.assert_close(learners[0].ask(), first, rtol=0, atol=0)
+
+
+def _rosenbrock(x):
+    return (100 * (x[..., 1:] - x[..., :-1] ** 2) ** 2 + (1 - x[..., :-1]) ** 2).sum(-1)
+
+
+@pytest.mark.parametrize("covariance", ["diag", "full"])
+def test_cmaes_resumed_from_its_state_dict_continues_the_uninterrupted_run(tmp_path, covariance):
+    """A run cut after 5 generations (one refused, all returns equal) and resumed from the search's and the learner's
+    state dicts (torch.save, torch.load(weights_only=True)) into a CMAES built from the restored search ends where the
+    uninterrupted 12 generations end, bitwise. Before, CMAES's state held no pycma state: the resumed pycma restarted
+    at the search's mean and stds with fresh paths and step size (0.23 off after 5 more generations on a quadratic)."""
+    pytest.importorskip("cma")
+
+    def generation(learner, index):
+        thetas = learner.ask()
+        returns = torch.full((thetas.shape[0],), -1.0, dtype=D64) if index == 3 else -_rosenbrock(thetas)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            learner.tell(thetas, returns)
+
+    def new_search():
+        return GaussianSearch(torch.zeros(4, dtype=D64), torch.tensor([0.05, 0.2, 1.0, 0.1], dtype=D64),
+                              covariance=covariance)
+
+    search = new_search()
+    learner = CMAES(search, seed=3)
+    for index in range(12):
+        generation(learner, index)
+        if index == 4:
+            torch.save({"search": search.state_dict(), "learner": learner.state_dict()}, tmp_path / "cut.pt")
+    saved = torch.load(tmp_path / "cut.pt", weights_only=True)
+    resumed_search = new_search()
+    resumed_search.load_state_dict(saved["search"])
+    resumed = CMAES(resumed_search, seed=3)
+    resumed.load_state_dict(saved["learner"])
+    for index in range(5, 12):
+        generation(resumed, index)
+    for key, value in search.state_dict().items():
+        assert torch.equal(resumed_search.state_dict()[key], value), key
+    torch.testing.assert_close(resumed.ask(), learner.ask(), rtol=0, atol=0)

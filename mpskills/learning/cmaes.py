@@ -33,8 +33,9 @@ class CMAES(Learner):
     (rank-based). Randomness comes from the learner's own ``numpy.random.RandomState(seed)``, given to pycma as its
     ``randn`` (the ``generator`` of ``ask`` is not used): the same draws as pycma's ``seed`` option, which however
     seeds numpy's *global* generator, so that another CMAES or any ``np.random`` call between two asks changed them.
-    Its state is in ``state_dict()``; pycma's own (mean, step size, paths, covariance) is not, so a CMAES built
-    again from a saved search restarts pycma at the search's mean and stds.
+    ``state_dict()`` holds pycma's start and the history of its asks and tells (plain tensors: ``P`` floats per told
+    episode); ``load_state_dict`` rebuilds pycma from that start and replays them, which restores its whole state
+    (mean, step size, paths, covariance, sampler) bitwise, whatever search the learner was built from.
 
     An update without signal (all returns equal) is refused like every learner's (pycma is not told).
 
@@ -47,7 +48,7 @@ class CMAES(Learner):
     """
 
     def __init__(self, search, *, popsize: int | None = None, seed: int = 1, options: dict | None = None, **keys):
-        cma = _import_cma()
+        _import_cma()
         if not getattr(search, "episodic", False) or not hasattr(search, "set_parameters"):
             raise ValueError(f"search must be an episodic search distribution (GaussianSearch), got {type(search).__name__}")
         super().__init__(search, **keys)
@@ -55,27 +56,52 @@ class CMAES(Learner):
             raise ValueError(f"seed must be a positive int, got {seed!r}")
         if popsize is not None and (not isinstance(popsize, int) or popsize < 2):
             raise ValueError(f"popsize must be an int >= 2 or None, got {popsize!r}")
-        std = search.stddev.detach().to("cpu", torch.float64).numpy()
-        sigma0 = float(np.exp(np.log(std).mean()))
-        self.random = np.random.RandomState(seed)
+        self.seed, self.options = seed, {**({} if popsize is None else {"popsize": popsize}), **(options or {})}
+        mean, std = (t.detach().to("cpu", torch.float64).clone() for t in (search.mean, search.stddev))
+        self._start(mean, std)
+
+    def _start(self, mean: torch.Tensor, std: torch.Tensor) -> None:
+        """A new pycma state at ``N(mean, diag(std^2))`` with a new sampler, and an empty history of its calls."""
+        self.start_mean, self.start_std = mean, std
+        self.random = np.random.RandomState(self.seed)
+        sigma0 = float(std.log().mean().exp())
         # seed nan: pycma leaves numpy's global generator alone and draws from randn
-        opts = {"seed": np.nan, "randn": self.random.randn, "CMA_stds": std / sigma0, "verbose": -9,
-                "CMA_diagonal": search.covariance == "diag",
-                **({} if popsize is None else {"popsize": popsize}), **(options or {})}
-        self.es = cma.CMAEvolutionStrategy(search.mean.detach().to("cpu", torch.float64).numpy(), sigma0, opts)
+        opts = {"seed": np.nan, "randn": self.random.randn, "CMA_stds": (std / sigma0).numpy(), "verbose": -9,
+                "CMA_diagonal": self.policy.covariance == "diag", **self.options}
+        self.es = _import_cma().CMAEvolutionStrategy(mean.numpy(), sigma0, opts)
+        self.asked: list[int] = []  # the n of every ask (0: None, pycma's popsize)
+        self.told: list[tuple[int, np.ndarray, list]] = []  # (asks before it, thetas [n, P], f [n]) of every tell
 
     def state_dict(self) -> dict:
-        """The adapted KL bound's state (see ``Learner``) and the sampler's ``random_state`` (plain tensors and numbers)."""
-        _, keys, position, has_gauss, cached = self.random.get_state()
-        return {**super().state_dict(), "random_state": {"keys": torch.from_numpy(keys.astype(np.int64)),
-                                                         "pos": int(position), "has_gauss": int(has_gauss),
-                                                         "cached_gaussian": float(cached)}}
+        """pycma's start and the history of its asks and tells (plain tensors), from which ``load_state_dict``
+        replays pycma's state exactly; and the adapted KL bound's state (see ``Learner``)."""
+        p = self.start_mean.shape[0]
+        return {**super().state_dict(), "start_mean": self.start_mean, "start_std": self.start_std,
+                "asked": torch.tensor(self.asked, dtype=torch.int64),
+                "told_after": torch.tensor([after for after, _, _ in self.told], dtype=torch.int64),
+                "told_theta": torch.from_numpy(np.concatenate([x for _, x, _ in self.told] or [np.zeros((0, p))])),
+                "told_f": torch.tensor([f for _, _, fs in self.told for f in fs], dtype=torch.float64),
+                "told_sizes": torch.tensor([len(fs) for _, _, fs in self.told], dtype=torch.int64)}
 
     def load_state_dict(self, state) -> None:
         super().load_state_dict(state)
-        random = state["random_state"]
-        self.random.set_state(("MT19937", random["keys"].numpy().astype(np.uint32), int(random["pos"]),
-                               int(random["has_gauss"]), float(random["cached_gaussian"])))
+        self._start(state["start_mean"], state["start_std"])
+        sizes = state["told_sizes"].tolist()
+        tells = list(zip(state["told_after"].tolist(), state["told_theta"].split(sizes), state["told_f"].split(sizes)))
+        for count in state["asked"].tolist():
+            self._ask(count or None)
+            while tells and tells[0][0] == len(self.asked):
+                _, thetas, f = tells.pop(0)
+                self._tell(thetas.numpy(), f.tolist())
+
+    def _ask(self, n: int | None) -> list:
+        solutions = self.es.ask(n)
+        self.asked.append(0 if n is None else n)  # replayed as given
+        return solutions
+
+    def _tell(self, thetas: np.ndarray, f: list) -> None:
+        self.es.tell(list(thetas), f)
+        self.told.append((len(self.asked), thetas.copy(), f))
 
     @property
     def popsize(self) -> int:
@@ -86,11 +112,11 @@ class CMAES(Learner):
         if n is not None and (not isinstance(n, int) or n < 1):
             raise ValueError(f"n must be a positive int or None, got {n!r}")
         mean = self.policy.mean
-        return torch.as_tensor(np.stack(self.es.ask(n)), dtype=mean.dtype, device=mean.device)
+        return torch.as_tensor(np.stack(self._ask(n)), dtype=mean.dtype, device=mean.device)
 
     def _update(self, batch: EpisodeBatch) -> dict[str, float]:
         thetas = batch.inputs.detach().to("cpu", torch.float64).numpy()
-        self.es.tell(list(thetas), (-batch.returns.detach().to("cpu", torch.float64)).tolist())
+        self._tell(thetas, (-batch.returns.detach().to("cpu", torch.float64)).tolist())
         search, es = self.policy, self.es
         old = [t.detach().clone() for t in search.distribution_parameters()]
         mean = torch.as_tensor(es.mean, dtype=search.mean.dtype, device=search.mean.device)
