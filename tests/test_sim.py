@@ -1,6 +1,7 @@
 """BatchedMujocoEnv and the tasks: specs, physics against hand-stepped MuJoCo, instability, resets, seeding."""
 
 import math
+import warnings
 
 import mujoco
 import numpy as np
@@ -206,6 +207,29 @@ def test_figure8_reference_and_reward(robots):
     torch.testing.assert_close(out["reward"].squeeze(-1), expected)
     with pytest.raises(ValueError, match="plane"):
         Figure8Task(robots["arm7"], plane=("x", "x"))
+
+
+@pytest.mark.parametrize("task", ["via_point", "figure8"])
+def test_a_singular_default_start_warns(robots, tmp_path, task):
+    """A robot without a home configuration starts the task-space tasks at q = 0; where that is a singular
+    configuration of the end effector (planar3 under another name: stretched out), the env says so, as MuJoCo's
+    own Jacobian there shows (rank 1 against 2); a given q0 and the shipped robots' home configurations do not."""
+    urdf = tmp_path / "myarm.urdf"
+    urdf.write_text(robots["planar3"].urdf_path.read_text().replace('<robot name="planar3"', '<robot name="myarm"', 1))
+    model = Robot.load(urdf).mj_model
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
+    jac = np.zeros((3, model.nv))
+    mujoco.mj_jacBody(model, data, jac, None, model.body(Robot.load(urdf).ee_link).id)
+    assert np.linalg.matrix_rank(jac, tol=1e-9) == 1
+    with pytest.warns(RuntimeWarning, match="rank 1 there, 2 elsewhere") as caught:
+        make_env(task, robot=str(urdf))
+    assert caught[0].filename == __file__  # attributed to the caller of make_env
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        make_env(task, robot=str(urdf), q0=[-0.6, 1.2, 0.6])
+        make_env(task, robot=robots["planar3"])
+        make_env(task, robot=robots["arm7"])
 
 
 def test_subclass_extension_points(robots):

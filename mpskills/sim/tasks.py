@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import warnings
 
 import torch
 from tensordict import TensorDictBase
@@ -22,6 +23,31 @@ def home_configuration(robot) -> torch.Tensor | None:
     """The robot's start configuration from ``HOME_CONFIGURATIONS`` (by the URDF's robot name), or None."""
     home = HOME_CONFIGURATIONS.get(_robot_name(robot))
     return None if home is None else torch.tensor(home, dtype=torch.float64)
+
+
+def _start_configuration(robot, q0):
+    """A task-space task's ``q0``: the one given, else the robot's home configuration, else None (the env's default,
+    ``q = 0`` within the joint limits), with a warning where that default is a singular configuration of the end
+    effector: the rank of the position Jacobian ``J_x`` ``[3, n_dofs]`` there (singular values above 1e-6 of the
+    largest) below its rank at two generic configurations, as for a planar arm stretched out, whose references
+    ask for motion along the arm that no joint velocity gives."""
+    if q0 is not None:
+        return q0
+    home = home_configuration(robot)
+    if home is None:
+        limits = torch.as_tensor(robot.joint_limits, dtype=torch.float64).cpu()
+        n = limits.shape[0]
+        generic = torch.tensor([[0.37, -0.61], [-0.61, 0.37]], dtype=torch.float64).repeat(1, n)[:, :n]
+        q = torch.cat([torch.zeros(1, n, dtype=torch.float64), generic]).clamp(limits[:, 0], limits[:, 1])
+        values = torch.linalg.svdvals(robot.jacobian(q)[:, :3])
+        rank = (values > 1e-6 * values[:, :1]).sum(-1)
+        if rank[0] < rank[1:].max():
+            warnings.warn(f"q0: robot {_robot_name(robot)!r} has no home configuration (mpskills.sim."
+                          f"HOME_CONFIGURATIONS), and the default start q = 0 (within the joint limits) is a singular "
+                          f"configuration of its end effector (position Jacobian of rank {int(rank[0])} there, "
+                          f"{int(rank[1:].max())} elsewhere), from which the task's reference is poorly tracked: "
+                          f"pass q0", RuntimeWarning, stacklevel=5)  # the caller of make_env
+    return home
 
 
 def _task_point(env: BatchedMujocoEnv, point, q_offset, name: str) -> torch.Tensor:
@@ -75,7 +101,7 @@ class ViaPointTask(BatchedMujocoEnv):
         self.c_u, self.c_p, self.c_g, self.c_v = (_check_number(name, value, low=0.0) for name, value in
                                                   (("c_u", c_u), ("c_p", c_p), ("c_g", c_g), ("c_v", c_v)))
         self._via_point, self._goal = via_point, goal
-        q0 = home_configuration(robot) if q0 is None else q0
+        q0 = _start_configuration(robot, q0)
         super().__init__(robot, num_envs, horizon=horizon, q0=q0, **kwargs)
         self.via_time = 0.5 * horizon * self.dt if via_time is None else _check_number("via_time", via_time)
         self.via_step = round(self.via_time / self.dt)
@@ -151,7 +177,7 @@ class Figure8Task(BatchedMujocoEnv):
         if len(plane) != 2 or set(plane) - set(_AXES) or plane[0] == plane[1]:
             raise ValueError(f"plane must be two different axes of 'x', 'y', 'z', got {plane!r}")
         self._plane = [_AXES[a] for a in plane]
-        q0 = home_configuration(robot) if q0 is None else q0
+        q0 = _start_configuration(robot, q0)
         if horizon is None:
             timestep = kwargs.get("timestep")
             timestep = robot.mj_model.opt.timestep if timestep is None else _check_number(
