@@ -4,6 +4,7 @@ the controllers with their default gains on it, in the figure-8 and via-point en
 import copy
 import math
 import pickle
+import sys
 from pathlib import Path
 
 import mujoco
@@ -15,6 +16,9 @@ from torchrl.envs.utils import step_mdp
 from mpskills.control import ComputedTorqueController, LearnedOSC, MujocoForwardDynamics, OperationalSpaceController
 from mpskills.robots import Robot
 from mpskills.sim import make_env
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from test_robots import _mujoco_reference  # noqa: E402
 
 DT = torch.float64
 URDF = Path(__file__).parent / "data" / "arm7_custom.urdf"
@@ -34,37 +38,20 @@ def _states(robot, shape, seed=0):
     return q, 3 * (2 * torch.rand(*shape, robot.n_dofs, generator=g, dtype=DT) - 1)
 
 
-def _mujoco(robot, q, qd):
-    """Per state (rows of [S, n]): ee position and rotation, J (mj_jacBody), J' q' (mj_jacDot), M (mj_fullM), qfrc_bias."""
-    model, data = robot.mj_model, mujoco.MjData(robot.mj_model)
-    body = model.body(robot.ee_link).id
-    out = {key: [] for key in ("pos", "rot", "J", "Jdqd", "M", "h")}
-    for qi, qdi in zip(q.numpy(), qd.numpy()):
-        data.qpos[:], data.qvel[:] = qi, qdi
-        mujoco.mj_forward(model, data)
-        jac, jac_dot, mass = np.zeros((6, model.nv)), np.zeros((6, model.nv)), np.zeros((model.nv, model.nv))
-        mujoco.mj_jacBody(model, data, jac[:3], jac[3:], body)
-        mujoco.mj_jacDot(model, data, jac_dot[:3], jac_dot[3:], data.xpos[body], body)
-        mujoco.mj_fullM(model, data, mass)
-        for key, value in zip(out, (data.xpos[body], data.xmat[body].reshape(3, 3), jac, jac_dot @ qdi, mass,
-                                    data.qfrc_bias)):
-            out[key].append(value.copy())
-    return {key: torch.as_tensor(np.stack(value)) for key, value in out.items()}
-
-
 def test_kinematics_and_dynamics_match_mujoco_batched_in_float64_and_float32(robot):
     """Out-of-order links, a prismatic and a continuous joint, an <inertial> without <origin>, a massive mid-chain fixed
     link and an off-chain camera: FK, J, J' q', M and h of a [2, 8] batch agree with MuJoCo to 1e-10 in float64 and
     to 1e-5 (relative to each quantity's largest entry) in float32; the pytorch-kinematics chain gives the same J."""
     assert robot.joint_names == ["yaw", "pitch", "slide", "elbow", "roll1", "wpitch", "roll2"]
     q, qd = _states(robot, (2, 8))
-    ref = _mujoco(robot, q.reshape(16, -1), qd.reshape(16, -1))
+    ref = _mujoco_reference(robot, q.reshape(16, -1), qd.reshape(16, -1))
+    ref["Jdqd"] = (ref["Jdot"] @ qd.reshape(16, -1, 1)).squeeze(-1)
     for dtype, tol in ((torch.float64, 1e-10), (torch.float32, 1e-5)):
         qq, qqd = q.to(dtype), qd.to(dtype)
         pos, rot = robot.forward_kinematics(qq)
         jac, jdqd = robot.jacobian_and_dot_qdot(qq, qqd)
         mass, bias = robot.mass_matrix_and_bias_forces(qq, qqd)
-        for key, value in dict(pos=pos, rot=rot, J=jac, Jdqd=jdqd, M=mass, h=bias).items():
+        for key, value in dict(pos=pos, rot=rot, J=jac, Jdqd=jdqd, M=mass, bias=bias).items():
             assert value.dtype == dtype and value.shape[:2] == (2, 8)
             error = (value.reshape(ref[key].shape).double() - ref[key]).abs().max()
             assert error <= tol * ref[key].abs().max(), (key, dtype, float(error))
@@ -119,10 +106,10 @@ def test_compiler_options_that_change_the_inertias_reach_the_torch_model(tmp_pat
     path.write_text(text)
     changed = Robot.load(path, ee_link="tcp")
     q, qd = _states(changed, (8,), seed=7)
-    ref = _mujoco(changed, q, qd)
+    ref = _mujoco_reference(changed, q, qd)
     mass, bias = changed.mass_matrix_and_bias_forces(q, qd)
     assert (mass - ref["M"]).abs().max() <= 1e-10 * ref["M"].abs().max()
-    assert (bias - ref["h"]).abs().max() <= 1e-10 * ref["h"].abs().max()
+    assert (bias - ref["bias"]).abs().max() <= 1e-10 * ref["bias"].abs().max()
     assert (mass - robot.mass_matrix(q)).abs().max() > 1e-4  # the option acted
 
 
