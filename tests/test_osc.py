@@ -230,6 +230,17 @@ def test_float32_follows_inputs():
     u64 = pose(q7, qd7, pos, w64, w64, rot)
     assert u64.dtype == torch.float32
     torch.testing.assert_close(u64, pose(q7, qd7, pos.float(), w64.float(), w64.float(), rot.float()), rtol=0, atol=0)
+    # the joint controllers the same, model inputs included (they returned float64 for float64 references)
+    mass, bias = arm.mass_matrix_and_bias_forces(q7.double(), qd7.double())
+    for controller in (PDGravityController(arm, 50.0, 5.0), ComputedTorqueController(arm)):
+        model = {"bias_forces": bias} if isinstance(controller, PDGravityController) else {"mass_matrix": mass,
+                                                                                            "bias_forces": bias}
+        q_ref, v_ref = q7.double() + 0.1, w64[:, :1].expand(4, 7)
+        u64 = controller(q7, qd7, q_ref, v_ref, v_ref, **model)
+        u32 = controller(q7, qd7, q_ref.float(), v_ref.float(), v_ref.float(),
+                         **{key: value.float() for key, value in model.items()})
+        assert u64.dtype == torch.float32
+        torch.testing.assert_close(u64, u32, rtol=0, atol=0)
 
 
 def test_rotation_error_is_rotation_vector():

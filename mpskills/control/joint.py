@@ -34,7 +34,8 @@ class _JointController(nn.Module):
         for name, x in (("qd", qd), ("q_ref", q_ref), ("qd_ref", qd_ref)):
             if x.shape[-1] != self.robot.n_dofs:
                 raise ValueError(f"{name} must have shape [*batch, {self.robot.n_dofs}], got {tuple(x.shape)}")
-        return self.kp.to(q) * (q_ref - q) + self.kd.to(q) * (qd_ref - qd)  # the buffers themselves in q's dtype
+        # the gains and the references in q's dtype and device (each .to() returns its tensor itself when they match)
+        return self.kp.to(q) * (q_ref.to(q) - q) + self.kd.to(q) * (qd_ref.to(q) - qd)
 
 
 class PDGravityController(_JointController):
@@ -45,7 +46,8 @@ class PDGravityController(_JointController):
     ``q_d`` with any positive gains (Takegaki & Arimoto 1981). Given ``bias_forces`` (a model's ``h(q, q')``,
     e.g. MuJoCo's ``qfrc_bias``), it compensates that instead: gravity plus the velocity terms.
 
-    Shapes: ``q, qd, q_ref, qd_ref [*batch, n_dofs]`` -> ``u [*batch, n_dofs]`` (q's dtype and device).
+    Shapes: ``q, qd, q_ref, qd_ref [*batch, n_dofs]`` -> ``u [*batch, n_dofs]`` in q's dtype and on its device
+    (references and model inputs are cast to them).
     """
 
     model_inputs = ("bias_forces",)
@@ -67,7 +69,7 @@ class PDGravityController(_JointController):
     def forward(self, q, qd, q_ref, qd_ref, qdd_ref=None, bias_forces=None):
         if bias_forces is None:
             bias_forces = self.robot.bias_forces(q, torch.zeros_like(q))
-        return self._errors(q, qd, q_ref, qd_ref) + bias_forces
+        return self._errors(q, qd, q_ref, qd_ref) + bias_forces.to(q)
 
 
 class ComputedTorqueController(_JointController):
@@ -79,7 +81,8 @@ class ComputedTorqueController(_JointController):
     ``mass_matrix`` and ``bias_forces`` (e.g. MuJoCo's ``M`` and ``qfrc_bias``) it uses them instead of the torch
     model: a tool on the flange (the T-ball bat) is then part of the model.
 
-    Shapes: ``q, qd, q_ref, qd_ref, qdd_ref [*batch, n_dofs]`` -> ``u [*batch, n_dofs]``.
+    Shapes: ``q, qd, q_ref, qd_ref, qdd_ref [*batch, n_dofs]`` -> ``u [*batch, n_dofs]`` in q's dtype and on its
+    device (references and model inputs are cast to them).
     Example (the command realises the desired joint acceleration on the robot's own model)::
 
         >>> import torch
@@ -105,5 +108,5 @@ class ComputedTorqueController(_JointController):
             raise ValueError("mass_matrix, bias_forces: pass both model inputs or neither")
         if mass_matrix is None:
             mass_matrix, bias_forces = self.robot.mass_matrix_and_bias_forces(q, qd)
-        qdd = qdd_ref + self._errors(q, qd, q_ref, qd_ref)
-        return (mass_matrix @ qdd.unsqueeze(-1)).squeeze(-1) + bias_forces + self.damping.to(q) * qd
+        qdd = qdd_ref.to(q) + self._errors(q, qd, q_ref, qd_ref)
+        return (mass_matrix.to(q) @ qdd.unsqueeze(-1)).squeeze(-1) + bias_forces.to(q) + self.damping.to(q) * qd
