@@ -150,6 +150,23 @@ def test_cmaes_draws_from_its_own_seeded_generator():
         np.testing.assert_allclose(search.mean.detach().numpy(), es.mean, rtol=1e-12, atol=0)
 
 
+def test_cmaes_refuses_fewer_episodes_than_its_parents():
+    """pycma refuses a generation of fewer solutions than mu (half of its population of 8 here, as its own rule says);
+    the learner says so by name before pycma is told anything, and mu episodes are an update."""
+    pytest.importorskip("cma")
+    search = GaussianSearch(torch.zeros(4, dtype=D64), 0.1)
+    learner = CMAES(search, seed=1)
+    assert (learner.popsize, int(learner.es.sp.weights.mu)) == (8, 4)
+    before = search.mean.detach().clone()
+    for n in (2, 3):
+        thetas = learner.ask(n)
+        with pytest.raises(ValueError, match=f"CMAES needs at least mu = 4 episodes per update .* got {n}"):
+            learner.tell(thetas, -(thetas**2).sum(-1))
+        assert torch.equal(search.mean.detach(), before) and learner.told == []
+    thetas = learner.ask(4)
+    assert learner.tell(thetas, -(thetas**2).sum(-1))["refused"] == 0.0
+
+
 def _rosenbrock(x):
     return (100 * (x[..., 1:] - x[..., :-1] ** 2) ** 2 + (1 - x[..., :-1]) ** 2).sum(-1)
 

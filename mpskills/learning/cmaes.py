@@ -37,7 +37,8 @@ class CMAES(Learner):
     episode); ``load_state_dict`` rebuilds pycma from that start and replays them, which restores its whole state
     (mean, step size, paths, covariance, sampler) bitwise, whatever search the learner was built from.
 
-    An update without signal (all returns equal) is refused like every learner's (pycma is not told).
+    An update without signal (all returns equal) is refused like every learner's (pycma is not told); one of fewer
+    episodes than pycma's ``mu`` (half its population) is a ``ValueError``.
 
     Args:
         search: the ``GaussianSearch`` to improve (its scale is a buffer or a parameter; both are set).
@@ -116,6 +117,10 @@ class CMAES(Learner):
 
     def _update(self, batch: EpisodeBatch) -> dict[str, float]:
         thetas = batch.inputs.detach().to("cpu", torch.float64).numpy()
+        mu = int(self.es.sp.weights.mu)
+        if len(thetas) < mu:  # pycma's own refusal names neither the learner nor a remedy
+            raise ValueError(f"CMAES needs at least mu = {mu} episodes per update (the parents of its population of "
+                             f"{self.popsize}), got {len(thetas)}; collect more episodes or pass a smaller popsize")
         self._tell(thetas, (-batch.returns.detach().to("cpu", torch.float64)).tolist())
         search, es = self.policy, self.es
         old = [t.detach().clone() for t in search.distribution_parameters()]
