@@ -266,6 +266,8 @@ def main(argv=None) -> dict:
     parser.add_argument("--threads", type=int, default=None, help="torch intra-op threads (default: torch's)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--json", action="store_true", help="end with one JSON line of the figures at batch 1024")
+    parser.add_argument("--results-dir", type=Path, default=None,
+                        help="where --json writes dmp.json (default: benchmarks/results)")
     args = parser.parse_args(argv)
     if args.threads is not None:
         torch.set_num_threads(args.threads)
@@ -276,7 +278,7 @@ def main(argv=None) -> dict:
         key = 1024 if 1024 in results["batches"] else max(results["batches"])
         headline = {k: v for k, v in results["batches"][key].items() if "speedup" in k or "floor" in k}
         figures = {"batch": key, **headline, **results}
-        write_result("dmp", figures, start=start)
+        write_result("dmp", figures, start=start, directory=args.results_dir)
         print(json.dumps({"benchmark": "dmp", **figures}))
     return results
 

@@ -39,6 +39,7 @@ def main(argv=None) -> dict:
     parser.add_argument("name", help="result file stem: benchmarks/results/NAME.json")
     parser.add_argument("--script", type=Path, required=True, help="the training script, e.g. train/osc.py")
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    parser.add_argument("--results-dir", type=Path, default=None, help="where NAME.json goes (default: benchmarks/results)")
     argv = list(sys.argv[1:] if argv is None else argv)
     split = argv.index("--") if "--" in argv else len(argv)
     args, extra = parser.parse_args(argv[:split]), argv[split + 1:]
@@ -53,8 +54,8 @@ def main(argv=None) -> dict:
             runs.append({"seed": seed, **summary})
     figures = {"script": str(args.script), "args": extra, "seeds": args.seeds, "runs": runs,
                "wall_s": round(time.perf_counter() - began, 1)}
-    path = write_result(args.name, figures, start=start)
-    print(f"wrote {path.relative_to(ROOT)}")
+    path = write_result(args.name, figures, start=start, directory=args.results_dir)
+    print(f"wrote {path}")
     return figures
 
 

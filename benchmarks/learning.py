@@ -37,7 +37,7 @@ flags; with REPS and the LR grid from 1e-2, one task at `--seeds 5 --grid-seeds 
 (via point) minutes on one thread of the shared 2-core machine at load 7-13. To keep each command short,
 `--tasks reach` and `--tasks via_point` run one task each (`learning_<task>.json`, `.png`, `.curves.pt`) and
 `--combine` then draws `learning.png` from their curves and merges their results into `learning.json` (with
-each part's command, date and load under `parts`).
+each part's command, date and load under `parts`). `--results-dir` puts every file elsewhere (small trial runs).
 """
 
 from __future__ import annotations
@@ -310,11 +310,12 @@ def plot(all_results: dict, batches: dict, initial: dict, path: Path):
     return figure
 
 
-def combine(names: list[str], figure_path: Path) -> dict:
-    """Merge the per-task results ``learning_<task>.json`` (and their saved curves) into ``learning.json`` and
-    ``learning.png``: per-task entries side by side, the rest from the first part, each part's provenance kept."""
-    records = [read_result(name) for name in names]
-    saved = [torch.load(RESULTS_DIR / f"{name}.curves.pt") for name in names]
+def combine(names: list[str], figure_path: Path, directory: Path = RESULTS_DIR) -> dict:
+    """Merge the per-task results ``learning_<task>.json`` (and their saved curves) in ``directory`` into its
+    ``learning.json`` and ``figure_path``: per-task entries side by side, the rest from the first part, each part's
+    provenance kept."""
+    records = [read_result(name, directory) for name in names]
+    saved = [torch.load(directory / f"{name}.curves.pt") for name in names]
     merged = {}
     for key, value in records[0]["results"].items():
         if isinstance(value, dict) and set(value) <= set(TASKS):
@@ -327,7 +328,7 @@ def combine(names: list[str], figure_path: Path) -> dict:
     batches = {t: b for part in saved for t, b in part["batches"].items()}
     initial = {t: v for part in saved for t, v in part["initial"].items()}
     plot(results, batches, initial, figure_path)
-    write_result("learning", merged)
+    write_result("learning", merged, directory=directory)
     return merged
 
 
@@ -339,7 +340,9 @@ def main(argv=None) -> dict:
     parser.add_argument("--tasks", default=",".join(TASKS), help="comma-separated subset of " + ",".join(TASKS))
     parser.add_argument("--combine", action="store_true",
                         help="merge the results of earlier one-task runs (learning_<task>.json) into learning.json/.png")
-    parser.add_argument("--figure", type=Path, default=None, help="PNG path (default: results/<result name>.png)")
+    parser.add_argument("--results-dir", type=Path, default=RESULTS_DIR,
+                        help="where the result files (.json, .curves.pt, .png) go (default: benchmarks/results)")
+    parser.add_argument("--figure", type=Path, default=None, help="PNG path (default: <results-dir>/<result name>.png)")
     parser.add_argument("--logdir", type=Path, default=Path("runs") / "learning_benchmark")
     parser.add_argument("--threads", type=int, default=1,
                         help="torch intra-op threads (1: these tensors are tiny and a shared machine's thread "
@@ -356,9 +359,10 @@ def main(argv=None) -> dict:
         parser.error(f"--tasks must be a comma-separated subset of {','.join(TASKS)}, got {args.tasks}")
     tasks = [t for t in TASKS if t in tasks]
     name = "learning" if tasks == list(TASKS) else "_".join(["learning", *tasks])
-    figure_path = args.figure or RESULTS_DIR / f"{name}.png"
+    figure_path = args.figure or args.results_dir / f"{name}.png"
     if args.combine:
-        summary = combine([f"learning_{t}" for t in tasks], args.figure or RESULTS_DIR / "learning.png")
+        summary = combine([f"learning_{t}" for t in tasks], args.figure or args.results_dir / "learning.png",
+                          args.results_dir)
         if args.json:
             print(json.dumps(summary))
         return summary
@@ -380,9 +384,10 @@ def main(argv=None) -> dict:
     counts = {t: fractions[t][0.95] for t in tasks}
     counts_excl = {t: fractions_excl[t][0.95] for t in tasks}
     figure_path.parent.mkdir(parents=True, exist_ok=True)
+    args.results_dir.mkdir(parents=True, exist_ok=True)
     saved = {t: {m: {k: r[k] for k in ("curves", "std", "step", "rule")} for m, r in res.items()}
              for t, res in all_results.items()}
-    torch.save({"results": saved, "batches": batches, "initial": initial}, figure_path.with_suffix(".curves.pt"))
+    torch.save({"results": saved, "batches": batches, "initial": initial}, args.results_dir / f"{name}.curves.pt")
     exact = {t: exact_gradient_updates(TASKS[t]()) for t in tasks}
     timing = time_natural_pg()
     figure = plot(all_results, batches, initial, figure_path)
@@ -443,7 +448,7 @@ def main(argv=None) -> dict:
         "iterations": args.iterations,
         "wall_s": time.perf_counter() - start,
     }
-    write_result(name, summary, start=machine)
+    write_result(name, summary, start=machine, directory=args.results_dir)
     if args.json:
         print(json.dumps(summary))
     return summary

@@ -170,6 +170,8 @@ def main(argv=None) -> dict:
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads = mujoco.batch threads")
     parser.add_argument("--json", action="store_true", help="print only the JSON line")
+    parser.add_argument("--results-dir", type=Path, default=None,
+                        help="where robots_<dtype>.json goes (default: benchmarks/results)")
     args = parser.parse_args(argv)
     start = machine_info()
     result = run(args.batch_sizes, args.repeats, getattr(torch, args.dtype), args.device, args.threads)
@@ -192,7 +194,7 @@ def main(argv=None) -> dict:
                       f"({r['pk_kinematics_speedup' + clock]:.2f}) | {r['torch_dynamics' + clock]:.3f} "
                       f"| {r['mujoco_loop_dynamics' + clock]:.3f} | {r['mujoco_batch_dynamics' + clock]:.3f} "
                       f"| {r['dynamics_speedup' + clock]:.2f} |")
-    write_result(f"robots_{result['dtype']}", result, start=start)
+    write_result(f"robots_{result['dtype']}", result, start=start, directory=args.results_dir)
     print(json.dumps(result))
     return result
 

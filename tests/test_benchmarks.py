@@ -11,7 +11,7 @@ import pytest
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from benchmarks import defaults, sim  # noqa: E402
+from benchmarks import defaults, experiments, learning, robots, sim  # noqa: E402
 from mpskills.control import ComputedTorqueController  # noqa: E402
 from mpskills.policies import steady_state_std  # noqa: E402
 from mpskills.primitives import DMP  # noqa: E402
@@ -98,3 +98,39 @@ def test_sim_tball_times_the_training_scripts_skill():
         sim.main(["--only-tball", "--tball-iterations", "0"])
     physics = sim.tball_physics(episodes=2, horizon=5, repeats=1)
     assert set(physics) == {"tball_physics_s", "tball_physics_s_half"} and all(0 < s < 60 for s in physics.values())
+
+
+RESULTS = Path(__file__).resolve().parents[1] / "benchmarks" / "results"
+
+
+def _committed(*names: str) -> dict:
+    return {name: (RESULTS / name).read_bytes() if (RESULTS / name).is_file() else None for name in names}
+
+
+def test_results_dir_keeps_the_committed_results(tmp_path):
+    # a small trial run of each script goes to --results-dir; benchmarks/results stays as committed
+    written = ("robots_float64.json", "probe.json", "learning.json", "learning.png")
+    committed = _committed(*written)
+    figures = robots.main(["--batch-sizes", "2", "--repeats", "1", "--results-dir", str(tmp_path), "--json"])
+    record = json.loads((tmp_path / "robots_float64.json").read_text())
+    assert record["name"] == "robots_float64" and record["results"]["rows_ms"] == figures["rows_ms"]
+    assert [row["batch"] for row in figures["rows_ms"]] == [2]
+
+    script = tmp_path / "script.py"  # a training script's protocol: --json --seed S --logdir D, a JSON line last
+    script.write_text("import json, sys\nargs = sys.argv[1:]\n"
+                      "print(json.dumps({'seed_seen': int(args[args.index('--seed') + 1]), 'extra': args[5:]}))\n")
+    experiments.main(["probe", "--script", str(script), "--seeds", "3", "4", "--results-dir", str(tmp_path), "--", "--x"])
+    runs = json.loads((tmp_path / "probe.json").read_text())["results"]["runs"]
+    assert runs == [{"seed": s, "seed_seen": s, "extra": ["--x"]} for s in (3, 4)]
+
+    parts = tmp_path / "parts"  # learning.py --combine reads and writes in --results-dir
+    parts.mkdir()
+    for task in ("reach", "via_point"):
+        for suffix in (".json", ".curves.pt"):
+            name = f"learning_{task}{suffix}"
+            (parts / name).write_bytes((RESULTS / name).read_bytes())
+    merged = learning.main(["--combine", "--results-dir", str(parts)])
+    record = json.loads((parts / "learning.json").read_text())
+    assert (parts / "learning.png").is_file() and record["results"] == json.loads(json.dumps(merged))
+    assert set(merged["episodes_to_95pct"]) == {"reach", "via_point"}
+    assert _committed(*written) == committed
