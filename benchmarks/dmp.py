@@ -6,9 +6,11 @@ Workload: 7-DoF, 50-basis, 1000-step DMPs (dt = 1 ms) at batch 1, 64, 1024 and 4
   built once per (n_steps, dt, tau), its build time is reported separately), returning pos, vel and acc.
   The ZOH stepping path (rollout with a coupling term) is timed as well.
 - mp_pytorch: its batched torch DMP (`MPFactory.init_mp("dmp")`, Euler loop over time), pos and vel.
-- movement_primitives (`DMP.open_loop`, Cython RK4) and pydmps (`DMPs_discrete.rollout`, Python loop) roll out
-  one trajectory at a time: a few trajectories are timed (in turn with the batch's slow contestants) and the time
-  per trajectory is multiplied by the batch.
+- movement_primitives (`DMP.open_loop`) and pydmps (`DMPs_discrete.rollout`, Python loop) roll out one trajectory
+  at a time: a few trajectories are timed (in turn with the batch's slow contestants) and the time per trajectory
+  is multiplied by the batch. movement_primitives is timed with its default integrator (Cython RK4) and with its
+  Cython Euler step (`step_function="euler-cython"`, about 2x faster, reproducing the demonstrations about as
+  well); the speedups are over the faster of the two (`fastest`), both times are in `per_trajectory_s`.
 - floor: the bytes of pos/vel/acc the rollout writes divided by this machine's copy bandwidth, i.e. the time
   of a tensor copy of that many bytes into a preallocated buffer, timed in the same process and interleaved
   with the rollouts.
@@ -18,7 +20,8 @@ Workload: 7-DoF, 50-basis, 1000-step DMPs (dt = 1 ms) at batch 1, 64, 1024 and 4
   (`[n_basis + 1, T] @ [T, batch * n_dofs]`, ~0.7 GFLOP at batch 1024) plus one copy of the demonstrations
   (a memory pass over them); `imitation_time_over_floor` is mpskills' time over that sum.
 - pose: `PoseDMP.rollout` (position DMP + unit-quaternion DMP on one phase, 6 x 50 weights) at batch 1024 vs
-  movement_primitives' `CartesianDMP.open_loop` (Cython, one trajectory at a time, time x batch).
+  movement_primitives' `CartesianDMP.open_loop` (Cython quaternion step, one trajectory at a time, time x batch),
+  the faster of its position integrators as above.
 All torch contestants run under `torch.no_grad()`. Every repetition times each contestant once, in turn, so
 load from other processes hits all of them alike; the tables report medians. glibc is asked to keep freed
 large blocks (mallopt) so that no contestant pays page faults for fresh output buffers, as with a caching
@@ -129,34 +132,53 @@ def _imitation_floor(demos: torch.Tensor) -> dict:
     return {"floor: projection GEMM": lambda: projection @ matrix, "floor: copy of the demos": lambda: target.copy_(demos)}
 
 
-def _per_trajectory_peers(n_traj: int, demos: np.ndarray) -> dict:
-    """movement_primitives and pydmps, rollout and imitation, as callables over `n_traj` trajectories one by one."""
-    import pydmps
+def fastest(per_trajectory: dict, peer: str) -> float:
+    """A peer's seconds per trajectory with the fastest of its integrators that were timed: the smallest of
+    `per_trajectory[peer]` (its default step function) and of its variants `per_trajectory[f"{peer} (<step>)"]`."""
+    return min(s for name, s in per_trajectory.items() if name == peer or name.startswith(f"{peer} ("))
+
+
+def _movement_primitives_peers(n_traj: int, demos: np.ndarray) -> dict:
+    """movement_primitives' rollout (default RK4 and, where built, the Cython Euler step), pose rollout and imitation
+    as callables over `n_traj` trajectories one by one; `demos [n_traj, T, n_dofs]` float64."""
     from movement_primitives.dmp import DMP as MPDMP
     from movement_primitives.dmp import CartesianDMP
+    from movement_primitives.dmp._dmp import DMP_STEP_FUNCTIONS
 
     t = np.arange(N_STEPS) * DT
-    mp_dmps = []
-    for i in range(n_traj):
+    mp_dmps, cartesian = [], []
+    for demo in demos[:n_traj]:
         dmp = MPDMP(n_dims=N_DOFS, execution_time=t[-1], dt=DT, n_weights_per_dim=N_BASIS, int_dt=DT)
-        dmp.imitate(t, demos[i])
+        dmp.imitate(t, demo)
         mp_dmps.append(dmp)
-    py_dmps = [pydmps.DMPs_discrete(n_dmps=N_DOFS, n_bfs=N_BASIS, dt=DT) for _ in range(n_traj)]
-    for dmp, demo in zip(py_dmps, demos):
-        dmp.imitate_path(demo.T)
-    cartesian = []
-    for i in range(n_traj):
-        dmp = CartesianDMP(execution_time=t[-1], dt=DT, n_weights_per_dim=N_BASIS, int_dt=DT)
-        dmp.imitate(t, _pose_demo(demos[i]))
-        cartesian.append(dmp)
+        pose = CartesianDMP(execution_time=t[-1], dt=DT, n_weights_per_dim=N_BASIS, int_dt=DT)
+        pose.imitate(t, _pose_demo(demo))
+        cartesian.append(pose)
     contestants = {
         "movement_primitives pose rollout": lambda: [dmp.open_loop() for dmp in cartesian],
         "movement_primitives rollout": lambda: [dmp.open_loop() for dmp in mp_dmps],
-        "pydmps rollout": lambda: [dmp.rollout() for dmp in py_dmps],
         "movement_primitives imitation": lambda: [dmp.imitate(t, demo) for dmp, demo in zip(mp_dmps, demos)],
+    }
+    if "euler-cython" in DMP_STEP_FUNCTIONS:
+        contestants["movement_primitives pose rollout (euler-cython)"] = \
+            lambda: [dmp.open_loop(step_function="euler-cython") for dmp in cartesian]
+        contestants["movement_primitives rollout (euler-cython)"] = \
+            lambda: [dmp.open_loop(step_function="euler-cython") for dmp in mp_dmps]
+    return contestants
+
+
+def _per_trajectory_peers(n_traj: int, demos: np.ndarray) -> dict:
+    """movement_primitives and pydmps, rollout and imitation, as callables over `n_traj` trajectories one by one."""
+    import pydmps
+
+    py_dmps = [pydmps.DMPs_discrete(n_dmps=N_DOFS, n_bfs=N_BASIS, dt=DT) for _ in range(n_traj)]
+    for dmp, demo in zip(py_dmps, demos):
+        dmp.imitate_path(demo.T)
+    return {
+        **_movement_primitives_peers(n_traj, demos),
+        "pydmps rollout": lambda: [dmp.rollout() for dmp in py_dmps],
         "pydmps imitation": lambda: [dmp.imitate_path(demo.T) for dmp, demo in zip(py_dmps, demos)],
     }
-    return contestants
 
 
 def run(batches: list[int], repeats: int, peer_trajectories: int, seed: int) -> dict:
@@ -201,7 +223,7 @@ def run(batches: list[int], repeats: int, peer_trajectories: int, seed: int) -> 
             "floor_s": floor_s,
             "rollout_time_over_floor": ours / floor_s,
             "rollout_speedup_vs_mp_pytorch": medians["mp_pytorch rollout"] / ours,
-            "rollout_speedup_vs_movement_primitives": per_traj["movement_primitives rollout"] * batch / ours,
+            "rollout_speedup_vs_movement_primitives": fastest(per_traj, "movement_primitives rollout") * batch / ours,
             "rollout_speedup_vs_pydmps": per_traj["pydmps rollout"] * batch / ours,
             "imitation_speedup_vs_movement_primitives":
                 per_traj["movement_primitives imitation"] * batch / medians["mpskills imitation"],
@@ -209,7 +231,7 @@ def run(batches: list[int], repeats: int, peer_trajectories: int, seed: int) -> 
             "imitation_floor_s": imitation_floor_s,
             "imitation_time_over_floor": medians["mpskills imitation"] / imitation_floor_s,
             "pose_rollout_speedup_vs_movement_primitives":
-                per_traj["movement_primitives pose rollout"] * batch / medians["mpskills pose rollout"],
+                fastest(per_traj, "movement_primitives pose rollout") * batch / medians["mpskills pose rollout"],
         }
     per_batch = [r["per_trajectory_s"] for r in results["batches"].values()]
     results["per_trajectory_s"] = {name: statistics.median(p[name] for p in per_batch) for name in peers}  # all batches
@@ -232,7 +254,7 @@ def print_tables(results: dict, peer_trajectories: int) -> None:
         ours, per_traj = r["mpskills rollout_s"], r["per_trajectory_s"]
         print(f"| {batch} | {_ms(ours)} | {_ms(r['mpskills coupled rollout (ZOH stepping)_s'])} | "
               f"{_ms(r['mp_pytorch rollout_s'])} ({r['rollout_speedup_vs_mp_pytorch']:.3g}x) | "
-              f"{_ms(per_traj['movement_primitives rollout'] * batch)} ({r['rollout_speedup_vs_movement_primitives']:.3g}x) | "
+              f"{_ms(fastest(per_traj, 'movement_primitives rollout') * batch)} ({r['rollout_speedup_vs_movement_primitives']:.3g}x) | "
               f"{_ms(per_traj['pydmps rollout'] * batch)} ({r['rollout_speedup_vs_pydmps']:.3g}x) | "
               f"{_ms(r['floor_s'])} | {r['rollout_time_over_floor']:.2f} |")
     print("\nImitation (fit weights, goal, start from demonstrations; mp_pytorch's DMP has none):\n")
@@ -250,7 +272,7 @@ def print_tables(results: dict, peer_trajectories: int) -> None:
     for batch, r in results["batches"].items():
         per_traj = r["per_trajectory_s"]
         print(f"| {batch} | {_ms(r['mpskills pose rollout_s'])} | "
-              f"{_ms(per_traj['movement_primitives pose rollout'] * batch)} "
+              f"{_ms(fastest(per_traj, 'movement_primitives pose rollout') * batch)} "
               f"({r['pose_rollout_speedup_vs_movement_primitives']:.3g}x) |")
     bw = [r["copy_bandwidth_GBps"] for r in results["batches"].values()]
     first = next(iter(results["batches"].values()))

@@ -251,18 +251,20 @@ def figures(name: str, rows: list[tuple[str, str, str]]) -> str:
 @register("dmp")
 def dmp_table() -> str:
     """DMP rollout and imitation times per batch against the peers, then the headline ratios at batch 1024."""
+    from benchmarks.dmp import fastest  # the peers' times with their fastest integrator, as the speedups use them
+
     record = read_result("dmp")
     res = record["results"]
-    rows = []
+    per_trajectory, rows = res["per_trajectory_s"], []
     for batch, b in res["batches"].items():
         def ms(key):
             value = b.get(f"{key}_s")
             return None if value is None else 1e3 * value
         rows.append([batch, ms("mpskills rollout"), ms("mpskills coupled rollout (ZOH stepping)"), ms("mp_pytorch rollout"),
-                     1e3 * res["per_trajectory_s"]["movement_primitives rollout"] * int(batch), ms("floor"),
+                     1e3 * fastest(per_trajectory, "movement_primitives rollout") * int(batch), ms("floor"),
                      ms("mpskills pose rollout"),
-                     1e3 * res["per_trajectory_s"]["movement_primitives pose rollout"] * int(batch),
-                     ms("mpskills imitation"), 1e3 * res["per_trajectory_s"]["movement_primitives imitation"] * int(batch)])
+                     1e3 * fastest(per_trajectory, "movement_primitives pose rollout") * int(batch),
+                     ms("mpskills imitation"), 1e3 * per_trajectory["movement_primitives imitation"] * int(batch)])
     header = ["batch", "rollout", "coupled (ZOH)", "mp_pytorch", "movement_primitives*", "copy floor", "pose rollout",
               "CartesianDMP*", "imitation", "movement_primitives imitation*"]
     per_batch = table(header, rows)

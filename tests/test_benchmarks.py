@@ -12,6 +12,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from benchmarks import defaults, experiments, learning, robots, sim  # noqa: E402
+from benchmarks import dmp as dmp_bench  # noqa: E402
 from mpskills.control import ComputedTorqueController  # noqa: E402
 from mpskills.policies import steady_state_std  # noqa: E402
 from mpskills.primitives import DMP  # noqa: E402
@@ -134,3 +135,35 @@ def test_results_dir_keeps_the_committed_results(tmp_path):
     assert (parts / "learning.png").is_file() and record["results"] == json.loads(json.dumps(merged))
     assert set(merged["episodes_to_95pct"]) == {"reach", "via_point"}
     assert _committed(*written) == committed
+
+
+def test_dmp_speedups_are_over_movement_primitives_fastest_integrator():
+    pytest.importorskip("movement_primitives.dmp")
+    demos = dmp_bench._demonstrations(1, torch.Generator().manual_seed(0)).double().numpy()
+    span = demos[0].max(0) - demos[0].min(0)
+    peers = dmp_bench._movement_primitives_peers(1, demos)
+    for peer in ("movement_primitives rollout", "movement_primitives pose rollout"):
+        # the default RK4 and the Cython Euler step integrate the same imitated DMP: 1000 samples each, positions
+        # within 1 % of the demonstration's range of each other (measured 0.3 %), the same quaternions to 1e-9
+        [(_, default)], [(_, euler)] = peers[peer](), peers[f"{peer} (euler-cython)"]()
+        assert default.shape == euler.shape == (dmp_bench.N_STEPS, dmp_bench.N_DOFS)
+        assert (abs(default[:, :3] - euler[:, :3]).max(0) / span[:3]).max() < 0.01
+        if peer.endswith("pose rollout"):
+            assert abs(default[:, 3:] - euler[:, 3:]).max() < 1e-9
+    times = {"movement_primitives rollout": 3.0, "movement_primitives rollout (euler-cython)": 1.0,
+             "movement_primitives pose rollout": 0.5, "movement_primitives pose rollout (euler-cython)": 2.0}
+    assert dmp_bench.fastest(times, "movement_primitives rollout") == 1.0
+    assert dmp_bench.fastest(times, "movement_primitives pose rollout") == 0.5
+
+
+def test_dmp_tiny_run_headline_uses_the_fastest_integrator():
+    pytest.importorskip("mp_pytorch")  # the bench extras
+    pytest.importorskip("pydmps")
+    figures = dmp_bench.run([2], repeats=1, peer_trajectories=1, seed=0)["batches"][2]
+    per_trajectory, ours = figures["per_trajectory_s"], figures["mpskills rollout_s"]
+    assert figures["rollout_speedup_vs_movement_primitives"] == pytest.approx(
+        min(per_trajectory["movement_primitives rollout"], per_trajectory["movement_primitives rollout (euler-cython)"])
+        * 2 / ours, rel=1e-12)
+    assert figures["pose_rollout_speedup_vs_movement_primitives"] == pytest.approx(
+        dmp_bench.fastest(per_trajectory, "movement_primitives pose rollout") * 2 / figures["mpskills pose rollout_s"],
+        rel=1e-12)
