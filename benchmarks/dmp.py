@@ -22,6 +22,13 @@ Workload: 7-DoF, 50-basis, 1000-step DMPs (dt = 1 ms) at batch 1, 64, 1024 and 4
 - pose: `PoseDMP.rollout` (position DMP + unit-quaternion DMP on one phase, 6 x 50 weights) at batch 1024 vs
   movement_primitives' `CartesianDMP.open_loop` (Cython quaternion step, one trajectory at a time, time x batch),
   the faster of its position integrators as above.
+Same task on every side: before any timing, each contestant's imitation + rollout of the peer trajectories'
+demonstrations is compared with them (`reproduction_error`: the largest error over samples, DoFs and
+demonstrations as a fraction of that DoF's range; the pose DMPs on their positions); the run stops if one exceeds
+`REPRODUCTION_TOLERANCE` = 0.25 (measured: mpskills 2e-4, movement_primitives 5e-3 with RK4 and 7e-3 with Euler,
+pydmps 0.11, whose phase decays with its default alpha_x = 1; a DMP that did not imitate, zero weights, misses
+these demonstrations by 0.7-0.9).
+mp_pytorch's DMP has no imitation and is not checked (its Euler loop does the same work whatever its weights).
 All torch contestants run under `torch.no_grad()`. Every repetition times each contestant once, in turn, so
 load from other processes hits all of them alike; the tables report medians. glibc is asked to keep freed
 large blocks (mallopt) so that no contestant pays page faults for fresh output buffers, as with a caching
@@ -51,6 +58,7 @@ from benchmarks.results import machine_info, write_result  # noqa: E402
 from mpskills.primitives import DMP, PoseDMP, quat_exp  # noqa: E402
 
 N_DOFS, N_BASIS, N_STEPS, DT = 7, 50, 1000, 0.001
+REPRODUCTION_TOLERANCE = 0.25  # largest reproduction error of a contestant, as a fraction of a DoF's range
 
 
 def _keep_freed_memory() -> None:
@@ -181,12 +189,41 @@ def _per_trajectory_peers(n_traj: int, demos: np.ndarray) -> dict:
     }
 
 
+def reproduction_errors(peers: dict, demos: torch.Tensor) -> dict:
+    """Each contestant's imitation + rollout of `demos [n, T, n_dofs]` (the peers' own callables, which imitated
+    them) against them: the largest error over samples, DoFs and demonstrations as a fraction of the DoF's range
+    (pose DMPs: positions, the demonstrations' first three DoFs). mpskills: `DMP.from_demonstration` and
+    `PoseDMP.from_demonstration` on the demonstrations' dtype, rolled out for T steps."""
+    reference = demos.double().numpy()
+    span = reference.max(1) - reference.min(1)  # [n, n_dofs]
+
+    def error(trajectories, dofs=N_DOFS) -> float:
+        return float(max((abs(np.asarray(y)[:, :dofs] - demo[:, :dofs]).max(0) / s[:dofs]).max()
+                         for y, demo, s in zip(trajectories, reference, span)))
+
+    with torch.no_grad():
+        ours = DMP.from_demonstration(demos, DT, N_BASIS).rollout(N_STEPS, DT).pos
+        poses = torch.as_tensor(np.stack([_pose_demo(demo) for demo in reference]), dtype=demos.dtype)
+        pose = PoseDMP.from_demonstration(poses[..., :3], poses[..., 3:], DT, N_BASIS).rollout(N_STEPS, DT).pos
+    errors = {"mpskills rollout": error(ours.double().numpy()), "mpskills pose rollout": error(pose.double().numpy(), 3)}
+    for name, outputs in ((name, peers[name]()) for name in peers if "rollout" in name):
+        if name.startswith("pydmps"):
+            errors[name] = error([y for y, _, _ in outputs])  # (y, dy, ddy)
+        else:
+            errors[name] = error([y for _, y in outputs], 3 if "pose" in name else N_DOFS)  # (T, Y)
+    return errors
+
+
 def run(batches: list[int], repeats: int, peer_trajectories: int, seed: int) -> dict:
     _keep_freed_memory()
     generator = torch.Generator().manual_seed(seed)
     demos = _demonstrations(max(batches), generator)
     peers = _per_trajectory_peers(peer_trajectories, demos[:peer_trajectories].double().numpy())
-    results = {"batches": {}}
+    errors = reproduction_errors(peers, demos[:peer_trajectories])
+    if max(errors.values()) > REPRODUCTION_TOLERANCE:
+        raise RuntimeError(f"a contestant does not reproduce the demonstrations it imitated (error / range, tolerance "
+                           f"{REPRODUCTION_TOLERANCE}): {errors}")
+    results = {"reproduction_error": errors, "batches": {}}
     for batch in batches:
         dmp = DMP(N_DOFS, N_BASIS, weights=100 * torch.randn(batch, N_DOFS, N_BASIS, generator=generator),
                   goal=torch.randn(batch, N_DOFS, generator=generator), y0=torch.randn(batch, N_DOFS, generator=generator),

@@ -167,3 +167,20 @@ def test_dmp_tiny_run_headline_uses_the_fastest_integrator():
     assert figures["pose_rollout_speedup_vs_movement_primitives"] == pytest.approx(
         dmp_bench.fastest(per_trajectory, "movement_primitives pose rollout") * 2 / figures["mpskills pose rollout_s"],
         rel=1e-12)
+
+
+def test_dmp_contestants_reproduce_the_demonstrations_they_imitated():
+    pytest.importorskip("movement_primitives.dmp")
+    demos = dmp_bench._demonstrations(1, torch.Generator().manual_seed(1))
+    peers = dmp_bench._movement_primitives_peers(1, demos.double().numpy())
+    errors = dmp_bench.reproduction_errors(peers, demos)
+    assert set(errors) == {"mpskills rollout", "mpskills pose rollout", "movement_primitives rollout",
+                           "movement_primitives rollout (euler-cython)", "movement_primitives pose rollout",
+                           "movement_primitives pose rollout (euler-cython)"}
+    assert errors["mpskills rollout"] < 1e-3 and errors["mpskills pose rollout"] < 1e-3  # exact rollout, float32 fit
+    assert max(errors.values()) < 0.02  # movement_primitives: 0.5-0.7 % of the range here
+    # a peer that rolls out a DMP that did not imitate (zero weights, the demonstrations' start and goal) is caught
+    zero = DMP(dmp_bench.N_DOFS, dmp_bench.N_BASIS, goal=demos[:, -1], y0=demos[:, 0], tau=(dmp_bench.N_STEPS - 1) * dmp_bench.DT)
+    pos = zero.rollout(dmp_bench.N_STEPS, dmp_bench.DT).pos.detach().numpy()
+    wrong = dmp_bench.reproduction_errors({"movement_primitives rollout": lambda: [(None, y) for y in pos]}, demos)
+    assert wrong["movement_primitives rollout"] > 2 * dmp_bench.REPRODUCTION_TOLERANCE
