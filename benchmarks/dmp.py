@@ -18,7 +18,10 @@ Workload: 7-DoF, 50-basis, 1000-step DMPs (dt = 1 ms) at batch 1, 64, 1024 and 4
   and pydmps `imitate_path` per demonstration (scaled per demonstration); mp_pytorch's DMP has no imitation.
   Its floor, timed in the same process: the shared-basis least-squares projection `X^T Y` as one GEMM
   (`[n_basis + 1, T] @ [T, batch * n_dofs]`, ~0.7 GFLOP at batch 1024) plus one copy of the demonstrations
-  (a memory pass over them); `imitation_time_over_floor` is mpskills' time over that sum.
+  (a memory pass over them); `imitation_time_over_floor` is mpskills' time over that sum. mpskills caches its
+  imitation operators (the features and the forcing target's adjoint) per (T, dt, tau): they are built in the
+  warm-up call (about 10 ms here), so the times are those of imitating again at one length, as a training loop or
+  a data set of equal-length demonstrations does; the peers fit from scratch every call.
 - pose: `PoseDMP.rollout` (position DMP + unit-quaternion DMP on one phase, 6 x 50 weights) at batch 1024 vs
   movement_primitives' `CartesianDMP.open_loop` (Cython quaternion step, one trajectory at a time, time x batch),
   the faster of its position integrators as above.

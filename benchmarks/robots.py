@@ -8,7 +8,7 @@ torch and MuJoCo get the same number of threads (``--threads``, default 1: the M
 MuJoCo, the fastest ways found for a batch of states:
   - kinematics: a loop over one MjData of mj_kinematics, mj_comPos, mj_comVel, mj_jacBody, mj_jacDot
     (``mujoco.batch`` has no J');
-  - dynamics: ``mujoco.batch.Batch.forward(stage=mjSTAGE_VEL)`` on all CPU threads with contacts disabled,
+  - dynamics: ``mujoco.batch.Batch.forward(stage=mjSTAGE_VEL)`` on ``--threads`` threads with contacts disabled,
     reading the bound sparse ``M`` (scattered to dense with numpy) and ``qfrc_bias``; and a loop over one MjData
     of mj_kinematics, mj_comPos, mj_crb, mj_fullM, mj_comVel, mj_rne (for reference).
 Every MuJoCo timing includes writing the states in and reading dense outputs out, as torch's does.
