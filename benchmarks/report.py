@@ -307,13 +307,25 @@ def learning_table() -> str:
             + "\n" + provenance("learning"))
 
 
+def _experiment_runs(prefix: str, skip: str) -> dict[str, dict]:
+    """The results of the files ``<prefix>*.json`` that ``benchmarks/experiments.py`` wrote (their results hold
+    ``runs``), by name, less those whose name starts with ``skip``; other files under the prefix (an analysis
+    script's) are not experiment runs and are left out."""
+    found = {}
+    for path in sorted(RESULTS_DIR.glob(f"{prefix}*.json")):
+        if not path.stem.startswith(skip):
+            results = read_result(path.stem)["results"]
+            if "runs" in results:
+                found[path.stem] = results
+    if not found:
+        raise FileNotFoundError(f"benchmarks/results/{prefix}*.json")
+    return found
+
+
 def _tball_runs() -> dict[str, dict]:
     """The T-ball result files ``tball_*.json`` by name (written by ``benchmarks/experiments.py``), less the
     selection runs ``tball_selection_*.json`` (seeds 100-103, table ``tball_selection``)."""
-    names = [p.stem for p in sorted(RESULTS_DIR.glob("tball_*.json")) if not p.stem.startswith("tball_selection_")]
-    if not names:
-        raise FileNotFoundError("benchmarks/results/tball_*.json")
-    return {name: read_result(name)["results"] for name in names}
+    return _experiment_runs("tball_", "tball_selection_")
 
 
 def _tball_setting(res: dict) -> tuple[str, str, str]:
@@ -459,11 +471,9 @@ _BALL_IN_CUP_HEADER = ["method", "seed", "sigma_q", "step", "imitation", "after 
 @register("ball_in_cup")
 def ball_in_cup_table() -> str:
     """Ball-in-a-cup success of the deterministic policy before and after learning, per method and seed."""
-    names = [p.stem for p in sorted(RESULTS_DIR.glob("ball_in_cup_*.json")) if not p.stem.startswith("ball_in_cup_sel")]
-    if not names:
-        raise FileNotFoundError("benchmarks/results/ball_in_cup_*.json")
-    rows = [row for name in names for row in _ball_in_cup_rows(read_result(name)["results"]["runs"])]
-    return table(_BALL_IN_CUP_HEADER, rows) + "\n" + provenance(*names)
+    runs = _experiment_runs("ball_in_cup_", "ball_in_cup_sel")
+    rows = [row for results in runs.values() for row in _ball_in_cup_rows(results["runs"])]
+    return table(_BALL_IN_CUP_HEADER, rows) + "\n" + provenance(*runs)
 
 
 @register("ball_in_cup_selection")

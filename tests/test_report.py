@@ -52,3 +52,18 @@ def test_result_round_trip_and_errors(tmp_path):
                                          (True, "yes"), (None, "n/a")])
 def test_number_format(value, text):
     assert report.fmt(value) == text
+
+
+def test_experiment_tables_leave_out_result_files_that_hold_no_runs(tmp_path, monkeypatch):
+    # ball_in_cup_anatomy.json (benchmarks/ball_in_cup_anatomy.py) shares the experiments' prefix but holds no runs
+    run = {"method": "PoWER", "batch": 1, "seed": 0, "sigma_q": 0.1, "imitation_success_rate": 0.0,
+           "success_rate": 0.92, "episodes": 200, "wall_s": 60.0}
+    write_result("ball_in_cup_power", {"script": "train/ball_in_cup.py", "runs": [run]}, directory=tmp_path)
+    write_result("ball_in_cup_anatomy", {"sources": {"ball_in_cup_power": {}}}, directory=tmp_path)
+    monkeypatch.setattr(report, "RESULTS_DIR", tmp_path)
+    monkeypatch.setattr(report, "read_result", lambda name: read_result(name, directory=tmp_path))
+    text = report.ball_in_cup_table()
+    assert "| PoWER (1 per update) | 0 | 0.100 | default | 0 % | 92 % | none | not reached | 200 | 60.0 |" in text
+    assert "`ball_in_cup_power.json`" in text and "anatomy" not in text
+    with pytest.raises(FileNotFoundError, match="tball_"):
+        report.tball_table()
