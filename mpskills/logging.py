@@ -11,6 +11,7 @@ it warns and returns None, so a run without a renderer still trains and logs eve
 
 from __future__ import annotations
 
+import glob
 import io
 import os
 import warnings
@@ -59,11 +60,17 @@ class TensorBoardLogger:
 
     `purge_step` (used when a run resumes from a checkpoint taken at that step) discards every event
     the interrupted run wrote at or after it, so the resumed curve continues the checkpointed one
-    without duplicates.
+    without duplicates. TensorBoard purges at a writer's session start (`SessionLog.START`, which
+    `purge_step` writes); its Python loader (`tensorboard --load_fast=false`, and wherever its Rust
+    data server is missing) takes a directory's first START for the run's beginning and purges only
+    at later ones, so the logger of a directory without event files marks that beginning (a START at
+    step 0, which discards nothing).
     """
 
     def __init__(self, logdir: str | os.PathLike, *, purge_step: int | None = None):
         self.logdir = os.fspath(logdir)
+        if purge_step is None and not glob.glob(os.path.join(glob.escape(self.logdir), "events.out.tfevents.*")):
+            purge_step = 0
         self.writer = SummaryWriter(self.logdir, purge_step=purge_step)
 
     def log_scalars(self, scalars: Mapping[str, float], step: int) -> None:

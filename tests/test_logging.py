@@ -64,14 +64,39 @@ def test_video_rejects_wrong_shape(tmp_path):
 
 
 def test_purge_step_discards_events_after_resume_point(tmp_path):
+    """Also in TensorBoard's Python loader (plugin_event_accumulator, `tensorboard --load_fast=false`), which purges
+    only at a directory's second session start: it showed the interrupted run's steps 3 and 4 beside the resumed ones
+    (0, 1, 2, 3, 4, 3, 4, 5) when the first writer had not marked its start."""
+    from tensorboard.backend.event_processing import plugin_event_accumulator
+    from tensorboard.util import tensor_util
+
     with TensorBoardLogger(tmp_path) as logger:
         for step in range(5):
             logger.log_scalars({"x": step}, step)
     with TensorBoardLogger(tmp_path, purge_step=3) as logger:
         for step in range(3, 6):
             logger.log_scalars({"x": 10 * step}, step)
-    values = {e.step: e.value for e in _events(tmp_path).Scalars("x")}
-    assert values == {0: 0, 1: 1, 2: 2, 3: 30, 4: 40, 5: 50}
+    expected = [(0, 0), (1, 1), (2, 2), (3, 30), (4, 40), (5, 50)]
+    assert [(e.step, e.value) for e in _events(tmp_path).Scalars("x")] == expected
+    loader = plugin_event_accumulator.EventAccumulator(str(tmp_path), size_guidance={"tensors": 0})
+    loader.Reload()
+    assert [(e.step, tensor_util.make_ndarray(e.tensor_proto).item()) for e in loader.Tensors("x")] == expected
+
+
+def test_a_second_logger_without_purge_step_appends(tmp_path):
+    """Only a new directory's logger marks a session start: one opened later on the same directory without purge_step
+    adds events and discards none (in either loader)."""
+    from tensorboard.backend.event_processing import plugin_event_accumulator
+
+    with TensorBoardLogger(tmp_path) as logger:
+        logger.log_scalars({"x": 1.0}, 5)
+    with TensorBoardLogger(tmp_path) as logger:
+        logger.log_scalars({"y": 2.0}, 0)
+    events = _events(tmp_path)
+    assert [e.step for e in events.Scalars("x")] == [5] and [e.step for e in events.Scalars("y")] == [0]
+    loader = plugin_event_accumulator.EventAccumulator(str(tmp_path), size_guidance={"tensors": 0})
+    loader.Reload()
+    assert [e.step for e in loader.Tensors("x")] == [5] and [e.step for e in loader.Tensors("y")] == [0]
 
 
 def test_render_frames_match_the_model_pose():
