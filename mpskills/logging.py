@@ -139,6 +139,9 @@ def render_frames(model, qpos, *, width: int = 320, height: int = 240, camera: s
 
     Each frame sets `qpos`, runs the kinematics (`mj_forward`) and renders from `camera` (a named or
     indexed camera of the model; None is the free default camera). `every` keeps every n-th frame.
+    A `width` or `height` beyond the model's offscreen framebuffer (`model.vis.global_.offwidth`,
+    `offheight`; 640 x 480 unless its XML says otherwise) enlarges the framebuffer of this renderer
+    (the model's settings are restored).
     Returns `[T', height, width, 3]` uint8, or None (with a warning) when no offscreen OpenGL context
     is available, including the case of MuJoCo's GLFW backend without a display (which would abort the
     process; MuJoCo picks GLFW when `MUJOCO_GL` was unset at its import and `import mpskills` found no
@@ -158,12 +161,17 @@ def render_frames(model, qpos, *, width: int = 320, height: int = 240, camera: s
                       "glfw) and there is no display; set MUJOCO_GL=osmesa (or egl) before importing mujoco, or install "
                       "libosmesa6, to log videos", RuntimeWarning)
         return None
+    framebuffer = model.vis.global_
+    offscreen = framebuffer.offwidth, framebuffer.offheight
+    framebuffer.offwidth, framebuffer.offheight = max(offscreen[0], width), max(offscreen[1], height)
     try:
         renderer = mujoco.Renderer(model, height=height, width=width)
     except Exception as error:  # no display, no OSMesa/EGL: degrade to a warning
         warnings.warn(f"offscreen rendering unavailable ({type(error).__name__}: {error}); "
                       f"set MUJOCO_GL=osmesa and install libosmesa6 to log videos", RuntimeWarning)
         return None
+    finally:
+        framebuffer.offwidth, framebuffer.offheight = offscreen
     try:
         data = mujoco.MjData(model)
         frames = []

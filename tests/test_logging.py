@@ -114,6 +114,22 @@ def test_render_frames_match_the_model_pose():
         render_frames(model, torch.zeros(3, 2))
 
 
+def test_render_frames_larger_than_the_models_framebuffer():
+    """1280 x 720 frames of a model with MuJoCo's default 640 x 480 offscreen framebuffer: render_frames returned None
+    with 'offscreen rendering unavailable ... install libosmesa6' (mujoco.Renderer's ValueError about the framebuffer,
+    taken for a missing OpenGL). Reference: the same scene whose XML declares a 1280 x 720 framebuffer, bitwise."""
+    model = mujoco.MjModel.from_xml_string(_SCENE)
+    if render_frames(model, [[0.0]], width=64, height=48) is None:
+        pytest.skip("no offscreen OpenGL on this machine")
+    declared = mujoco.MjModel.from_xml_string(_SCENE.replace(
+        "<mujoco>", '<mujoco><visual><global offwidth="1280" offheight="720"/></visual>'))
+    qpos = torch.tensor([[0.0], [np.pi / 2]])
+    frames = render_frames(model, qpos, width=1280, height=720, camera="front")
+    assert frames is not None and frames.shape == (2, 720, 1280, 3)
+    assert np.array_equal(frames, render_frames(declared, qpos, width=1280, height=720, camera="front"))
+    assert (model.vis.global_.offwidth, model.vis.global_.offheight) == (640, 480)  # the model is left as it was
+
+
 def test_render_without_opengl_warns_instead_of_crashing(monkeypatch):
     """No OpenGL context (what mujoco.Renderer raises without a display or OSMesa) gives a warning and None."""
     def no_context(*args, **kwargs):
