@@ -26,14 +26,23 @@ __all__ = ["TensorBoardLogger", "gif_bytes", "render_frames", "save_gif"]
 
 
 def _check_frames(frames) -> np.ndarray:
+    """`frames` `[T, H, W, 3]` as uint8 RGB: integers in 0..255 as they are, floats in [0, 1] times 255 (truncated, as
+    `SummaryWriter.add_image` converts them); other values or dtypes are a ValueError."""
     frames = np.asarray(frames)
     if frames.ndim != 4 or frames.shape[-1] != 3 or frames.shape[0] == 0:
         raise ValueError(f"frames: expected a non-empty [T, H, W, 3] RGB array, got shape {frames.shape}")
-    return frames.astype(np.uint8)
+    integer, floating = np.issubdtype(frames.dtype, np.integer), np.issubdtype(frames.dtype, np.floating)
+    if integer and frames.min() >= 0 and frames.max() <= 255:
+        return frames.astype(np.uint8)
+    if floating and frames.min() >= 0.0 and frames.max() <= 1.0:  # False on NaN
+        return (frames.astype(np.float32) * 255).astype(np.uint8)
+    found = f"{frames.dtype} values in [{frames.min()}, {frames.max()}]" if integer or floating else f"dtype {frames.dtype}"
+    raise ValueError(f"frames: expected uint8 RGB (integers in 0..255, or floats in [0, 1]), got {found}")
 
 
 def gif_bytes(frames, *, fps: float = 25.0) -> bytes:
-    """`frames` `[T, H, W, 3]` (uint8 RGB) encoded as an animated, looping GIF."""
+    """`frames` `[T, H, W, 3]` (uint8 RGB; or floats in [0, 1], as SummaryWriter's images) encoded as an animated,
+    looping GIF."""
     from PIL import Image
 
     images = [Image.fromarray(frame) for frame in _check_frames(frames)]
@@ -44,7 +53,7 @@ def gif_bytes(frames, *, fps: float = 25.0) -> bytes:
 
 
 def save_gif(path: str | os.PathLike, frames, *, fps: float = 25.0) -> None:
-    """Write `frames` `[T, H, W, 3]` (uint8 RGB) to `path` as an animated GIF."""
+    """Write `frames` `[T, H, W, 3]` (uint8 RGB; or floats in [0, 1]) to `path` as an animated GIF."""
     data = gif_bytes(frames, fps=fps)
     with open(path, "wb") as file:
         file.write(data)
@@ -92,7 +101,8 @@ class TensorBoardLogger:
         self.writer.add_figure(tag, figure, step, close=True)
 
     def log_video(self, tag: str, frames: np.ndarray, step: int, *, fps: float = 25.0) -> None:
-        """Write `frames` `[T, H, W, 3]` (uint8 RGB) as an animated GIF image summary."""
+        """Write `frames` `[T, H, W, 3]` (uint8 RGB; or floats in [0, 1], as `SummaryWriter.add_image` takes them) as
+        an animated GIF image summary."""
         frames = _check_frames(frames)
         height, width = frames.shape[1:3]
         image = Summary.Image(height=height, width=width, colorspace=3, encoded_image_string=gif_bytes(frames, fps=fps))

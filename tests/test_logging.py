@@ -63,6 +63,32 @@ def test_video_rejects_wrong_shape(tmp_path):
         logger.log_video("v", np.zeros((4, 16, 24)), 0)
 
 
+def test_video_frames_follow_summarywriters_image_convention():
+    """Float frames in [0, 1] (SummaryWriter.add_image's convention) were cast to uint8, all black; integers above 255
+    wrapped (300 became 44). Reference: torch's own image summary of each float frame, decoded, pixel for pixel; the
+    GIF of int64 frames equals that of the same frames in uint8; values outside the ranges are refused."""
+    from PIL import Image
+    from torch.utils.tensorboard.summary import image
+
+    from mpskills.logging import gif_bytes
+
+    levels = np.array([0.0, 0.3, 0.62, 1.0])  # four colours: the GIF's palette holds them exactly
+    floats = levels[(np.arange(2 * 6 * 8 * 3).reshape(2, 6, 8, 3) + np.arange(2)[:, None, None, None]) % 4]
+    gif = Image.open(io.BytesIO(gif_bytes(floats)))
+    for t, frame in enumerate(floats):
+        png = image("frame", frame, dataformats="HWC").value[0].image.encoded_image_string
+        gif.seek(t)
+        assert np.array_equal(np.asarray(gif.convert("RGB")), np.asarray(Image.open(io.BytesIO(png)).convert("RGB")))
+    pixels = (floats * 255).astype(np.uint8)
+    assert gif_bytes(pixels.astype(np.int64)) == gif_bytes(pixels)
+    for bad, found in ((pixels.astype(np.int64) + 45, r"int64 values in \[45, 300\]"),
+                       (2.0 * floats, r"float64 values in \[0.0, 2.0\]"), (np.full((1, 2, 2, 3), np.nan), "nan"),
+                       (np.ones((1, 2, 2, 3), dtype=bool), "dtype bool")):
+        with pytest.raises(ValueError, match=r"frames: expected uint8 RGB \(integers in 0..255, or floats in \[0, 1\]\)"
+                                             rf", got .*{found}"):
+            gif_bytes(bad)
+
+
 def test_purge_step_discards_events_after_resume_point(tmp_path):
     """Also in TensorBoard's Python loader (plugin_event_accumulator, `tensorboard --load_fast=false`), which purges
     only at a directory's second session start: it showed the interrupted run's steps 3 and 4 beside the resumed ones
