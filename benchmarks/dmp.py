@@ -35,7 +35,11 @@ mp_pytorch's DMP has no imitation and is not checked (its Euler loop does the sa
 All torch contestants run under `torch.no_grad()`. Every repetition times each contestant once, in turn, so
 load from other processes hits all of them alike; the tables report medians. glibc is asked to keep freed
 large blocks (mallopt) so that no contestant pays page faults for fresh output buffers, as with a caching
-allocator on GPU.
+allocator on GPU. Run as a script, numpy's OpenBLAS gets one thread (`OPENBLAS_NUM_THREADS=1` unless set): the
+numpy peers solve small per-trajectory problems (a [1000, 50] basis), on which OpenBLAS's threads only wait for
+cores that torch's threads hold; measured here, movement_primitives' imitation took 7.4 ms per trajectory on one
+BLAS thread and 74-105 ms on its default two (torch at 1 or 2 threads), 8.4 against 24 ms without torch.
+`--threads` sets torch's threads; `numpy_blas_threads` in the result records OpenBLAS's.
 
 `python benchmarks/dmp.py --json` writes `benchmarks/results/dmp.json` (`write_result`, the figures at batch 1024
 on top) and ends with one JSON line of them.
@@ -43,18 +47,22 @@ on top) and ends with one JSON line of them.
 
 from __future__ import annotations
 
-import argparse
-import ctypes
-import json
 import os
-import statistics
-import sys
-import time
-import warnings
-from pathlib import Path
 
-import numpy as np
-import torch
+if __name__ == "__main__":  # before numpy loads OpenBLAS (see the docstring)
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import argparse  # noqa: E402
+import ctypes  # noqa: E402
+import json  # noqa: E402
+import statistics  # noqa: E402
+import sys  # noqa: E402
+import time  # noqa: E402
+import warnings  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from benchmarks.results import machine_info, write_result  # noqa: E402
@@ -226,7 +234,7 @@ def run(batches: list[int], repeats: int, peer_trajectories: int, seed: int) -> 
     if max(errors.values()) > REPRODUCTION_TOLERANCE:
         raise RuntimeError(f"a contestant does not reproduce the demonstrations it imitated (error / range, tolerance "
                            f"{REPRODUCTION_TOLERANCE}): {errors}")
-    results = {"reproduction_error": errors, "batches": {}}
+    results = {"numpy_blas_threads": os.environ.get("OPENBLAS_NUM_THREADS"), "reproduction_error": errors, "batches": {}}
     for batch in batches:
         dmp = DMP(N_DOFS, N_BASIS, weights=100 * torch.randn(batch, N_DOFS, N_BASIS, generator=generator),
                   goal=torch.randn(batch, N_DOFS, generator=generator), y0=torch.randn(batch, N_DOFS, generator=generator),

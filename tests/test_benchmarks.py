@@ -1,9 +1,11 @@
-"""Smoke tests of the benchmarks' harnesses: defaults.py (the JSON it writes and its ratio) and sim.py (its figures
+"""Smoke tests of the benchmarks' harnesses: defaults.py (the JSON it writes and its ratio), sim.py (its figures
 at a tiny size; the Ray path (e) is left to tests/test_collect.py, the multiprocess ones start workers for tens of
-seconds)."""
+seconds), dmp.py (the peers it times and checks), and where robots.py, learning.py and experiments.py write."""
 
 import json
 import math
+import os
+import subprocess
 import sys
 from pathlib import Path
 
@@ -184,3 +186,23 @@ def test_dmp_contestants_reproduce_the_demonstrations_they_imitated():
     pos = zero.rollout(dmp_bench.N_STEPS, dmp_bench.DT).pos.detach().numpy()
     wrong = dmp_bench.reproduction_errors({"movement_primitives rollout": lambda: [(None, y) for y in pos]}, demos)
     assert wrong["movement_primitives rollout"] > 2 * dmp_bench.REPRODUCTION_TOLERANCE
+
+
+def test_dmp_script_runs_numpy_blas_on_one_thread():
+    # numpy's OpenBLAS threads wait for the cores torch's threads hold: movement_primitives' imitation took 74-105 ms
+    # per trajectory on OpenBLAS's default two threads and 7.4 ms on one here, so the script runs it on one
+    if (os.cpu_count() or 1) < 2:
+        pytest.skip("OpenBLAS's default is one thread on one core")
+    code = ("import ctypes, glob, os, runpy, sys\n"
+            "sys.argv = ['dmp.py', '--help']\n"
+            "try:\n    runpy.run_path('benchmarks/dmp.py', run_name='__main__')\nexcept SystemExit:\n    pass\n"
+            "import numpy\n"
+            "libs = glob.glob(os.path.join(os.path.dirname(numpy.__file__) + '.libs', 'libscipy_openblas64_*.so'))\n"
+            "print('threads', ctypes.CDLL(libs[0]).scipy_openblas_get_num_threads64_() if libs else 'unknown')\n")
+    env = {k: v for k, v in os.environ.items() if k not in ("OPENBLAS_NUM_THREADS", "GOTO_NUM_THREADS", "OMP_NUM_THREADS")}
+    done = subprocess.run([sys.executable, "-c", code], cwd=RESULTS.parents[1], env=env, capture_output=True, text=True)
+    threads = done.stdout.split("threads ")[-1].strip()
+    assert done.returncode == 0, done.stderr[-2000:]
+    if threads == "unknown":
+        pytest.skip("numpy is not built with scipy-openblas: its BLAS threads cannot be read here")
+    assert threads == "1"
