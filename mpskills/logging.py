@@ -60,7 +60,10 @@ def save_gif(path: str | os.PathLike, frames, *, fps: float = 25.0) -> None:
 
 
 def _plain(value):
-    """An hparam value TensorBoard takes (bool, int, float, str): paths, devices, lists, None as text."""
+    """An hparam value TensorBoard takes (bool, int, float, str): numpy scalars and one-element tensors as the Python
+    number they hold; paths, devices, lists, None as text."""
+    if isinstance(value, np.generic) or isinstance(value, torch.Tensor) and value.numel() == 1:
+        value = value.item()
     return value if isinstance(value, (bool, int, float, str)) else str(value)
 
 

@@ -89,6 +89,27 @@ def test_video_frames_follow_summarywriters_image_convention():
             gif_bytes(bad)
 
 
+def test_hparams_take_numpy_and_tensor_numbers_as_numbers(tmp_path):
+    """A configuration from numpy or torch (np.int64(3), np.float32(0.5), np.bool_, a 0-d tensor) reached the HParams
+    tab as text ("3", "0.5", "True", "tensor(0.2500)"), which it can neither sort nor plot. Reference: the session of the
+    same values as Python numbers."""
+    from pathlib import Path
+
+    from tensorboard.plugins.hparams import plugin_data_pb2
+
+    def session(config, logdir):
+        with TensorBoardLogger(logdir) as logger:
+            logger.log_hparams(config, {"return": np.float32(1.5)}, 3)
+        content = _events(logdir).SummaryMetadata("_hparams_/session_start_info").plugin_data.content
+        return dict(plugin_data_pb2.HParamsPluginData.FromString(content).session_start_info.hparams)
+
+    given = session({"n": np.int64(3), "lr": np.float32(0.5), "flag": np.bool_(True), "kl": torch.tensor(0.25),
+                     "logdir": Path("runs/x"), "methods": ["enac", "rwr"]}, tmp_path / "given")
+    plain = session({"n": 3, "lr": 0.5, "flag": True, "kl": 0.25, "logdir": "runs/x", "methods": "['enac', 'rwr']"},
+                    tmp_path / "plain")
+    assert given == plain and (given["n"].number_value, given["lr"].number_value) == (3, 0.5)
+
+
 def test_purge_step_discards_events_after_resume_point(tmp_path):
     """Also in TensorBoard's Python loader (plugin_event_accumulator, `tensorboard --load_fast=false`), which purges
     only at a directory's second session start: it showed the interrupted run's steps 3 and 4 beside the resumed ones
