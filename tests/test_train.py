@@ -193,6 +193,22 @@ def test_primitives_script_compares_every_method(tmp_path):
         assert (tmp_path / method / "skill.pt").is_file()
 
 
+def test_primitives_refuses_a_horizon_without_a_via_step(capsys):
+    """`--horizon 1` raised a traceback from the task's constructor, naming via_time (a setting the CLI does not
+    offer): half of one 10 ms step rounds to control step 0. Reference: the task itself, which builds from 2 steps."""
+    from mpskills.sim import make_env
+    from train import primitives
+
+    with pytest.raises(ValueError, match="via_time"):
+        make_env("via_point", robot="planar3", num_envs=1, horizon=1)
+    assert make_env("via_point", robot="planar3", num_envs=1, horizon=2).via_step == 1
+    with pytest.raises(SystemExit) as exit_:
+        primitives.build_parser().parse_args(["--horizon", "1"])
+    assert exit_.value.code == 2
+    assert "argument --horizon: the via point at half time needs at least 2 control steps, got 1" in capsys.readouterr().err
+    assert primitives.build_parser().parse_args(["--horizon", "2"]).horizon == 2
+
+
 def test_power_resume_restores_its_kept_episodes(tmp_path):
     """PoWER keeps its best episodes between updates; a resumed run must get them back (AttributeState)."""
     from train import tball

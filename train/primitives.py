@@ -74,7 +74,14 @@ def build_parser():
     add_collector_arguments(parser)
     parser.nested_runs = True  # <logdir>/<method> holds each method's run
     parser.add_check(_check_resume)
+    parser.add_check(_check_horizon)
     return parser
+
+
+def _check_horizon(parser, args) -> None:
+    """The via point is passed at half the episode, at a control step >= 1: `--horizon` 2 or more."""
+    if args.horizon < 2:
+        parser.error(f"argument --horizon: the via point at half time needs at least 2 control steps, got {args.horizon}")
 
 
 def _check_resume(parser, args) -> None:
