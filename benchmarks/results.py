@@ -2,9 +2,10 @@
 
 Every result carries its provenance so that a figure in the docs can be traced back and re-run:
 ``command`` (the argv that produced it), ``date`` (UTC, ISO 8601), ``machine`` (CPU model, cores, memory,
-load average at start and end, torch threads, CUDA device if any) and ``versions`` (Python, torch,
-mujoco, torchrl, tensordict, numpy and the peers that are installed). The file is written atomically
-(temporary file, then rename). ``benchmarks/report.py`` reads these files to build the docs' tables.
+load average at start and end, torch threads, CUDA device if any), ``versions`` (Python, torch,
+mujoco, torchrl, tensordict, numpy and the peers that are installed) and ``code`` (the mpskills commit at the
+start of the measurement; ``code_end`` as well when the checkout changed before the file was written). The
+file is written atomically (temporary file, then rename). ``benchmarks/report.py`` reads these files to build the docs' tables.
 
 Use::
 
@@ -65,7 +66,8 @@ def versions() -> dict[str, str]:
 
 
 def machine_info() -> dict:
-    """The machine as a benchmark sees it now: CPU, cores, memory, 1-minute load, torch threads, CUDA device."""
+    """The machine as a benchmark sees it now: CPU, cores, memory, 1-minute load, torch threads, CUDA device, and
+    the mpskills checkout (``code``, see ``code_version``)."""
     import torch
 
     info = {
@@ -78,6 +80,7 @@ def machine_info() -> dict:
     }
     if torch.cuda.is_available():
         info["cuda_device"] = torch.cuda.get_device_name()
+    info["code"] = code_version()
     return info
 
 
@@ -99,12 +102,16 @@ def code_version() -> dict:
 def write_result(name: str, figures: dict, *, start: dict | None = None, directory: Path | str | None = None) -> Path:
     """Write ``figures`` with its provenance to ``<directory>/<name>.json`` (atomically) and return the path.
 
-    ``start`` is ``machine_info()`` taken before the measurement (its load is kept as ``load_1min_start``);
-    the machine is read again at the end. ``figures`` must be JSON-serialisable.
+    ``start`` is ``machine_info()`` taken before the measurement (its load is kept as ``load_1min_start``, its
+    checkout as ``code``: the code that was measured); the machine is read again at the end, and its checkout is
+    kept as ``code_end`` if it differs (a shared working tree committed to during a long run). Without ``start``,
+    ``code`` is the checkout at the end. ``figures`` must be JSON-serialisable.
     """
     if not name or "/" in name or name.startswith("."):
         raise ValueError(f"name must be a plain file stem, got {name!r}")
     end = machine_info()
+    code_end = end.pop("code")
+    code = code_end if start is None or "code" not in start else start["code"]
     machine = dict(end, load_1min_end=end.pop("load_1min"))
     machine.pop("load_1min", None)
     if start is not None:
@@ -115,7 +122,8 @@ def write_result(name: str, figures: dict, *, start: dict | None = None, directo
         "date": datetime.now(timezone.utc).isoformat(timespec="seconds"),
         "machine": machine,
         "versions": versions(),
-        "code": code_version(),
+        "code": code,
+        **({"code_end": code_end} if code_end != code else {}),
         "results": figures,
     }
     directory = Path(directory) if directory is not None else RESULTS_DIR

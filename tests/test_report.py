@@ -10,7 +10,8 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 from benchmarks import report  # noqa: E402
-from benchmarks.results import read_result, write_result  # noqa: E402
+from benchmarks import results  # noqa: E402
+from benchmarks.results import machine_info, read_result, write_result  # noqa: E402
 
 
 def test_committed_docs_match_committed_results():
@@ -67,3 +68,18 @@ def test_experiment_tables_leave_out_result_files_that_hold_no_runs(tmp_path, mo
     assert "`ball_in_cup_power.json`" in text and "anatomy" not in text
     with pytest.raises(FileNotFoundError, match="tball_"):
         report.tball_table()
+
+
+def test_result_names_the_checkout_at_the_start_of_the_measurement(tmp_path, monkeypatch):
+    # a long run in a shared working tree: the tree is committed to between machine_info() and write_result()
+    checkouts = iter([{"commit": "a" * 40, "modified": False}, {"commit": "b" * 40, "modified": True}])
+    monkeypatch.setattr(results, "code_version", lambda: next(checkouts))
+    start = machine_info()
+    record = read_result("probe", directory=write_result("probe", {}, start=start, directory=tmp_path).parent)
+    assert record["code"] == {"commit": "a" * 40, "modified": False}  # the code that was measured
+    assert record["code_end"] == {"commit": "b" * 40, "modified": True} and "code" not in record["machine"]
+    monkeypatch.setattr(results, "code_version", lambda: {"commit": "c" * 40, "modified": False})
+    record = read_result("probe", directory=write_result("probe", {}, start=machine_info(), directory=tmp_path).parent)
+    assert record["code"] == {"commit": "c" * 40, "modified": False} and "code_end" not in record
+    record = read_result("probe", directory=write_result("probe", {}, directory=tmp_path).parent)  # no start
+    assert record["code"] == {"commit": "c" * 40, "modified": False} and "code_end" not in record
