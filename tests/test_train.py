@@ -209,6 +209,22 @@ def test_primitives_refuses_a_horizon_without_a_via_step(capsys):
     assert primitives.build_parser().parse_args(["--horizon", "2"]).horizon == 2
 
 
+def test_osc_refuses_more_local_models_than_path_states(capsys):
+    """`train/osc.py --models 500` ended in a traceback from k-means ('points, k: expected [N, d] points and 1 <= k <= N,
+    got (200, 3) and 500'): the centres are drawn from the analytical cycle's 200 states (the figure-8 task's horizon,
+    the reference here)."""
+    from mpskills.sim import make_env
+    from train import osc
+
+    steps = make_env("figure8", robot="arm7", num_envs=1).horizon
+    assert osc.parse_args(["--robot", "arm7", "--models", str(steps)]).models == steps
+    with pytest.raises(SystemExit) as exit_:
+        osc.parse_args(["--robot", "arm7", "--models", str(steps + 1)])
+    assert exit_.value.code == 2
+    assert (f"argument --models: the local models are centred on the {steps} states of the analytical figure-8 "
+            f"cycle, so at most {steps}; got {steps + 1}") in capsys.readouterr().err
+
+
 def test_power_resume_restores_its_kept_episodes(tmp_path):
     """PoWER keeps its best episodes between updates; a resumed run must get them back (AttributeState)."""
     from train import tball

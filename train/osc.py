@@ -59,7 +59,16 @@ def parse_args(argv=None):
     parser.add_argument("--actions", type=positive_int, default=8, help="sampled commands per state (default 8)")
     parser.add_argument("--models", type=positive_int, default=20, help="local linear models (k-means centres, default 20)")
     parser.add_argument("--figures", type=Path, default=None, help="also copy the two PNGs into this directory")
+    parser.add_check(_check_models)
     return parser.parse_args(argv)
+
+
+def _check_models(parser, args) -> None:
+    """The local models are centred at k-means centres of the analytical run's states: at most one per control step."""
+    steps = make_env("figure8", robot=args.robot, num_envs=1).horizon
+    if args.models > steps:
+        parser.error(f"argument --models: the local models are centred on the {steps} states of the analytical "
+                     f"figure-8 cycle, so at most {steps}; got {args.models}")
 
 
 def active_axes(robot: Robot, q: torch.Tensor) -> tuple[int, ...]:
