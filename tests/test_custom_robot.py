@@ -186,12 +186,27 @@ def _figure8_rms(env, controller, task):
 
 @pytest.mark.parametrize("task", ["position", "pose"])
 def test_operational_space_defaults_track_the_figure8(robot, task):
-    """Default gains and rest posture (null_space="posture") on the custom arm: 1 s of the figure 8 (x-z plane, 0.1 m)
-    tracked to < 4 mm RMS after 0.5 s without divergence (measured 1.2 / 1.8 mm, while the null space swings the arm
-    from Q0 toward the mid-range rest posture; with the NaN rest posture the first step diverged, 750 mm)."""
+    """Default gains and null space (the posture term toward the mid-range rest posture) on the custom arm: 1 s of the
+    figure 8 (x-z plane, 0.1 m) tracked to < 4 mm RMS after 0.5 s without divergence (measured 1.2 / 1.8 mm, while the
+    null space swings the arm from Q0 toward the rest posture; with the NaN rest posture the first step diverged,
+    750 mm)."""
     env = make_env("figure8", robot=robot, num_envs=1, q0=Q0, horizon=100)
-    rms, unstable = _figure8_rms(env, OperationalSpaceController(robot, task=task, null_space="posture"), task)
+    rms, unstable = _figure8_rms(env, OperationalSpaceController(robot, task=task), task)
     assert not unstable and rms < 4e-3
+
+
+@pytest.mark.parametrize("task", ["position", "pose"])
+@pytest.mark.parametrize("which", ["arm7", "custom"])
+def test_operational_space_default_null_space_holds_a_redundant_arm(robot, arm7, which, task):
+    """A redundant arm under the default OperationalSpaceController (null_space="posture") tracks 3 s of the figure 8
+    from the task's start to < 1 mm RMS after 0.5 s (measured 0.18-0.32 mm); the paper's law (null_space=None, the
+    default before) lets the self-motion drift until the task suffers: > 5 mm on every case (measured 5.4-39 mm)."""
+    arm = arm7 if which == "arm7" else robot
+    env = make_env("figure8", robot=arm, num_envs=1, horizon=300)
+    rms, unstable = _figure8_rms(env, OperationalSpaceController(arm, task=task), task)
+    assert not unstable and rms < 1e-3
+    drift, _ = _figure8_rms(env, OperationalSpaceController(arm, task=task, null_space=None), task)
+    assert drift > 5e-3
 
 
 def test_computed_torque_defaults_track_a_joint_sine(robot):

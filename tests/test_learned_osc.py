@@ -183,7 +183,7 @@ def test_posture_input_puts_the_null_space_acceleration_in_the_state(setup):
     with pytest.raises(ValueError, match="posture: a posture reference needs"):
         plain(q, qd, x, v, v, posture=posture)
     with pytest.raises(ValueError, match="posture_input: the task has no null-space term"):
-        LearnedOSC(OperationalSpaceController(robot, axes=(0, 2)), path["q"][:3], posture_input=True)
+        LearnedOSC(OperationalSpaceController(robot, axes=(0, 2), null_space=None), path["q"][:3], posture_input=True)
 
 
 def test_damped_labels_make_damped_commands_solve_their_labels():

@@ -102,9 +102,10 @@ def test_commanded_task_acceleration_matches_mujoco(name, task, axes, null_space
 
 @pytest.mark.parametrize("name,task,axes", CASES)
 def test_inertia_metric_is_khatibs_controller(name, task, axes):
-    """metric="inertia" equals u = J^T Lambda (b - J M^-1 F), Lambda = (J M^-1 J^T)^-1."""
+    """metric="inertia" with the paper's null space (u0 = 0) equals u = J^T Lambda (b - J M^-1 F),
+    Lambda = (J M^-1 J^T)^-1."""
     robot = _robot(name)
-    osc = OperationalSpaceController(robot, "inertia", task, axes=axes, clip_torques=False)
+    osc = OperationalSpaceController(robot, "inertia", task, axes=axes, null_space=None, clip_torques=False)
     q, qd, g = _random_states(robot, N_STATES, seed=2)
     M, h, _ = _mujoco(robot, q, qd)
     x_ref, xd_ref, xdd_ref, rot_ref = _references(osc, q, g)
@@ -290,7 +291,7 @@ def test_bad_call_arguments_raise():
         OperationalSpaceController(robot)(q, q, x, x, x, mass_matrix=torch.eye(3, dtype=DT).expand(2, 3, 3),
                                           bias_forces=q)
     with pytest.raises(ValueError, match="posture: a posture reference needs"):
-        OperationalSpaceController(robot)(q, q, x, x, x, posture=(q, q, q))
+        OperationalSpaceController(robot, null_space=None)(q, q, x, x, x, posture=(q, q, q))
 
 
 # ------------------------------------------------------------------------- pickling and gains as state

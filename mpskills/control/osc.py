@@ -86,13 +86,14 @@ class OperationalSpaceController(nn.Module):
     tests/data/arm7_custom.urdf diverges within 0.35 s, at a 10 or a 2 ms control period). ``N^-1/2`` is taken as the
     Cholesky factor ``L`` of ``N^-1`` (``L L^T = N^-1``): the law is invariant to the choice of square root.
 
-    Null space: ``null_space=None`` is the paper's law (``u0 = 0``; self-motion is then uncontrolled and gravity acts
-    in it); ``"posture"`` sets ``u0 = M q''_0 - F - D q' = M q''_0 + h`` with the joint-space posture PD acceleration
-    ``q''_0 = kp_null (q_rest - q) - kd_null q'`` (``q_rest`` by default the middle of each joint's limits, 0 for an
-    unlimited one; or toward a moving posture reference passed per call: see
-    :meth:`null_space_acceleration`), projected into the null space of the task in the metric N; a
-    callable ``(q, q') -> q''_0`` gives any other null-space acceleration. ``u0`` compensates the bias forces ``h``
-    but leaves the joints' viscous damping ``D q'`` (``robot.joint_damping``) acting in the null space: cancelling it
+    Null space: ``"posture"`` (the default) sets ``u0 = M q''_0 - F - D q' = M q''_0 + h`` with the joint-space
+    posture PD acceleration ``q''_0 = kp_null (q_rest - q) - kd_null q'`` (``q_rest`` by default the middle of each
+    joint's limits, 0 for an unlimited one; or toward a moving posture reference passed per call: see
+    :meth:`null_space_acceleration`), projected into the null space of the task in the metric N; a callable
+    ``(q, q') -> q''_0`` gives any other null-space acceleration; ``None`` is the paper's law (``u0 = 0``: the
+    self-motion of a redundant arm is then uncontrolled and gravity acts in it, so the arm drifts until the task
+    suffers: the figure 8 on arm7 is tracked to 14-39 mm RMS over 1-6 s, against 0.2-0.3 mm with the posture term).
+    ``u0`` compensates the bias forces ``h`` but leaves the joints' viscous damping ``D q'`` (``robot.joint_damping``) acting in the null space: cancelling it
     would be a positive velocity feedback of gain ``D``, and on a light link (arm7's last joint: ``D / M_77`` ~ 200/s)
     that loop, held over a 10 ms command, is stable only when ``D`` is cancelled exactly, which a learned controller
     cannot do (it drifted off the figure 8 within 0.2 s). The task rows are met exactly either way.
@@ -143,7 +144,7 @@ class OperationalSpaceController(nn.Module):
         kd=None,
         *,
         axes: Sequence[int] | None = None,
-        null_space: str | Callable[[Tensor, Tensor], Tensor] | None = None,
+        null_space: str | Callable[[Tensor, Tensor], Tensor] | None = "posture",
         q_rest: Tensor | None = None,
         kp_null: float = 25.0,
         kd_null: float = 10.0,
