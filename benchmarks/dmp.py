@@ -13,7 +13,10 @@ Workload: 7-DoF, 50-basis, 1000-step DMPs (dt = 1 ms) at batch 1, 64, 1024 and 4
   well); the speedups are over the faster of the two (`fastest`), both times are in `per_trajectory_s`.
 - floor: the bytes of pos/vel/acc the rollout writes divided by this machine's copy bandwidth, i.e. the time
   of a tensor copy of that many bytes into a preallocated buffer, timed in the same process and interleaved
-  with the rollouts.
+  with the rollouts. A copy reads as many bytes as it writes, the rollout only writes them (its inputs, the
+  basis and the coefficients, are small), so `write_floor_s`, the time of filling that buffer (`fill_`, a write
+  of the output's bytes and nothing else), is the stricter floor: `rollout_time_over_write_floor` (measured here
+  at batch 1024, the fill took 0.5-0.8 of the copy).
 - imitation: `DMP.from_demonstration` on the whole batch (one ridge solve) vs movement_primitives `imitate`
   and pydmps `imitate_path` per demonstration (scaled per demonstration); mp_pytorch's DMP has no imitation.
   Its floor, timed in the same process: the shared-basis least-squares projection `X^T Y` as one GEMM
@@ -248,6 +251,7 @@ def run(batches: list[int], repeats: int, peer_trajectories: int, seed: int) -> 
         contestants = {
             "mpskills rollout": lambda: dmp.rollout(N_STEPS, DT),
             "copy (bandwidth)": lambda: target.copy_(source),
+            "write (fill)": lambda: target.fill_(1.0),
             "mpskills imitation": lambda: DMP.from_demonstration(demos[:batch], DT, N_BASIS),
             **_imitation_floor(demos[:batch]),
         }
@@ -260,6 +264,7 @@ def run(batches: list[int], repeats: int, peer_trajectories: int, seed: int) -> 
             medians.update(_interleaved_medians(slow, max(3, repeats // 3)))
         per_traj = {name: medians.pop(name) / peer_trajectories for name in peers}
         floor_s = medians.pop("copy (bandwidth)")  # bytes written / copy bandwidth for that many bytes
+        write_floor_s = medians.pop("write (fill)")  # the output's bytes written, nothing read
         imitation_floor_s = medians.pop("floor: projection GEMM") + medians.pop("floor: copy of the demos")
         bandwidth = source.numel() * source.element_size() / floor_s
         ours = medians["mpskills rollout"]
@@ -270,6 +275,8 @@ def run(batches: list[int], repeats: int, peer_trajectories: int, seed: int) -> 
             "copy_bandwidth_GBps": bandwidth / 1e9,
             "floor_s": floor_s,
             "rollout_time_over_floor": ours / floor_s,
+            "write_floor_s": write_floor_s,
+            "rollout_time_over_write_floor": ours / write_floor_s,
             "rollout_speedup_vs_mp_pytorch": medians["mp_pytorch rollout"] / ours,
             "rollout_speedup_vs_movement_primitives": fastest(per_traj, "movement_primitives rollout") * batch / ours,
             "rollout_speedup_vs_pydmps": per_traj["pydmps rollout"] * batch / ours,
@@ -296,15 +303,16 @@ def print_tables(results: dict, peer_trajectories: int) -> None:
           f"{os.cpu_count()} CPUs, load average {load}; times in ms (medians).")
     print(f"movement_primitives and pydmps: {peer_trajectories} trajectories timed one by one, "
           "time per trajectory x batch.\n")
-    print("| batch | mpskills | coupled (ZOH) | mp_pytorch | movement_primitives* | pydmps* | floor | mpskills / floor |")
-    print("|---:|---:|---:|---:|---:|---:|---:|---:|")
+    print("| batch | mpskills | coupled (ZOH) | mp_pytorch | movement_primitives* | pydmps* | floor | mpskills / floor "
+          "| mpskills / write floor |")
+    print("|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     for batch, r in results["batches"].items():
         ours, per_traj = r["mpskills rollout_s"], r["per_trajectory_s"]
         print(f"| {batch} | {_ms(ours)} | {_ms(r['mpskills coupled rollout (ZOH stepping)_s'])} | "
               f"{_ms(r['mp_pytorch rollout_s'])} ({r['rollout_speedup_vs_mp_pytorch']:.3g}x) | "
               f"{_ms(fastest(per_traj, 'movement_primitives rollout') * batch)} ({r['rollout_speedup_vs_movement_primitives']:.3g}x) | "
               f"{_ms(per_traj['pydmps rollout'] * batch)} ({r['rollout_speedup_vs_pydmps']:.3g}x) | "
-              f"{_ms(r['floor_s'])} | {r['rollout_time_over_floor']:.2f} |")
+              f"{_ms(r['floor_s'])} | {r['rollout_time_over_floor']:.2f} | {r['rollout_time_over_write_floor']:.2f} |")
     print("\nImitation (fit weights, goal, start from demonstrations; mp_pytorch's DMP has none):\n")
     print("| batch | mpskills | floor | mpskills / floor | movement_primitives* | pydmps* |")
     print("|---:|---:|---:|---:|---:|---:|")

@@ -169,6 +169,9 @@ def test_dmp_tiny_run_headline_uses_the_fastest_integrator():
     assert figures["pose_rollout_speedup_vs_movement_primitives"] == pytest.approx(
         dmp_bench.fastest(per_trajectory, "movement_primitives pose rollout") * 2 / figures["mpskills pose rollout_s"],
         rel=1e-12)
+    # the rollout against the copy of its output's bytes and against a write of them only (a fill)
+    assert figures["rollout_time_over_floor"] == pytest.approx(ours / figures["floor_s"], rel=1e-12)
+    assert figures["rollout_time_over_write_floor"] == pytest.approx(ours / figures["write_floor_s"], rel=1e-12)
 
 
 def test_dmp_contestants_reproduce_the_demonstrations_they_imitated():
