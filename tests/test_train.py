@@ -209,6 +209,19 @@ def test_primitives_refuses_a_horizon_without_a_via_step(capsys):
     assert primitives.build_parser().parse_args(["--horizon", "2"]).horizon == 2
 
 
+def test_primitives_refuses_a_method_named_twice(tmp_path, capsys):
+    """`--methods enac enac` ran enac, then raised a traceback on its second run ('--logdir: <logdir>/enac is not
+    empty; continue its run with --resume <logdir>/enac', a resume the script refuses): now an argparse error before
+    anything runs."""
+    from train import primitives
+
+    with pytest.raises(SystemExit) as exit_:
+        primitives.main(["--methods", "enac", "rwr", "enac", "--logdir", str(tmp_path / "run")])
+    assert exit_.value.code == 2 and not (tmp_path / "run").exists()
+    assert "argument --methods: enac named more than once" in capsys.readouterr().err
+    assert primitives.build_parser().parse_args(["--methods", "rwr", "enac"]).methods == ["rwr", "enac"]
+
+
 def test_osc_refuses_more_local_models_than_path_states(capsys):
     """`train/osc.py --models 500` ended in a traceback from k-means ('points, k: expected [N, d] points and 1 <= k <= N,
     got (200, 3) and 500'): the centres are drawn from the analytical cycle's 200 states (the figure-8 task's horizon,

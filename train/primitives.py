@@ -75,7 +75,16 @@ def build_parser():
     parser.nested_runs = True  # <logdir>/<method> holds each method's run
     parser.add_check(_check_resume)
     parser.add_check(_check_horizon)
+    parser.add_check(_check_methods)
     return parser
+
+
+def _check_methods(parser, args) -> None:
+    """Each method has one run directory, `<logdir>/<method>`: a method named twice would be run into its own run."""
+    repeated = sorted({method for method in args.methods if args.methods.count(method) > 1})
+    if repeated:
+        parser.error(f"argument --methods: {', '.join(repeated)} named more than once (each method runs once, into "
+                     f"<logdir>/<method>)")
 
 
 def _check_horizon(parser, args) -> None:
