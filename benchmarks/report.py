@@ -104,10 +104,12 @@ HEADLINES: list[tuple[str, str, str | Callable[[dict], object], str, str]] = [
      "docs/benchmarks.md#simulation"),
     ("T-ball training iteration (50 episodes + eNAC): 1 / 2 worker processes of one core each", "sim",
      "tball_iteration_speedup_2_workers", ">= 1.5", "docs/benchmarks.md#simulation"),
-    ("learners' defaults / tuned setting, median over problems", "defaults", "defaults_over_tuned_median", ">= 0.95",
+    ("learners' defaults / tuned setting, episodic searches, median over problems", "defaults",
+     "defaults_over_tuned_median", ">= 0.95", "docs/benchmarks.md#learner-defaults"),
+    ("learners' defaults / tuned setting, episodic searches, worst", "defaults", "defaults_over_tuned_min", ">= 0.8",
      "docs/benchmarks.md#learner-defaults"),
-    ("learners' defaults / tuned setting, worst", "defaults", "defaults_over_tuned_min", ">= 0.8",
-     "docs/benchmarks.md#learner-defaults"),
+    ("gradient learners' defaults / best fixed KL bound, step-based policies, worst", "step_defaults",
+     "defaults_over_tuned_min", ">= 0.8", "docs/benchmarks.md#step-based-policies-the-natural-learners-defaults-fail"),
     ("Fig. 2 figure 8 on arm7: learned / analytic OSC RMS, worst seed", "osc_arm7", _worst_ratio, "<= 2",
      "docs/experiments/osc_figure8.md"),
     ("Fig. 3 T-ball, joint space: success after 500 eNAC episodes, worst seed", "tball_joint_analytic",
@@ -290,6 +292,20 @@ def defaults_table() -> str:
     summary = figures("defaults", [("defaults_over_tuned_median", "median over problems and learners", ">= 0.95"),
                                    ("defaults_over_tuned_min", "worst", ">= 0.8")])
     return table(["problem", *learners], rows) + "\n" + summary + "\n" + provenance("defaults")
+
+
+@register("step_defaults")
+def step_defaults_table() -> str:
+    """The step-based gradient learners at their defaults against their best fixed KL bound: the mean policy's final
+    score (seed mean) per problem, the bound picked on the grid seeds, the ratio of the improvements; median, worst."""
+    res = read_result("step_defaults")["results"]
+    rows = [[problem, learner, s["start"], s["default"], s["tuned"], res["tuned_kl_bound"][problem][learner],
+             res["defaults_over_tuned"][problem][learner]]
+            for problem, per in res["scores"].items() for learner, s in per.items()]
+    summary = figures("step_defaults", [("defaults_over_tuned_median", "median over problems and learners", ">= 0.95"),
+                                        ("defaults_over_tuned_min", "worst", ">= 0.8")])
+    return (table(["problem", "learner", "start", "defaults", "best fixed bound", "its kl_bound", "defaults / tuned"],
+                  rows) + "\n" + summary + "\n" + provenance("step_defaults"))
 
 
 @register("learning")
@@ -545,6 +561,22 @@ def ball_in_cup_selection_still_table() -> str:
     """The runs on seeds 100-107 that compared learning from the ball hanging still with the published PoWER on the
     task's perturbed starts (rule in ``benchmarks/rules/ball_in_cup_sel_still_rule.json``), and their mean success."""
     return _selection_against_published(_BALL_IN_CUP_STILL_SELECTION)
+
+
+@register("ball_in_cup_anatomy")
+def ball_in_cup_anatomy_table() -> str:
+    """Where each replayed run's final policy loses its catches (``benchmarks/ball_in_cup_anatomy.py``), per seed."""
+    res = read_result("ball_in_cup_anatomy")["results"]
+
+    def share(value):
+        return "n/a" if value is None else f"{value:.0%}"
+
+    rows = [[name, s["seed"], share(s["success_rate"]), share(s["entered"]), share(s["kept"]), share(s["clean"]),
+             share(s["clean_kept"]), s["entry_speed"], s["steps_in_lost"], s["catch_reward"]]
+            for name, source in res["sources"].items() for s in source["seeds"]]
+    return (table(["result file", "seed", "success", "entered the cup", "kept of those", "clean crossing",
+                   "kept of the clean", "entry speed (m/s)", "steps in the cup when lost", "crossing reward"], rows)
+            + "\n" + provenance("ball_in_cup_anatomy"))
 
 
 def render(text: str) -> str:
