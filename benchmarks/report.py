@@ -55,19 +55,28 @@ def table(header: list[str], rows: list[list]) -> str:
 
 
 def provenance(*names: str) -> str:
-    """One line per result file: the command, date, machine and load it was measured with."""
+    """One line per result file: the command, date, machine and load it was measured with; for a file merged from
+    parts (``results["parts"]``, e.g. ``learning.py --combine``), those of every part, which did the measuring."""
     lines = []
     for name in names:
         record = read_result(name)
-        machine = record["machine"]
-        load = machine.get("load_1min_start", machine.get("load_1min_end"))
-        lines.append(
-            f"<sub>`{name}.json`: `{record['command']}`, {record['date']}, {machine['cpu']} "
-            f"({machine['cores']} cores, {machine['torch_threads']} torch threads), load {load} -> "
-            f"{machine.get('load_1min_end')}; torch {record['versions'].get('torch')}, "
-            f"mujoco {record['versions'].get('mujoco')}</sub>"
-        )
+        parts = record["results"].get("parts") if isinstance(record["results"], dict) else None
+        if parts:
+            measured = "; ".join(_measured(part["name"], part) for part in parts)
+            measured = f"`{name}.json` (`{record['command']}`, {record['date']}) merges {measured}"
+        else:
+            measured = _measured(name, record)
+        lines.append(f"<sub>{measured}; torch {record['versions'].get('torch')}, "
+                     f"mujoco {record['versions'].get('mujoco')}</sub>")
     return "\n\n".join(lines) + "\n"
+
+
+def _measured(name: str, record: dict) -> str:
+    """``name.json``: its command, date, CPU, cores, torch threads and load (start -> end)."""
+    machine = record["machine"]
+    load = machine.get("load_1min_start", machine.get("load_1min_end"))
+    return (f"`{name}.json`: `{record['command']}`, {record['date']}, {machine['cpu']} ({machine['cores']} cores, "
+            f"{machine['torch_threads']} torch threads), load {load} -> {machine.get('load_1min_end')}")
 
 
 def lookup(results: dict, path: str):

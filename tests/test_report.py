@@ -83,3 +83,16 @@ def test_result_names_the_checkout_at_the_start_of_the_measurement(tmp_path, mon
     assert record["code"] == {"commit": "c" * 40, "modified": False} and "code_end" not in record
     record = read_result("probe", directory=write_result("probe", {}, directory=tmp_path).parent)  # no start
     assert record["code"] == {"commit": "c" * 40, "modified": False} and "code_end" not in record
+
+
+def test_provenance_of_a_merged_result_names_the_runs_that_measured_it(tmp_path, monkeypatch):
+    part = {"name": "learning_reach", "command": "learning.py --tasks reach --threads 1 --json", "date": "D1",
+            "machine": {"cpu": "CPU", "cores": 2, "torch_threads": 1, "load_1min_start": 0.5, "load_1min_end": 2.0}}
+    write_result("merged", {"parts": [part, {**part, "name": "learning_via_point", "date": "D2"}]}, directory=tmp_path)
+    write_result("single", {"x": 1.0}, directory=tmp_path)
+    monkeypatch.setattr(report, "read_result", lambda name: read_result(name, directory=tmp_path))
+    merged, single = report.provenance("merged"), report.provenance("single")
+    assert "`learning_reach.json`: `learning.py --tasks reach --threads 1 --json`, D1, CPU (2 cores, 1 torch threads), " \
+           "load 0.5 -> 2.0" in merged and "`learning_via_point.json`" in merged and ", D2, " in merged
+    record = read_result("single", directory=tmp_path)
+    assert single.startswith(f"<sub>`single.json`: `{record['command']}`, {record['date']}, ")
