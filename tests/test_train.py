@@ -222,6 +222,26 @@ def test_primitives_refuses_a_method_named_twice(tmp_path, capsys):
     assert primitives.build_parser().parse_args(["--methods", "rwr", "enac"]).methods == ["rwr", "enac"]
 
 
+def test_osc_resumed_after_it_finished_logs_no_second_figures(tmp_path):
+    """A finished osc run resumed (it reports its saved summary, nothing re-run) logged its two figures again at
+    `--iterations`' last step: with --iterations 1 after 2, at step 16 beside those of step 32, the figures of the
+    2-iteration controller labelled as the 1-iteration one's. Reference: the finished run's own figures."""
+    from train import osc
+
+    tiny = ["--states", "8", "--actions", "2", "--models", "2", "--video-every", "-1", "--no-progress"]
+    done = osc.main(tiny + ["--iterations", "2", "--logdir", str(tmp_path)])
+    tags = ("figures/fig2b_figure8", "figures/fig2d_torques")
+
+    def figures():
+        events = EventAccumulator(str(tmp_path), size_guidance={"images": 0})
+        events.Reload()
+        return {tag: [event.step for event in events.Images(tag)] for tag in tags}
+
+    assert figures() == {tag: [32] for tag in tags}  # 8 states x 2 actions per iteration
+    assert osc.main(tiny + ["--iterations", "1", "--resume", str(tmp_path)]) == done
+    assert figures() == {tag: [32] for tag in tags}
+
+
 def test_osc_refuses_more_local_models_than_path_states(capsys):
     """`train/osc.py --models 500` ended in a traceback from k-means ('points, k: expected [N, d] points and 1 <= k <= N,
     got (200, 3) and 500'): the centres are drawn from the analytical cycle's 200 states (the figure-8 task's horizon,

@@ -199,7 +199,10 @@ def _experiment(args) -> dict:
                "fig2d_torques.png": figure_torques(analytic, learned)}
     for name, figure in figures.items():
         figure.savefig(run.logdir / name, dpi=120)
-        run.logger.log_figure(f"figures/{name[:-4]}", figure, run.step(args.iterations - 1))
+        if run.completed > run.start:  # else a finished run, resumed without more iterations, which logged them
+            run.logger.log_figure(f"figures/{name[:-4]}", figure, run.step(args.iterations - 1))
+        else:
+            plt.close(figure)
         if args.figures is not None:
             args.figures.mkdir(parents=True, exist_ok=True)
             shutil.copyfile(run.logdir / name, args.figures / name)
