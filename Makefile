@@ -34,9 +34,14 @@ train: venv
 	echo "   watch them with:  $(BIN)/tensorboard --logdir runs"; \
 	$(WITH_GL) $(BIN)/python train/tball.py --logdir $$logdir
 
+# every benchmark, with the arguments its committed result file was written with (see its "command")
+BENCHMARKS = "dmp.py --threads 2" "robots.py" "robots.py --dtype float32" "sim.py" \
+             "learning.py --tasks reach --seeds 5 --grid-seeds 2" "learning.py --tasks via_point --seeds 5 --grid-seeds 2" \
+             "learning.py --combine" "defaults.py" "step_defaults.py" "ball_in_cup_anatomy.py ball_in_cup_power ball_in_cup_reps"
+
 bench: venv
 	$(BIN)/pip install -q -e '.[bench]'
-	@$(WITH_GL) for b in benchmarks/*.py; do echo "== $$b"; $(BIN)/python $$b --json || exit 1; done
+	@$(WITH_GL) for b in $(BENCHMARKS); do echo "== benchmarks/$$b"; $(BIN)/python benchmarks/$$b --json || exit 1; done
 
 # the docs' tables and the README's results table, regenerated from benchmarks/results/*.json
 report: venv

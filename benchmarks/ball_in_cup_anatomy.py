@@ -17,8 +17,9 @@ protocol (``train/evaluate.py``'s: the same 50 perturbed starts as the run's fin
 - ``steps_in_lost``: the median number of control steps the ball spends in the cup on the starts that enter and are
   lost again.
 
-The last line printed is the JSON written to ``benchmarks/results/ball_in_cup_anatomy.json``
-(``{"sources": {name: {"script", "args", "seeds": [per-seed figures]}}}``).
+The last line printed is the JSON written to ``benchmarks/results/ball_in_cup_anatomy.json`` (``--results-dir``
+for another directory; ``--json``: that line only) (``{"sources": {name: {"script", "args", "seeds": [per-seed
+figures]}}}``).
 """
 
 from __future__ import annotations
@@ -80,7 +81,7 @@ def replay(skill_path: Path) -> dict:
     return anatomy(evaluate_protocol(protocol, env, skill.policy)["episodes"], env)
 
 
-def source(name: str, tmp: Path) -> dict:
+def source(name: str, tmp: Path, quiet: bool = False) -> dict:
     """Rerun the result file ``name`` seed by seed; its script, arguments and per-seed anatomy."""
     committed = json.loads((RESULTS_DIR / f"{name}.json").read_text())["results"]
     seeds = []
@@ -97,7 +98,8 @@ def source(name: str, tmp: Path) -> dict:
             raise RuntimeError(f"{name} seed {run['seed']}: the replay's success {figures['success_rate']} is not the "
                                f"run's {summary['success_rate']}")
         seeds.append({"seed": run["seed"], "catch_reward": summary["catch_reward"], **figures})
-        print(json.dumps({"source": name, **seeds[-1]}), flush=True)
+        if not quiet:
+            print(json.dumps({"source": name, **seeds[-1]}), flush=True)
     return {"script": committed["script"], "args": committed["args"], "seeds": seeds}
 
 
@@ -112,14 +114,18 @@ def main(argv=None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("names", nargs="+", help="result files (stems in benchmarks/results) of train/ball_in_cup.py")
     parser.add_argument("--threads", type=int, default=1, help="torch threads of the replay (default 1)")
+    parser.add_argument("--results-dir", type=Path, default=None, help="where the result file goes (default: "
+                        "benchmarks/results; the replayed result files are always read from there)")
+    parser.add_argument("--json", action="store_true", help="print only the JSON line")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     start = machine_info()
     with tempfile.TemporaryDirectory() as tmp:
-        figures = {"sources": {name: source(name, Path(tmp)) for name in args.names}}
-    path = write_result("ball_in_cup_anatomy", figures, start=start)
+        figures = {"sources": {name: source(name, Path(tmp), quiet=args.json) for name in args.names}}
+    path = write_result("ball_in_cup_anatomy", figures, start=start, directory=args.results_dir)
+    if not args.json:
+        print(f"wrote {path}")
     print(json.dumps(figures))
-    print(f"wrote {path.relative_to(ROOT)}")
     return figures
 
 
