@@ -74,7 +74,7 @@ DIVERGED = 10.0  # a grid run below 10x the initial return has diverged
 STEP_BASED = {
     "Reinforce": lambda policy, step: Reinforce(policy, lr=step),
     "GPOMDP": lambda policy, step: GPOMDP(policy, lr=step),
-    "eNAC": lambda policy, step: ENAC(policy, lr=step),  # plain least squares: B = 2P >= P + 1 episodes
+    "eNAC": lambda policy, step: ENAC(policy, lr=step),  # plain least squares: B = 4P >= P + 1 episodes
     "eNAC-KL": lambda policy, step: ENAC(policy, kl_bound=step, ridge=1e-4),  # the previous protocol, for contrast
     "NaturalPG": lambda policy, step: NaturalPG(policy, kl_bound=step),
 }

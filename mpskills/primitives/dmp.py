@@ -527,7 +527,7 @@ class DMP(_DiscretePrimitive):
         Velocities and accelerations default to second-order finite differences of `demo`; the target is then a
         linear map of the demonstration, `f_target = L y - alpha_z beta_z g`, and its projection on the
         features `X^T f_target = (L^T X)^T y - ...` is one matrix product with the demonstrations (the adjoint
-        `L^T X` is built once per call by autograd), so the demonstrations are read once.
+        `L^T X`, built by autograd, is cached per sample grid and DMP constants), so the demonstrations are read once.
 
         Shapes: `demo, vel, acc [*batch, T, n_dofs]` (or a sequence of `[T, n_dofs]`) -> a DMP with
         `weights [*batch, n_dofs, n_basis]`. Extra keyword arguments go to the constructor.
