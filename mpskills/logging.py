@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import glob
 import io
+import math
 import os
 import warnings
 from collections.abc import Iterable, Mapping
@@ -23,6 +24,8 @@ from torch.utils.tensorboard import SummaryWriter
 from torch.utils.tensorboard.summary import Summary, hparams
 
 __all__ = ["TensorBoardLogger", "gif_bytes", "render_frames", "save_gif"]
+
+_GIF_MAX_FPS = 50  # a 2-centisecond frame delay: browsers play shorter ones at 10 cs
 
 
 def _check_frames(frames) -> np.ndarray:
@@ -42,13 +45,21 @@ def _check_frames(frames) -> np.ndarray:
 
 def gif_bytes(frames, *, fps: float = 25.0) -> bytes:
     """`frames` `[T, H, W, 3]` (uint8 RGB; or floats in [0, 1], as SummaryWriter's images) encoded as an animated,
-    looping GIF."""
+    looping GIF playing `fps` frames per second.
+
+    A GIF's frame delays are whole centiseconds, and browsers (TensorBoard's page too) play a delay under 2 cs as
+    10 cs; so above 50 fps every k-th frame is kept, `k = ceil(fps / 50)`, each shown for `k / fps` seconds (rounded
+    to centiseconds): the clip keeps its real speed.
+    """
     from PIL import Image
 
-    images = [Image.fromarray(frame) for frame in _check_frames(frames)]
+    if not 0 < fps < math.inf:
+        raise ValueError(f"fps: expected a finite number > 0, got {fps}")
+    every = math.ceil(fps / _GIF_MAX_FPS - 1e-9)  # 1 up to 50 fps (1e-9: a computed 50.000000001 is 50)
+    images = [Image.fromarray(frame) for frame in _check_frames(frames)[::every]]
+    delay_cs = max(100 // _GIF_MAX_FPS, round(100 * every / fps))
     buffer = io.BytesIO()
-    images[0].save(buffer, format="GIF", save_all=True, append_images=images[1:],
-                   duration=max(1, round(1000.0 / fps)), loop=0)
+    images[0].save(buffer, format="GIF", save_all=True, append_images=images[1:], duration=10 * delay_cs, loop=0)
     return buffer.getvalue()
 
 

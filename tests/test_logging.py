@@ -63,6 +63,33 @@ def test_video_rejects_wrong_shape(tmp_path):
         logger.log_video("v", np.zeros((4, 16, 24)), 0)
 
 
+def test_gif_plays_at_its_real_speed_above_50_fps():
+    """fps=100 (a 10 ms control step shown in real time) gave 1-centisecond frame delays, which browsers play at 10 cs
+    (a 10x slow-motion video in TensorBoard), and fps=500 none at all. Reference: the clip's real length, T / fps, and
+    the browsers' shortest delay, 2 cs; up to 50 fps every frame is kept as before."""
+    from PIL import Image
+
+    from mpskills.logging import gif_bytes
+
+    frames = np.zeros((60, 4, 4, 3), dtype=np.uint8)
+    frames[:, 0, 0, 0] = np.arange(60) * 4  # every frame differs (a GIF merges equal neighbours)
+
+    def delays(fps):
+        gif = Image.open(io.BytesIO(gif_bytes(frames, fps=fps)))
+        found = []
+        for t in range(gif.n_frames):
+            gif.seek(t)
+            found.append(gif.info["duration"])
+        return found
+
+    for fps, expected in ((25, [40] * 60), (50, [20] * 60), (100, [20] * 30), (60, [30] * 30), (500, [20] * 6)):
+        found = delays(fps)
+        assert found == expected, fps
+        assert sum(found) == pytest.approx(1000 * len(frames) / fps, rel=0.12)  # 60 fps: 30 ms for 33.3
+    with pytest.raises(ValueError, match="fps: expected a finite number > 0, got 0"):
+        gif_bytes(frames, fps=0)
+
+
 def test_video_frames_follow_summarywriters_image_convention():
     """Float frames in [0, 1] (SummaryWriter.add_image's convention) were cast to uint8, all black; integers above 255
     wrapped (300 became 44). Reference: torch's own image summary of each float frame, decoded, pixel for pixel; the
