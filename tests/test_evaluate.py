@@ -104,3 +104,23 @@ def test_a_skill_saved_outside_a_training_script_replays_its_return(tmp_path, ar
         evaluate.main([str(tmp_path / "no_task.pt")])
     err = capsys.readouterr().err
     assert "argument RUN_OR_SKILL:" in err and "saved without a task" in err
+
+
+def test_video_into_a_new_directory_and_a_directory_refused(tmp_path, capsys):
+    """`--video out/swing.gif` with no out/ yet raised FileNotFoundError after the whole evaluation, and `--video out/`
+    IsADirectoryError; the file's directory is now created (as osc.py's --figures is) and a directory is an argparse
+    error before anything runs."""
+    from PIL import Image
+
+    from train import evaluate, primitives
+
+    primitives.main(["--methods", "rwr", "--episodes", "2", "--batch", "2", "--horizon", "10", "--no-progress",
+                     "--logdir", str(tmp_path / "run")])
+    gif = tmp_path / "new" / "dir" / "rwr.gif"
+    report = evaluate.main([str(tmp_path / "run" / "rwr"), "--video", str(gif)])
+    assert report["matches_summary"] is True
+    if "offscreen rendering unavailable" not in capsys.readouterr().err:
+        assert Image.open(gif).n_frames == 5  # 10 steps, every second one
+    with pytest.raises(SystemExit):
+        evaluate.main([str(tmp_path / "run" / "rwr"), "--video", str(tmp_path)])
+    assert f"argument --video: {tmp_path} is a directory" in capsys.readouterr().err

@@ -8,8 +8,8 @@ figures printed here are those of the run's `summary.json`, equal to the last bi
 but without a protocol, outside a training script, gets its mean return and, where the task has one, its success
 rate, on `--episodes` starts, default 1, of `--seed`, default 0); for a run directory
 each figure is compared with the summary's (`matches_summary`). `--episodes` and `--seed` evaluate on other
-starts instead (then nothing is compared). `--video out.gif` renders the first evaluation episode offscreen
-(it needs OpenGL: `MUJOCO_GL=osmesa` on a headless machine, which `import mpskills` selects when OSMesa is
+starts instead (then nothing is compared). `--video out.gif` renders the first evaluation episode offscreen into
+that file, creating its directory (it needs OpenGL: `MUJOCO_GL=osmesa` on a headless machine, which `import mpskills` selects when OSMesa is
 installed).
 """
 
@@ -86,6 +86,7 @@ def evaluate_skill(path: Path, *, episodes: int | None = None, seed: int | None 
     if video is not None:
         frames = episode_frames(env, rollout[0])
         if frames is not None:
+            video.parent.mkdir(parents=True, exist_ok=True)
             save_gif(video, frames, fps=1 / (2 * env.dt))
     return {"skill": str(path), "task": skill.task, "episodes": protocol["episodes"], "seed": protocol["seed"],
             "figures": result}
@@ -95,6 +96,8 @@ def main(argv=None) -> dict:
     parser = build_parser()
     args = parser.parse_args(argv)
     skills = _skills(parser, args.target)
+    if args.video is not None and args.video.is_dir():
+        parser.error(f"argument --video: {args.video} is a directory; name the GIF file, e.g. {args.video / 'skill.gif'}")
     if args.video is not None and len(skills) > 1:
         parser.error(f"argument --video: {args.target} holds {len(skills)} skills ({', '.join(skills)}); "
                      f"name one of them")
