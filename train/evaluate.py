@@ -9,8 +9,8 @@ but without a protocol, outside a training script, gets its mean return and, whe
 rate, on `--episodes` starts, default 1, of `--seed`, default 0); for a run directory
 each figure is compared with the summary's (`matches_summary`). `--episodes` and `--seed` evaluate on other
 starts instead (then nothing is compared). `--video out.gif` renders the first evaluation episode offscreen into
-that file, creating its directory (it needs OpenGL: `MUJOCO_GL=osmesa` on a headless machine, which `import mpskills` selects when OSMesa is
-installed).
+that file, creating its directory (it needs OpenGL: `MUJOCO_GL=osmesa` on a headless machine, which
+`import mpskills` selects when OSMesa is installed).
 """
 
 from __future__ import annotations
