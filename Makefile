@@ -35,7 +35,7 @@ train: venv
 	$(WITH_GL) $(BIN)/python train/tball.py --logdir $$logdir
 
 # every benchmark, with the arguments its committed result file was written with (see its "command")
-BENCHMARKS = "dmp.py --threads 2" "robots.py" "robots.py --dtype float32" "sim.py" \
+BENCHMARKS = "dmp.py --threads 1" "robots.py" "robots.py --dtype float32" "sim.py" \
              "learning.py --tasks reach --seeds 5 --grid-seeds 2" "learning.py --tasks via_point --seeds 5 --grid-seeds 2" \
              "learning.py --combine" "defaults.py" "step_defaults.py" "ball_in_cup_anatomy.py ball_in_cup_power ball_in_cup_reps"
 
