@@ -103,12 +103,19 @@ class TensorBoardLogger:
 
     def log_histograms(self, tensors: Mapping[str, torch.Tensor] | Iterable[tuple[str, torch.Tensor]],
                        step: int, *, prefix: str = "params") -> None:
-        """Histogram of each named tensor (e.g. `module.named_parameters()`) under `prefix/name`."""
+        """Histogram of each named tensor (e.g. `module.named_parameters()`) under `prefix/name`; an empty one is left
+        out, and so is one holding NaN or inf (TensorBoard cannot bin it), with a RuntimeWarning naming it."""
         items = tensors.items() if isinstance(tensors, Mapping) else tensors
         for name, tensor in items:
             values = tensor.detach().to("cpu", torch.float64).reshape(-1)
-            if values.numel() > 0 and bool(torch.isfinite(values).all()):
-                self.writer.add_histogram(f"{prefix}/{name}", values.numpy(), step)
+            if values.numel() == 0:
+                continue
+            if not bool(torch.isfinite(values).all()):
+                warnings.warn(f"log_histograms: {prefix}/{name} at step {step} holds "
+                              f"{int((~torch.isfinite(values)).sum())} of {values.numel()} values that are NaN or inf; "
+                              f"no histogram logged", RuntimeWarning, stacklevel=2)
+                continue
+            self.writer.add_histogram(f"{prefix}/{name}", values.numpy(), step)
 
     def log_figure(self, tag: str, figure, step: int) -> None:
         """Render a matplotlib figure into an image summary and close the figure."""

@@ -58,6 +58,19 @@ def test_scalars_histograms_figures_and_video_round_trip(tmp_path):
     assert gif.n_frames == 4
 
 
+def test_a_histogram_of_nan_is_left_out_with_a_warning(tmp_path):
+    """Parameters that diverged to NaN had their histogram dropped without a word (TensorBoard cannot bin NaN: numpy
+    raises 'autodetected range of [nan, nan] is not finite'); now a RuntimeWarning names the tensor, and the finite
+    ones beside it are logged."""
+    weights = torch.tensor([0.0, float("nan"), 1.0, float("inf")])
+    with pytest.raises(ValueError, match="not finite"):
+        np.histogram(weights.numpy())
+    with TensorBoardLogger(tmp_path) as logger, pytest.warns(
+            RuntimeWarning, match=r"params/w at step 3 holds 2 of 4 values that are NaN or inf"):
+        logger.log_histograms({"w": weights, "b": torch.ones(2)}, 3)
+    assert _events(tmp_path).Tags()["histograms"] == ["params/b"]
+
+
 def test_video_rejects_wrong_shape(tmp_path):
     with TensorBoardLogger(tmp_path) as logger, pytest.raises(ValueError, match="frames"):
         logger.log_video("v", np.zeros((4, 16, 24)), 0)
