@@ -21,7 +21,7 @@ import sys
 
 import pytest
 import torch
-from torchrl.envs.utils import ExplorationType
+from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from mpskills.collect import make_collector
 from mpskills.control import PDGravityController
@@ -75,9 +75,13 @@ def _reference(name, num_envs=B):
     return batches
 
 
-def _collect(name, backend, num_envs, *, batches=2, prepare_from=0, env_kwargs=None, reset=False, **kwargs):
+def _collect(name, backend, num_envs, *, batches=2, prepare_from=0, env_kwargs=None, reset=False, warm_up=False,
+             **kwargs):
     policy = _policy(name)
     _prepare(policy, prepare_from)
+    if warm_up:  # a deterministic rollout on num_envs envs first, as a training script evaluates before it collects
+        with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+            _env_fn(name, num_envs)().rollout(HORIZON, policy, break_when_any_done=False)
     kwargs.setdefault("seed", SEED)
     collector = make_collector(_env_fn(name, num_envs, **(env_kwargs or {})), policy, B, backend=backend,
                                total_batches=batches, **kwargs)
@@ -165,6 +169,15 @@ def test_multiprocess_matches_rollout(forkserver, name, num_envs):
     """Two worker processes: slots 0..N-1 and N..2N-1 of 2N."""
     _assert_same_episodes(_collect(name, "multiprocess", num_envs, num_workers=2), _reference(name, num_envs),
                           tolerance=DYNAMICS_TOL)
+
+
+def test_multiprocess_workers_write_their_own_episode_buffers(forkserver):
+    """A policy whose last rollout had as many rows as each worker has envs arrives at the workers with its episode
+    buffers of that size, in shared memory: each worker must still run its own episodes (they wrote the new episodes'
+    references into the shared buffer in place, so both ran the one written last: h-C's audit, equal returns
+    -25.59 / -25.59 where the episodes give -25.59 / -28.35)."""
+    _assert_same_episodes(_collect("via_point", "multiprocess", 1, num_workers=2, warm_up=True),
+                          _reference("via_point", 1), tolerance=DYNAMICS_TOL)
 
 
 @pytest.fixture(scope="module")

@@ -115,11 +115,13 @@ class _SkillExecution(nn.Module):
             self._theta = theta.new_zeros(n_envs, theta.shape[-1])
             if coupling is not None:
                 self._coupling = coupling.new_zeros(n_envs, *coupling.shape[1:])
-        self._reference[ids] = packed.to(self._reference)
-        # replaced, not written in place: every step outputs this tensor itself (see forward)
+        # every running buffer is replaced, never written in place: a step outputs ``_theta`` itself (see forward), and
+        # a policy sent to worker processes has its tensors in shared memory, so that a write in place into the
+        # buffers it arrived with would reach every worker's episodes
+        self._reference = self._reference.index_put((ids,), packed.to(self._reference))
         self._theta = self._theta.index_put((ids,), theta)
         if coupling is not None:
-            self._coupling[ids] = coupling
+            self._coupling = self._coupling.index_put((ids,), coupling.to(self._coupling))
 
     # ------------------------------------------------------------------ one step
     def forward(self, q: torch.Tensor, qd: torch.Tensor, time: torch.Tensor, episode: torch.Tensor | None,
