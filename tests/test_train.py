@@ -8,8 +8,8 @@ import pytest
 import torch
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-from train.common import (Run, capture_rng, load_checkpoint, make_parser, restore_rng,
-                          save_checkpoint, seed_everything)
+from train.common import (Run, RunError, capture_rng, load_checkpoint, make_parser, restore_rng,
+                          save_checkpoint, seed_everything, usage_errors)
 
 
 def _scalars(logdir, tag):
@@ -79,8 +79,39 @@ def test_missing_and_corrupted_checkpoints_give_clear_errors(tmp_path, capsys):
 
 def test_resume_refuses_other_settings(tmp_path):
     _noisy_regression(["--logdir", str(tmp_path), "--seed", "1"], stop_after=2)
-    with pytest.raises(ValueError, match="other settings.*seed"):
+    with pytest.raises(RunError, match="argument --resume: the checkpoint was made with other settings.*seed"):
         _noisy_regression(["--resume", str(tmp_path), "--seed", "2"])
+
+
+def test_a_script_reports_a_refused_resume_as_an_argparse_error(tmp_path, capsys):
+    """train/primitives.py resumed with another --batch: exit status 2 and '<prog>: error: argument --resume: ...'
+    (h-C's audit: a ValueError traceback)."""
+    from train import primitives
+
+    base = ["--methods", "rwr", "--horizon", "10", "--no-progress", "--json"]
+    primitives.main([*base, "--batch", "2", "--episodes", "2", "--logdir", str(tmp_path)])
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as exit_info:
+        primitives.main([*base, "--batch", "4", "--episodes", "8", "--resume", str(tmp_path)])
+    assert exit_info.value.code == 2
+    assert "train/primitives.py: error: argument --resume: the checkpoint was made with other settings (batch" \
+        in capsys.readouterr().err
+    with pytest.raises(ValueError, match="not a RunError"), usage_errors(make_parser("toy", None)):
+        raise ValueError("not a RunError")  # other errors pass through
+
+
+def test_seed_and_device_are_checked_by_the_parser():
+    """--seed: numpy's legacy range [0, 2**32) (h-C: 2**32 passed, then np.random.seed raised); --device: one that
+    cannot hold a tensor here (meta; mps where there is none) is refused before a logdir is claimed."""
+    parser = make_parser("toy", None)
+    assert parser.parse_args(["--seed", str(2**32 - 1)]).seed == 2**32 - 1
+    for argv in (["--seed", str(2**32)], ["--seed", "-1"], ["--device", "meta"]):
+        with pytest.raises(SystemExit):
+            parser.parse_args(argv)
+    if not torch.backends.mps.is_available():
+        with pytest.raises(SystemExit):
+            parser.parse_args(["--device", "mps"])
+    assert parser.parse_args(["--device", "cpu"]).device == torch.device("cpu")
 
 
 def test_rng_capture_round_trip():

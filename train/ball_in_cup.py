@@ -57,7 +57,7 @@ from mpskills.primitives import DMP
 from mpskills.robots import Robot
 from mpskills.sim import load_ball_in_cup_demo, make_env
 from .common import (Run, add_collector_arguments, episode_frames, evaluate_protocol, learner_state, make_parser,
-                     positive_float, positive_int, seed_everything, torch_threads)
+                     positive_float, positive_int, seed_everything, torch_threads, usage_errors)
 
 # method -> (learner class, its fixed arguments, default batch, the keyword --step sets, the default --step (None:
 # the learner's own), chosen on seeds 100-101 (docs/experiments/ball_in_cup.md)); cmaes: --step scales the
@@ -176,8 +176,9 @@ def _check_args(parser, args) -> None:
 
 
 def main(argv=None) -> dict:
-    args = build_parser().parse_args(argv)
-    with torch_threads(args.threads):
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    with torch_threads(args.threads), usage_errors(parser):
         return _main(args)
 
 

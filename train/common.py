@@ -90,7 +90,7 @@ __all__ = [
     "evaluate_return",
     "episode_frames", "evaluate_via_point", "learner_state",
     "load_checkpoint", "make_parser", "new_run_directory", "positive_float", "positive_int", "print_summary",
-    "restore_rng", "save_checkpoint", "seed_everything", "torch_threads",
+    "restore_rng", "RunError", "save_checkpoint", "seed_everything", "torch_threads", "usage_errors",
 ]
 
 CHECKPOINT_NAME = "checkpoint.pt"
@@ -191,8 +191,8 @@ def make_parser(experiment: str, description: str | None, *, iterations: int | N
     """
     parser = RunParser(prog=f"train/{experiment}.py", description=description,
                        formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--seed", type=_nonnegative_int, default=0,
-                        help="seed of every random number generator (default 0)")
+    parser.add_argument("--seed", type=_seed, default=0,
+                        help="seed of every random number generator, in [0, 2**32) (default 0)")
     if device:
         parser.add_argument("--device", type=_device, default=torch.device("cpu"),
                             help="torch device of the policy, the learner and the episodes' TensorDicts, e.g. cpu "
@@ -265,6 +265,13 @@ def _device(text: str) -> torch.device:
         raise argparse.ArgumentTypeError(f"not a torch device: {text!r} ({error})") from None
     if device.type == "cuda" and not torch.cuda.is_available():
         raise argparse.ArgumentTypeError(f"{text!r}: CUDA is not available on this machine")
+    if device.type == "meta":
+        raise argparse.ArgumentTypeError(f"{text!r}: meta tensors hold no values to train with")
+    try:
+        torch.empty(1, device=device)
+    except (RuntimeError, AssertionError) as error:  # e.g. mps or xpu on a machine without one, cuda:7 of 1 GPU
+        reason = (str(error).strip() or type(error).__name__).splitlines()[0].split(". ")[0]  # torch's first sentence
+        raise argparse.ArgumentTypeError(f"{text!r}: not usable on this machine ({reason})") from None
     return device
 
 
@@ -283,8 +290,12 @@ def positive_int(text: str) -> int:
     return _integer(text, 1, "a positive integer")
 
 
-def _nonnegative_int(text: str) -> int:
-    return _integer(text, 0, "an integer >= 0")
+def _seed(text: str) -> int:
+    """argparse type: a seed of every generator `seed_everything` seeds, numpy's legacy one included: [0, 2**32)."""
+    value = _integer(text, 0, "an integer in [0, 2**32)")
+    if value >= 2**32:
+        raise argparse.ArgumentTypeError(f"expected an integer in [0, 2**32) (numpy's seed range), got {text}")
+    return value
 
 
 def _video_every(text: str) -> int:
@@ -582,6 +593,21 @@ def learner_state(learner: object) -> dict:
     return {"learner": AttributeState(learner, kept)} if kept else {}
 
 
+class RunError(ValueError):
+    """A run cannot start as asked: a `--resume` of another script's run, of other settings, of a checkpoint without
+    the state this script needs, or of an unfinished run to no more iterations; a `--logdir` another run claimed
+    meanwhile. The scripts report it as an argparse error (`usage_errors`)."""
+
+
+@contextmanager
+def usage_errors(parser: argparse.ArgumentParser) -> Iterator[None]:
+    """Report a `RunError` raised in the block as `parser`'s error: the usage, the message, exit status 2."""
+    try:
+        yield
+    except RunError as error:
+        parser.error(str(error))
+
+
 class Run:
     """One training run: log directory, TensorBoard logger, history, checkpoints, progress bar, resume.
 
@@ -631,7 +657,7 @@ class Run:
             try:
                 save_checkpoint(self.checkpoint_path, self.state(0), exclusive=True)
             except FileExistsError:
-                raise ValueError(f"--logdir: {self.logdir} was just claimed by another run") from None
+                raise RunError(f"argument --logdir: {self.logdir} was just claimed by another run") from None
         # a resumed run drops what the interrupted one logged after its checkpoint (all of it from step 0 on, if
         # that checkpoint is the first: then the configuration and the baseline are logged again)
         purge = (self.start * self.episodes_per_iteration + 1 if self.start else 0) if args.resume is not None else None
@@ -643,23 +669,23 @@ class Run:
     def _restore(self, checkpoint: Mapping) -> None:
         saved = checkpoint["config"]
         if saved.get("experiment") != self.experiment:  # another script's run: its settings are not older, but others
-            raise ValueError(f"resume: the checkpoint is a run of {saved.get('experiment')!r}, not of "
+            raise RunError(f"argument --resume: the checkpoint is a run of {saved.get('experiment')!r}, not of "
                              f"{self.experiment!r}")
         if saved != self.config:
             changed = sorted(k for k in set(saved) | set(self.config) if saved.get(k) != self.config.get(k))
             predates = sorted(set(self.config) - set(saved))
             older = f"; it predates the settings {predates} (an older mpskills wrote it)" if predates else ""
-            raise ValueError(f"resume: the checkpoint was made with other settings ({', '.join(changed)}: "
+            raise RunError(f"argument --resume: the checkpoint was made with other settings ({', '.join(changed)}: "
                              f"{ {k: saved.get(k) for k in changed} } vs now { {k: self.config.get(k) for k in changed} })"
                              + older)
         missing = sorted(set(self.stateful) - set(checkpoint["state"]))
         if missing:
-            raise ValueError(f"resume: the checkpoint has no state for {missing}")
+            raise RunError(f"argument --resume: the checkpoint has no state for {missing}")
         for name, obj in self.stateful.items():
             try:
                 obj.load_state_dict(checkpoint["state"][name])
             except KeyError as error:
-                raise ValueError(f"resume: the checkpoint's state of {name!r} lacks the entry {error} (an older "
+                raise RunError(f"argument --resume: the checkpoint's state of {name!r} lacks the entry {error} (an older "
                                  f"mpskills wrote it, or another {name})") from None
         restore_rng(checkpoint["rng"], self.generators)
         self.start = self.completed = int(checkpoint["iteration"])
@@ -722,7 +748,7 @@ class Run:
         left its script would report the figures of the policy before learning as the final ones (a finished run
         reports its saved summary instead)."""
         if self.finished is None and 0 < total <= self.start:
-            raise ValueError(f"resume: the run in {self.logdir} has done {self.start} iterations "
+            raise RunError(f"argument --resume: the run in {self.logdir} has done {self.start} iterations "
                              f"({self.start * self.episodes_per_iteration} episodes) but did not finish; it continues "
                              f"only to more (asked: {total} iterations, {total * self.episodes_per_iteration} episodes)")
 

@@ -45,12 +45,12 @@ from mpskills.logging import render_frames
 from mpskills.robots import Robot
 from mpskills.sim import make_env
 
-from .common import Run, make_parser, positive_int, seed_everything, torch_threads
+from .common import Run, make_parser, positive_int, seed_everything, torch_threads, usage_errors
 
 SETTLE_S = 0.5  # the tracking RMS is taken after the first half second (the reference starts moving at t = 0)
 
 
-def parse_args(argv=None):
+def build_parser():
     parser = make_parser("osc", __doc__, iterations=20, device=False)  # MuJoCo's models on CPU throughout
     parser.add_argument("--robot", choices=["planar3", "arm7"], default="planar3")
     parser.add_argument("--metric", choices=["inertia", "inertia_sq", "identity"], default="inertia",
@@ -60,7 +60,11 @@ def parse_args(argv=None):
     parser.add_argument("--models", type=positive_int, default=20, help="local linear models (k-means centres, default 20)")
     parser.add_argument("--figures", type=Path, default=None, help="also copy the two PNGs into this directory")
     parser.add_check(_check_models)
-    return parser.parse_args(argv)
+    return parser
+
+
+def parse_args(argv=None):
+    return build_parser().parse_args(argv)
 
 
 def _check_models(parser, args) -> None:
@@ -148,8 +152,9 @@ def figure_torques(analytic: dict, learned: dict):
 
 
 def main(argv=None) -> dict:
-    args = parse_args(argv)
-    with torch_threads(args.threads):
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    with torch_threads(args.threads), usage_errors(parser):
         return _experiment(args)
 
 

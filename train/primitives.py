@@ -45,7 +45,7 @@ from mpskills.robots import Robot
 from mpskills.sim import make_env
 from .common import (CHECKPOINT_NAME, Run, add_collector_arguments, claim_logdir, envs_per_worker, evaluate_protocol,
                      learner_state, make_parser, positive_float, positive_int, print_summary, seed_everything,
-                     torch_threads)
+                     torch_threads, usage_errors)
 
 METHODS = {
     "fd": lambda search, kl: FiniteDifference(search, kl_bound=kl, ridge=1e-6),
@@ -180,8 +180,9 @@ def plot_curves(results: dict, batch: int, path: Path):
 
 
 def main(argv=None) -> dict:
-    args = build_parser().parse_args(argv)
-    with torch_threads(args.threads):
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    with torch_threads(args.threads), usage_errors(parser):
         return _main(args)
 
 

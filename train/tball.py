@@ -58,7 +58,7 @@ from mpskills.robots import Robot
 from mpskills.sim import load_swing_demo, make_env
 from .common import (Run, add_collector_arguments, conditional_flags, envs_per_worker, episode_frames, evaluate,
                      evaluate_protocol, learner_state, make_parser, positive_float, positive_int, seed_everything,
-                     torch_threads)
+                     torch_threads, usage_errors)
 
 # method -> (learner built from the search distribution and args, its step setting, that setting's default)
 METHODS = {
@@ -376,8 +376,9 @@ def tracking_error(skill: Skill, episodes) -> dict:
 
 
 def main(argv=None) -> dict:
-    args = build_parser().parse_args(argv)
-    with torch_threads(args.threads):
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    with torch_threads(args.threads), usage_errors(parser):
         return _main(args)
 
 
