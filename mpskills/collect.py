@@ -8,6 +8,7 @@ start perturbation and its exploration from its own key (``mpskills.random``).
 from __future__ import annotations
 
 import multiprocessing
+import os
 import sys
 from typing import Callable
 
@@ -251,7 +252,29 @@ def make_collector(
 
         return MultiSyncCollector(env_fns, policy, cat_results=0, update_at_each_batch=True,
                                   collector_class=EpisodeCollector, **worker, **shared, **common)
+    _check_ray_cpus(workers, ray_address, ray_init_config)
     return _ray_collector(env_fns, policy, ray_address, ray_init_config, dict(common, **shared), worker)
+
+
+def _check_ray_cpus(workers: int, address: str | None, init_config: dict | None) -> None:
+    """Refuse more one-CPU remote collectors than the Ray cluster has CPUs: the surplus ones would wait for a CPU
+    forever and the first batch never come. Known beforehand for the cluster of this process (Ray already
+    initialised) and for a new local one (``ray.init``'s ``num_cpus``, by default this machine's CPUs); a cluster
+    at ``address`` is not asked before the collector connects to it."""
+    import ray
+
+    if ray.is_initialized():
+        cpus, where = ray.cluster_resources().get("CPU", 0), "the Ray cluster this process is connected to"
+    elif address is None:
+        cpus = (init_config or {}).get("num_cpus") or os.cpu_count() or 1
+        where = "a new local Ray cluster" + (" (ray_init_config num_cpus)" if (init_config or {}).get("num_cpus")
+                                             else " (this machine's CPUs)")
+    else:
+        return
+    if workers > cpus:
+        raise ValueError(f"num_workers: {workers} one-CPU remote collectors need {workers} CPUs, {where} has "
+                         f"{cpus:g}; the others would wait for a CPU forever. Use at most {int(cpus)} workers (with "
+                         f"more simulations each) or a larger cluster")
 
 
 def _ray_collector(env_fns, policy, address, init_config, common, worker):

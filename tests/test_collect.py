@@ -16,6 +16,7 @@ gains, 3e-13 rad in ``q`` over the 6 steps.
 
 import functools
 import multiprocessing
+import os
 import subprocess
 import sys
 
@@ -204,6 +205,21 @@ def test_endless_ray_collector_yields_batches(ray_session):
     finally:
         collector.shutdown()
     _assert_same_episodes([batch], _reference("via_point", 1)[:1], tolerance=DYNAMICS_TOL)
+
+
+def test_ray_workers_beyond_the_clusters_cpus_are_refused():
+    """Each remote collector takes one CPU: more workers than the cluster's CPUs would wait forever (h-C's audit:
+    --backend ray --workers 3 on this 2-CPU machine hung without a word). Refused before Ray starts anything."""
+    import ray
+
+    policy, env_fn = _policy("via_point"), _env_fn("via_point", 1)
+    workers = 4 * (os.cpu_count() or 1) + 8
+    with pytest.raises(ValueError, match=f"num_workers: {workers} one-CPU remote collectors need {workers} CPUs"):
+        make_collector(env_fn, policy, workers, "ray", num_workers=workers)
+    if not ray.is_initialized():  # a new local cluster of ray_init_config's CPUs
+        with pytest.raises(ValueError, match="need 2 CPUs, a new local Ray cluster .ray_init_config num_cpus. has 1"):
+            make_collector(env_fn, policy, 2, "ray", num_workers=2, ray_init_config={"num_cpus": 1})
+        assert not ray.is_initialized()
 
 
 def test_deterministic_collection_runs_the_mean():
