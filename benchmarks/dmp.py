@@ -5,7 +5,9 @@ Workload: 7-DoF, 50-basis, 1000-step DMPs (dt = 1 ms) at batch 1, 64, 1024 and 4
 - mpskills rollout: `DMP.rollout` without coupling (one GEMM with the cached trajectory basis; the basis is
   built once per (n_steps, dt, tau), its build time is reported separately), returning pos, vel and acc.
   The ZOH stepping path (rollout with a coupling term) is timed as well.
-- mp_pytorch: its batched torch DMP (`MPFactory.init_mp("dmp")`, Euler loop over time), pos and vel.
+- mp_pytorch: its batched torch DMP (`MPFactory.init_mp("dmp")`, Euler loop over time) and, up to batch
+  `PRODMP_MAX_BATCH`, its ProDMP (`"prodmp"`, the DMP's closed-form solution: faster at small batches), pos and vel
+  (means only); the speedup is over the faster of the two.
 - movement_primitives (`DMP.open_loop`) and pydmps (`DMPs_discrete.rollout`, Python loop) roll out one trajectory
   at a time: a few trajectories are timed (in turn with the batch's slow contestants) and the time per trajectory
   is multiplied by the batch. movement_primitives is timed with its default integrator (Cython RK4) and with its
@@ -73,6 +75,7 @@ from mpskills.primitives import DMP, PoseDMP, quat_exp  # noqa: E402
 
 N_DOFS, N_BASIS, N_STEPS, DT = 7, 50, 1000, 0.001
 REPRODUCTION_TOLERANCE = 0.25  # largest reproduction error of a contestant, as a fraction of a DoF's range
+PRODMP_MAX_BATCH = 1024  # mp_pytorch's ProDMP is timed up to this batch (its time grows faster than its DMP's)
 
 
 def _keep_freed_memory() -> None:
@@ -111,22 +114,29 @@ def _demonstrations(batch: int, generator: torch.Generator) -> torch.Tensor:
     return start + (goal - start) * (10 * s**3 - 15 * s**4 + 6 * s**5) + wiggle
 
 
-def _mp_pytorch_rollout(batch: int, generator: torch.Generator):
+def _mp_pytorch_rollout(batch: int, generator: torch.Generator, mp_type: str = "dmp"):
+    """mp_pytorch's rollout of `batch` random DMPs (pos and vel) as a callable: its `"dmp"` (Euler loop over time) or
+    its `"prodmp"` (the same DMP's closed-form solution, Li et al. 2023), with the same basis and gains."""
     from mp_pytorch.mp import MPFactory
 
+    extra = {"auto_scale_basis": False} if mp_type == "prodmp" else {}
     mp = MPFactory.init_mp(
-        mp_type="dmp", num_dof=N_DOFS, tau=(N_STEPS - 1) * DT, learn_tau=False, learn_delay=False,
+        mp_type=mp_type, num_dof=N_DOFS, tau=(N_STEPS - 1) * DT, learn_tau=False, learn_delay=False,
         mp_args=dict(num_basis=N_BASIS, basis_bandwidth_factor=2, num_basis_outside=0, alpha=25.0,
                      alpha_phase=25.0 / 3, dt=DT, weights_scale=torch.ones(N_BASIS), goal_scale=1.0,
-                     relative_goal=False),
+                     relative_goal=False, **extra),
     )
     times = (torch.arange(N_STEPS) * DT).expand(batch, N_STEPS)
     params = 100 * torch.randn(batch, N_DOFS * (N_BASIS + 1), generator=generator)
     zeros = torch.zeros(batch, N_DOFS)
 
+    # a ProDMP can also give the trajectories' covariances (on by default); a rollout is the mean only
+    mean_only = dict(get_pos_cov=False, get_pos_std=False, get_vel_cov=False, get_vel_std=False) if mp_type == "prodmp" \
+        else {}
+
     def run():
         mp.update_inputs(times=times, params=params, init_time=times[:, 0], init_pos=zeros, init_vel=zeros)
-        return mp.get_trajs(get_pos=True, get_vel=True)
+        return mp.get_trajs(get_pos=True, get_vel=True, **mean_only)
 
     return run
 
@@ -246,7 +256,9 @@ def run(batches: list[int], repeats: int, peer_trajectories: int, seed: int) -> 
         source = torch.rand(3 * batch * N_STEPS * N_DOFS)  # as many bytes as pos, vel and acc
         target = torch.empty_like(source)
         build_s = _timed(lambda: dmp.trajectory_basis(N_STEPS, DT))
-        mp_pytorch = _mp_pytorch_rollout(batch, generator)
+        mp_pytorch = {"mp_pytorch rollout": _mp_pytorch_rollout(batch, generator)}
+        if batch <= PRODMP_MAX_BATCH:
+            mp_pytorch["mp_pytorch rollout (prodmp)"] = _mp_pytorch_rollout(batch, generator, "prodmp")
         pose = _pose_dmp(batch, generator)
         contestants = {
             "mpskills rollout": lambda: dmp.rollout(N_STEPS, DT),
@@ -255,7 +267,7 @@ def run(batches: list[int], repeats: int, peer_trajectories: int, seed: int) -> 
             "mpskills imitation": lambda: DMP.from_demonstration(demos[:batch], DT, N_BASIS),
             **_imitation_floor(demos[:batch]),
         }
-        slow = {"mp_pytorch rollout": mp_pytorch, "mpskills coupled rollout (ZOH stepping)":
+        slow = {**mp_pytorch, "mpskills coupled rollout (ZOH stepping)":
                 lambda: dmp.rollout(N_STEPS, DT, coupling=coupling),
                 "mpskills pose rollout": lambda: pose.rollout(N_STEPS, DT), **peers}  # peers timed in turn with ours
         with torch.no_grad(), warnings.catch_warnings():
@@ -277,7 +289,7 @@ def run(batches: list[int], repeats: int, peer_trajectories: int, seed: int) -> 
             "rollout_time_over_floor": ours / floor_s,
             "write_floor_s": write_floor_s,
             "rollout_time_over_write_floor": ours / write_floor_s,
-            "rollout_speedup_vs_mp_pytorch": medians["mp_pytorch rollout"] / ours,
+            "rollout_speedup_vs_mp_pytorch": fastest(medians, "mp_pytorch rollout") / ours,
             "rollout_speedup_vs_movement_primitives": fastest(per_traj, "movement_primitives rollout") * batch / ours,
             "rollout_speedup_vs_pydmps": per_traj["pydmps rollout"] * batch / ours,
             "imitation_speedup_vs_movement_primitives":

@@ -262,7 +262,7 @@ def figures(name: str, rows: list[tuple[str, str, str]]) -> str:
 @register("dmp")
 def dmp_table() -> str:
     """DMP rollout and imitation times per batch against the peers, then the headline ratios at batch 1024."""
-    from benchmarks.dmp import fastest  # the peers' times with their fastest integrator, as the speedups use them
+    from benchmarks.dmp import PRODMP_MAX_BATCH, fastest  # the peers' fastest integrators, as the speedups use them
 
     record = read_result("dmp")
     res = record["results"]
@@ -271,7 +271,8 @@ def dmp_table() -> str:
         def ms(key):
             value = b.get(f"{key}_s")
             return None if value is None else 1e3 * value
-        rows.append([batch, ms("mpskills rollout"), ms("mpskills coupled rollout (ZOH stepping)"), ms("mp_pytorch rollout"),
+        mp_pytorch = min(b[key] for key in ("mp_pytorch rollout_s", "mp_pytorch rollout (prodmp)_s") if key in b)
+        rows.append([batch, ms("mpskills rollout"), ms("mpskills coupled rollout (ZOH stepping)"), 1e3 * mp_pytorch,
                      1e3 * fastest(per_trajectory, "movement_primitives rollout") * int(batch), ms("floor"),
                      ms("mpskills pose rollout"),
                      1e3 * fastest(per_trajectory, "movement_primitives pose rollout") * int(batch),
@@ -287,7 +288,9 @@ def dmp_table() -> str:
         ("imitation_speedup_vs_movement_primitives", "imitation vs movement_primitives", ">= 100"),
         ("imitation_time_over_floor", "imitation time / its floor", "<= 3"),
     ])
-    return ("Times in ms; * one trajectory at a time, scaled by the batch.\n\n" + per_batch
+    return ("Times in ms; * one trajectory at a time, scaled by the batch. Each peer at the faster of its integrators that "
+            "were timed: movement_primitives' Cython RK4 and Euler, mp_pytorch's DMP and ProDMP (up to batch "
+            f"{PRODMP_MAX_BATCH}).\n\n" + per_batch
             + f"\nAt batch {res['batch']}:\n\n" + headline + "\n" + provenance("dmp"))
 
 

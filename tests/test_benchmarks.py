@@ -169,9 +169,23 @@ def test_dmp_tiny_run_headline_uses_the_fastest_integrator():
     assert figures["pose_rollout_speedup_vs_movement_primitives"] == pytest.approx(
         dmp_bench.fastest(per_trajectory, "movement_primitives pose rollout") * 2 / figures["mpskills pose rollout_s"],
         rel=1e-12)
+    # mp_pytorch: the faster of its DMP and its ProDMP
+    assert figures["rollout_speedup_vs_mp_pytorch"] == pytest.approx(
+        min(figures["mp_pytorch rollout_s"], figures["mp_pytorch rollout (prodmp)_s"]) / ours, rel=1e-12)
     # the rollout against the copy of its output's bytes and against a write of them only (a fill)
     assert figures["rollout_time_over_floor"] == pytest.approx(ours / figures["floor_s"], rel=1e-12)
     assert figures["rollout_time_over_write_floor"] == pytest.approx(ours / figures["write_floor_s"], rel=1e-12)
+
+
+def test_mp_pytorch_dmp_and_prodmp_roll_out_the_same_primitive():
+    """Both mp_pytorch contestants do the same work: for the same parameters, its Euler DMP and its closed-form
+    ProDMP give the same trajectories to 1 % of their range (measured 0.4 %: the Euler loop's discretisation)."""
+    pytest.importorskip("mp_pytorch")
+    euler = dmp_bench._mp_pytorch_rollout(2, torch.Generator().manual_seed(3))()
+    closed = dmp_bench._mp_pytorch_rollout(2, torch.Generator().manual_seed(3), "prodmp")()
+    for key in ("pos", "vel"):
+        assert euler[key].shape == closed[key].shape == (2, dmp_bench.N_STEPS, dmp_bench.N_DOFS)
+        assert (euler[key] - closed[key]).abs().max() < 0.01 * euler[key].abs().max()
 
 
 def test_dmp_contestants_reproduce_the_demonstrations_they_imitated():
