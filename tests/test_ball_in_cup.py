@@ -2,6 +2,7 @@
 
 import json
 import math
+import re
 
 import numpy as np
 import pytest
@@ -254,9 +255,10 @@ def test_train_resumed_power_run_equals_the_uninterrupted_one(tmp_path):
         assert resumed[key] == full[key]
 
 
-def test_train_resume_of_an_older_checkpoint_is_a_clear_error(tmp_path):
+def test_train_resume_of_an_older_checkpoint_is_a_clear_error(tmp_path, capsys):
     """A checkpoint an older mpskills wrote -- without a setting added since (here `learning_starts`) or without a
-    state entry PoWER keeps since (here `kept_born`) -- is refused with a message naming what it lacks."""
+    state entry PoWER keeps since (here `kept_born`) -- is refused with a message naming what it lacks, as an argparse
+    error of --resume (exit status 2)."""
     from train.ball_in_cup import main
     from train.common import load_checkpoint, save_checkpoint
 
@@ -270,8 +272,11 @@ def test_train_resume_of_an_older_checkpoint_is_a_clear_error(tmp_path):
     for older, message in ((without_setting, r"predates the settings \['learning_starts'\]"),
                            (without_state, "state of 'learner' lacks the entry 'kept_born'")):
         save_checkpoint(tmp_path / "cut" / "checkpoint.pt", older)
-        with pytest.raises(ValueError, match=message):
+        capsys.readouterr()
+        with pytest.raises(SystemExit) as exit_info:
             main(tiny + ["--episodes", "4", "--resume", str(tmp_path / "cut")])
+        assert exit_info.value.code == 2
+        assert re.search("train/ball_in_cup.py: error: argument --resume: .*" + message, capsys.readouterr().err)
 
 
 # PoWER's script options: flag -> (the learner attribute it sets, (argv, value) pairs from the default on, refused

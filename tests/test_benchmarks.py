@@ -126,12 +126,10 @@ def test_results_dir_keeps_the_committed_results(tmp_path):
     runs = json.loads((tmp_path / "probe.json").read_text())["results"]["runs"]
     assert runs == [{"seed": s, "seed_seen": s, "extra": ["--x"]} for s in (3, 4)]
 
-    parts = tmp_path / "parts"  # learning.py --combine reads and writes in --results-dir
-    parts.mkdir()
-    for task in ("reach", "via_point"):
-        for suffix in (".json", ".curves.pt"):
-            name = f"learning_{task}{suffix}"
-            (parts / name).write_bytes((RESULTS / name).read_bytes())
+    parts = tmp_path / "parts"  # learning.py's one-task runs and --combine read and write in --results-dir
+    for task in ("reach", "via_point"):  # (the committed runs' curves are not in the repository: *.curves.pt)
+        learning.main(["--tasks", task, "--seeds", "2", "--grid-seeds", "1", "--iterations", "1", "--methods", "RWR",
+                       "--results-dir", str(parts)])
     merged = learning.main(["--combine", "--results-dir", str(parts)])
     record = json.loads((parts / "learning.json").read_text())
     assert (parts / "learning.png").is_file() and record["results"] == json.loads(json.dumps(merged))
