@@ -266,9 +266,10 @@ def _check_ray_cpus(workers: int, address: str | None, init_config: dict | None)
     if ray.is_initialized():
         cpus, where = ray.cluster_resources().get("CPU", 0), "the Ray cluster this process is connected to"
     elif address is None:
-        cpus = (init_config or {}).get("num_cpus") or os.cpu_count() or 1
-        where = "a new local Ray cluster" + (" (ray_init_config num_cpus)" if (init_config or {}).get("num_cpus")
-                                             else " (this machine's CPUs)")
+        requested = (init_config or {}).get("num_cpus")
+        cpus = requested or os.cpu_count() or 1
+        source = "ray_init_config num_cpus" if requested else "this machine's CPUs"
+        where = f"a new local Ray cluster ({source})"
     else:
         return
     if workers > cpus:

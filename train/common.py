@@ -670,14 +670,14 @@ class Run:
         saved = checkpoint["config"]
         if saved.get("experiment") != self.experiment:  # another script's run: its settings are not older, but others
             raise RunError(f"argument --resume: the checkpoint is a run of {saved.get('experiment')!r}, not of "
-                             f"{self.experiment!r}")
+                           f"{self.experiment!r}")
         if saved != self.config:
             changed = sorted(k for k in set(saved) | set(self.config) if saved.get(k) != self.config.get(k))
             predates = sorted(set(self.config) - set(saved))
             older = f"; it predates the settings {predates} (an older mpskills wrote it)" if predates else ""
             raise RunError(f"argument --resume: the checkpoint was made with other settings ({', '.join(changed)}: "
-                             f"{ {k: saved.get(k) for k in changed} } vs now { {k: self.config.get(k) for k in changed} })"
-                             + older)
+                           f"{ {k: saved.get(k) for k in changed} } vs now { {k: self.config.get(k) for k in changed} })"
+                           + older)
         missing = sorted(set(self.stateful) - set(checkpoint["state"]))
         if missing:
             raise RunError(f"argument --resume: the checkpoint has no state for {missing}")
@@ -685,8 +685,8 @@ class Run:
             try:
                 obj.load_state_dict(checkpoint["state"][name])
             except KeyError as error:
-                raise RunError(f"argument --resume: the checkpoint's state of {name!r} lacks the entry {error} (an older "
-                                 f"mpskills wrote it, or another {name})") from None
+                raise RunError(f"argument --resume: the checkpoint's state of {name!r} lacks the entry {error} "
+                               f"(an older mpskills wrote it, or another {name})") from None
         restore_rng(checkpoint["rng"], self.generators)
         self.start = self.completed = int(checkpoint["iteration"])
         self.history = {tag: list(values) for tag, values in checkpoint["history"].items()}
@@ -749,8 +749,8 @@ class Run:
         reports its saved summary instead)."""
         if self.finished is None and 0 < total <= self.start:
             raise RunError(f"argument --resume: the run in {self.logdir} has done {self.start} iterations "
-                             f"({self.start * self.episodes_per_iteration} episodes) but did not finish; it continues "
-                             f"only to more (asked: {total} iterations, {total * self.episodes_per_iteration} episodes)")
+                           f"({self.start * self.episodes_per_iteration} episodes) but did not finish; it continues "
+                           f"only to more (asked: {total} iterations, {total * self.episodes_per_iteration} episodes)")
 
     def save_skill(self, policy, *, task: str, env_kwargs: Mapping, evaluation: Mapping) -> Path:
         """Save the learned skill as `<logdir>/skill.pt` (`policy.save`, a skill file that runs no code on load) with

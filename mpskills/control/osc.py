@@ -93,10 +93,11 @@ class OperationalSpaceController(nn.Module):
     ``(q, q') -> q''_0`` gives any other null-space acceleration; ``None`` is the paper's law (``u0 = 0``: the
     self-motion of a redundant arm is then uncontrolled and gravity acts in it, so the arm drifts until the task
     suffers: the figure 8 on arm7 is tracked to 14-39 mm RMS over 1-6 s, against 0.2-0.3 mm with the posture term).
-    ``u0`` compensates the bias forces ``h`` but leaves the joints' viscous damping ``D q'`` (``robot.joint_damping``) acting in the null space: cancelling it
-    would be a positive velocity feedback of gain ``D``, and on a light link (arm7's last joint: ``D / M_77`` ~ 200/s)
-    that loop, held over a 10 ms command, is stable only when ``D`` is cancelled exactly, which a learned controller
-    cannot do (it drifted off the figure 8 within 0.2 s). The task rows are met exactly either way.
+    ``u0`` compensates the bias forces ``h`` but leaves the joints' viscous damping ``D q'`` (``robot.joint_damping``)
+    acting in the null space: cancelling it would be a positive velocity feedback of gain ``D``, and on a light link
+    (arm7's last joint: ``D / M_77`` ~ 200/s) that loop, held over a 10 ms command, is stable only when ``D`` is
+    cancelled exactly, which a learned controller cannot do (it drifted off the figure 8 within 0.2 s). The task rows
+    are met exactly either way.
 
     Task: ``"position"`` (rows ``x, y, z`` of the end-effector origin) or ``"pose"`` (position and orientation,
     ``x'`` = (v, w), orientation error the rotation vector of ``R_ref R^T``, see :func:`rotation_error`);
