@@ -27,7 +27,10 @@ for its workers), so that the workers do not oversubscribe the cores. The contro
 
 Env-steps = simulations x control steps. Each figure is the median of ``--repeats`` timed runs after one warm-up,
 (a)-(c) interleaved round by round so that they share the machine's load, and likewise the variants of (f)
-(``--tball-iterations`` rounds after each collector's first batch and one untimed round). Start-up: seconds from
+(``--tball-iterations`` rounds after each collector's first batch and one untimed round); (f) runs
+``--tball-runs`` times with new worker processes, and its figures are the medians over those runs (each run's in
+``tball_run_figures``): where the workers land on a shared machine's cores moves a run's 2-worker time by more than
+its iterations vary. Start-up: seconds from
 the ``make_collector`` call to the collector object (``construct_s_<backend>``) and to its first batch of arm7 episodes
 (``startup_s_<backend>``, collecting that batch included); TorchRL starts worker processes with ``--start-method``
 (default spawn: every worker imports torch, TorchRL and MuJoCo afresh; forkserver: they fork from a server that
@@ -262,6 +265,25 @@ def bench_tball(episodes: int, horizon: int, iterations: int, variants: dict = T
     return out
 
 
+def tball_runs(runs: int, episodes: int, horizon: int, iterations: int) -> dict:
+    """(f) ``runs`` times, each with new collectors (new worker processes, placed on the cores anew): every figure
+    of ``bench_tball`` and the ratios ``tball_iteration_speedup_2_workers`` (1-worker / 2-worker time) and
+    ``tball_iteration_2_workers_over_local`` (local default / 2-worker time) is the median over the runs of that
+    run's figure; ``tball_run_figures`` lists each run's figures and ratios (a run's medians are over its
+    iterations)."""
+    each = []
+    for _ in range(runs):
+        run = bench_tball(episodes, horizon, iterations)
+        run["tball_iteration_speedup_2_workers"] = (
+            run["tball_iteration_s_multiprocess_1"] / run["tball_iteration_s_multiprocess_2"])
+        run["tball_iteration_2_workers_over_local"] = (
+            run["tball_iteration_s_local"] / run["tball_iteration_s_multiprocess_2"])
+        each.append(run)
+    out = {key: statistics.median(run[key] for run in each) for key in each[0]}
+    out["tball_run_figures"] = [{key: round(value, 3) for key, value in run.items()} for run in each]
+    return out
+
+
 class _TimedSteps:
     """An env's ``mujoco.batch.Batch`` whose ``step`` calls add up their seconds in ``seconds``."""
 
@@ -314,6 +336,9 @@ def main(argv=None) -> dict:
     parser.add_argument("--tball-iterations", type=int, default=10,
                         help="(f): timed iterations per variant, after the first batch and one untimed round (0 skips "
                              "(f))")
+    parser.add_argument("--tball-runs", type=int, default=3,
+                        help="(f): runs, each with new worker processes; its figures are the medians over the runs "
+                             "(default 3)")
     parser.add_argument("--only-tball", action="store_true",
                         help="run (f) alone (no robots, workers or Ray), into sim_tball.json (sim.json keeps the full "
                              "run)")
@@ -328,6 +353,8 @@ def main(argv=None) -> dict:
         if not args.tball_iterations:
             parser.error("argument --only-tball: (f) needs --tball-iterations > 0")
         args.robots, args.workers, args.ray_workers = [], 0, 0
+    if args.tball_runs < 1:
+        parser.error(f"argument --tball-runs: must be >= 1, got {args.tball_runs}")
     if args.ray_workers and "arm7" not in args.robots:
         parser.error("argument --ray-workers: (e) runs on arm7 and is measured against its (c): add arm7 to --robots")
     if args.workers or args.tball_iterations:
@@ -359,12 +386,8 @@ def main(argv=None) -> dict:
                 ratio = results[f"collector{variant}_{robot}"] / results[f"raw_{robot}"]
                 summary[f"collector_over_raw{variant}_{robot}"] = round(ratio, 3)
     if args.tball_iterations:
-        tball = bench_tball(args.tball_episodes, args.tball_horizon, args.tball_iterations)
+        tball = tball_runs(args.tball_runs, args.tball_episodes, args.tball_horizon, args.tball_iterations)
         summary.update(tball)
-        summary["tball_iteration_speedup_2_workers"] = (
-            tball["tball_iteration_s_multiprocess_1"] / tball["tball_iteration_s_multiprocess_2"])
-        summary["tball_iteration_2_workers_over_local"] = (
-            tball["tball_iteration_s_local"] / tball["tball_iteration_s_multiprocess_2"])
         physics = tball_physics(args.tball_episodes, args.tball_horizon, args.tball_iterations)
         summary.update(physics)
         # what is not physics (per-step Python: env, policy, TensorDicts, collector) runs whole in every worker
@@ -378,8 +401,8 @@ def main(argv=None) -> dict:
     summary = {k: round(v, 3) if isinstance(v, float) else v for k, v in summary.items()}
     summary.update(num_envs=args.num_envs, horizon=args.horizon, repeats=args.repeats, workers=args.workers,
                    ray_workers=args.ray_workers, tball_episodes=args.tball_episodes, tball_horizon=args.tball_horizon,
-                   tball_iterations=args.tball_iterations, torch_threads=torch.get_num_threads(),
-                   start_method=args.start_method)
+                   tball_iterations=args.tball_iterations, tball_runs=args.tball_runs,
+                   torch_threads=torch.get_num_threads(), start_method=args.start_method)
     write_result("sim_tball" if args.only_tball else "sim", summary, start=machine, directory=args.results_dir)
     print(json.dumps(summary))
     return summary

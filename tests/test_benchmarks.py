@@ -103,6 +103,25 @@ def test_sim_tball_times_the_training_scripts_skill():
     assert set(physics) == {"tball_physics_s", "tball_physics_s_half"} and all(0 < s < 60 for s in physics.values())
 
 
+
+def test_sim_tball_runs_report_the_median_run_figures(monkeypatch):
+    """(f)'s figures are the medians over its runs of each run's figures and ratios, every run kept."""
+    times = iter([(1.0, 0.5), (1.2, 1.0), (0.9, 0.6)])  # (1 worker, 2 workers): speedups 2, 1.2, 1.5
+
+    def bench(episodes, horizon, iterations):
+        one, two = next(times)
+        return {"tball_iteration_s_local": 0.5, "tball_iteration_s_multiprocess_1": one,
+                "tball_iteration_s_multiprocess_2": two}
+
+    monkeypatch.setattr(sim, "bench_tball", bench)
+    figures = sim.tball_runs(3, episodes=2, horizon=5, iterations=1)
+    assert figures["tball_iteration_speedup_2_workers"] == 1.5  # the median run's, not 1.0 / 0.6 of the medians
+    assert figures["tball_iteration_s_multiprocess_1"] == 1.0 and figures["tball_iteration_s_multiprocess_2"] == 0.6
+    assert figures["tball_iteration_2_workers_over_local"] == pytest.approx(0.5 / 0.6, rel=1e-12)
+    assert [run["tball_iteration_speedup_2_workers"] for run in figures["tball_run_figures"]] == [2.0, 1.2, 1.5]
+    with pytest.raises(SystemExit):
+        sim.main(["--only-tball", "--tball-runs", "0"])
+
 RESULTS = Path(__file__).resolve().parents[1] / "benchmarks" / "results"
 
 
