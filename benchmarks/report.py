@@ -219,8 +219,12 @@ def sim_table() -> str:
                  res[f"tball_startup_s_{v}"]] for v, label in variants]
         out += table(["(f) T-ball iteration", "s / iteration", "speedup over local", "start-up to first batch (s)"], rows)
         out += (f"\n(f): {res['tball_episodes']} episodes of {res['tball_horizon']} steps (the joint-space skill of "
-                f"`train/tball.py`) and one eNAC update per iteration, median of {res['tball_iterations']}; 2 workers over "
-                f"1: {fmt(res['tball_iteration_speedup_2_workers'])}x, over the local default: "
+                f"`train/tball.py`) and one eNAC update per iteration, median of {res['tball_iterations']} iterations"
+                + (f" in each of {res['tball_runs']} runs with new worker processes, then the median over the runs "
+                   f"(2 workers over 1 in each run: "
+                   + ", ".join(f"{fmt(run['tball_iteration_speedup_2_workers'])}x" for run in res["tball_run_figures"])
+                   + ")" if "tball_run_figures" in res else "")
+                + f"; 2 workers over 1: {fmt(res['tball_iteration_speedup_2_workers'])}x, over the local default: "
                 f"{fmt(res['tball_iteration_2_workers_over_local'])}x. Where the local 1-thread iteration's time "
                 f"goes: MuJoCo's step of its {res['tball_episodes']} simulations {fmt(res['tball_physics_s'])} s "
                 f"({fmt(res['tball_physics_s_half'])} s for one worker's half), the rest "
