@@ -37,7 +37,8 @@ train: venv
 # every benchmark, with the arguments its committed result file was written with (see its "command")
 BENCHMARKS = "dmp.py --threads 1" "robots.py" "robots.py --dtype float32" "sim.py" \
              "learning.py --tasks reach --seeds 5 --grid-seeds 2" "learning.py --tasks via_point --seeds 5 --grid-seeds 2" \
-             "learning.py --combine" "defaults.py" "step_defaults.py" "ball_in_cup_anatomy.py ball_in_cup_power ball_in_cup_reps"
+             "learning.py --combine" "defaults.py" "step_defaults.py" "ball_in_cup_anatomy.py ball_in_cup_power ball_in_cup_reps" \
+             "ball_in_cup_demo_distance.py"
 
 bench: venv
 	$(BIN)/pip install -q -e '.[bench]'
