@@ -595,6 +595,24 @@ def ball_in_cup_anatomy_table() -> str:
             + "\n" + provenance("ball_in_cup_anatomy"))
 
 
+
+@register("ball_in_cup_demo_distance")
+def ball_in_cup_demo_distance_table() -> str:
+    """The demonstration's drift against its imitation's success and its weights' distance from a catch, in units of
+    the exploration std (``benchmarks/ball_in_cup_demo_distance.py``)."""
+    res = read_result("ball_in_cup_demo_distance")["results"]
+    rows = [[f"{100 * r['drift_m']:.0f}", f"{r['imitation_success']:.0%}", r["distance_std"],
+             r["distance_to_shipped_std"]] for r in res["rows"]]
+    nearest = ("no drift catches on 90 %" if res["nearest_90_drift_m"] is None else
+               f"the largest drift whose imitation catches on at least 90 % is "
+               f"{100 * res['nearest_90_drift_m']:.0f} cm, {fmt(res['nearest_90_distance_std'])} std from the shipped "
+               "demonstration")
+    return (table(["drift (cm)", f"imitation success ({res['starts']} starts)", "std from the catching swing",
+                   "std from the shipped demonstration"], rows)
+            + f"\nDistances: the norm of the weight difference over the {res['n_parameters']} weights, each in units "
+              f"of its exploration std at sigma_q {res['sigma_q']}; {nearest}.\n\n"
+            + provenance("ball_in_cup_demo_distance"))
+
 def render(text: str) -> str:
     """``text`` with every ``report:NAME`` block regenerated (unknown names raise a ValueError)."""
 
