@@ -2,6 +2,7 @@
 
 import json
 import random
+import sys
 
 import numpy as np
 import pytest
@@ -403,6 +404,31 @@ def test_packaging_lists_every_package_and_an_entry_point_per_script():
         assert module == "mpskills_train" and callable(getattr(train, function)), name
         assert (root / "train" / f"{function.removesuffix('_cli')}.py").is_file(), name
 
+
+
+def test_installed_scripts_name_themselves_by_their_console_script():
+    """Imported as the installed package `mpskills_train`, every script's usage line and errors name the console
+    script that pyproject.toml installs for it (`mpskills-train-tball`, ...), not a `train/*.py` path the user does
+    not have; from the checkout they name the file."""
+    import importlib
+    import importlib.util
+    import tomllib
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    scripts = tomllib.loads((root / "pyproject.toml").read_text())["project"]["scripts"]
+    spec = importlib.util.spec_from_file_location("mpskills_train", root / "train" / "__init__.py",
+                                                  submodule_search_locations=[str(root / "train")])
+    sys.modules["mpskills_train"] = package = importlib.util.module_from_spec(spec)
+    try:
+        spec.loader.exec_module(package)
+        for console, target in scripts.items():
+            script = target.split(":")[1].removesuffix("_cli")
+            assert importlib.import_module(f"mpskills_train.{script}").build_parser().prog == console, script
+            assert importlib.import_module(f"train.{script}").build_parser().prog == f"train/{script}.py", script
+    finally:  # this test's copy of the scripts leaves with it
+        for name in [name for name in sys.modules if name.partition(".")[0] == "mpskills_train"]:
+            del sys.modules[name]
 
 def test_evaluate_counts_the_success_rate_exactly():
     """45 successes of 50 are a rate of exactly 0.9 (float64 k / N), which a `>= 0.9` target counts as reached; the

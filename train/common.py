@@ -182,6 +182,20 @@ class RunParser(argparse.ArgumentParser):
                        f"iteration); use e.g. --episodes {f'{below} or {above}' if below else above}")
 
 
+# the console script of each training script in an install (pyproject.toml's [project.scripts])
+CONSOLE_SCRIPTS = {"tball": "mpskills-train-tball", "primitives": "mpskills-train-primitives",
+                   "osc": "mpskills-train-osc", "ball_in_cup": "mpskills-train-ball-in-cup",
+                   "evaluate": "mpskills-evaluate"}
+
+
+def script_name(script: str) -> str:
+    """The name a user runs `script` by, for its usage line and errors: `train/<script>.py` from a checkout, its
+    console script (`CONSOLE_SCRIPTS`) where the scripts are the installed package `mpskills_train`."""
+    if (__package__ or "").partition(".")[0] == "mpskills_train" and script in CONSOLE_SCRIPTS:
+        return CONSOLE_SCRIPTS[script]
+    return f"train/{script}.py"
+
+
 def make_parser(experiment: str, description: str | None, *, iterations: int | None = None,
                 episodes: int | None = None, video: bool = True, device: bool = True) -> RunParser:
     """The common CLI: `--seed --device --logdir --iterations --episodes --resume --overwrite --json` and friends.
@@ -189,7 +203,7 @@ def make_parser(experiment: str, description: str | None, *, iterations: int | N
     Only what the script uses is offered: `--episodes` with an episode budget (`episodes`, the default
     budget), `--video-every` if it renders videos (`video`), `--device` if it honours one (`device`).
     """
-    parser = RunParser(prog=f"train/{experiment}.py", description=description,
+    parser = RunParser(prog=script_name(experiment), description=description,
                        formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--seed", type=_seed, default=0,
                         help="seed of every random number generator, in [0, 2**32) (default 0)")

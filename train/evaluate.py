@@ -29,7 +29,8 @@ import mpskills  # noqa: F401  (first: on a headless machine it selects MuJoCo's
 from mpskills.logging import save_gif
 from mpskills.policies import load_skill
 
-from .common import SKILL_NAME, SUMMARY_NAME, episode_frames, evaluate_protocol, positive_int, torch_threads
+from .common import (SKILL_NAME, SUMMARY_NAME, episode_frames, evaluate_protocol, positive_int, script_name,
+                     torch_threads)
 
 
 # the protocol of a skill saved outside a training script (no metadata["evaluation"]): its mean return, and its success
@@ -38,7 +39,7 @@ DEFAULT_PROTOCOL = {"protocol": "return", "figures": ["return"], "seed": 0, "epi
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="train/evaluate.py", description=__doc__,
+    parser = argparse.ArgumentParser(prog=script_name("evaluate"), description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("target", type=Path, metavar="RUN_OR_SKILL",
                         help="a run directory (holding skill.pt and summary.json, or methods' directories that do) "
