@@ -15,6 +15,7 @@ import glob
 import io
 import math
 import os
+import time
 import warnings
 from collections.abc import Iterable, Mapping
 
@@ -78,6 +79,22 @@ def _plain(value):
     return value if isinstance(value, (bool, int, float, str)) else str(value)
 
 
+
+def _wait_past(event_files: list[str]) -> None:
+    """Return once the clock's second is past the newest of `event_files` (at most about a second from now).
+
+    TensorBoard reads a directory's event files in the order of their names, `events.out.tfevents.<second>.<host>.
+    <pid>.<counter>`, and drops the events of a file that go back in step from the ones read before it. A run
+    resumed within the second its previous writer opened (in one process, a counter past 9 sorts before 9) could
+    be read before that writer's file, and the resumed events dropped; a new file of a later second sorts after.
+    A newest file more than a second ahead of the clock (a clock set back) is not waited for."""
+    seconds = [int(part) for part in (os.path.basename(f).split(".")[3] for f in event_files) if part.isdigit()]
+    if not seconds:
+        return
+    newest = max(seconds)
+    while newest + 1 - time.time() > 0 and newest - time.time() < 1:
+        time.sleep(newest + 1 - time.time())
+
 class TensorBoardLogger:
     """One TensorBoard event directory for one run.
 
@@ -92,8 +109,10 @@ class TensorBoardLogger:
 
     def __init__(self, logdir: str | os.PathLike, *, purge_step: int | None = None):
         self.logdir = os.fspath(logdir)
-        if purge_step is None and not glob.glob(os.path.join(glob.escape(self.logdir), "events.out.tfevents.*")):
+        existing = glob.glob(os.path.join(glob.escape(self.logdir), "events.out.tfevents.*"))
+        if purge_step is None and not existing:
             purge_step = 0
+        _wait_past(existing)
         self.writer = SummaryWriter(self.logdir, purge_step=purge_step)
 
     def log_scalars(self, scalars: Mapping[str, float], step: int) -> None:

@@ -170,6 +170,37 @@ def test_purge_step_discards_events_after_resume_point(tmp_path):
     assert [(e.step, tensor_util.make_ndarray(e.tensor_proto).item()) for e in loader.Tensors("x")] == expected
 
 
+
+def test_a_resumed_logger_is_read_after_the_files_it_continues(tmp_path):
+    """TensorBoard reads a directory's event files in name order and drops the events of a file that go back in step
+    from those read before it. An interrupted run's file of the current second named after a resumed one's (here
+    the pid part "zzzz" sorts after any pid) made the resumed steps vanish: the new file now begins with a later
+    second, and both loaders read the resumed steps after the old ones."""
+    import socket
+    import time
+
+    from tensorboard.backend.event_processing import plugin_event_accumulator
+
+    while time.time() % 1 > 0.5:  # the whole test within one second of the clock, as a quick resume is
+        time.sleep(0.05)
+    with TensorBoardLogger(tmp_path) as logger:
+        for step in range(3):
+            logger.log_scalars({"x": step}, step)
+    old = next(tmp_path.glob("events.out.tfevents.*"))
+    second = old.name.split(".")[3]
+    renamed = old.with_name(f"events.out.tfevents.{second}.{socket.gethostname()}.zzzz.0")
+    old.rename(renamed)
+    with TensorBoardLogger(tmp_path, purge_step=2) as logger:
+        for step in range(2, 5):
+            logger.log_scalars({"x": 10 * step}, step)
+    (new,) = set(tmp_path.glob("events.out.tfevents.*")) - {renamed}
+    assert new.name > renamed.name and int(new.name.split(".")[3]) > int(second)
+    expected = [(0, 0), (1, 1), (2, 20), (3, 30), (4, 40)]
+    assert [(e.step, e.value) for e in _events(tmp_path).Scalars("x")] == expected
+    loader = plugin_event_accumulator.EventAccumulator(str(tmp_path), size_guidance={"tensors": 0})
+    loader.Reload()
+    assert [e.step for e in loader.Tensors("x")] == [0, 1, 2, 3, 4]
+
 def test_a_second_logger_without_purge_step_appends(tmp_path):
     """Only a new directory's logger marks a session start: one opened later on the same directory without purge_step
     adds events and discards none (in either loader)."""
