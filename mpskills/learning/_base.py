@@ -21,6 +21,11 @@ KL_PER_PARAMETER = 1.0
 _KL_RANGE = (1e-6, 2.0)
 #: Evolution path of the adapted KL bound: memory ``1 / c`` updates, gain of ``log eps`` per unit of ``|p|^2 - 1``.
 _PATH_RATE, _PATH_GAIN = 0.3, 0.5
+#: Step-based policies (success rule, ``_judge_last_step``): a step is rejected (undone) when the next batch's mean
+#: return is below its own batch's by more than ``_SUCCESS_Z`` standard errors of the difference; ``eps`` is then
+#: multiplied by ``_SHRINK``, and by ``_GROWTH`` after an accepted step, within ``_STEP_KL_RANGE`` P.
+_SUCCESS_Z, _GROWTH, _SHRINK = 1.0, 2.0, 0.25
+_STEP_KL_RANGE = (1e-6, 1e3)
 #: The KL-bounded step is halved (at most ``_BACKTRACKS`` times) while its exact KL exceeds ``_KL_SLACK`` eps.
 _KL_SLACK, _BACKTRACKS = 1.5, 20
 
@@ -56,8 +61,9 @@ class Learner:
     exceeds ``1.5 eps`` (the KL is quadratic in a Gaussian's mean, not in its log std or in a non-linear mean: with
     ``learn_std`` the second-order step overshot ``eps`` 4- to 10-fold on a quadratic), as TRPO's line search does.
 
-    Default ``kl_bound = None``: the bound adapts, as CMA-ES adapts its step size (cumulative step-size
-    adaptation, Hansen & Ostermeier 2001), on the Fisher-whitened step directions ``u_t = d_t / sqrt(d_t^T F d_t)``:
+    Default ``kl_bound = None`` (an episodic search distribution; step-based policies below): the bound adapts, as
+    CMA-ES adapts its step size (cumulative step-size adaptation, Hansen & Ostermeier 2001), on the Fisher-whitened
+    step directions ``u_t = d_t / sqrt(d_t^T F d_t)``:
     the evolution path ``p <- (1 - c) p + sqrt(c (2 - c)) u_t`` has ``E|p|_F^2 = 1`` when successive directions
     are unrelated; ``log eps <- log eps + k (|p|_F^2 - 1)`` grows the step while the directions agree (far from an
     optimum), shrinks it when they alternate (a step across the optimum or along a narrow valley) and leaves it
@@ -72,6 +78,30 @@ class Learner:
     on 4 % of the starts where a fixed bound of 4 gives 98 %; ``k = 0.5`` shrinks it within a few updates (98 %).
     Starting at ``P / 8`` instead gave 0.63-1.0 on the problems; a stateless rule scaling ``eps`` with the
     regression's adjusted ``R^2`` failed where ``B = 2P`` is small, its ``R^2`` too noisy.
+
+    A step-based policy (``GaussianPolicy``, not ``episodic``) at ``kl_bound = lr = None`` adapts ``eps`` by the
+    returns instead, with the success rule of the (1+1) evolution strategy (Rechenberg 1973, the 1/5th rule; the
+    (1+1)-ES keeps the parent when the offspring is worse): each step waits for the verdict of the next batch,
+    drawn at the new parameters. With ``m, s`` the mean return and standard error ``std R / sqrt(B)`` of the batch
+    the step was computed from and ``m', s'`` those of the next one, the step is *rejected* when
+    ``m' - m < -z sqrt(s^2 + s'^2)`` (``z = 1``): the parameters are set back to where the step started, ``eps``
+    is multiplied by 1/4 and the batch (drawn at the rejected parameters) is used for nothing else. Otherwise the
+    step is accepted, ``eps`` doubles and the batch gives the next step. ``eps`` starts at ``P`` as above and stays
+    in ``[1e-6, 1e3] P``; it is stationary when a third of the steps are rejected (``2^(1 - q) 4^-q = 1`` at
+    ``q = 1/3``) and moves by a factor 2 or 4 per update, so that 60 updates cross its range. The test is invariant
+    to the scale and offset of the returns, the KL to the parameter scale. Why not the path above: on step-based
+    problems the bound that works spans four orders of magnitude (``benchmarks/step_defaults.py``: 10-100 on
+    linear-Gaussian problems with ``P = 6``, 0.01-0.1 on an MLP mean with ``P = 49``, whose step, bounded on the
+    batch's 100 states, moves the mean far more on new ones) and the path moved it neither far nor fast enough:
+    at the path's default NaturalPG ended at 197 times its initial cost on the MLP with ``T = 5`` and eNAC at 47
+    times with ``T = 20`` (seeds 0-2). Chosen on that benchmark's problems with diagnostic seeds 200-203, as the
+    worst ratio of the four gradient learners' improvement to that of their best fixed bound: 0.88 (the path:
+    -1105); without the rollback (``eps`` shrunk but the worse step kept) -200; with the path's range
+    ``[1e-6, 2] P`` 0.29; ``z = 0.5`` or 2 (with 2, 1/4): 0.48, -1.39; factors (2, 1/2), (1.5, 1/2), (1.5, 1/4),
+    (3, 1/3): 0.86, 0.85, 0.44, 0.77; a three-way rule (doubling only when ``m' > m``, else unchanged) 0.74. The
+    statistics of such an update carry ``kl_bound`` and ``rejected`` (1 for a rejected step); ``state_dict()``
+    holds ``(m, s)`` and the parameters before the pending step. Between updates the learner owns the policy's
+    trainable parameters: a rejection restores them.
 
     Refusals: an update is refused (parameters unchanged, one ``RuntimeWarning``, ``refused = 1`` in the
     statistics and the reason in ``last_refusal``) when the returns or rewards are not finite, their
@@ -99,6 +129,9 @@ class Learner:
         self.keys = {"theta_key": theta_key, "return_key": return_key, "reward_key": reward_key}
         self.last_refusal: str | None = None
         self._path, self._log_kl = torch.zeros(0), math.nan  # the adapted KL bound's state (see _adapted_kl)
+        # the step-based bound's state (see _success_kl): the last step's batch (mean return, its standard error)
+        # and the parameters before it, while that step waits for the next batch's verdict
+        self._reference, self._before_step = torch.zeros(0), torch.zeros(0)
 
     @property
     def n_params(self) -> int:
@@ -137,6 +170,12 @@ class Learner:
         reason = self._no_signal(batch)
         if reason is not None:
             return self._refuse(stats, reason)
+        judged = self._judges_steps
+        if judged:
+            if self._judge_last_step(returns, spread):
+                self.last_refusal = None
+                return {**stats, "refused": 0.0, "rejected": 1.0, "kl_bound": math.exp(self._log_kl)}
+            before = self.function.flatten(self.function.detached_params()).clone()
         snapshot = {name: t.clone() for name, t in self.policy.state_dict().items()}
         try:
             stats.update(self._update(batch))
@@ -146,6 +185,10 @@ class Learner:
             self.policy.load_state_dict(snapshot)
             return self._refuse(stats, str(reason))
         self.last_refusal = None
+        if judged:  # the step waits for the next batch's verdict
+            standard_error = spread / math.sqrt(returns.shape[0])
+            self._reference, self._before_step = torch.stack([returns.mean(), standard_error]), before
+            stats.update(rejected=0.0, kl_bound=math.exp(self._log_kl))
         return {**stats, "refused": 0.0}
 
     def _refuse(self, stats: dict, reason: str) -> dict[str, float]:
@@ -185,7 +228,9 @@ class Learner:
             if not bool(natural_norm > 0) or not bool(torch.isfinite(natural_norm)):
                 raise _RefusedUpdate(f"d^T F d = {float(natural_norm):.3g} is not positive and finite")
             kl_bound = self.kl_bound
-            if kl_bound is None:
+            if kl_bound is None and self._judges_steps:
+                kl_bound = self._success_kl()
+            elif kl_bound is None:
                 kl_bound = self._adapted_kl(direction / natural_norm.sqrt(), f_direction / natural_norm.sqrt(), fisher)
             alpha = (2.0 * kl_bound / natural_norm).sqrt()
         old = [t.detach().clone() for t in function.distribution_parameters(function.detached_params(), batch.inputs)]
@@ -224,12 +269,58 @@ class Learner:
         self._log_kl = min(max(self._log_kl + _PATH_GAIN * (float(self._path @ f_path) - 1.0), low), high)
         return math.exp(self._log_kl)
 
+    @property
+    def _judges_steps(self) -> bool:
+        """Whether the bound adapts by the success rule (a step-based policy at ``kl_bound = lr = None``)."""
+        return not self.episodic and self.lr is None and self.kl_bound is None
+
+    def _success_kl(self) -> float:
+        """The step-based adapted bound ``eps`` (initialised at ``KL_PER_PARAMETER P``)."""
+        if math.isnan(self._log_kl):
+            self._log_kl = math.log(KL_PER_PARAMETER * self.n_params)
+        return math.exp(self._log_kl)
+
+    def _judge_last_step(self, returns: torch.Tensor, spread: torch.Tensor) -> bool:
+        r"""The success rule: judge the pending step by this batch (``returns`` ``[B]``, their std ``spread``),
+        update ``log eps``; True when the step is rejected (the parameters are then restored). No pending step: False.
+
+        Rejected when ``m' - m < -z sqrt(s^2 + s'^2)``; ``eps`` is multiplied by ``_SHRINK`` then, else by ``_GROWTH``.
+        """
+        if self._before_step.numel() == 0:
+            return False
+        reference_mean, reference_error = self._reference
+        standard_error = spread / math.sqrt(returns.shape[0])
+        noise = (standard_error.square() + reference_error.square()).sqrt()
+        rejected = bool(returns.mean() - reference_mean < -_SUCCESS_Z * noise)
+        if rejected:
+            with torch.no_grad():
+                restored = self.function.unflatten(self._before_step).values()
+                for p, value in zip(self.function.params().values(), restored):
+                    p.copy_(value)
+        low, high = (math.log(bound * self.n_params) for bound in _STEP_KL_RANGE)
+        factor = _SHRINK if rejected else _GROWTH
+        self._log_kl = min(max(self._log_kl + math.log(factor), low), high)
+        self._reference, self._before_step = torch.zeros(0), torch.zeros(0)
+        return rejected
+
     def state_dict(self) -> dict:
-        """The adapted KL bound's state: evolution path ``[P]`` (empty before the first step) and ``log eps``."""
-        return {"kl_path": self._path, "log_kl_bound": self._log_kl}
+        """The adapted KL bound's state: evolution path ``[P]`` (empty before the first step) and ``log eps``; for a
+        step-based policy the pending step's batch (mean return, standard error) and parameters before it (or empty)."""
+        return {"kl_path": self._path, "log_kl_bound": self._log_kl, "step_reference": self._reference,
+                "before_step": self._before_step}
 
     def load_state_dict(self, state) -> None:
+        """Restore ``state_dict()``; one without the step-based keys (an older checkpoint) has no pending step."""
+        reference = state.get("step_reference", torch.zeros(0))
+        before_step = state.get("before_step", torch.zeros(0))
+        if reference.numel() not in (0, 2):
+            raise ValueError("step_reference must be empty or [2] (mean return, standard error), got "
+                             f"{tuple(reference.shape)}")
+        if before_step.numel() not in (0, self.n_params) or (before_step.numel() == 0) != (reference.numel() == 0):
+            raise ValueError(f"before_step must be [P={self.n_params}] with a step_reference, or both empty; got "
+                             f"{tuple(before_step.shape)} and {tuple(reference.shape)}")
         self._path, self._log_kl = state["kl_path"], float(state["log_kl_bound"])
+        self._reference, self._before_step = reference, before_step
 
     # -- black-box interface --------------------------------------------------------------------------
     def ask(self, n: int, generator: torch.Generator | None = None) -> torch.Tensor:
