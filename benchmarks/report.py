@@ -118,7 +118,7 @@ HEADLINES: list[tuple[str, str, str | Callable[[dict], object], str, str]] = [
     ("learners' defaults / tuned setting, episodic searches, worst", "defaults", "defaults_over_tuned_min", ">= 0.8",
      "docs/benchmarks.md#learner-defaults"),
     ("gradient learners' defaults / best fixed KL bound, step-based policies, worst", "step_defaults",
-     "defaults_over_tuned_min", ">= 0.8", "docs/benchmarks.md#step-based-policies-the-natural-learners-defaults-fail"),
+     "defaults_over_tuned_min", ">= 0.8", "docs/benchmarks.md#step-based-policies"),
     ("Fig. 2 figure 8 on arm7: learned / analytic OSC RMS, worst seed", "osc_arm7", _worst_ratio, "<= 2",
      "docs/experiments/osc_figure8.md"),
     ("Fig. 3 T-ball, joint space: success after 500 eNAC episodes, worst seed", "tball_joint_analytic",
