@@ -105,6 +105,8 @@ HEADLINES: list[tuple[str, str, str | Callable[[dict], object], str, str]] = [
      "docs/benchmarks.md#motor-primitives"),
     ("pose DMP rollout, batch 1024, vs movement_primitives' CartesianDMP", "dmp",
      "pose_rollout_speedup_vs_movement_primitives", ">= 100x", "docs/benchmarks.md#motor-primitives"),
+    ("DMP rollout, batch 1024, time / its copy floor", "dmp", "rollout_time_over_floor", "<= 3",
+     "docs/benchmarks.md#motor-primitives"),
     ("DMP imitation of 1024 demonstrations, time / its floor", "dmp", "imitation_time_over_floor", "<= 3",
      "docs/benchmarks.md#motor-primitives"),
     ("arm7 M + h, batch 4096, vs MuJoCo (float64)", "robots_float64", "dynamics_speedup_vs_mujoco", ">= 1",
