@@ -14,8 +14,9 @@ including the shipped one, this script rebuilds the drifted swing with the gener
 
 The imitation is a linear map of the demonstration and the drift is linear in ``delta``, so both distances are
 linear in ``delta`` (``tests/test_ball_in_cup_demo_distance.py`` checks this). A whitened exploration draw has
-unit std along any direction in weight space, so ``distance_to_shipped_std`` of the first drift that catches on
-at least 90 % is what a learner's mean has to travel, along one direction of the 105, from the imitation.
+unit std along any direction in weight space, so ``distance_to_shipped_std`` of the largest drift whose imitation
+catches on at least 90 % (the nearest such swing to the shipped one, ``nearest_90_*``) is what a learner's mean has
+to travel, along one direction of the 105, from the imitation.
 The script stops with an error unless the rebuilt drifted swing at the shipped drift equals the shipped file.
 
 The last line printed is the JSON written to ``benchmarks/results/ball_in_cup_demo_distance.json``
