@@ -11,6 +11,9 @@ pseudorandom number generators", OOPSLA 2014):
 
 - episode key ``k = mix(mix(seed) + (episode + 1) g)`` (``episode_keys``);
 - element ``j`` of stream ``s``: ``b_j = mix(mix(k + mix(s)) + (j + 1) g)``, 64 random bits;
+- the key of an episode's step at time ``t`` (seconds since its start): ``k_t = mix(k + mix(bits(t) + g))`` with
+  ``bits(t)`` the 64 bits of ``t`` as a float64 (``step_keys``; ``-0.0`` counts as ``0.0``): for one episode,
+  distinct times give distinct keys (``mix`` is a bijection), and the step's draws are stream ``s`` of ``k_t``;
 - uniform ``u_j = (floor(b_j / 2^11) + 1/2) 2^-53`` in ``(0, 1)`` (53 bits, never 0 or 1), standard normal
   ``Phi^-1(u_j)`` (inverse CDF: one uniform per element, so element ``j`` is the same for any ``shape``
   with the same row-major position).
@@ -25,6 +28,9 @@ device; the floats are computed in float64 and cast at the end. Example::
     True
     >>> keyed_normal(keys, (3, 2), STREAM_EXPLORATION, dtype=torch.float32).shape
     torch.Size([4, 3, 2])
+    >>> time = torch.tensor([0.0, 0.01, 0.01, 0.02], dtype=torch.float64)  # one step of four episodes
+    >>> keyed_normal(step_keys(keys, time), (2,), STREAM_ACTION).shape
+    torch.Size([4, 2])
 """
 
 from __future__ import annotations
@@ -41,6 +47,8 @@ STREAM_COUPLING = 3
 """Per-step exploration: the DMP coupling noise ``C_k``."""
 STREAM_SCENE = 4
 """The task's scene outside the robot at reset (tee position, the ball's swing start, ...)."""
+STREAM_ACTION = 5
+"""Step-based exploration: the action noise of ``GaussianPolicy`` at each step, drawn from ``step_keys``' keys."""
 
 
 def _signed(value: int) -> int:
@@ -85,6 +93,24 @@ def episode_keys(seed: int, episodes: torch.Tensor) -> torch.Tensor:
         raise ValueError("episodes must be >= 0")
     base = _mix(torch.tensor(_signed(seed % (1 << 64)), dtype=torch.int64, device=episodes.device))
     return _mix(base + (episodes + 1) * _GAMMA)
+
+
+def step_keys(keys: torch.Tensor, time: torch.Tensor) -> torch.Tensor:
+    """The key ``k_t = mix(k + mix(bits(t) + g))`` of each episode's step at ``time``, ``[n], [n] -> [n]`` int64.
+
+    ``keys`` are episode keys (``episode_keys``), ``time`` the steps' times (any floating dtype, finite; taken
+    exactly to float64, ``-0.0`` as ``0.0``) on any device (moved to ``keys``'). Row ``i`` depends only on
+    ``(keys[i], time[i])``; within one episode distinct times give distinct keys.
+    """
+    keys = _check_keys(keys)
+    if not isinstance(time, torch.Tensor) or not time.is_floating_point() or time.shape != keys.shape:
+        raise ValueError(f"time must be a floating tensor of the keys' shape {tuple(keys.shape)}, got "
+                         f"{getattr(time, 'dtype', type(time).__name__)} of shape {tuple(getattr(time, 'shape', ()))}")
+    time = time.to(device=keys.device, dtype=torch.float64)
+    if not bool(torch.isfinite(time).all()):
+        raise ValueError("time must be finite")
+    time = torch.where(time == 0, torch.zeros_like(time), time)  # -0.0 and 0.0: the same step
+    return _mix(keys + _mix(time.view(torch.int64) + _GAMMA))
 
 
 def _bits(keys: torch.Tensor, count: int, stream: int) -> torch.Tensor:

@@ -9,6 +9,8 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import nn
 
+from mpskills.random import STREAM_ACTION, keyed_normal, step_keys
+
 from .normal import LOG_2PI, diag_normal_kl, diag_normal_log_prob, diag_normal_metric, positive_std
 
 
@@ -31,6 +33,28 @@ class GaussianPolicy(TensorDictModuleBase):
         in_keys: TensorDict keys fed to ``mean_module``.
         out_key: key the sampled action is written to; its log-probability goes to ``f"{out_key}_log_prob"``.
         learn_std: learn ``log_std`` (a Parameter) or keep it fixed (a buffer).
+
+    Randomness (``forward``): ``a = mu_phi(s) + sigma * eps`` with ``eps`` standard normal ``[*batch, A]``, drawn
+
+    - from the episode keys when the TensorDict carries ``"episode_key"`` (every ``mpskills.sim`` env writes it,
+      with ``"time"``, the seconds since the episode's start) and no ``generator`` is passed: row ``i``'s
+      ``eps = keyed_normal(step_keys(episode_key[i], time[i]), (A,), STREAM_ACTION)`` (``mpskills.random``),
+      a function of that row's key and time alone, so ``mpskills.collect.make_collector`` gives the same
+      episodes on every backend and split of the batch, and an episode is reproducible from ``(seed, episode)``.
+      Different steps (times) and action dimensions draw independent numbers (different hashes).
+      The step enters through the 64 bits of its time as a float64 rather than a step index ``round(t / dt)``,
+      which would need the env's control period here: the env's clock is MuJoCo's own ``time``, a float64 made by
+      the same IEEE additions of the timestep for an episode wherever it runs (each simulation's clock is
+      its own, whichever rows step with it; a frozen, unstable row's is ``steps * dt``, the same everywhere
+      too), and it reaches the policy copied or cast, never recomputed, so its bits do not depend on the
+      backend, the worker or the batch split. An env built with another observation dtype (float32 casts the
+      clock) or timestep draws other numbers;
+    - from ``generator`` when one is passed (``torch.randn(..., generator=generator)``, as before);
+    - from torch's global generator when the TensorDict has no ``"episode_key"`` (e.g. the learners'
+      synthetic problems), also as before.
+
+    An ``"episode_key"`` that is not int64 ``[*batch, 1]``, or one without a floating ``"time"`` ``[*batch, 1]``,
+    raises a ``ValueError``.
 
     Shapes: observations ``[*batch, ...]``, actions ``[*batch, A]``, log-probabilities ``[*batch]``.
     """
@@ -98,11 +122,35 @@ class GaussianPolicy(TensorDictModuleBase):
             log_std = log_std.expand(action_dim)
         return (0.5 * (LOG_2PI + 1.0) + log_std).sum()
 
+    @staticmethod
+    def _keyed_noise(tensordict: TensorDictBase, mean: torch.Tensor) -> torch.Tensor:
+        """``eps`` ``[*batch, A]`` from the steps' ``"episode_key"`` and ``"time"`` (stream ``STREAM_ACTION``)."""
+        rows = (*mean.shape[:-1], 1)
+        key, time = tensordict.get("episode_key"), tensordict.get("time", None)
+        if not isinstance(key, torch.Tensor) or key.dtype != torch.int64 or tuple(key.shape) != rows:
+            raise ValueError(f"episode_key: expected an int64 tensor of shape {list(rows)} (the env's episode keys, "
+                             f"one per row of the action mean {list(mean.shape)}), got "
+                             f"{getattr(key, 'dtype', type(key).__name__)} of shape {list(getattr(key, 'shape', ()))}")
+        if not isinstance(time, torch.Tensor) or not time.is_floating_point() or tuple(time.shape) != rows:
+            got = f"{getattr(time, 'dtype', type(time).__name__)} of shape {list(getattr(time, 'shape', ()))}"
+            raise ValueError(f"time: the keyed noise of a TensorDict with 'episode_key' needs each step's floating "
+                             f"'time' of shape {list(rows)}, got {got}")
+        keys = step_keys(key.reshape(-1), time.reshape(-1))
+        noise = keyed_normal(keys, (mean.shape[-1],), STREAM_ACTION, dtype=mean.dtype)
+        return noise.reshape(mean.shape).to(mean.device)
+
     def forward(self, tensordict: TensorDictBase, generator: torch.Generator | None = None) -> TensorDictBase:
-        """Sample ``a ~ N(mu_phi(s), sigma^2)`` into ``out_key`` and its log-probability into ``log_prob_key``."""
+        """Sample ``a ~ N(mu_phi(s), sigma^2)`` into ``out_key`` and its log-probability into ``log_prob_key``.
+
+        The noise comes from the episode keys when ``tensordict`` has ``"episode_key"`` and ``generator`` is None,
+        else from ``generator`` (torch's global generator when None); see the class docstring.
+        """
         with torch.no_grad():
             mean, std = self.distribution_parameters(tensordict)
-            noise = torch.randn(mean.shape, generator=generator, dtype=mean.dtype, device=mean.device)
+            if generator is None and "episode_key" in tensordict.keys():
+                noise = self._keyed_noise(tensordict, mean)
+            else:
+                noise = torch.randn(mean.shape, generator=generator, dtype=mean.dtype, device=mean.device)
             action = mean + std * noise
             tensordict.set(self.out_key, action)
             tensordict.set(self.log_prob_key, diag_normal_log_prob(action, mean, std))
