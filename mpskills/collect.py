@@ -182,8 +182,9 @@ def make_collector(
     workers share one key seed, so episode ``e`` starts and explores the same on every backend and for
     every split of ``B`` into workers and envs: with ``ExplorationType.RANDOM`` a batch equals
     ``env.rollout`` of one env with ``num_envs = B`` and the same seed, which numbers its episodes the same
-    way (``tests/test_collect.py``). The policy must draw from the episode keys (``DMPPolicy`` and
-    ``TaskSpaceDMPPolicy`` do; an ask/tell learner sets its candidates in ``CandidateSearch``).
+    way (``tests/test_collect.py``). The policy must draw from the episode keys (``DMPPolicy``,
+    ``TaskSpaceDMPPolicy`` and the step-based ``GaussianPolicy`` do, the last from each step's ``"episode_key"`` and
+    ``"time"``; an ask/tell learner sets its candidates in ``CandidateSearch``).
 
     Backends: ``"local"`` (an ``EpisodeCollector`` in this process: it runs ``policy`` itself, so
     in-place updates are seen at once), ``"multiprocess"`` (``MultiSyncCollector`` over ``num_workers``

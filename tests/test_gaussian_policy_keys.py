@@ -292,6 +292,37 @@ def test_multiprocess_collector_matches_local_and_rollout(forkserver):
     _assert_same(batches, _collect("local", 2))
 
 
+
+def test_a_deterministic_exploration_type_runs_the_mean():
+    """Under DETERMINISTIC, MODE or MEAN (an evaluation, ``make_collector(exploration_type=...)``) the action is the mean
+    itself and nothing is drawn, as ``DMPPolicy`` runs its search's mean; it sampled before."""
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    policy = _policy(std=STD, bias=[0.1, -0.2, 0.3])
+    td = TensorDict({"q": torch.randn(5, 3, dtype=D64), "episode_key": torch.arange(5)[:, None],
+                     "time": torch.full((5, 1), 0.02, dtype=D64)}, batch_size=[5])
+    for kind in (ExplorationType.DETERMINISTIC, ExplorationType.MODE, ExplorationType.MEAN):
+        torch.manual_seed(3)
+        with set_exploration_type(kind):
+            out = policy(td.clone())
+        after = torch.rand(1)
+        torch.manual_seed(3)
+        torch.testing.assert_close(after, torch.rand(1), rtol=0, atol=0)  # the global generator untouched
+        mean = policy.mean_module(td["q"]).detach()
+        torch.testing.assert_close(out["action"], mean, rtol=0, atol=0)
+        expected = torch.distributions.Normal(mean, policy.std.detach()).log_prob(mean).sum(-1)
+        torch.testing.assert_close(out["action_log_prob"], expected, rtol=1e-12, atol=1e-12)
+    with set_exploration_type(ExplorationType.RANDOM):
+        assert not torch.equal(policy(td.clone())["action"], mean)
+    policy = _policy(std=STD)  # end to end: the collector's deterministic batches are the mean's (zero) torques
+    collector = make_collector(_env_fn(2), policy, B, total_batches=1, seed=SEED,
+                               exploration_type=ExplorationType.DETERMINISTIC)
+    try:
+        (batch,) = list(collector)
+    finally:
+        collector.shutdown()
+    assert batch["action"].abs().max().item() == 0.0
+
 # ------------------------------------------------------------------------------------------------ (f) errors
 def test_malformed_keys_and_times_are_refused():
     policy = _policy()

@@ -13,13 +13,11 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModule, skip_existing
 from torch import nn
-from torchrl.envs.utils import ExplorationType, exploration_type
 
 from mpskills.random import STREAM_COUPLING, keyed_normal
 
-from .normal import diag_normal_log_prob, positive_std
+from .normal import deterministic, diag_normal_log_prob, positive_std
 
-_DETERMINISTIC = (ExplorationType.DETERMINISTIC, ExplorationType.MODE, ExplorationType.MEAN)
 _DYNAMICS = ("robot", "sim")
 
 
@@ -78,11 +76,11 @@ class _SkillExecution(nn.Module):
         ``episodes, keys`` ``[n]`` or None) and precompute their reference with one batched rollout, on the
         primitive's device."""
         n, T = len(ids), self.horizon
-        deterministic = exploration_type() in _DETERMINISTIC
+        mean_only = deterministic()
         like = self._like()
         if self.search is None:
             theta = self.primitive.get_parameters().expand(n, -1)
-        elif deterministic:
+        elif mean_only:
             theta = self.search.mean.detach().expand(n, -1)
         elif keys is not None:
             theta = self.search.sample_keyed(keys, episodes).detach()
@@ -99,7 +97,7 @@ class _SkillExecution(nn.Module):
                 noise = torch.randn(n, T, width, generator=self.generator, dtype=like.dtype, device=like.device)
             else:
                 noise = keyed_normal(keys, (T, width), STREAM_COUPLING, dtype=like.dtype)
-            coupling = noise * (0.0 if deterministic else self.coupling_std)
+            coupling = noise * (0.0 if mean_only else self.coupling_std)
             overrides["coupling"] = coupling
         with torch.no_grad():
             reference = self.primitive.rollout(T, self.dt, **overrides)

@@ -11,7 +11,7 @@ from torch import nn
 
 from mpskills.random import STREAM_ACTION, keyed_normal, step_keys
 
-from .normal import LOG_2PI, diag_normal_kl, diag_normal_log_prob, diag_normal_metric, positive_std
+from .normal import LOG_2PI, deterministic, diag_normal_kl, diag_normal_log_prob, diag_normal_metric, positive_std
 
 
 class GaussianPolicy(TensorDictModuleBase):
@@ -52,6 +52,10 @@ class GaussianPolicy(TensorDictModuleBase):
     - from ``generator`` when one is passed (``torch.randn(..., generator=generator)``, as before);
     - from torch's global generator when the TensorDict has no ``"episode_key"`` (e.g. the learners'
       synthetic problems), also as before.
+
+    Under ``set_exploration_type(ExplorationType.DETERMINISTIC)`` (or MODE, MEAN; e.g. ``make_collector(...,
+    exploration_type=ExplorationType.DETERMINISTIC)``, an evaluation) the action is the mean ``mu_phi(s)`` and
+    nothing is drawn.
 
     An ``"episode_key"`` that is not int64 ``[*batch, 1]``, or one without a floating ``"time"`` ``[*batch, 1]``,
     raises a ``ValueError``.
@@ -140,14 +144,17 @@ class GaussianPolicy(TensorDictModuleBase):
         return noise.reshape(mean.shape).to(mean.device)
 
     def forward(self, tensordict: TensorDictBase, generator: torch.Generator | None = None) -> TensorDictBase:
-        """Sample ``a ~ N(mu_phi(s), sigma^2)`` into ``out_key`` and its log-probability into ``log_prob_key``.
+        """Sample ``a ~ N(mu_phi(s), sigma^2)`` (the mean under a deterministic exploration type) into ``out_key`` and
+        its log-probability into ``log_prob_key``.
 
         The noise comes from the episode keys when ``tensordict`` has ``"episode_key"`` and ``generator`` is None,
         else from ``generator`` (torch's global generator when None); see the class docstring.
         """
         with torch.no_grad():
             mean, std = self.distribution_parameters(tensordict)
-            if generator is None and "episode_key" in tensordict.keys():
+            if deterministic():
+                noise = torch.zeros_like(mean)
+            elif generator is None and "episode_key" in tensordict.keys():
                 noise = self._keyed_noise(tensordict, mean)
             else:
                 noise = torch.randn(mean.shape, generator=generator, dtype=mean.dtype, device=mean.device)

@@ -1,7 +1,8 @@
 """Diagonal-normal helpers shared by the search distribution, the step-based Gaussian policy and the DMP policy.
 
-``N(x; mean, diag(std^2))``: log-density, KL divergence, Fisher metric in ``(mean, std)``, and the check of a
-standard deviation argument. All reduce over the last dimension and broadcast over the leading ones.
+``N(x; mean, diag(std^2))``: log-density, KL divergence, Fisher metric in ``(mean, std)``, the check of a
+standard deviation argument, and whether TorchRL's exploration type asks for the mean instead of a sample. All
+reduce over the last dimension and broadcast over the leading ones.
 """
 
 from __future__ import annotations
@@ -9,8 +10,16 @@ from __future__ import annotations
 import math
 
 import torch
+from torchrl.envs.utils import ExplorationType, exploration_type
 
 LOG_2PI = math.log(2.0 * math.pi)
+_MEAN_TYPES = (ExplorationType.DETERMINISTIC, ExplorationType.MODE, ExplorationType.MEAN)
+
+
+def deterministic() -> bool:
+    """Whether the current TorchRL exploration type (``set_exploration_type``) is DETERMINISTIC, MODE or MEAN, which
+    a Gaussian policy answers with its mean; RANDOM and unset (None) sample."""
+    return exploration_type() in _MEAN_TYPES
 
 
 def diag_normal_log_prob(x: torch.Tensor, mean: torch.Tensor, std: torch.Tensor) -> torch.Tensor:
