@@ -5,13 +5,14 @@ from __future__ import annotations
 import copy
 import math
 import numbers
+import warnings
 
 import mujoco
 import numpy as np
 import torch
 from mujoco.batch import Batch, SimulationError
 from tensordict import TensorDict, TensorDictBase, is_tensor_collection
-from torchrl.data import Binary, Bounded, Composite, Unbounded
+from torchrl.data import Binary, Bounded, Composite, TensorSpec, Unbounded
 from torchrl.envs import EnvBase
 
 from mpskills.random import STREAM_SCENE, STREAM_START, episode_keys, keyed_normal, keyed_uniform
@@ -85,6 +86,41 @@ def _robot_name(robot) -> str:
     return getattr(robot, "name", None) or robot.mj_model.names[: robot.mj_model.names.index(b"\0")].decode()
 
 
+def _numpy_global_state() -> tuple:
+    """NumPy's global (legacy ``np.random``) generator's state as a comparable tuple: its MT19937 key's bytes, its
+    position in the key (a draw that does not exhaust the key moves only that) and the cached Gaussian."""
+    _, key, position, has_gauss, gauss = np.random.get_state(legacy=True)
+    return key.tobytes(), position, has_gauss, gauss
+
+
+def _excluded_pairs(model: mujoco.MjModel) -> list[tuple[str, str]]:
+    """The body-name pairs of ``model``'s contact exclusions (``<exclude>``; signature ``(b1 << 16) + b2``)."""
+    return [(model.body(int(sig) >> 16).name, model.body(int(sig) & 0xFFFF).name) for sig in model.exclude_signature]
+
+
+def _missing_exclusions(robot_model: mujoco.MjModel, scene: mujoco.MjModel) -> list[tuple[str, str]]:
+    """The robot's excluded body pairs that ``scene`` neither excludes nor filters as parent and child (MuJoCo's rule on
+    the bodies' weld ids), and whose geoms can collide there (contype/conaffinity)."""
+    excluded = set(_excluded_pairs(scene))
+    missing = []
+    for pair in _excluded_pairs(robot_model):
+        if pair in excluded or pair[::-1] in excluded:
+            continue
+        try:
+            ids = [scene.body(name).id for name in pair]
+        except KeyError:
+            continue
+        weld = [int(scene.body_weldid[i]) for i in ids]
+        parent = [int(scene.body_weldid[scene.body_parentid[w]]) for w in weld]
+        if weld[0] == weld[1] or weld[0] == parent[1] != 0 or weld[1] == parent[0] != 0:
+            continue  # MuJoCo's own parent-child filter drops them (a parent welded to the world is not filtered)
+        geoms = [np.flatnonzero(scene.geom_bodyid == i) for i in ids]
+        if any(scene.geom_contype[a] & scene.geom_conaffinity[b] or scene.geom_contype[b] & scene.geom_conaffinity[a]
+               for a in geoms[0] for b in geoms[1]):
+            missing.append(pair)
+    return missing
+
+
 class BatchedMujocoEnv(EnvBase):
     """``num_envs`` MuJoCo simulations of one robot scene, stepped closed loop as one TorchRL env.
 
@@ -129,23 +165,48 @@ class BatchedMujocoEnv(EnvBase):
     ``[N, horizon]`` block of fixed-horizon episodes and the other simulations go on.
 
     Writing a task (subclass this class; ``mpskills.sim.register_task`` makes it available to
-    ``make_env``):
+    ``make_env``; register it at the import of the module that defines it, so that a collector's worker
+    processes, which import that module, and ``load_skill``'s ``Skill.make_env`` find it):
 
     - scene: override ``_build_model(self) -> mujoco.MjModel`` (default: ``robot.mj_model``). The
-      scene must contain the robot's joints under their names (extra bodies/joints are fine);
+      scene must contain the robot's joints under their names (extra bodies/joints are fine). Start it from
+      ``self._robot_spec()`` (the robot's ``mujoco.MjSpec``, with ``robot.mj_model``'s contact exclusions), add
+      bodies, geoms, joints and sites to its ``worldbody`` and return ``spec.compile()``; a scene that lacks the
+      exclusions where the links can collide warns (``MjSpec.from_file(robot.urdf_path)`` alone: planar3's base
+      and first link touch at every configuration). The URDF's ``<mujoco>`` compiler options apply to added
+      bodies too (e.g. give a free body its ``mass`` and ``inertia`` where inertia is not inferred from geoms);
     - set-up: override ``_setup_task(self)`` to compute what needs the compiled scene (targets from
-      ``_ee_position_at(q)``, bound ``batch`` fields); it runs before the specs are made;
-    - reset distribution: override ``_initial_state(self, ids) -> (q0, qd0)`` ``[n, n_dofs]`` for the
-      resetting rows ``ids`` (default: ``self.q0`` plus ``init_noise`` times ``self._start_normal(ids,
-      n_dofs)``, zero velocity) and, for state outside the robot, ``_reset_scene(self, ids)`` (after
-      ``Batch.reset`` to the model's defaults, before the forward pass), drawing from
-      ``self._start_uniform(ids, width)`` (stream ``STREAM_SCENE``);
-    - reward: implement ``_reward(self, obs, action) -> [N]`` from the observation TensorDict after the
-      step and the applied (clipped) torques; ``self.step_count`` ``[N]`` is the index of the step just
-      taken (1 .. horizon) and ``self.dt`` the control period;
-    - termination: override ``_terminated(self, obs) -> [N]`` bool (default: never);
+      ``_ee_position_at(q)``, bound ``batch`` fields, qpos/dof addresses ``self.model.joint(name).qposadr``);
+      it runs before the specs are made;
+    - reset distribution: override ``_initial_state(self, ids) -> (q0, qd0)`` ``[n, n_dofs]`` (tensors or
+      arrays, broadcast to that shape) for the resetting rows ``ids`` (default: ``self.q0`` plus
+      ``init_noise`` times ``self._start_normal(ids, n_dofs)``, zero velocity) and, for state outside the
+      robot, ``_reset_scene(self, ids)`` (after ``Batch.reset`` to the model's defaults, before the forward
+      pass), writing rows ``ids`` of the bound arrays ``self._qpos`` / ``self._qvel`` (``[N, nq]``, ``[N, nv]``)
+      or of other ``self.batch.bind(field)`` arrays (``mocap_pos``) and keeping per-episode task values (a target)
+      in attributes of its own. Draw the episode's randomness from ``self._start_uniform(ids, width)`` (stream
+      ``STREAM_SCENE``) or ``self._start_normal(ids, width, stream)``: element ``j`` of a stream is one number of
+      the episode, so two calls with the same stream return the same numbers (draw all of a reset's scene
+      randomness in one call of the total width and split its columns, or give each quantity a stream of its
+      own outside ``mpskills.random``'s ``STREAM_*`` 1 .. 5), and a normal draw of a stream is ``Phi^-1`` of its
+      uniform one. A reset hook that draws from torch's or NumPy's global generator warns (once per env): those
+      draws are not the episode's, so episodes would differ between backends, workers and runs;
+    - reward: implement ``_reward(self, obs, action) -> [N]`` (or ``[N, 1]``; another floating dtype or device,
+      or a NumPy array, is converted to the env's; another shape is a ``ValueError``) from the observation
+      TensorDict after the step and the applied (clipped) torques; ``self.step_count`` ``[N]`` is the index of the
+      step just taken (1 .. horizon) and ``self.dt`` the control period;
+    - termination: override ``_terminated(self, obs) -> [N]`` bool (default: never; anything else is a
+      ``ValueError``). ``make_collector``'s batches are fixed-horizon episodes and refuse an episode that ended
+      early, so a terminal condition serves ``env.rollout`` only;
     - extra observations: override ``_task_observation_spec(self) -> dict[str, TensorSpec]`` (shapes
-      with the leading ``N``) and ``_task_observations(self) -> dict[str, Tensor]``;
+      with the leading ``N``, else a ``ValueError`` naming the key) and ``_task_observations(self) ->
+      dict[str, Tensor]`` in the env's ``dtype`` on its ``device`` (``self._tensor(array)`` makes them). Their
+      shape, dtype and device are checked against the spec at the first observation (a specified key that is
+      missing, or one of another shape, dtype or device, is a ``ValueError`` naming it). A returned tensor may
+      be a task attribute changed in place at the next reset, or a view of MuJoCo's arrays (basic slicing of
+      ``self._qpos``): every step's observation is a snapshot (the first observation's tensors are cloned, and
+      after that those that share their memory with the previous observation's same key), so a recorded episode
+      never changes afterwards; a hook that returns new tensors is not copied;
     - horizon and control period: the ``horizon`` and ``frame_skip`` constructor arguments (a subclass
       passes its defaults to ``super().__init__``); ``timestep`` overrides the scene's.
 
@@ -200,6 +261,12 @@ class BatchedMujocoEnv(EnvBase):
         self.init_noise, self.unstable_reward, self.dtype = init_noise, unstable_reward, dtype
         self.dynamics_observations = dynamics_observations
         self.model = self._build_model()
+        missing = _missing_exclusions(robot.mj_model, self.model)
+        if missing:
+            warnings.warn(f"{type(self).__name__}._build_model: the scene lacks the robot model's contact exclusions "
+                          f"{missing} (links joined by a joint, which can then touch, as planar3's base and first link "
+                          f"do at every configuration); build the scene from self._robot_spec(), which has them",
+                          RuntimeWarning, stacklevel=3)
         if timestep is not None:
             self.model.opt.timestep = _check_number("timestep", timestep, low=0.0, strict=True)
         self.dt = frame_skip * self.model.opt.timestep
@@ -215,6 +282,7 @@ class BatchedMujocoEnv(EnvBase):
         self._set_seed(seed)
         self._steps = np.zeros(num_envs, dtype=np.int64)
         self._unstable = np.zeros(num_envs, dtype=bool)
+        self._warned_unkeyed = False
         self._constant_observations()
         self._setup_task()
         self._make_specs()
@@ -223,6 +291,17 @@ class BatchedMujocoEnv(EnvBase):
     def _build_model(self) -> mujoco.MjModel:
         """The MuJoCo scene; default a copy of the robot alone (so ``timestep`` leaves the robot's model as is)."""
         return copy.copy(self.robot.mj_model)
+
+    def _robot_spec(self) -> mujoco.MjSpec:
+        """A ``mujoco.MjSpec`` of the robot's URDF to add a task's scene elements to (``spec.worldbody.add_body(...)``,
+        then ``spec.compile()`` in ``_build_model``), with the contact exclusions of ``robot.mj_model`` (between the
+        two links of every joint): ``MjSpec.from_file(robot.urdf_path)`` alone lacks them, and its base and first link
+        then touch at every configuration (planar3)."""
+        spec = mujoco.MjSpec.from_file(str(self.robot.urdf_path))
+        for body1, body2 in _excluded_pairs(self.robot.mj_model):
+            exclude = spec.add_exclude()
+            exclude.bodyname1, exclude.bodyname2 = body1, body2
+        return spec
 
     def _setup_task(self) -> None:
         """Task set-up once the scene, ``q0``, ``dt`` and ``batch`` exist, before the specs; default none."""
@@ -355,6 +434,12 @@ class BatchedMujocoEnv(EnvBase):
     def _make_specs(self) -> None:
         n, d, shape = self.num_envs, self.n_dofs, self.batch_size
         f = dict(dtype=self.dtype, device=self.device)
+        self._task_specs = dict(self._task_observation_spec())
+        for key, spec in self._task_specs.items():
+            if isinstance(spec, TensorSpec) and spec.shape[:1] != shape:
+                raise ValueError(f"{type(self).__name__}._task_observation_spec()[{key!r}]: the shape must lead with "
+                                 f"num_envs = {n}, got {list(spec.shape)}")
+        self._task_held = None  # the previous _task_observations() output (None: none yet), see _task_values
         self.observation_spec = Composite(
             q=Unbounded((n, d), **f),
             qd=Unbounded((n, d), **f),
@@ -365,7 +450,7 @@ class BatchedMujocoEnv(EnvBase):
             episode=Unbounded((n, 1), dtype=torch.int64, device=self.device),
             episode_key=Unbounded((n, 1), dtype=torch.int64, device=self.device),
             **self._dynamics_spec(),
-            **self._task_observation_spec(),
+            **self._task_specs,
             shape=shape,
         )
         effort = torch.as_tensor(self._effort, **f)
@@ -433,7 +518,56 @@ class BatchedMujocoEnv(EnvBase):
         }
         if self.dynamics_observations:
             obs.update(self._dynamics())
-        return self._tensordict(obs, self._task_observations())
+        return self._tensordict(obs, self._task_values())
+
+    def _task_values(self) -> dict:
+        """``_task_observations()`` made safe to record: a NumPy array becomes a tensor; a value with a spec must match
+        its shape, dtype and device (checked at the first observation, where a spec key the hook did not return is
+        refused too); and a tensor whose memory the previous observation's same key also used (the task's own
+        attribute, a view of MuJoCo's arrays) is cloned, so that a later in-place change -- the next reset's targets,
+        the next step's state -- cannot rewrite the episodes already recorded. The first observation's tensors are
+        all cloned (nothing to compare them with yet); a hook returning fresh tensors is never copied after that."""
+        values = self._task_observations()
+        if not isinstance(values, dict):
+            raise ValueError(f"{type(self).__name__}._task_observations must return a dict of tensors, got "
+                             f"{type(values).__name__}")
+        held = self._task_held
+        if held is None:  # the first observation: checked against the specs, every tensor cloned
+            values = self._check_task_values(values)
+            out = {key: value.clone() if isinstance(value, torch.Tensor) else value for key, value in values.items()}
+        else:
+            out = values
+            for key, value in values.items():
+                if isinstance(value, torch.Tensor):
+                    previous = held.get(key)
+                    if previous is not None and previous.data_ptr() == value.data_ptr():
+                        out = dict(out) if out is values else out
+                        out[key] = value.clone()
+                elif isinstance(value, np.ndarray):  # a copy, so never the memory of the next step's array
+                    out = dict(out) if out is values else out
+                    out[key] = torch.from_numpy(value.copy())
+        self._task_held = {key: value for key, value in values.items() if isinstance(value, torch.Tensor)}
+        return out
+
+    def _check_task_values(self, values: dict) -> dict:
+        """``values`` checked against ``_task_observation_spec`` (NumPy arrays taken as tensors); ValueError naming
+        the key where one differs in shape, dtype or device, or a specified key is missing."""
+        name, specs = type(self).__name__, self._task_specs
+        missing = sorted(set(specs) - set(values))
+        if missing:
+            raise ValueError(f"{name}._task_observations: the keys {missing} of _task_observation_spec are missing "
+                             f"(returned {sorted(values)})")
+        values = {key: torch.from_numpy(value.copy()) if isinstance(value, np.ndarray) else value
+                  for key, value in values.items()}
+        for key, spec in specs.items():
+            value = values[key]
+            if not isinstance(value, torch.Tensor) or not isinstance(spec, TensorSpec):
+                continue
+            if (value.shape, value.dtype, value.device) != (spec.shape, spec.dtype, spec.device):
+                raise ValueError(f"{name}._task_observations()[{key!r}]: expected shape {list(spec.shape)}, "
+                                 f"{spec.dtype} on {spec.device} as _task_observation_spec says, got shape "
+                                 f"{list(value.shape)}, {value.dtype} on {value.device}")
+        return values
 
     def _constant_observations(self) -> None:
         """``"unstable"``, ``"episode"`` and ``"episode_key"``, which change only at a reset or a divergence: made anew
@@ -444,7 +578,14 @@ class BatchedMujocoEnv(EnvBase):
 
     def _done_flags(self, obs: TensorDictBase) -> dict:
         truncated = self._as_mask((self._steps >= self.horizon)[:, None])
-        terminated = self._terminated(obs).reshape(self.num_envs, 1)
+        terminated = self._terminated(obs)
+        if not (isinstance(terminated, torch.Tensor) and terminated.dtype == torch.bool
+                and terminated.numel() == self.num_envs):
+            raise ValueError(f"{type(self).__name__}._terminated must return a bool tensor of shape [num_envs] = "
+                             f"[{self.num_envs}], got {type(terminated).__name__}"
+                             + (f" of {terminated.dtype}, shape {list(terminated.shape)}"
+                                if isinstance(terminated, torch.Tensor) else ""))
+        terminated = terminated.reshape(self.num_envs, 1).to(self.device)
         return {"done": terminated | truncated, "terminated": terminated, "truncated": truncated}
 
     # ---------------------------------------------------------------- EnvBase API
@@ -471,10 +612,12 @@ class BatchedMujocoEnv(EnvBase):
         self._keys[ids] = episode_keys(self.episode_seed, self.episode[ids])
         sims = None if len(ids) == self.num_envs else ids  # all of them: MuJoCo's batch need not check the ids
         self.batch.reset(sims, stage=mujoco.mjtStage.mjSTAGE_NONE)
-        q, qd = self._initial_state(ids)
-        self._qpos[np.ix_(ids, self._qadr)] = q.numpy()
-        self._qvel[np.ix_(ids, self._dof)] = qd.numpy()
+        generators = torch.random.get_rng_state(), _numpy_global_state()
+        q, qd = self._start_state(ids)
+        self._qpos[np.ix_(ids, self._qadr)] = q
+        self._qvel[np.ix_(ids, self._dof)] = qd
         self._reset_scene(ids)
+        self._check_unkeyed(generators)
         finite = np.isfinite(self._qpos[ids]).all(1) & np.isfinite(self._qvel[ids]).all(1)
         if not finite.all():  # MuJoCo would silently replace such a start by the model's defaults
             raise ValueError(f"reset: the start state of rows {ids[~finite].tolist()} is not finite; "
@@ -484,6 +627,42 @@ class BatchedMujocoEnv(EnvBase):
         self._steps[ids] = 0
         self._unstable[ids] = False
         self._constant_observations()
+
+    def _start_state(self, ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``_initial_state(ids)`` as float64 arrays ``[n, n_dofs]`` (tensors or arrays, broadcast); ValueError naming
+        the hook where it returns no pair or a shape that does not broadcast."""
+        name, shape = type(self).__name__, (len(ids), self.n_dofs)
+        state = self._initial_state(ids)
+        if not (isinstance(state, (tuple, list)) and len(state) == 2):
+            raise ValueError(f"{name}._initial_state must return a pair (q, qd) of [n, n_dofs] = {list(shape)} "
+                             f"tensors, got {type(state).__name__}")
+        out = []
+        for label, value in zip(("q", "qd"), state):
+            if isinstance(value, torch.Tensor):
+                value = value.detach()
+                value = (value if value.dtype == torch.float64 and value.device.type == "cpu"
+                         else value.to("cpu", torch.float64)).numpy()
+            value = np.asarray(value, dtype=np.float64)
+            try:
+                np.broadcast_shapes(value.shape, shape)
+            except ValueError:
+                raise ValueError(f"{name}._initial_state: {label} must be [n, n_dofs] = {list(shape)} for the "
+                                 f"{len(ids)} resetting rows, got shape {list(value.shape)}") from None
+            out.append(value)
+        return out[0], out[1]
+
+    def _check_unkeyed(self, generators: tuple) -> None:
+        """Warn (once per env) where a reset hook drew from torch's or NumPy's global generator: such draws are not
+        keyed by the episode, so they differ between backends, workers and runs."""
+        if self._warned_unkeyed:
+            return
+        torch_state, numpy_state = generators
+        if not torch.equal(torch_state, torch.random.get_rng_state()) or _numpy_global_state() != numpy_state:
+            self._warned_unkeyed = True
+            warnings.warn(f"{type(self).__name__}: _initial_state/_reset_scene drew from torch's or NumPy's global "
+                          f"random generator; those draws are not keyed by the episode, so the episodes differ between "
+                          f"make_collector's backends, worker splits and runs: draw from self._start_uniform / "
+                          f"self._start_normal (the episode's keys) instead", RuntimeWarning, stacklevel=2)
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         action = tensordict.get("action")
@@ -521,12 +700,27 @@ class BatchedMujocoEnv(EnvBase):
         if frozen or diverged:  # the clock of a frozen simulation goes on
             self._time[unstable] = steps[unstable] * self.dt
         obs = self._observe()
-        reward = self._reward(obs, self._tensor(u)).reshape(self.num_envs, 1)
+        reward = self._reward(obs, self._tensor(u))
+        if not (isinstance(reward, torch.Tensor) and reward.dtype == self.dtype and reward.device == self.device):
+            reward = self._as_reward(reward)
+        if reward.shape != (self.num_envs,) and reward.shape != (self.num_envs, 1):
+            raise ValueError(f"{type(self).__name__}._reward must return a tensor of shape [num_envs] = "
+                             f"[{self.num_envs}] (or [{self.num_envs}, 1]), got shape {list(reward.shape)}")
+        reward = reward.reshape(self.num_envs, 1)
         if frozen or diverged:  # a frozen simulation earns nothing, one that just diverged unstable_reward
             if frozen:
                 reward = torch.where(self._as_mask(was_frozen[:, None]), torch.zeros_like(reward), reward)
             reward = torch.where(self._as_mask(fresh[:, None]), torch.full_like(reward, self.unstable_reward), reward)
         return self._tensordict(dict(obs.items()), {"reward": reward, **self._done_flags(obs)})
+
+    def _as_reward(self, reward) -> torch.Tensor:
+        """A task's reward that is not a tensor of the env's dtype on its device (a NumPy array, another dtype or
+        device) as one; ValueError for anything that is no array of numbers."""
+        if isinstance(reward, np.ndarray) or (isinstance(reward, torch.Tensor) and reward.dtype.is_floating_point):
+            return torch.as_tensor(reward).to(device=self.device, dtype=self.dtype)
+        raise ValueError(f"{type(self).__name__}._reward must return a floating tensor of shape [num_envs] = "
+                         f"[{self.num_envs}], got {type(reward).__name__}"
+                         f"{f' of {reward.dtype}' if isinstance(reward, torch.Tensor) else ''}")
 
     def _step_and_maybe_reset(self, tensordict: TensorDictBase) -> tuple[TensorDictBase, TensorDictBase]:
         """TorchRL's ``step_and_maybe_reset`` (``step``, ``step_mdp``, the reset of the rows that are done), where the
