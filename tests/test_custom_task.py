@@ -150,7 +150,8 @@ class _Hooks(BatchedMujocoEnv):
 BAD_HOOKS = {
     # before the fix: RuntimeError "shape '[4, 1]' is invalid for input of size 12"
     "reward of shape [N, 3]": ({"reward": lambda env: torch.zeros(N, 3, dtype=torch.float64)},
-                               r"_reward must return a tensor of shape \[num_envs\] = \[4\] \(or \[4, 1\]\), got shape \[4, 3\]"),
+                               r"_reward must return a tensor of shape \[num_envs\] = \[4\] \(or \[4, 1\]\), got "
+                               r"shape \[4, 3\]"),
     # before: AttributeError "'float' object has no attribute 'reshape'"
     "reward a float": ({"reward": lambda env: 1.0}, r"_reward must return a floating tensor .* got float"),
     # before: NotImplementedError "bitwise_or_cpu" not implemented for 'Float'
@@ -159,7 +160,7 @@ BAD_HOOKS = {
                          r"torch.float32"),
     # before: no error, a float32 observation under a float64 spec
     "observation float32": ({"obs": lambda env: {"extra": torch.zeros(N, 1)}},
-                            r"\['extra'\]: expected shape \[4, 1\], torch.float64 on cpu .* got shape \[4, 1\], "
+                            r"\['extra'\]: expected shape \[4, 1\] and torch.float64 .* got shape \[4, 1\] and "
                             r"torch.float32"),
     # before: no error, an observation [N] under a spec [N, 1]
     "observation [N]": ({"obs": lambda env: {"extra": torch.zeros(N, dtype=torch.float64)}},

@@ -200,9 +200,9 @@ class BatchedMujocoEnv(EnvBase):
       early, so a terminal condition serves ``env.rollout`` only;
     - extra observations: override ``_task_observation_spec(self) -> dict[str, TensorSpec]`` (shapes
       with the leading ``N``, else a ``ValueError`` naming the key) and ``_task_observations(self) ->
-      dict[str, Tensor]`` in the env's ``dtype`` on its ``device`` (``self._tensor(array)`` makes them). Their
-      shape, dtype and device are checked against the spec at the first observation (a specified key that is
-      missing, or one of another shape, dtype or device, is a ``ValueError`` naming it). A returned tensor may
+      dict[str, Tensor]`` in the env's ``dtype`` on its ``device`` (``self._tensor(array)`` makes them; one on
+      another device is moved). Their shape and dtype are checked against the spec at the first observation (a
+      specified key that is missing, or one of another shape or dtype, is a ``ValueError`` naming it). A returned tensor may
       be a task attribute changed in place at the next reset, or a view of MuJoCo's arrays (basic slicing of
       ``self._qpos``): every step's observation is a snapshot (the first observation's tensors are cloned, and
       after that those that share their memory with the previous observation's same key), so a recorded episode
@@ -522,11 +522,12 @@ class BatchedMujocoEnv(EnvBase):
 
     def _task_values(self) -> dict:
         """``_task_observations()`` made safe to record: a NumPy array becomes a tensor; a value with a spec must match
-        its shape, dtype and device (checked at the first observation, where a spec key the hook did not return is
-        refused too); and a tensor whose memory the previous observation's same key also used (the task's own
-        attribute, a view of MuJoCo's arrays) is cloned, so that a later in-place change -- the next reset's targets,
-        the next step's state -- cannot rewrite the episodes already recorded. The first observation's tensors are
-        all cloned (nothing to compare them with yet); a hook returning fresh tensors is never copied after that."""
+        its shape and dtype (checked at the first observation, where a spec key the hook did not return is refused
+        too; one on another device is moved by ``_tensordict``); and a tensor whose memory the previous observation's
+        same key also used (the task's own attribute, a view of MuJoCo's arrays) is cloned, so that a later in-place
+        change -- the next reset's targets, the next step's state -- cannot rewrite the episodes already recorded.
+        The first observation's tensors are all cloned (nothing to compare them with yet); a hook returning fresh
+        tensors is never copied after that."""
         values = self._task_observations()
         if not isinstance(values, dict):
             raise ValueError(f"{type(self).__name__}._task_observations must return a dict of tensors, got "
@@ -551,7 +552,7 @@ class BatchedMujocoEnv(EnvBase):
 
     def _check_task_values(self, values: dict) -> dict:
         """``values`` checked against ``_task_observation_spec`` (NumPy arrays taken as tensors); ValueError naming
-        the key where one differs in shape, dtype or device, or a specified key is missing."""
+        the key where one differs in shape or dtype, or a specified key is missing."""
         name, specs = type(self).__name__, self._task_specs
         missing = sorted(set(specs) - set(values))
         if missing:
@@ -563,10 +564,10 @@ class BatchedMujocoEnv(EnvBase):
             value = values[key]
             if not isinstance(value, torch.Tensor) or not isinstance(spec, TensorSpec):
                 continue
-            if (value.shape, value.dtype, value.device) != (spec.shape, spec.dtype, spec.device):
-                raise ValueError(f"{name}._task_observations()[{key!r}]: expected shape {list(spec.shape)}, "
-                                 f"{spec.dtype} on {spec.device} as _task_observation_spec says, got shape "
-                                 f"{list(value.shape)}, {value.dtype} on {value.device}")
+            if (value.shape, value.dtype) != (spec.shape, spec.dtype):  # another device is moved (_tensordict)
+                raise ValueError(f"{name}._task_observations()[{key!r}]: expected shape {list(spec.shape)} and "
+                                 f"{spec.dtype} as _task_observation_spec says, got shape {list(value.shape)} and "
+                                 f"{value.dtype}")
         return values
 
     def _constant_observations(self) -> None:
