@@ -7,6 +7,7 @@ start perturbation and its exploration from its own key (``mpskills.random``).
 
 from __future__ import annotations
 
+import gc
 import multiprocessing
 import os
 import sys
@@ -251,11 +252,27 @@ def make_collector(
     if backend == "multiprocess":
         from torchrl.collectors import MultiSyncCollector
 
-        return MultiSyncCollector(env_fns, policy, cat_results=0, update_at_each_batch=True,
-                                  collector_class=EpisodeCollector, **worker, **shared, **common)
+        try:
+            return MultiSyncCollector(env_fns, policy, cat_results=0, update_at_each_batch=True,
+                                      collector_class=EpisodeCollector, **worker, **shared, **common)
+        except Exception as error:  # a worker failed to start, e.g. a task registered only under __main__'s guard
+            raise _released(error) from None
     _check_ray_cpus(workers, ray_address, ray_init_config)
     return _ray_collector(env_fns, policy, ray_address, ray_init_config, dict(common, **shared), worker)
 
+
+
+def _released(error: Exception) -> Exception:
+    """``error`` without its traceback, after the objects its frames held are collected.
+
+    When a worker fails to start, TorchRL's half-built ``MultiSyncCollector`` is held by the traceback's frames, and
+    its weight-sync scheme's ``__del__`` puts a stop message on a multiprocessing queue. Run at interpreter exit, that
+    ``put`` waits forever to start the queue's feeder thread, so a script whose collector failed to start never
+    exited. Freed here, while the interpreter runs, it puts its message and returns. The workers' own traceback is
+    part of TorchRL's message."""
+    error.__traceback__ = None
+    gc.collect()
+    return error
 
 def _check_ray_cpus(workers: int, address: str | None, init_config: dict | None) -> None:
     """Refuse more one-CPU remote collectors than the Ray cluster has CPUs: the surplus ones would wait for a CPU
