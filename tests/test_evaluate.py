@@ -124,3 +124,55 @@ def test_video_into_a_new_directory_and_a_directory_refused(tmp_path, capsys):
     with pytest.raises(SystemExit):
         evaluate.main([str(tmp_path / "run" / "rwr"), "--video", str(tmp_path)])
     assert f"argument --video: {tmp_path} is a directory" in capsys.readouterr().err
+
+
+USER_TASK = '''
+from mpskills.sim import register_task
+from mpskills.sim.tasks import ViaPointTask
+
+
+class MineTask(ViaPointTask):
+    """A user's task: the via-point task under a name of its own, registered when this module is imported."""
+
+
+register_task("mine_eval_task", MineTask)
+'''
+
+
+def test_a_skill_of_a_users_task_replays_after_import_of_its_module(tmp_path):
+    """`--import MODULE` (from the directory the user runs in) registers the task before the skill loads; without it
+    the error names the option. The figures equal an in-process evaluation of the same skill."""
+    import torch
+
+    from mpskills.control import PDGravityController
+    from mpskills.policies import DMPPolicy
+    from mpskills.primitives import DMP
+    from mpskills.sim import make_env, registry
+    from train import evaluate
+
+    (tmp_path / "mine_task.py").write_text(USER_TASK)
+    env = make_env("via_point", robot="planar3", num_envs=1, horizon=10)
+    dmp = DMP(3, 5, goal=env.q0 + 0.2, y0=env.q0, tau=env.horizon * env.dt, dtype=torch.float64)
+    policy = DMPPolicy(dmp, PDGravityController.from_bandwidth(env.robot, env.q0), env.dt, env.horizon)
+    script = [sys.executable, str(ROOT / "train" / "evaluate.py")]
+    env_vars = {**os.environ, "OMP_NUM_THREADS": "1"}
+    sys.path.insert(0, str(tmp_path))
+    try:
+        import mine_task  # noqa: F401  (registers mine_eval_task here too, for the save and the reference)
+
+        path = policy.save(tmp_path / "mine.pt", task="mine_eval_task", env_kwargs={"horizon": 10})
+        expected = evaluate.evaluate_skill(path)["figures"]
+    finally:
+        sys.path.remove(str(tmp_path))
+        sys.modules.pop("mine_task", None)
+        registry._TASKS.pop("mine_eval_task", None)
+    done = subprocess.run([*script, str(path), "--import", "mine_task", "--json"], cwd=tmp_path, env=env_vars,
+                          capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert json.loads(done.stdout.strip().splitlines()[-1])["figures"] == expected
+    refused = subprocess.run([*script, str(path)], cwd=tmp_path, env=env_vars, capture_output=True, text=True,
+                             timeout=300)
+    assert refused.returncode == 2 and "--import MODULE" in refused.stderr and "'mine_eval_task'" in refused.stderr
+    missing = subprocess.run([*script, str(path), "--import", "no_such_module"], cwd=tmp_path, env=env_vars,
+                             capture_output=True, text=True, timeout=300)
+    assert missing.returncode == 2 and "argument --import: No module named 'no_such_module'" in missing.stderr

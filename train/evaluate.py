@@ -10,13 +10,16 @@ rate, on `--episodes` starts, default 1, of `--seed`, default 0); for a run dire
 each figure is compared with the summary's (`matches_summary`). `--episodes` and `--seed` evaluate on other
 starts instead (then nothing is compared). `--video out.gif` renders the first evaluation episode offscreen into
 that file, creating its directory (it needs OpenGL: `MUJOCO_GL=osmesa` on a headless machine, which
-`import mpskills` selects when OSMesa is installed).
+`import mpskills` selects when OSMesa is installed). A skill of a task of your own replays after `--import MODULE`
+(the module that calls `register_task` when it is imported; the current directory is on the import path).
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -28,6 +31,7 @@ import mpskills  # noqa: F401  (first: on a headless machine it selects MuJoCo's
 
 from mpskills.logging import save_gif
 from mpskills.policies import load_skill
+from mpskills.sim import available_tasks
 
 from .common import (SKILL_NAME, SUMMARY_NAME, episode_frames, evaluate_protocol, positive_int, script_name,
                      torch_threads)
@@ -44,6 +48,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("target", type=Path, metavar="RUN_OR_SKILL",
                         help="a run directory (holding skill.pt and summary.json, or methods' directories that do) "
                              "or a skill file")
+    parser.add_argument("--import", dest="imports", action="append", default=[], metavar="MODULE",
+                        help="import MODULE before loading the skill, e.g. the module that registers a task of your "
+                             "own with register_task (repeatable)")
     parser.add_argument("--episodes", type=positive_int, default=None,
                         help="evaluation episodes (default: the run's; another number is not compared)")
     parser.add_argument("--seed", type=int, default=None,
@@ -77,6 +84,9 @@ def evaluate_skill(path: Path, *, episodes: int | None = None, seed: int | None 
     if skill.task is None:
         raise ValueError(f"{path}: the skill was saved without a task (save(..., task=...)), so there is no env to "
                          f"replay it on")
+    if skill.task not in available_tasks():
+        raise ValueError(f"{path}: the skill's task {skill.task!r} is not registered in this process (tasks: "
+                         f"{available_tasks()}); a task of your own: --import MODULE, the module that registers it")
     protocol = dict(skill.metadata.get("evaluation", DEFAULT_PROTOCOL))
     protocol.update({key: value for key, value in (("episodes", episodes), ("seed", seed)) if value is not None})
     env = skill.make_env(num_envs=protocol["episodes"])
@@ -96,6 +106,13 @@ def evaluate_skill(path: Path, *, episodes: int | None = None, seed: int | None 
 def main(argv=None) -> dict:
     parser = build_parser()
     args = parser.parse_args(argv)
+    if args.imports and os.getcwd() not in sys.path:
+        sys.path.insert(0, os.getcwd())  # as `python -m` would: a module of the directory the user runs from
+    for module in args.imports:
+        try:
+            importlib.import_module(module)
+        except ImportError as error:
+            parser.error(f"argument --import: {error}")
     skills = _skills(parser, args.target)
     if args.video is not None and args.video.is_dir():
         parser.error(f"argument --video: {args.video} is a directory; name the GIF file, e.g. {args.video / 'skill.gif'}")

@@ -47,7 +47,9 @@ def make_env(task: str, robot="planar3", num_envs: int = 1, device=None, **task_
         torch.Size([8, 5])
     """
     if task not in _TASKS:
-        raise ValueError(f"task must be one of {available_tasks()}, got {task!r}")
+        raise ValueError(f"task must be one of {available_tasks()}, got {task!r} (a task of your own: call "
+                         f"register_task where its module is imported, not under if __name__ == '__main__', and "
+                         f"import that module in every process that makes the env)")
     if isinstance(robot, (str, os.PathLike)):
         from mpskills.robots import Robot
 
