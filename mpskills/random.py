@@ -49,6 +49,9 @@ STREAM_SCENE = 4
 """The task's scene outside the robot at reset (tee position, the ball's swing start, ...)."""
 STREAM_ACTION = 5
 """Step-based exploration: the action noise of ``GaussianPolicy`` at each step, drawn from ``step_keys``' keys."""
+STREAM_USER = 1 << 16
+"""The first stream of a user's own draws (a task's targets, ...): the library's streams stay below it, so
+``STREAM_USER + i`` never collides with one of today's or a later version's."""
 
 
 def _signed(value: int) -> int:

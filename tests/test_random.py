@@ -122,3 +122,17 @@ def test_search_draws_from_the_keys():
         candidates.sample_keyed(keys)
     with pytest.raises(ValueError, match="batch_size must be a positive int"):
         CandidateSearch(diag, batch_size=0)
+
+
+def test_user_streams_lie_above_every_library_stream():
+    """``STREAM_USER + i`` never names one of the library's streams, and its draws are not theirs."""
+    import mpskills.random as random_module
+    from mpskills.random import STREAM_USER, episode_keys, keyed_uniform
+
+    library = {name: value for name, value in vars(random_module).items()
+               if name.startswith("STREAM_") and name != "STREAM_USER"}
+    assert library and max(library.values()) < STREAM_USER
+    keys = episode_keys(3, torch.arange(64))
+    mine = keyed_uniform(keys, (4,), STREAM_USER)
+    for value in library.values():
+        assert not torch.isclose(mine, keyed_uniform(keys, (4,), value)).any()

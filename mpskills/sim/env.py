@@ -188,8 +188,8 @@ class BatchedMujocoEnv(EnvBase):
       ``STREAM_SCENE``) or ``self._start_normal(ids, width, stream)``: element ``j`` of a stream is one number of
       the episode, so two calls with the same stream return the same numbers (draw all of a reset's scene
       randomness in one call of the total width and split its columns, or give each quantity a stream of its
-      own outside ``mpskills.random``'s ``STREAM_*`` 1 .. 5), and a normal draw of a stream is ``Phi^-1`` of its
-      uniform one. A reset hook that draws from torch's or NumPy's global generator warns (once per env): those
+      own, ``mpskills.random.STREAM_USER + i``, above the library's streams), and a normal draw of a stream is
+      ``Phi^-1`` of its uniform one. A reset hook that draws from torch's or NumPy's global generator warns (once per env): those
       draws are not the episode's, so episodes would differ between backends, workers and runs;
     - reward: implement ``_reward(self, obs, action) -> [N]`` (or ``[N, 1]``; another floating dtype or device,
       or a NumPy array, is converted to the env's; another shape is a ``ValueError``) from the observation
