@@ -319,6 +319,25 @@ def test_pickle_and_deepcopy_rebuild_the_robot_from_its_description(tmp_path):
         Robot.from_description({"urdf": "arm7", "dtype": "float64"})
 
 
+
+def test_a_pickled_robot_keeps_the_edits_of_its_mujoco_model():
+    """A user's edit of ``robot.mj_model`` (joint damping here) travels with the robot to a worker process: an env
+    built on the copy steps bitwise as one built on the original (the copy was rebuilt from the URDF, without the
+    edit, so that a multiprocess collector simulated another model than the local one)."""
+    from mpskills.sim import make_env
+
+    robot = Robot.load("planar3")
+    robot.mj_model.dof_damping[:] = 0.7
+    torques = torch.tensor([[4.0, -2.0, 1.0], [-3.0, 1.5, 0.5]], dtype=torch.float64)
+    rollouts = []
+    for copied in (robot, pickle.loads(pickle.dumps(robot)), copy.deepcopy(robot)):
+        assert (copied.mj_model.dof_damping == 0.7).all()
+        env = make_env("via_point", robot=copied, num_envs=2, horizon=8, seed=0)
+        rollouts.append(env.rollout(8, lambda td: td.set("action", torques), break_when_any_done=False))
+    for other in rollouts[1:]:
+        assert torch.equal(other["next", "q"], rollouts[0]["next", "q"])
+    assert pickle.loads(pickle.dumps(robot)).mj_model is not robot.mj_model
+
 # ------------------------------------------------------------------------- errors
 def test_bad_names_paths_and_shapes_raise(tmp_path):
     with pytest.raises(ValueError, match="planar3"):

@@ -107,6 +107,13 @@ _MOVABLE = ("revolute", "continuous", "prismatic")
 _KINEMATICS = ("native", "pytorch_kinematics")
 
 
+def _robot_from(cls: type, description: dict, mj_model: mujoco.MjModel) -> "Robot":
+    """The robot of ``description`` with ``mj_model`` in place of its freshly compiled one (``Robot.__reduce__``)."""
+    robot = cls.from_description(description)
+    robot.mj_model = mj_model
+    return robot
+
+
 def _resolve(name_or_path: str | Path) -> Path:
     """Path of a shipped robot name or of a URDF file (any suffix, as ``Robot(path)`` takes: the parse checks the
     ``<robot>`` root); ValueError for a bare name that is not shipped, FileNotFoundError for a missing file."""
@@ -271,12 +278,14 @@ class Robot:
                         kinematics=description.get("kinematics", "native"))
 
     def __reduce__(self):
-        """Pickle (and deep-copy) as the :meth:`description`: the copy rebuilds its URDF parse and MuJoCo model.
+        """Pickle (and deep-copy) as the :meth:`description` and ``mj_model``: the copy rebuilds its URDF parse and
+        torch model from the file and takes the MuJoCo model as it is now, edits included (``dof_damping``,
+        ``opt.timestep``, ...), so that worker processes simulate the model this process does.
 
         (The yourdfpy parse holds a trimesh scene graph whose cache keeps a ``dict_keys`` view, which cannot be
-        pickled; the compiled models are in any case functions of the file.)
+        pickled; ``mujoco.MjModel`` pickles itself.)
         """
-        return type(self).from_description, (self.description(),)
+        return _robot_from, (type(self), self.description(), self.mj_model)
 
     def __repr__(self) -> str:
         return f"Robot({self.urdf_path.name!r}, n_dofs={self.n_dofs}, ee_link={self.ee_link!r})"
