@@ -613,7 +613,7 @@ class BatchedMujocoEnv(EnvBase):
         self._keys[ids] = episode_keys(self.episode_seed, self.episode[ids])
         sims = None if len(ids) == self.num_envs else ids  # all of them: MuJoCo's batch need not check the ids
         self.batch.reset(sims, stage=mujoco.mjtStage.mjSTAGE_NONE)
-        generators = torch.random.get_rng_state(), _numpy_global_state()
+        generators = None if self._warned_unkeyed else (torch.random.get_rng_state(), _numpy_global_state())
         q, qd = self._start_state(ids)
         self._qpos[np.ix_(ids, self._qadr)] = q
         self._qvel[np.ix_(ids, self._dof)] = qd
@@ -652,10 +652,11 @@ class BatchedMujocoEnv(EnvBase):
             out.append(value)
         return out[0], out[1]
 
-    def _check_unkeyed(self, generators: tuple) -> None:
+    def _check_unkeyed(self, generators: tuple | None) -> None:
         """Warn (once per env) where a reset hook drew from torch's or NumPy's global generator: such draws are not
-        keyed by the episode, so they differ between backends, workers and runs."""
-        if self._warned_unkeyed:
+        keyed by the episode, so they differ between backends, workers and runs. ``generators``: both generators'
+        states before the hooks; None once the env has warned (then nothing is copied or compared)."""
+        if generators is None:
             return
         torch_state, numpy_state = generators
         if not torch.equal(torch_state, torch.random.get_rng_state()) or _numpy_global_state() != numpy_state:
