@@ -609,11 +609,23 @@ def ball_in_cup_demo_distance_table() -> str:
                f"the largest drift whose imitation catches on at least 90 % is "
                f"{100 * res['nearest_90_drift_m']:.0f} cm, {fmt(res['nearest_90_distance_std'])} std from the shipped "
                "demonstration")
-    return (table(["drift (cm)", f"imitation success ({res['starts']} starts)", "std from the catching swing",
+    text = (table(["drift (cm)", f"imitation success ({res['starts']} starts)", "std from the catching swing",
                    "std from the shipped demonstration"], rows)
             + f"\nDistances: the norm of the weight difference over the {res['n_parameters']} weights, each in units "
-              f"of its exploration std at sigma_q {res['sigma_q']}; {nearest}.\n\n"
-            + provenance("ball_in_cup_demo_distance"))
+              f"of its exploration std at sigma_q {res['sigma_q']}; {nearest}.\n\n")
+    found = res.get("sensitivity")
+    if found is not None:
+        values = found["jacobian_singular_values_cm"]
+        draws = [[name, drawn["crossing_cm"], row["sigma_q"], f"{row['catch_rate']:.0%}", row["median_shift_cm"]]
+                 for name, drawn in found["draws"].items() for row in drawn["rows"]]
+        text += (f"At the catching swing (crossing {fmt(found['crossing_cm'])} cm from the axis), one exploration std "
+                 f"(sigma_q {res['sigma_q']}) moves the crossing by {fmt(values[0])} cm along the most sensitive "
+                 f"direction of the weights and {fmt(values[1])} cm along the second (the singular values of its "
+                 f"Jacobian), by {fmt(found['drift_direction_cm'])} cm along the drift's direction.\n\n"
+                 + table(["exploration draws around", "its crossing from the axis, ball still (cm)", "sigma_q",
+                          f"catch ({res['draws']} draws)",
+                          "median crossing shift (cm)"], draws) + "\n")
+    return text + provenance("ball_in_cup_demo_distance")
 
 def render(text: str) -> str:
     """``text`` with every ``report:NAME`` block regenerated (unknown names raise a ValueError)."""
