@@ -2,8 +2,11 @@
 memory-bandwidth floor, in one process.
 
 Workload: 7-DoF, 50-basis, 1000-step DMPs (dt = 1 ms) at batch 1, 64, 1024 and 4096, float32 on CPU.
-- mpskills rollout: `DMP.rollout` without coupling (one GEMM with the cached trajectory basis; the basis is
-  built once per (n_steps, dt, tau), its build time is reported separately), returning pos, vel and acc.
+- mpskills rollout: `DMP.rollout` without coupling (the product with the cached trajectory basis, chunk by chunk in
+  time from 128 columns (batch x DoFs): per 100-step chunk one small GEMM over the forcing weights active in it
+  (14 of 50 here), the goal and the chunk's start state, written into its time slice (`DMP._rollout_basis`); one
+  GEMM at batch 1; the basis is built once per (n_steps, dt, tau), its build time is reported separately, the
+  chunks' bases are built from it in the warm-up), returning pos, vel and acc.
   The ZOH stepping path (rollout with a coupling term) is timed as well.
 - mp_pytorch: its batched torch DMP (`MPFactory.init_mp("dmp")`, Euler loop over time) and, up to batch
   `PRODMP_MAX_BATCH`, its ProDMP (`"prodmp"`, the DMP's closed-form solution: faster at small batches), pos and vel

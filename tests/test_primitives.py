@@ -1,5 +1,5 @@
 """Discrete DMP: rollout against solve_ivp, goal convergence, imitation accuracy, temporal scaling, the two
-rollout paths, gradients and error paths."""
+rollout paths (the basis one chunked against the one product), gradients and error paths."""
 
 import math
 
@@ -9,6 +9,7 @@ import torch
 from scipy.integrate import solve_ivp
 
 from mpskills.primitives import DMP, PoseDMP, QuaternionDMP, RhythmicDMP, Trajectory, finite_difference
+from mpskills.primitives import dmp as dmp_module
 
 F64 = torch.float64
 
@@ -357,3 +358,143 @@ def test_flat_parameters_layout_and_errors():
     for bad in [("y0",), (), ("weights", "weights")]:
         with pytest.raises(ValueError, match="parameter_names"):
             dmp.parameter_names = bad
+
+
+# ---------------------------------------------------------------- the chunked basis rollout (DMP._rollout_basis)
+def _chunked_dmp(cls, batch, dtype, amplitude_scaling=True, scale=1e3, n_basis=50, seed=3, tau=0.35):
+    """7 DoFs and 50 kernels (local enough to be chunked over a movement of duration tau), random goal/start/yd0,
+    large weights."""
+    gen = torch.Generator().manual_seed(seed)
+    kwargs = dict(r0=1.5) if cls is RhythmicDMP else dict(amplitude_scaling=amplitude_scaling)
+    goal, y0, yd0 = torch.randn(3, *batch, 7, generator=gen, dtype=F64)
+    return cls(7, n_basis, weights=scale * torch.randn(*batch, 7, n_basis, generator=gen, dtype=F64), goal=goal, y0=y0,
+               yd0=yd0, tau=tau if cls is DMP else 0.05, **kwargs).to(dtype)
+
+
+def _one_product_reference(dmp, n_steps, dt) -> torch.Tensor:
+    """The rollout as the one product `trajectory_basis @ (w s, g, y0, yd0)`, in float64: `[3, *batch, T, n_dofs]`."""
+    twin = dmp.to(F64) if dmp.weights.dtype != F64 else dmp
+    w, g, y0, yd0 = (v.detach().to(F64) for v in (dmp.weights, dmp.goal, dmp.y0, dmp.yd0))
+    effective = w * twin.amplitude(g - y0)[..., None]
+    shape = torch.broadcast_shapes(effective.shape[:-1], g.shape, y0.shape, yd0.shape)
+    coefficients = torch.cat([effective.expand(*shape, dmp.n_basis), g.expand(shape)[..., None],
+                              y0.expand(shape)[..., None], yd0.expand(shape)[..., None]], dim=-1)
+    with torch.no_grad():
+        return torch.einsum("ktp,...dp->k...td", twin.trajectory_basis(n_steps, dt), coefficients)
+
+
+def _scale(reference: torch.Tensor) -> torch.Tensor:
+    """The trajectory's scale: per quantity (pos, vel, acc) and episode, its largest magnitude over time and DoFs."""
+    return reference.abs().amax(dim=(-2, -1), keepdim=True)
+
+
+_CHUNKED_PRODUCT = dmp_module._chunked_product
+CHUNKED_TOL = {F64: 1e-12, torch.float32: 1e-5}  # measured: up to 1.4e-13 (float64) and 5e-7 (float32)
+
+
+@pytest.mark.parametrize("dtype", [F64, torch.float32])
+@pytest.mark.parametrize("cls, amplitude_scaling", [(DMP, True), (DMP, False), (RhythmicDMP, False)])
+@pytest.mark.parametrize("n_steps, length", [(1, 100), (2, 100), (2, 1), (99, 10), (100, 100), (101, 100), (1000, 100),
+                                             (1234, 100)])
+def test_chunked_product_equals_the_one_product(dtype, cls, amplitude_scaling, n_steps, length, monkeypatch):
+    """`_chunked_product` against `trajectory_basis @ coefficients` in float64, for chunk lengths that divide
+    `n_steps` and that leave a short last chunk, one chunk, and chunks of one step."""
+    monkeypatch.setattr(dmp_module, "_CHUNK", length)
+    dt = 0.001
+    dmp = _chunked_dmp(cls, (3,), dtype, amplitude_scaling)
+    w, g, y0, yd0 = (v.detach() for v in (dmp.weights, dmp.goal, dmp.y0, dmp.yd0))
+    coefficients = torch.cat([w * dmp.amplitude(g - y0)[..., None], g[..., None], y0[..., None], yd0[..., None]],
+                             dim=-1).view(-1, dmp.n_basis + 3)
+    chunks = dmp._chunked_basis(n_steps, dt, dmp._resolve_tau(None))
+    assert chunks.blocks.shape[:3] == (-(-n_steps // length), 3, length) and chunks.blocks.dtype == dtype
+    out = dmp_module._chunked_product(chunks, coefficients, n_steps).view(3, n_steps, 3, 7).movedim(1, -2)
+    reference = _one_product_reference(dmp, n_steps, dt)
+    assert ((out.to(F64) - reference).abs() / _scale(reference)).max() <= CHUNKED_TOL[dtype]
+
+
+@pytest.mark.parametrize("dtype", [F64, torch.float32])
+@pytest.mark.parametrize("batch", [(), (5,), (2, 3)])
+@pytest.mark.parametrize("cls", [DMP, RhythmicDMP])
+def test_rollout_goes_chunked_for_large_batches_and_equals_the_one_product(dtype, batch, cls, monkeypatch):
+    """`rollout` takes the chunked product where the dispatch rule says (here from 1 column, so that small batch
+    shapes go too), keeps its shapes and time-major memory, and equals the one product (float64) and ZOH stepping."""
+    calls = []
+    monkeypatch.setattr(dmp_module, "_CHUNKED_MIN_COLUMNS", 1)
+    monkeypatch.setattr(dmp_module, "_chunked_product", lambda *a: calls.append(1) or _CHUNKED_PRODUCT(*a))
+    n_steps, dt = 1234, 0.001
+    dmp = _chunked_dmp(cls, batch, dtype, scale=1e4, tau=(n_steps - 1) * dt)  # an imitated DMP's duration
+    with torch.no_grad():
+        traj = dmp.rollout(n_steps, dt)
+    assert len(calls) == 1
+    reference = _one_product_reference(dmp, n_steps, dt)
+    out = torch.stack(traj)
+    assert out.shape == (3, *batch, n_steps, 7) and out.dtype == dtype
+    assert all(x.movedim(-2, 0).is_contiguous() for x in traj)  # [T, *batch, n_dofs] memory
+    assert ((out.to(F64) - reference).abs() / _scale(reference)).max() <= CHUNKED_TOL[dtype]
+    if dtype == F64:
+        with torch.no_grad():
+            stepped = torch.stack(dmp.rollout(n_steps, dt, coupling=torch.zeros(n_steps, 7, dtype=F64)))
+        assert ((out - stepped).abs() / _scale(stepped)).max() <= 1e-9
+    # overrides broadcast as before: 2 goals over the batch
+    goals = torch.randn(2, *([1] * len(batch)), 7, dtype=dtype)
+    with torch.no_grad():
+        two = dmp.rollout(n_steps, dt, goal=goals)
+        one = dmp.rollout(n_steps, dt, goal=goals[1])
+    assert two.pos.shape == (2, *batch, n_steps, 7)
+    assert ((two.pos[1] - one.pos).abs().max() <= CHUNKED_TOL[dtype] * one.pos.abs().max())
+
+
+def test_rollout_dispatch_rule():
+    """The chunked product runs without an autograd graph, from 128 columns and beyond one chunk, for kernels local
+    enough (50 here; with 20 every kernel stays active to the end of the movement, and with 50 in float64 all are
+    active again once the phase is far past the last centre, where the normalised kernels tend to a fixed mixture:
+    the one product)."""
+    calls = []
+    original = dmp_module._chunked_product
+
+    def spy(*args):
+        calls.append(args[1].shape[0])
+        return original(*args)
+
+    dmp_module._chunked_product = spy
+    try:
+        with torch.no_grad():
+            _chunked_dmp(DMP, (19,), F64, tau=1.0).rollout(1000, 0.001)  # 133 columns: chunked
+            _chunked_dmp(DMP, (18,), F64, tau=1.0).rollout(1000, 0.001)  # 126 columns: one product
+            _chunked_dmp(DMP, (19,), F64, tau=1.0).rollout(100, 0.001)  # one chunk: one product
+            _chunked_dmp(DMP, (19,), F64, tau=1.0, n_basis=20).rollout(1000, 0.001)  # every kernel active
+            _chunked_dmp(DMP, (19,), F64, tau=0.35).rollout(1000, 0.001)  # phase far past the last centre
+        _chunked_dmp(DMP, (19,), F64, tau=1.0).rollout(1000, 0.001)  # weights that require grad: one product
+    finally:
+        dmp_module._chunked_product = original
+    assert calls == [133]
+
+
+@pytest.mark.parametrize("cls", [DMP, RhythmicDMP])
+def test_gradients_of_a_large_rollout_match_finite_differences_of_the_chunked_one(cls):
+    """With grad the rollout is the one product (its autograd graph, `tau` included); its directional derivatives
+    w.r.t. weights, goal, y0 and tau equal central differences of the chunked rollout (no grad), in float64."""
+    n_steps, dt = 600, 0.001
+    dmp = _chunked_dmp(cls, (20,), F64, scale=100.0, tau=(n_steps - 1) * dt)  # 140 columns
+    gen = torch.Generator().manual_seed(5)
+    probe = torch.randn(3, 20, n_steps, 7, generator=gen, dtype=F64)  # a random linear read-out of the rollout
+    inputs = dict(weights=dmp.weights.detach(), goal=dmp.goal.detach(), y0=dmp.y0.detach(), tau=dmp.tau.detach())
+    directions = {name: torch.randn(value.shape, generator=gen, dtype=F64) for name, value in inputs.items()}
+
+    def loss(**overrides):
+        return (torch.stack(dmp.rollout(n_steps, dt, **overrides)) * probe).sum()
+
+    leaves = {name: value.clone().requires_grad_() for name, value in inputs.items()}
+    with torch.no_grad():
+        chunked = torch.stack(dmp.rollout(n_steps, dt))
+    graph = dmp.rollout(n_steps, dt, **leaves)
+    assert ((torch.stack(graph).detach() - chunked).abs() / _scale(chunked)).max() <= 1e-12
+    grads = torch.autograd.grad(loss(**leaves), list(leaves.values()))
+    for (name, value), grad in zip(inputs.items(), grads):
+        h = 1e-6 * max(1.0, float(value.abs().max()))
+        with torch.no_grad():
+            up = loss(**{**inputs, name: value + h * directions[name]})
+            down = loss(**{**inputs, name: value - h * directions[name]})
+        numeric = (up - down) / (2 * h)
+        analytic = (grad * directions[name]).sum()
+        assert abs(float(numeric - analytic)) <= 1e-6 * max(1.0, abs(float(analytic))), name

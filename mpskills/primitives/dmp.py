@@ -66,6 +66,11 @@ def _check_shape(value: torch.Tensor, name: str, trailing: tuple) -> torch.Tenso
 
 
 _BLOCK = 64  # steps unrolled per matrix product when stepping with a coupling term
+# the chunked basis rollout (DMP._rollout_basis; the figures measured there)
+_CHUNK = 100  # steps per chunk
+_CHUNK_COLUMNS = 8192  # columns (episodes x DoFs) per matrix product: their operand stays in cache
+_CHUNKED_MIN_COLUMNS = 128  # fewest columns (batch x n_dofs) that go chunk by chunk
+_CHUNKED_MAX_WIDTH = 0.6  # most columns of a chunk's basis, as a fraction of the trajectory basis', that go chunked
 
 
 def _block_transition(A: torch.Tensor, dt_over_tau: torch.Tensor, n: int) -> torch.Tensor:
@@ -281,8 +286,9 @@ class DMP(_DiscretePrimitive):
     `x(t_k + dt / 2)` (midpoint rule: the discrete rollout is second-order accurate in `dt` for the
     continuous ODE), and the 2x2 linear system is integrated exactly (`zero_order_hold`). `vel[k] = z_k / tau`
     and `acc[k] = (alpha_z (beta_z (g - y_k) - z_k) + f_k + C_k) / tau^2` is the acceleration at the start of
-    step k. Without coupling, the rollout is affine in `(w (g - y0), g, y0, yd0)`, so it is one matrix product
-    with a cached trajectory basis (`method="basis"`); otherwise it steps the same discrete system
+    step k. Without coupling, the rollout is affine in `(w (g - y0), g, y0, yd0)`, so it is a matrix product
+    with a cached trajectory basis (`method="basis"`, chunk by chunk in time for large batches, see
+    `_rollout_basis`); otherwise it steps the same discrete system
     (`method="zoh"`: `_block_transition`, 64 steps unrolled into one matrix product at a time, the state
     carried from block to block).
 
@@ -384,34 +390,78 @@ class DMP(_DiscretePrimitive):
         tau = self._resolve_tau(tau)
         if tau.requires_grad:
             return self._build_basis(n_steps, dt, tau).to(self.weights.dtype)
+        return self._cached_bases(n_steps, dt, tau)["basis"]
+
+    def _cached_bases(self, n_steps: int, dt: float, tau: torch.Tensor) -> dict:
+        """The cache entry of `(n_steps, dt, tau)`: `{"basis": trajectory basis}`, plus `"chunks"` (`_Chunks`)
+        once a chunked rollout has used it."""
         key = (n_steps, dt, float(tau), self.weights.dtype, self.weights.device, self._basis_settings())
         if key in self._basis_cache:
             self._basis_cache.move_to_end(key)
             return self._basis_cache[key]
         with torch.inference_mode(False), torch.no_grad():  # a cached basis must serve autograd later on too
-            basis = self._basis_cache[key] = self._build_basis(n_steps, dt, tau).to(self.weights.dtype)
+            entry = self._basis_cache[key] = {"basis": self._build_basis(n_steps, dt, tau).to(self.weights.dtype)}
         if len(self._basis_cache) > 8:
             self._basis_cache.popitem(last=False)
-        return basis
+        return entry
 
-    def _build_basis(self, n_steps: int, dt: float, tau: torch.Tensor) -> torch.Tensor:
+    def _chunked_basis(self, n_steps: int, dt: float, tau: torch.Tensor) -> "_Chunks":
+        """The chunked form of `trajectory_basis(n_steps, dt, tau)` (see `_rollout_basis`), cached with it."""
+        entry = self._cached_bases(n_steps, dt, tau)
+        if "chunks" not in entry:
+            with torch.inference_mode(False), torch.no_grad():
+                entry["chunks"] = self._build_chunks(entry["basis"], n_steps, dt, tau)
+        return entry["chunks"]
+
+    def _build_chunks(self, basis: torch.Tensor, n_steps: int, dt: float, tau: torch.Tensor) -> "_Chunks":
+        """Chunks of `_CHUNK` steps from `t_s = s dt`, `s = 0, _CHUNK, ..`: each one's start rows, its window of
+        forcing features (the smallest cyclic range of `width` features holding those active in any chunk: a
+        feature is active where its value exceeds `eps(dtype)` times its peak over the rollout) and its basis,
+        the trajectory basis of `_CHUNK` steps from `t_s` restricted to (window, goal, y0, yd0)."""
+        n, length, device = self.n_basis, _CHUNK, tau.device
+        first = torch.arange(0, n_steps, length, device=device)  # the chunks' first steps s: [C]
+        n_chunks = first.numel()
+        features = self._features_at(self._sample_times(n_steps, dt, tau.dtype) + dt / 2, tau)  # [T, n_basis]
+        active = features > torch.finfo(basis.dtype).eps * features.amax(0)
+        active = torch.cat([active, active.new_zeros(n_chunks * length - n_steps, n)])
+        active = active.view(n_chunks, length, n).any(1)  # [C, n_basis]
+        lag = (torch.arange(n, device=device) - torch.arange(n, device=device)[:, None]) % n  # [a, i]: (i - a) mod n
+        reach = torch.where(active[:, None, :], lag + 1, 0).amax(-1)  # [C, a]: window from a holding the active ones
+        width = int(reach.amin(-1).max())
+        window = (reach.argmin(-1)[:, None] + torch.arange(width, device=device)) % n  # [C, W]
+        local = self._build_basis(length, dt, tau, first.to(tau.dtype) * dt)  # [C, 3, L, P]
+        own = torch.cat([window, torch.arange(n, n + 3, device=device).expand(n_chunks, 3)], dim=1)
+        blocks = local.gather(-1, own[:, None, None, :].expand(n_chunks, 3, length, width + 3))
+        state = n + 3 + 2 * torch.arange(n_chunks, device=device)[:, None] + torch.arange(2, device=device)
+        columns = torch.cat([own[:, :-2], state], dim=1)  # [C, W + 3] of (coefficients, start states)
+        starts = basis[:2, first].transpose(0, 1).reshape(2 * n_chunks, n + 3)  # rows of (y, y') at t_s
+        return _Chunks(length, starts, columns, blocks.to(basis.dtype))
+
+    def _build_basis(self, n_steps: int, dt: float, tau: torch.Tensor, start=0.0) -> torch.Tensor:
+        """`trajectory_basis` of rollouts of `n_steps` steps that begin at the times `start [*C]` (`0`: the
+        trajectory basis itself): their phase starts at `x(start)`, their state at the coefficients `(y0, yd0)`.
+
+        Returns `[*C, 3, T, n_basis + 3]` in `tau`'s dtype.
+        """
         A = transformation_matrix(self.alpha_z, self.beta_z, dtype=tau.dtype, device=tau.device)
         t = self._sample_times(n_steps, dt, tau.dtype)
         phis = torch.linalg.matrix_exp(A * (t / tau)[:, None, None])  # Phi_k = exp(A t_k / tau): [T, 2, 2]
         _, gamma = zero_order_hold(A, dt / tau)
         impulse = torch.cat([torch.zeros(1, 2, dtype=tau.dtype, device=tau.device), phis[:-1] @ gamma])  # G_k
-        goal_input = torch.full((n_steps, 1), self.alpha_z * self.beta_z, dtype=tau.dtype, device=tau.device)
-        inputs = torch.cat([self._features_at(t + dt / 2, tau), goal_input], dim=-1)  # u_j: [T, n_basis + 1]
+        start = torch.as_tensor(start, dtype=tau.dtype, device=tau.device)[..., None]  # [*C, 1]
+        features = self._features_at(start + t + dt / 2, tau)  # [*C, T, n_basis]
+        goal_input = torch.full_like(features[..., :1], self.alpha_z * self.beta_z)
+        inputs = torch.cat([features, goal_input], dim=-1)  # u_j: [*C, T, n_basis + 1]
         n_fft = 2 * n_steps
         forced = torch.fft.irfft(
-            torch.fft.rfft(impulse, n_fft, dim=0)[:, :, None] * torch.fft.rfft(inputs, n_fft, dim=0)[:, None, :],
+            torch.fft.rfft(impulse, n_fft, dim=0)[:, :, None] * torch.fft.rfft(inputs, n_fft, dim=-2)[..., None, :],
             n_fft,
-            dim=0,
-        )[:n_steps]  # sum_{j<k} G_{k-j} u_j: [T, 2, n_basis + 1]
+            dim=-3,
+        )[..., :n_steps, :, :]  # sum_{j<k} G_{k-j} u_j: [*C, T, 2, n_basis + 1]
         free = torch.stack([phis[:, :, 0], tau * phis[:, :, 1]], dim=-1)  # s_0 = (y0, tau yd0): [T, 2, 2]
-        states = torch.cat([forced, free], dim=-1)  # [T, 2, P]
-        inputs = torch.cat([inputs, torch.zeros(n_steps, 2, dtype=tau.dtype, device=tau.device)], dim=-1)
-        return torch.stack(_kinematics(A, tau, states[:, 0], states[:, 1], inputs))
+        states = torch.cat([forced, free.expand(*forced.shape[:-1], 2)], dim=-1)  # [*C, T, 2, P]
+        inputs = torch.cat([inputs, torch.zeros_like(inputs[..., :2])], dim=-1)
+        return torch.stack(_kinematics(A, tau, states[..., 0, :], states[..., 1, :], inputs), dim=-3)
 
     def rollout(
         self,
@@ -428,8 +478,9 @@ class DMP(_DiscretePrimitive):
     ) -> Trajectory:
         """Roll the DMP out for `n_steps` samples `t_k = k dt`; overrides broadcast against the batch.
 
-        `method="basis"`: one matrix product with `trajectory_basis` (no coupling allowed); `method="zoh"`:
-        exact zero-order-hold stepping of the same discrete system, with the coupling
+        `method="basis"`: the matrix product with `trajectory_basis` (no coupling allowed; chunk by chunk in
+        time for large batches, equal to the one product to the dtype's rounding, see `_rollout_basis`);
+        `method="zoh"`: exact zero-order-hold stepping of the same discrete system, with the coupling
         `C [*batch, T, n_dofs]` (an additive acceleration-level input of the transformation system, held over
         each step; zero if not given). The default picks `"basis"` without coupling and `"zoh"` with it. Both
         are differentiable w.r.t. weights, goal, y0 and a `tau` tensor that requires grad.
@@ -455,15 +506,55 @@ class DMP(_DiscretePrimitive):
         return self._rollout_steps(n_steps, dt, tau, effective, g, start, v0, coupling)
 
     def _rollout_basis(self, n_steps, dt, tau, effective, g, start, v0) -> Trajectory:
-        basis = self.trajectory_basis(n_steps, dt, tau)  # [3, T, P]
+        """`trajectory_basis @ (w s, g, y0, yd0)`, as one matrix product or chunk by chunk in time.
+
+        Chunked: the forcing features are local in time, the trajectory basis is not (the transformation system
+        integrates them), but the state carries the past. Over a chunk of `L = _CHUNK` steps from `t_s`, the
+        rollout is the rollout of `L` steps that starts at `t_s` from `(y(t_s), y'(t_s))` (2 columns of its basis,
+        `_build_basis(L, dt, tau, t_s)`), plus the goal input (1 column), plus the responses to the forcing
+        features active in the chunk (`W` columns). The start states are rows of the trajectory basis at the
+        chunks' first steps (one small product `[2 C, P] @ [P, N]`, exact as the one product's own rows), so no
+        error carries from chunk to chunk. A feature is active in a chunk where its value exceeds `eps(dtype)`
+        times its peak over the rollout; the dropped ones' contribution lies below the product's own rounding:
+        measured (7 DoFs, 50 basis functions, weights 100 x N(0, 1), 1000 steps, against the one product in
+        float64), it changes a rollout by at most 4e-8 of its scale (max |pos|, |vel|, |acc| of each DoF over time)
+        under float32's rule, where the float32 product itself rounds by up to 3e-5, and by 2e-16 under float64's
+        (RhythmicDMP 2e-7 under float32's rule, rounding 4e-7; 5e-16 under float64's). The active features of a
+        chunk are a range in the (cyclic) order of the kernels, so each chunk reads a window of `W` consecutive
+        forcing weights, `W` the widest chunk's range (14 of 50 in float32, 23 in float64 at 1000 steps, dt = 1 ms,
+        tau = 1 s). Each chunk is one product per block of `_CHUNK_COLUMNS` columns, written into its time slice
+        of the time-major output: nothing is copied afterwards.
+
+        Dispatch, measured on one CPU core (AMD EPYC, MKL), float32 and float64, 7 DoFs, 50 basis functions: the
+        chunked product runs when no autograd graph is recorded (the one product serves autograd, `tau` that
+        requires grad included), `T > _CHUNK`, `batch x n_dofs >= _CHUNKED_MIN_COLUMNS` (at 64 columns and
+        300 steps the chunks took 1.08 x the one product's time, at 126 columns at most 0.93 x where the width
+        rule admits them) and the chunks' width `W + 3` is at most `_CHUNKED_MAX_WIDTH` of `n_basis + 3` (at 0.53,
+        300 steps: 0.73-0.93 x; at 0.7: 0.92-1.0 x; at 0.74, RhythmicDMP with 20 kernels: 0.82-1.26 x). At batch
+        1024 and 1000 steps they took 11.4 ms against 24.3 ms in float32, 31.6 against 41.8 ms in float64;
+        `L = 100` was measured against 20-200 (flat within noise from 20 to 100, slower from 125), the column
+        blocks at 4096 episodes (43 against 54 ms unblocked).
+        Narrow windows need many kernels: with 20 Gaussian kernels every one of them still exceeds `eps x` its
+        peak at the end of a movement (their tails at `x -> 0` are `exp(-1 / (1 - exp(-alpha_x / (n - 1)))^2)`).
+
+        Shapes: `effective [*batch, n_dofs, n_basis]`, `g, start, v0 [*batch, n_dofs]` -> `Trajectory`.
+        """
         batch = torch.broadcast_shapes(effective.shape[:-2], g.shape[:-1], start.shape[:-1], v0.shape[:-1])
         shape = (*batch, self.n_dofs)
         coefficients = torch.cat(
             [effective.expand(*shape, self.n_basis), g.expand(shape)[..., None], start.expand(shape)[..., None],
              v0.expand(shape)[..., None]],
             dim=-1,
-        )  # [*batch, n_dofs, P]
-        out = basis.reshape(3 * n_steps, -1) @ coefficients.reshape(-1, basis.shape[-1]).T  # [3T, batch * n_dofs]
+        ).view(-1, self.n_basis + 3)  # [batch * n_dofs, P]
+        basis = self.trajectory_basis(n_steps, dt, tau)  # [3, T, P]
+        graph = coefficients.requires_grad or basis.requires_grad
+        chunks = None
+        if not graph and n_steps > _CHUNK and coefficients.shape[0] >= _CHUNKED_MIN_COLUMNS:
+            chunks = self._chunked_basis(n_steps, dt, tau)
+        if chunks is not None and chunks.blocks.shape[-1] <= _CHUNKED_MAX_WIDTH * basis.shape[-1]:
+            out = _chunked_product(chunks, coefficients, n_steps)  # [3, T, batch * n_dofs]
+        else:
+            out = basis.view(3 * n_steps, -1) @ coefficients.T  # [3T, batch * n_dofs]
         out = out.view(3, n_steps, *shape).movedim(1, -2)  # time-major buffer viewed as [3, *batch, T, n_dofs]
         return Trajectory(*out.unbind(0))
 
@@ -598,6 +689,36 @@ class DMP(_DiscretePrimitive):
 
 
 _OPERATORS: OrderedDict = OrderedDict()  # imitation operators, see DMP._imitation_operators
+
+
+class _Chunks(NamedTuple):
+    """The chunked form of a trajectory basis (`DMP._build_chunks`), for `C` chunks of `length` steps.
+
+    `starts [2 C, P]`: the basis rows of `(y, y')` at each chunk's first step; `columns [C, W + 3]`: the columns
+    of `(coefficients [N, P], start states [N, 2 C])` each chunk reads (its window of forcing weights, the
+    goal, its start state); `blocks [C, 3, length, W + 3]`: each chunk's (pos, vel, acc) basis on those columns.
+    """
+
+    length: int
+    starts: torch.Tensor
+    columns: torch.Tensor
+    blocks: torch.Tensor
+
+
+def _chunked_product(chunks: _Chunks, coefficients: torch.Tensor, n_steps: int) -> torch.Tensor:
+    """`trajectory_basis @ coefficients^T` chunk by chunk, each chunk's product written into its time slice.
+    Shapes: `coefficients [N, P]` -> `[3, T, N]`."""
+    rows = coefficients.T
+    rows = torch.cat([rows, chunks.starts @ rows])  # the coefficients and every chunk's start state: [P + 2 C, N]
+    operands = rows.index_select(0, chunks.columns.flatten()).view(*chunks.columns.shape, -1)  # [C, W + 3, N]
+    n = rows.shape[1]
+    out = rows.new_empty(3, n_steps, n)
+    for c, first in enumerate(range(0, n_steps, chunks.length)):
+        block = chunks.blocks[c, :, : n_steps - first]  # [3, L, W + 3]; the last chunk may be shorter
+        for j in range(0, n, _CHUNK_COLUMNS):  # column blocks small enough for the GEMM to keep them in cache
+            torch.bmm(block, operands[c, :, j : j + _CHUNK_COLUMNS].expand(3, -1, -1),
+                      out=out[:, first : first + chunks.length, j : j + _CHUNK_COLUMNS])
+    return out
 
 
 def _range(time_major: torch.Tensor) -> torch.Tensor:
