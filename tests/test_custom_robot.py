@@ -38,11 +38,9 @@ def _states(robot, shape, seed=0):
     return q, 3 * (2 * torch.rand(*shape, robot.n_dofs, generator=g, dtype=DT) - 1)
 
 
-def test_kinematics_and_dynamics_match_mujoco_batched_in_float64_and_float32(robot):
-    """Out-of-order links, a prismatic and a continuous joint, an <inertial> without <origin>, a massive mid-chain fixed
-    link and an off-chain camera: FK, J, J' q', M and h of a [2, 8] batch agree with MuJoCo to 1e-10 in float64 and
-    to 1e-5 (relative to each quantity's largest entry) in float32; the pytorch-kinematics chain gives the same J."""
-    assert robot.joint_names == ["yaw", "pitch", "slide", "elbow", "roll1", "wpitch", "roll2"]
+def assert_model_matches_mujoco(robot):
+    """FK, J, J' q', M and h of a [2, 8] batch agree with MuJoCo to 1e-10 in float64 and to 1e-5 (relative to each
+    quantity's largest entry) in float32; the pytorch-kinematics chain gives the same J (1e-12)."""
     q, qd = _states(robot, (2, 8))
     ref = _mujoco_reference(robot, q.reshape(16, -1), qd.reshape(16, -1))
     ref["Jdqd"] = (ref["Jdot"] @ qd.reshape(16, -1, 1)).squeeze(-1)
@@ -57,6 +55,13 @@ def test_kinematics_and_dynamics_match_mujoco_batched_in_float64_and_float32(rob
             assert error <= tol * ref[key].abs().max(), (key, dtype, float(error))
     pk_jac = robot.pk_chain().jacobian(q.reshape(16, -1))
     assert (pk_jac - ref["J"]).abs().max() <= 1e-12
+
+
+def test_kinematics_and_dynamics_match_mujoco_batched_in_float64_and_float32(robot):
+    """Out-of-order links, a prismatic and a continuous joint, an <inertial> without <origin>, a massive mid-chain fixed
+    link and an off-chain camera: the model agrees with MuJoCo (assert_model_matches_mujoco)."""
+    assert robot.joint_names == ["yaw", "pitch", "slide", "elbow", "roll1", "wpitch", "roll2"]
+    assert_model_matches_mujoco(robot)
 
 
 def test_joint_limits_are_the_range_mujoco_enforces(robot):

@@ -8,10 +8,12 @@ exactly MuJoCo's ``M qacc = qfrc_applied + qfrc_passive - qfrc_bias`` without co
 from __future__ import annotations
 
 import importlib.metadata
+import os
 import sys
 import xml.etree.ElementTree as ElementTree
-from collections.abc import Iterable
+from collections.abc import Iterable, Mapping
 from pathlib import Path
+from urllib.parse import unquote
 
 import mujoco
 import numpy as np
@@ -106,6 +108,10 @@ _MOVABLE = ("revolute", "continuous", "prismatic")
 
 _KINEMATICS = ("native", "pytorch_kinematics")
 
+_MESH_FORMATS = (".stl", ".obj", ".msh")
+"""Mesh file suffixes MuJoCo reads (case-insensitive); a mesh in another format (Collada ``.dae``, ``.ply``, ...) that
+MuJoCo loads must be converted first."""
+
 
 def _robot_from(cls: type, description: dict, mj_model: mujoco.MjModel) -> "Robot":
     """The robot of ``description`` with ``mj_model`` in place of its freshly compiled one (``Robot.__reduce__``)."""
@@ -125,6 +131,102 @@ def _resolve(name_or_path: str | Path) -> Path:
     if not path.suffix and len(path.parts) == 1:
         raise ValueError(f"name_or_path: expected one of {ROBOT_NAMES} or a path to a URDF file, got {name_or_path!r}")
     raise FileNotFoundError(f"name_or_path: URDF file {str(path)!r} does not exist")
+
+
+def _checked_package_dirs(package_dirs: Mapping[str, str | os.PathLike] | None) -> dict[str, Path]:
+    """`package_dirs` as ``{package name: absolute directory}``; ValueError for another type, FileNotFoundError for a
+    directory that does not exist."""
+    if package_dirs is None:
+        return {}
+    if not isinstance(package_dirs, Mapping) or not all(
+            isinstance(name, str) and isinstance(directory, (str, os.PathLike))
+            for name, directory in package_dirs.items()):
+        raise ValueError(f"package_dirs: expected a mapping {{package name: directory}} (str -> str or Path), e.g. "
+                         f"{{'franka_description': '/path/to/franka_description'}}, got {package_dirs!r}")
+    checked = {}
+    for name, directory in package_dirs.items():
+        path = Path(directory).expanduser().resolve()
+        if not path.is_dir():
+            raise FileNotFoundError(f"package_dirs[{name!r}]: directory {str(directory)!r} does not exist")
+        checked[name] = path
+    return checked
+
+
+def _ros_package_path() -> list[Path]:
+    """The roots listed in the ``ROS_PACKAGE_PATH`` environment variable (``os.pathsep``-separated), in order."""
+    return [Path(root).expanduser() for root in os.environ.get("ROS_PACKAGE_PATH", "").split(os.pathsep) if root]
+
+
+def _find_package(name: str, package_dirs: dict[str, Path], urdf_dir: Path) -> tuple[Path, str] | None:
+    """Directory of ROS package `name` and where it was found, or None.
+
+    First ``package_dirs[name]``; then each ``ROS_PACKAGE_PATH`` root, then `urdf_dir` and its ancestors (the layout
+    ``name/urdf/robot.urdf`` beside ``name/meshes/``): a directory counts when it is itself named `name` or holds a
+    folder `name` (not searched deeper). The first match wins, as ROS takes a package to be one directory.
+    """
+    if name in package_dirs:
+        return package_dirs[name], "package_dirs"
+    for roots, source in ((_ros_package_path(), "ROS_PACKAGE_PATH"),
+                          ([urdf_dir, *urdf_dir.parents], "the URDF's ancestor directories")):
+        for root in roots:
+            for candidate in (root, root / name):
+                if candidate.name == name and candidate.is_dir():
+                    return candidate.resolve(), source
+    return None
+
+
+def _resolve_meshes(spec: mujoco.MjSpec, urdf_path: Path, package_dirs: dict[str, Path]) -> dict[str, Path]:
+    """Point every mesh MuJoCo loads at its file by absolute path; returns the directory of each package they name.
+
+    The meshes of ``spec.meshes`` are those of the collision geoms (MuJoCo's URDF import drops the ``<visual>`` ones
+    unless the ``<mujoco>`` block sets ``discardvisual="false"``). A file name ``package://PKG/rest`` is
+    ``rest`` in PKG's directory (:func:`_find_package`), ``file:///abs/x.stl`` is ``/abs/x.stl`` (percent-escapes
+    decoded), and any other is a path relative to the URDF's directory joined with the ``<mujoco>`` block's ``meshdir``,
+    as MuJoCo takes it (which has already cut it to its base name if the block sets ``strippath="true"``). The URDF's
+    directory is that of its resolved path, as :meth:`Robot.description` names it.
+    ValueError naming the mesh, its links, what was searched and how to fix it, for a package not found, a file that
+    does not exist, or a format MuJoCo does not read (:data:`_MESH_FORMATS`).
+    """
+    urdf_dir = urdf_path.resolve().parent
+    links: dict[str, list[str]] = {}
+    for body in spec.bodies:
+        for geom in body.geoms:
+            links.setdefault(geom.meshname, []).append(body.name)
+    packages = {}
+    for mesh in spec.meshes:
+        where = f"urdf_path: {str(urdf_path)!r}: mesh {mesh.file!r} of link {', '.join(links.get(mesh.name, []))}"
+        scheme, separator, rest = mesh.file.partition("://")
+        if not separator:
+            path = urdf_dir / spec.compiler.meshdir / mesh.file
+            origin = ("an absolute path" if Path(mesh.file).is_absolute() else
+                      f"relative to the URDF's directory{' and meshdir' if spec.compiler.meshdir else ''}")
+        elif scheme == "file":
+            path, origin = urdf_dir / unquote(rest), "a file:// URI"
+        elif scheme == "package":
+            name, _, inner = rest.partition("/")
+            found = _find_package(name, package_dirs, urdf_dir)
+            if found is None:
+                roots = [str(root) for root in _ros_package_path()]
+                raise ValueError(
+                    f"{where}: ROS package {name!r} not found; searched package_dirs {sorted(package_dirs)}, "
+                    f"ROS_PACKAGE_PATH {roots if roots else '(unset)'} and {str(urdf_dir)!r} with its ancestors for a "
+                    f"folder {name!r}. Pass package_dirs={{{name!r}: '/path/to/{name}'}} to Robot.load, or add the "
+                    f"directory holding {name}/ to ROS_PACKAGE_PATH")
+            packages[name] = found[0]
+            path, origin = found[0] / inner, f"package {name!r} at {str(found[0])!r}, from {found[1]}"
+        else:
+            raise ValueError(f"{where}: unsupported URI scheme {scheme + '://'!r}; expected package://PKG/..., "
+                             f"file:///... or a path relative to the URDF")
+        if not path.is_file():
+            raise ValueError(f"{where} resolves to {str(path)!r} ({origin}), which does not exist. Fix the file name, "
+                             f"or give the package's directory by package_dirs= or ROS_PACKAGE_PATH")
+        if path.suffix.lower() not in _MESH_FORMATS:
+            raise ValueError(f"{where} is a {path.suffix or 'suffix-less'} file; MuJoCo reads STL, OBJ and MSH meshes "
+                             f"only. Convert it, e.g. trimesh.load({str(path)!r}, force='mesh').export("
+                             f"{str(path.with_suffix('.stl'))!r}) (trimesh reads .dae with pycollada installed), and "
+                             f"name the converted file in the URDF")
+        mesh.file = str(path)
+    return packages
 
 
 def _parse_urdf(path: Path) -> yourdfpy.URDF:
@@ -181,7 +283,10 @@ class Robot:
       - ``mj_model`` (MuJoCo, compiled from the URDF by ``mujoco.MjSpec``, contacts between the two links of
         a joint excluded): the bare arm, no actuators (a URDF creates none), gravity ``-9.81 z``; joint
         torques enter as ``qfrc_applied`` or through actuators added in a task scene. Body ``ee_link`` is the
-        end effector (kept by ``fusestatic="false"``);
+        end effector (kept by ``fusestatic="false"``). Mesh geometry (STL, OBJ, MSH) is found as ROS tools find
+        it: ``package://PKG/...`` through `package_dirs`, ``ROS_PACKAGE_PATH`` or the URDF's ancestor directories
+        (see :meth:`load`), ``file://`` URIs and paths relative to the URDF; ``package_dirs`` (attribute) holds the
+        directory of each package the loaded meshes named;
       - torch: batched forward kinematics, Jacobians and a composite-rigid-body / recursive Newton-Euler
         model of the chain root -> ``ee_link`` (:mod:`mpskills.robots.kinematics`, :mod:`~.dynamics`), and the
         same chain as a pytorch-kinematics ``SerialChain`` (:meth:`pk_chain`, the tests' reference).
@@ -205,7 +310,8 @@ class Robot:
         (torch.Size([4, 6, 7]), torch.Size([4, 7, 7]))
     """
 
-    def __init__(self, urdf_path: str | Path, ee_link: str | None = None, kinematics: str = "native"):
+    def __init__(self, urdf_path: str | Path, ee_link: str | None = None, kinematics: str = "native",
+                 package_dirs: Mapping[str, str | os.PathLike] | None = None):
         if kinematics not in _KINEMATICS:
             raise ValueError(f"kinematics: expected one of {_KINEMATICS}, got {kinematics!r}")
         self.kinematics = kinematics
@@ -213,6 +319,7 @@ class Robot:
         if not path.is_file():
             raise FileNotFoundError(f"urdf_path: URDF file {str(path)!r} does not exist")
         self.urdf_path = path
+        package_dirs = _checked_package_dirs(package_dirs)
         self.urdf = _parse_urdf(path)
         self.ee_link = _leaf_link(self.urdf) if ee_link is None else ee_link
         if self.ee_link not in self.urdf.link_map:
@@ -227,7 +334,7 @@ class Robot:
         self._check_joints(joints)
         self.moving_links = [joint.child for joint in joints]
         self._chain_joints_all = chain
-        self.mj_model = self._compile_mujoco()
+        self.mj_model, self.package_dirs = self._compile_mujoco(package_dirs)
         self._constants = (ChainConstants.from_joints(chain), self._link_inertials())
         self._constants_cache: dict[tuple[torch.dtype, torch.device], tuple[ChainConstants, LinkInertials]] = {}
         self._pk_chains: dict[tuple[torch.dtype, torch.device], pk.SerialChain] = {}
@@ -245,24 +352,40 @@ class Robot:
         self.gravity = torch.as_tensor(self.mj_model.opt.gravity.copy(), dtype=torch.float64)
 
     @classmethod
-    def load(cls, name_or_path: str | Path, ee_link: str | None = None, kinematics: str = "native") -> "Robot":
+    def load(cls, name_or_path: str | Path, ee_link: str | None = None, kinematics: str = "native",
+             package_dirs: Mapping[str, str | os.PathLike] | None = None) -> "Robot":
         """Load a shipped robot by name (``"planar3"``, ``"arm7"``) or any URDF by path.
 
         `ee_link` defaults to the URDF's only leaf link (``"ee_link"`` for the shipped robots).
+        `package_dirs` (``{package name: directory}``, e.g. ``{"franka_description": "~/ws/src/franka_description"}``)
+        locates the ROS packages that mesh file names ``package://PKG/meshes/x.stl`` refer to. A package is looked
+        up in `package_dirs` first, then in each root of the ``ROS_PACKAGE_PATH`` environment variable (roots holding
+        package folders, ``:``-separated), then in the URDF's directory and its ancestors (the usual ``PKG/urdf/``,
+        ``PKG/meshes/`` layout); ``file://`` URIs and relative paths (to the URDF's directory) need none. Only the
+        meshes MuJoCo loads are resolved: the collision geoms' (``<visual>`` geoms are dropped by MuJoCo's URDF import
+        unless the ``<mujoco>`` block sets ``discardvisual="false"``); the torch models use no geometry.
         Raises ValueError for an unknown name, a non-serial chain, a file MuJoCo cannot compile (e.g. a moving link
-        without mass, an ``<inertial>`` without ``<mass>`` or ``<inertia>``), and FileNotFoundError for a missing file.
+        without mass, an ``<inertial>`` without ``<mass>`` or ``<inertia>``), a mesh whose package or file is not found
+        or that is not STL, OBJ or MSH, and FileNotFoundError for a missing file or package directory.
         """
-        return cls(_resolve(name_or_path), ee_link=ee_link, kinematics=kinematics)
+        return cls(_resolve(name_or_path), ee_link=ee_link, kinematics=kinematics, package_dirs=package_dirs)
 
     def description(self) -> dict:
-        """What :meth:`from_description` rebuilds this robot from: ``{"urdf": ..., "ee_link": ..., "kinematics": ...}``.
+        """What :meth:`from_description` rebuilds this robot from: ``{"urdf": ..., "ee_link": ..., "kinematics": ...}``,
+        and ``"package_dirs"`` where the meshes name ROS packages.
 
         ``"urdf"`` is the shipped name (``"arm7"``) for a file of :data:`URDF_DIR` named in :data:`ROBOT_NAMES`, so
-        that another checkout or install finds its own copy, else the URDF's absolute path. Plain strings only.
+        that another checkout or install finds its own copy, else the URDF's absolute path. ``"package_dirs"``:
+        ``{package name: absolute directory}`` of the packages the meshes were found in (however they were found), so
+        that the rebuilt robot takes the same files whatever its process's ``ROS_PACKAGE_PATH``. Plain strings only.
         """
         path = self.urdf_path.resolve()
         shipped = path.parent == URDF_DIR.resolve() and path.stem in ROBOT_NAMES and path.suffix == ".urdf"
-        return {"urdf": path.stem if shipped else str(path), "ee_link": self.ee_link, "kinematics": self.kinematics}
+        description = {"urdf": path.stem if shipped else str(path), "ee_link": self.ee_link,
+                       "kinematics": self.kinematics}
+        if self.package_dirs:
+            description["package_dirs"] = {name: str(directory) for name, directory in self.package_dirs.items()}
+        return description
 
     @classmethod
     def from_description(cls, description: dict) -> "Robot":
@@ -270,12 +393,13 @@ class Robot:
 
         Raises ValueError for a description without ``"urdf"`` or with other keys, and what :meth:`load` raises.
         """
-        keys = {"urdf", "ee_link", "kinematics"}
+        keys = {"urdf", "ee_link", "kinematics", "package_dirs"}
         if not isinstance(description, dict) or "urdf" not in description or set(description) - keys:
             raise ValueError(f"description: expected a dict with 'urdf' and optionally 'ee_link', 'kinematics', "
-                             f"got {description!r}")
+                             f"'package_dirs', got {description!r}")
         return cls.load(description["urdf"], ee_link=description.get("ee_link"),
-                        kinematics=description.get("kinematics", "native"))
+                        kinematics=description.get("kinematics", "native"),
+                        package_dirs=description.get("package_dirs"))
 
     def __reduce__(self):
         """Pickle (and deep-copy) as the :meth:`description` and ``mj_model``: the copy rebuilds its URDF parse and
@@ -330,20 +454,28 @@ class Robot:
             raise ValueError(f"ee_link: movable joints {off_chain} are not on the chain from "
                              f"{self.urdf.base_link!r} to {self.ee_link!r}; expected a serial chain")
 
-    def _compile_mujoco(self) -> mujoco.MjModel:
-        """Compile the URDF in MuJoCo, excluding contacts between the two links of every joint.
+    def _compile_mujoco(self, package_dirs: dict[str, Path]) -> tuple[mujoco.MjModel, dict[str, Path]]:
+        """The URDF compiled in MuJoCo, its meshes found by :func:`_resolve_meshes`, excluding contacts between the two
+        links of every joint; and the directory of each package the meshes named.
 
         MuJoCo filters parent-child contacts only when the parent moves; a first link whose parent is welded to
         the world (the base) would otherwise collide with it at every configuration.
         """
+        def compile_error(error: ValueError) -> ValueError:
+            return ValueError(f"urdf_path: MuJoCo cannot compile {str(self.urdf_path)!r} ({error})")
+
         try:
             spec = mujoco.MjSpec.from_file(str(self.urdf_path))
-            for joint in self.urdf.robot.joints:
-                exclude = spec.add_exclude()
-                exclude.bodyname1, exclude.bodyname2 = joint.parent, joint.child
+        except ValueError as error:
+            raise compile_error(error) from None
+        packages = _resolve_meshes(spec, self.urdf_path, package_dirs)
+        for joint in self.urdf.robot.joints:
+            exclude = spec.add_exclude()
+            exclude.bodyname1, exclude.bodyname2 = joint.parent, joint.child
+        try:
             model = spec.compile()
         except ValueError as error:
-            raise ValueError(f"urdf_path: MuJoCo cannot compile {str(self.urdf_path)!r} ({error})") from None
+            raise compile_error(error) from None
         if mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, self.ee_link) < 0:
             raise ValueError(f"urdf_path: {str(self.urdf_path)!r}: MuJoCo fused the fixed link {self.ee_link!r} away; "
                              'add <mujoco><compiler fusestatic="false"/></mujoco> to the URDF')
@@ -351,7 +483,7 @@ class Robot:
         if mj_joints != self.joint_names:
             raise ValueError(f"urdf_path: {str(self.urdf_path)!r}: MuJoCo's joints {mj_joints} differ from the chain's "
                              f"{self.joint_names}")
-        return model
+        return model, packages
 
     def _link_inertials(self) -> LinkInertials:
         """Inertials of the moving links in their joint (body) frames as MuJoCo simulates them, fixed descendants merged.
