@@ -21,6 +21,7 @@ from mpskills.control import ComputedTorqueController
 from mpskills.policies import DMPPolicy, load_skill
 from mpskills.primitives import DMP
 from mpskills.robots import Robot
+from mpskills.sim import make_env
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from test_custom_robot import URDF, _states, assert_model_matches_mujoco  # noqa: E402
@@ -141,6 +142,24 @@ def test_mesh_robot_model_matches_mujoco_and_its_primitive_twin(mesh_robot):
     data.qpos[:] = q[0].numpy()
     mujoco.mj_step(mesh_robot.mj_model, data, nstep=round(1.0 / mesh_robot.mj_model.opt.timestep))
     assert np.isfinite(data.qpos).all() and np.isfinite(data.qvel).all()
+
+
+def test_mj_spec_is_the_resolved_spec_a_task_scene_starts_from(mesh_robot):
+    """robot.mj_spec() compiles to robot.mj_model (same mesh vertices, geom poses, contact exclusions) and takes added
+    scene bodies, where MjSpec.from_file(urdf_path) cannot open the package:// mesh; make_env on a task whose scene is
+    the robot's model (via_point) rolls out stable and finite (zero torques, 20 steps)."""
+    with pytest.raises(ValueError, match="Error opening file 'package:/armpkg/meshes/upper.stl'"):
+        mujoco.MjSpec.from_file(str(mesh_robot.urdf_path)).compile()
+    model = mesh_robot.mj_spec().compile()
+    for name in ("mesh_vert", "geom_pos", "geom_quat", "exclude_signature", "body_inertia"):
+        np.testing.assert_array_equal(getattr(model, name), getattr(mesh_robot.mj_model, name))
+    spec = mesh_robot.mj_spec()
+    spec.worldbody.add_body(name="table", pos=[0.5, 0, 0]).add_geom(size=[0.2, 0.2, 0.01],
+                                                                   type=mujoco.mjtGeom.mjGEOM_BOX)
+    assert spec.compile().ngeom == mesh_robot.mj_model.ngeom + 1
+    env = make_env("via_point", robot=mesh_robot, num_envs=2, horizon=20)
+    episodes = env.rollout(20, policy=lambda td: td.set("action", torch.zeros(2, 7, dtype=torch.float64)))
+    assert episodes["next", "q"].isfinite().all() and not episodes["next", "unstable"].any()
 
 
 UPPERS = {  # where a copy of the package is, and its upper mesh (told apart by vertex count)

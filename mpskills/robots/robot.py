@@ -286,7 +286,8 @@ class Robot:
         end effector (kept by ``fusestatic="false"``). Mesh geometry (STL, OBJ, MSH) is found as ROS tools find
         it: ``package://PKG/...`` through `package_dirs`, ``ROS_PACKAGE_PATH`` or the URDF's ancestor directories
         (see :meth:`load`), ``file://`` URIs and paths relative to the URDF; ``package_dirs`` (attribute) holds the
-        directory of each package the loaded meshes named;
+        directory of each package the loaded meshes named. :meth:`mj_spec` is the ``MjSpec`` it is compiled from, the
+        start of a task's scene;
       - torch: batched forward kinematics, Jacobians and a composite-rigid-body / recursive Newton-Euler
         model of the chain root -> ``ee_link`` (:mod:`mpskills.robots.kinematics`, :mod:`~.dynamics`), and the
         same chain as a pytorch-kinematics ``SerialChain`` (:meth:`pk_chain`, the tests' reference).
@@ -454,28 +455,38 @@ class Robot:
             raise ValueError(f"ee_link: movable joints {off_chain} are not on the chain from "
                              f"{self.urdf.base_link!r} to {self.ee_link!r}; expected a serial chain")
 
-    def _compile_mujoco(self, package_dirs: dict[str, Path]) -> tuple[mujoco.MjModel, dict[str, Path]]:
-        """The URDF compiled in MuJoCo, its meshes found by :func:`_resolve_meshes`, excluding contacts between the two
-        links of every joint; and the directory of each package the meshes named.
+    def mj_spec(self) -> mujoco.MjSpec:
+        """A fresh ``mujoco.MjSpec`` of the URDF as this robot compiles it, to build a task's scene on
+        (``spec.worldbody.add_body(...)``, then ``spec.compile()``): every mesh it loads pointed at its file (from
+        ``package_dirs``), contacts between the two links of every joint excluded. ``MjSpec.from_file(urdf_path)``
+        alone has neither: it cannot open ``package://`` meshes."""
+        return self._spec(self.package_dirs)[0]
+
+    def _spec(self, package_dirs: dict[str, Path]) -> tuple[mujoco.MjSpec, dict[str, Path]]:
+        """The URDF's MjSpec, its meshes found by :func:`_resolve_meshes`, excluding contacts between the two links of
+        every joint; and the directory of each package the meshes named.
 
         MuJoCo filters parent-child contacts only when the parent moves; a first link whose parent is welded to
         the world (the base) would otherwise collide with it at every configuration.
         """
-        def compile_error(error: ValueError) -> ValueError:
-            return ValueError(f"urdf_path: MuJoCo cannot compile {str(self.urdf_path)!r} ({error})")
-
         try:
             spec = mujoco.MjSpec.from_file(str(self.urdf_path))
         except ValueError as error:
-            raise compile_error(error) from None
+            raise ValueError(f"urdf_path: MuJoCo cannot compile {str(self.urdf_path)!r} ({error})") from None
         packages = _resolve_meshes(spec, self.urdf_path, package_dirs)
         for joint in self.urdf.robot.joints:
             exclude = spec.add_exclude()
             exclude.bodyname1, exclude.bodyname2 = joint.parent, joint.child
+        return spec, packages
+
+    def _compile_mujoco(self, package_dirs: dict[str, Path]) -> tuple[mujoco.MjModel, dict[str, Path]]:
+        """The URDF's :meth:`_spec` compiled, checked to keep ``ee_link`` and the chain's joints; and the directory of
+        each package the meshes named."""
+        spec, packages = self._spec(package_dirs)
         try:
             model = spec.compile()
         except ValueError as error:
-            raise compile_error(error) from None
+            raise ValueError(f"urdf_path: MuJoCo cannot compile {str(self.urdf_path)!r} ({error})") from None
         if mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, self.ee_link) < 0:
             raise ValueError(f"urdf_path: {str(self.urdf_path)!r}: MuJoCo fused the fixed link {self.ee_link!r} away; "
                              'add <mujoco><compiler fusestatic="false"/></mujoco> to the URDF')
