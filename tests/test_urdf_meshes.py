@@ -162,6 +162,18 @@ def test_mj_spec_is_the_resolved_spec_a_task_scene_starts_from(mesh_robot):
     assert episodes["next", "q"].isfinite().all() and not episodes["next", "unstable"].any()
 
 
+def test_task_scenes_start_from_the_resolved_spec(mesh_robot):
+    """The T-ball and ball-in-a-cup scenes and a task's own scene (``BatchedMujocoEnv._robot_spec``) hold the mesh
+    robot's meshes as it compiles them (they read the URDF with MjSpec.from_file before: the package:// mesh did not
+    open)."""
+    from mpskills.sim import build_ball_in_cup_model, build_tball_model
+
+    env = make_env("via_point", robot=mesh_robot, num_envs=1, horizon=2)
+    for model in (build_tball_model(mesh_robot), build_ball_in_cup_model(mesh_robot), env._robot_spec().compile()):
+        assert model.nmesh == mesh_robot.mj_model.nmesh > 0
+        np.testing.assert_array_equal(model.mesh_vert, mesh_robot.mj_model.mesh_vert)
+
+
 UPPERS = {  # where a copy of the package is, and its upper mesh (told apart by vertex count)
     "package_dirs": (trimesh.creation.icosphere(subdivisions=0, radius=0.05), 12),
     "ROS_PACKAGE_PATH": (trimesh.creation.icosphere(subdivisions=2, radius=0.05), 162),

@@ -19,7 +19,8 @@ Format ``("mpskills-skill", 1)``; the top-level dict::
     search          {"class": "GaussianSearch" | "CandidateSearch", "settings": {...}, "state_dict": {...}} or None
     controller      {"class": "ComputedTorqueController" | "PDGravityController" | "OperationalSpaceController"
                      | "LearnedOSC", "settings": {...}, "state_dict": {...}}
-    robot           Robot.description(): {"urdf": shipped name or absolute path, "ee_link": str, "kinematics": str}
+    robot           Robot.description(): {"urdf": shipped name or absolute path, "ee_link": str, "kinematics": str,
+                     "package_dirs": {str: str} only where meshes are named package://PKG/...}
     task            registered task name for mpskills.sim.make_env, or None
     env_kwargs      that task's keyword arguments (plain values; "robot" the robot's "urdf" entry)
     metadata        plain dict (e.g. a run's evaluation protocol and results)

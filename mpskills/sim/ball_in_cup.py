@@ -56,7 +56,8 @@ _POS = mujoco.mjtStage.mjSTAGE_POS
 
 
 def build_ball_in_cup_model(robot, scene: str | Path = BALL_IN_CUP_SCENE) -> mujoco.MjModel:
-    """Compile the ball-in-a-cup scene: `scene` as root, `robot.urdf_path` at the origin, the cup on `robot.ee_link`.
+    """Compile the ball-in-a-cup scene: `scene` as root, the robot (`robot.mj_spec()`) at the origin, the cup on
+    `robot.ee_link`.
 
     The robot's own geoms get `contype = conaffinity = 0` (only ball and cup collide). The body `"cup"` of
     `scene` is re-attached under the flange with the prefix `"cup/"` (its sites become `"cup/rim"`,
@@ -69,7 +70,7 @@ def build_ball_in_cup_model(robot, scene: str | Path = BALL_IN_CUP_SCENE) -> muj
     tool = mujoco.MjSpec.from_file(str(scene))
     if root.body("cup") is None:
         raise ValueError(f"scene: {scene} has no body named 'cup'")
-    arm = mujoco.MjSpec.from_file(str(robot.urdf_path))
+    arm = robot.mj_spec()  # its meshes found (package://), as the robot compiles it
     arm.option.timestep = root.option.timestep  # the scene's integration step (no attach conflict to report)
     for geom in arm.geoms:
         geom.contype = geom.conaffinity = 0

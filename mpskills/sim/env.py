@@ -170,10 +170,11 @@ class BatchedMujocoEnv(EnvBase):
 
     - scene: override ``_build_model(self) -> mujoco.MjModel`` (default: ``robot.mj_model``). The
       scene must contain the robot's joints under their names (extra bodies/joints are fine). Start it from
-      ``self._robot_spec()`` (the robot's ``mujoco.MjSpec``, with ``robot.mj_model``'s contact exclusions), add
-      bodies, geoms, joints and sites to its ``worldbody`` and return ``spec.compile()``; a scene that lacks the
-      exclusions where the links can collide warns (``MjSpec.from_file(robot.urdf_path)`` alone: planar3's base
-      and first link touch at every configuration). The URDF's ``<mujoco>`` compiler options apply to added
+      ``self._robot_spec()`` (``robot.mj_spec()``: the robot's ``mujoco.MjSpec`` with its meshes found and
+      ``robot.mj_model``'s contact exclusions), add bodies, geoms, joints and sites to its ``worldbody`` and return
+      ``spec.compile()``; a scene that lacks the exclusions where the links can collide warns
+      (``MjSpec.from_file(robot.urdf_path)`` alone: planar3's base and first link touch at every configuration,
+      and a ``package://`` mesh does not open). The URDF's ``<mujoco>`` compiler options apply to added
       bodies too (e.g. give a free body its ``mass`` and ``inertia`` where inertia is not inferred from geoms);
     - set-up: override ``_setup_task(self)`` to compute what needs the compiled scene (targets from
       ``_ee_position_at(q)``, bound ``batch`` fields, qpos/dof addresses ``self.model.joint(name).qposadr``);
@@ -294,14 +295,11 @@ class BatchedMujocoEnv(EnvBase):
 
     def _robot_spec(self) -> mujoco.MjSpec:
         """A ``mujoco.MjSpec`` of the robot's URDF to add a task's scene elements to (``spec.worldbody.add_body(...)``,
-        then ``spec.compile()`` in ``_build_model``), with the contact exclusions of ``robot.mj_model`` (between the
-        two links of every joint): ``MjSpec.from_file(robot.urdf_path)`` alone lacks them, and its base and first link
-        then touch at every configuration (planar3)."""
-        spec = mujoco.MjSpec.from_file(str(self.robot.urdf_path))
-        for body1, body2 in _excluded_pairs(self.robot.mj_model):
-            exclude = spec.add_exclude()
-            exclude.bodyname1, exclude.bodyname2 = body1, body2
-        return spec
+        then ``spec.compile()`` in ``_build_model``): ``robot.mj_spec()``, with its meshes found (``package://``) and
+        the contact exclusions between the two links of every joint. ``MjSpec.from_file(robot.urdf_path)`` alone has
+        neither: it cannot open a ``package://`` mesh, and planar3's base and first link touch at every
+        configuration."""
+        return self.robot.mj_spec()
 
     def _setup_task(self) -> None:
         """Task set-up once the scene, ``q0``, ``dt`` and ``batch`` exist, before the specs; default none."""

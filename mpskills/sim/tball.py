@@ -48,7 +48,8 @@ _SWING = Path(__file__).resolve().parent / "data" / "tball_swing.npz"
 
 
 def build_tball_model(robot, scene: str | Path = TBALL_SCENE) -> mujoco.MjModel:
-    """Compile the T-ball scene: `scene` as root, `robot.urdf_path` at the world origin, the bat on `robot.ee_link`.
+    """Compile the T-ball scene: `scene` as root, the robot (`robot.mj_spec()`) at the world origin, the bat on
+    `robot.ee_link`.
 
     The robot's own geoms get `contype = conaffinity = 0` (only bat, ball and tee collide). The bat body
     of `scene` is re-attached under the flange as `"tool/bat"`.
@@ -57,7 +58,7 @@ def build_tball_model(robot, scene: str | Path = TBALL_SCENE) -> mujoco.MjModel:
     if not scene.is_file():
         raise FileNotFoundError(f"scene: T-ball scene file {str(scene)!r} does not exist")
     root = mujoco.MjSpec.from_file(str(scene))
-    arm = mujoco.MjSpec.from_file(str(robot.urdf_path))
+    arm = robot.mj_spec()  # its meshes found (package://), as the robot compiles it
     for geom in arm.geoms:
         geom.contype = geom.conaffinity = 0
     flange = arm.body(robot.ee_link)
