@@ -9,14 +9,18 @@ from __future__ import annotations
 
 import gc
 import multiprocessing
+import multiprocessing.util
 import os
+import signal
 import sys
+import threading
+from contextlib import contextmanager
 from typing import Callable
 
 import torch
 from tensordict import TensorDictBase
 from torch import nn
-from torchrl.collectors import Collector
+from torchrl.collectors import Collector, MultiSyncCollector
 from torchrl.envs.utils import ExplorationType, _aggregate_end_of_traj, set_exploration_type
 
 BACKENDS = ("local", "multiprocess", "ray")
@@ -123,6 +127,92 @@ class EpisodeCollector(Collector):
         return self._maybe_set_truncated(final)
 
 
+class _WorkerProcesses(MultiSyncCollector):
+    """``MultiSyncCollector`` whose worker processes leave Ctrl-C to this process, which stops them.
+
+    A terminal's Ctrl-C sends SIGINT to its whole foreground process group, the workers included: one that it caught
+    while importing torch, TorchRL and MuJoCo died with a traceback of its own, and this process, interrupted while it
+    waited for them, hung at exit (``_released``). The workers are spawned with SIGINT blocked
+    (``_spawned_without_sigint``) and this process owns the interrupt. While they start, a Ctrl-C terminates those
+    already started, which ends TorchRL's wait for them, and raises nothing inside TorchRL, so that a worker whose
+    start it interrupts is started and tracked; once TorchRL's start-up has failed (or returned), every worker is
+    terminated and the KeyboardInterrupt raised. (A Ctrl-C during the first worker's start, when none is there to
+    terminate, takes effect once they have started.) Later, ``shutdown`` stops them within its ``timeout`` (TorchRL's:
+    a close message, terminate after 80 % of it, then kill) and holds a second Ctrl-C back until they are gone, so
+    that it cannot cut the shutdown short and leave them running.
+    """
+
+    def _run_processes(self) -> None:
+        try:
+            with _on_sigint(self._terminate_workers), _spawned_without_sigint():
+                super()._run_processes()
+        except BaseException:
+            self._terminate_workers()  # starting up, they read no close message
+            self.shutdown(timeout=_STOP_TIMEOUT_S, raise_on_error=False)
+            raise
+
+    def _terminate_workers(self) -> None:
+        for process in getattr(self, "procs", ()):
+            process.terminate()
+
+    def shutdown(self, timeout: float | None = None, close_env: bool = True, raise_on_error: bool = True) -> None:
+        with _on_sigint(lambda: None):
+            super().shutdown(timeout, close_env, raise_on_error)
+
+
+_STOP_TIMEOUT_S = 5.0  # the shutdown of workers terminated while they started: joined, then killed after it
+
+
+@contextmanager
+def _spawned_without_sigint():
+    """Processes spawned in the block (``multiprocessing``'s spawn start method, or its fork server) start with SIGINT
+    blocked.
+
+    For the block, ``multiprocessing.util.spawnv_passfds`` blocks SIGINT in the spawning thread while it forks and
+    execs the child, which inherits the mask (as CPython's ``resource_tracker.ensure_running`` spawns its tracker); a
+    Ctrl-C meanwhile reaches this process all the same. The function is the process's: a process another thread
+    spawns in the block starts so too.
+    """
+    spawn = multiprocessing.util.spawnv_passfds
+
+    def spawn_blocked(*args, **kwargs):
+        previous = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+        try:
+            return spawn(*args, **kwargs)
+        finally:
+            signal.pthread_sigmask(signal.SIG_SETMASK, previous)
+
+    multiprocessing.util.spawnv_passfds = spawn_blocked
+    try:
+        yield
+    finally:
+        multiprocessing.util.spawnv_passfds = spawn
+
+
+@contextmanager
+def _on_sigint(action: Callable[[], None]):
+    """Run the block with ``action()`` as what a SIGINT does, and hand a SIGINT that came to the handler it replaced
+    (Python's raises KeyboardInterrupt) when the block ends, however it ends. Only the main thread handles signals;
+    elsewhere, or under a handler not installed from Python, the block runs as it is."""
+    previous = signal.getsignal(signal.SIGINT) if threading.current_thread() is threading.main_thread() else None
+    if previous is None:
+        yield
+        return
+    came = []
+
+    def handler(signum, frame):
+        came.append(frame)
+        action()
+
+    signal.signal(signal.SIGINT, handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
+        if came and callable(previous):
+            previous(signal.SIGINT, came[0])
+
+
 class _WorkerEnv:
     """The env factory of one worker (picklable): ``env_fn()`` placed on the global slots ``offset ..`` of ``total``,
     numbering from round ``first_round``, with the run's key seed."""
@@ -197,7 +287,11 @@ def make_collector(
     ``spawn`` (each imports torch, TorchRL and MuJoCo afresh: seconds to tens of seconds, and the calling
     script needs an ``if __name__ == "__main__":`` guard) or ``forkserver``; the ``fork`` start method is
     refused: it copies only the calling thread of a process whose MuJoCo and OpenMP thread pools may hold
-    locks, so a forked worker can deadlock.
+    locks, so a forked worker can deadlock. The worker processes leave Ctrl-C to the calling process (they start
+    with SIGINT blocked: with ``spawn``, and with a ``forkserver`` that the collector's start starts): a Ctrl-C while
+    they start stops them and raises KeyboardInterrupt from ``make_collector``; later, the KeyboardInterrupt is the
+    caller's, and ``collector.shutdown(timeout)`` stops them within ``timeout`` seconds (TorchRL's default 10: a
+    close message, terminate after 80 % of it, kill), a second Ctrl-C held back until it returns.
 
     Args:
         env_fn: builds one environment (``batch_size=[num_envs]``, attribute ``horizon``).
@@ -250,29 +344,31 @@ def make_collector(
     if backend == "local":
         return EpisodeCollector(env_fns[0], policy, **worker, **shared, **common)
     if backend == "multiprocess":
-        from torchrl.collectors import MultiSyncCollector
-
         try:
-            return MultiSyncCollector(env_fns, policy, cat_results=0, update_at_each_batch=True,
-                                      collector_class=EpisodeCollector, **worker, **shared, **common)
-        except Exception as error:  # a worker failed to start, e.g. a task registered only under __main__'s guard
+            return _WorkerProcesses(env_fns, policy, cat_results=0, update_at_each_batch=True,
+                                    collector_class=EpisodeCollector, **worker, **shared, **common)
+        except BaseException as error:  # Ctrl-C, or a worker failed to start (a task registered under the main guard)
             raise _released(error) from None
     _check_ray_cpus(workers, ray_address, ray_init_config)
     return _ray_collector(env_fns, policy, ray_address, ray_init_config, dict(common, **shared), worker)
 
 
+def _released(error: BaseException) -> BaseException:
+    """``error`` without its traceback (nor those of the exceptions it chains to), after the objects their frames
+    held are collected.
 
-def _released(error: Exception) -> Exception:
-    """``error`` without its traceback, after the objects its frames held are collected.
-
-    When a worker fails to start, TorchRL's half-built ``MultiSyncCollector`` is held by the traceback's frames, and
-    its weight-sync scheme's ``__del__`` puts a stop message on a multiprocessing queue. Run at interpreter exit, that
-    ``put`` waits forever to start the queue's feeder thread, so a script whose collector failed to start never
-    exited. Freed here, while the interpreter runs, it puts its message and returns. The workers' own traceback is
-    part of TorchRL's message."""
-    error.__traceback__ = None
+    When a worker fails to start, or a Ctrl-C stops them, TorchRL's half-built ``MultiSyncCollector`` is held by the
+    traceback's frames, and its weight-sync scheme's ``__del__`` puts a stop message on a multiprocessing queue. Run
+    at interpreter exit, that ``put`` waits forever to start the queue's feeder thread, so a script whose collector
+    failed to start never exited. Freed here, while the interpreter runs, it puts its message and returns. The
+    workers' own traceback is part of TorchRL's message."""
+    chained = error
+    while chained is not None:
+        chained.__traceback__ = None
+        chained = chained.__cause__ or chained.__context__
     gc.collect()
     return error
+
 
 def _check_ray_cpus(workers: int, address: str | None, init_config: dict | None) -> None:
     """Refuse more one-CPU remote collectors than the Ray cluster has CPUs: the surplus ones would wait for a CPU

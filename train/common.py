@@ -97,6 +97,9 @@ CHECKPOINT_NAME = "checkpoint.pt"
 SUMMARY_NAME = "summary.json"
 SKILL_NAME = "skill.pt"
 _FORMAT = "mpskills-checkpoint-v1"
+# the collector's shutdown after a Ctrl-C: its workers' batch is dropped, and their interpreters' exit (torch,
+# MuJoCo: 3 s each on a loaded 2-core machine) is not waited for past this (TorchRL terminates them after 80 % of it)
+_INTERRUPTED_SHUTDOWN_S = 1.0
 
 
 class RunParser(argparse.ArgumentParser):
@@ -615,11 +618,16 @@ class RunError(ValueError):
 
 @contextmanager
 def usage_errors(parser: argparse.ArgumentParser) -> Iterator[None]:
-    """Report a `RunError` raised in the block as `parser`'s error: the usage, the message, exit status 2."""
+    """Report a `RunError` raised in the block as `parser`'s error: the usage, the message, exit status 2; and a
+    KeyboardInterrupt (Ctrl-C) as one line on stderr, `<prog>: interrupted` and what the interrupt says
+    (`Run.collector`'s: where the last checkpoint is), exit status 130, the shell's for an interrupted command."""
     try:
         yield
     except RunError as error:
         parser.error(str(error))
+    except KeyboardInterrupt as interrupt:
+        print(f"{parser.prog}: interrupted" + (f"; {interrupt}" if str(interrupt) else ""), file=sys.stderr)
+        raise SystemExit(130) from None
 
 
 class Run:
@@ -736,7 +744,9 @@ class Run:
         `env_fn()` builds one worker's env (`envs_per_worker(args)` simulations; picklable for the process and
         Ray backends, e.g. a `functools.partial` of `make_env`); `policy` explores (its updates reach the workers
         before every batch). The start-up time goes to stderr and the Text tab (`collector`). The collector is
-        shut down when the block ends, also on an error; none is started if no iteration is left.
+        shut down when the block ends, also on an error; none is started if no iteration is left. A Ctrl-C, while the
+        workers start or later, shuts it down within `_INTERRUPTED_SHUTDOWN_S` and leaves the block as a
+        KeyboardInterrupt that names the last checkpoint (`usage_errors` prints it).
         """
         self._check_total(total)
         remaining = total - self.start
@@ -745,17 +755,26 @@ class Run:
             return
         args, started = self.args, time.perf_counter()
         workers = {} if args.workers is None else {"num_workers": args.workers}
-        collector = make_collector(env_fn, policy, self.episodes_per_iteration, args.backend, **workers,
-                                   seed=args.seed, ray_address=args.ray_address, total_batches=remaining,
-                                   first_batch=self.start)
         try:
-            text = (f"{args.backend} collector ({args.workers or 1} worker{'s' * bool(args.workers)}, "
-                    f"{self.episodes_per_iteration} episodes per batch) started in {time.perf_counter() - started:.2f} s")
-            print(text, file=sys.stderr)
-            self.logger.log_text("collector", text, self.start * self.episodes_per_iteration)
-            yield iter(collector)
-        finally:
-            collector.shutdown()
+            collector = make_collector(env_fn, policy, self.episodes_per_iteration, args.backend, **workers,
+                                       seed=args.seed, ray_address=args.ray_address, total_batches=remaining,
+                                       first_batch=self.start)
+            timeout = None  # the collector's own: its workers end their batch and close
+            try:
+                text = (f"{args.backend} collector ({args.workers or 1} worker{'s' * bool(args.workers)}, "
+                        f"{self.episodes_per_iteration} episodes per batch) started in "
+                        f"{time.perf_counter() - started:.2f} s")
+                print(text, file=sys.stderr)
+                self.logger.log_text("collector", text, self.start * self.episodes_per_iteration)
+                yield iter(collector)
+            except KeyboardInterrupt:
+                timeout = _INTERRUPTED_SHUTDOWN_S
+                raise
+            finally:
+                collector.shutdown(timeout=timeout)
+        except KeyboardInterrupt as interrupt:  # the collector is shut down: say where the run continues from
+            raise KeyboardInterrupt(f"the last checkpoint is {self.checkpoint_path}, which --resume continues") \
+                from interrupt
 
     def _check_total(self, total: int) -> None:
         """A resumed run that had not finished continues to more than the iterations it has done: with no iteration
