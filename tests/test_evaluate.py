@@ -176,3 +176,21 @@ def test_a_skill_of_a_users_task_replays_after_import_of_its_module(tmp_path):
     missing = subprocess.run([*script, str(path), "--import", "no_such_module"], cwd=tmp_path, env=env_vars,
                              capture_output=True, text=True, timeout=300)
     assert missing.returncode == 2 and "argument --import: No module named 'no_such_module'" in missing.stderr
+
+
+def test_ctrl_c_during_a_replay_is_one_line_and_exit_status_130(tmp_path, monkeypatch, capsys):
+    """As the training scripts (tests/test_interrupt.py): a KeyboardInterrupt while a skill replays is reported as
+    `<prog>: interrupted`, exit status 130, no traceback (before: the KeyboardInterrupt's traceback)."""
+    from train import evaluate
+
+    skill = tmp_path / "skill.pt"
+    skill.write_bytes(b"")  # never read: the replay is interrupted first
+
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(evaluate, "evaluate_skill", interrupted)
+    with pytest.raises(SystemExit) as exit_:
+        evaluate.main([str(skill)])
+    assert exit_.value.code == 130
+    assert capsys.readouterr().err.strip().splitlines()[-1].endswith("interrupted")

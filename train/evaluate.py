@@ -34,7 +34,7 @@ from mpskills.policies import load_skill
 from mpskills.sim import available_tasks
 
 from .common import (SKILL_NAME, SUMMARY_NAME, episode_frames, evaluate_protocol, positive_int, script_name,
-                     torch_threads)
+                     torch_threads, usage_errors)
 
 
 # the protocol of a skill saved outside a training script (no metadata["evaluation"]): its mean return, and its success
@@ -121,7 +121,7 @@ def main(argv=None) -> dict:
                      f"name one of them")
     compare = args.target.is_dir() and args.episodes is None and args.seed is None
     results = {}
-    with torch_threads(args.threads):
+    with torch_threads(args.threads), usage_errors(parser):  # a Ctrl-C: one line, exit status 130
         for name, path in skills.items():
             try:
                 result = evaluate_skill(path, episodes=args.episodes, seed=args.seed, video=args.video)
