@@ -26,15 +26,15 @@ amplitude (joint: per-joint error over 0.5 rad; task: the end-effector distance 
 which the command reverses by more than 5 % of the effort limit twice in a row) and ``unstable`` (the env's flag or a
 non-finite command). "Default" is the controller with only the robot given (``PDGravityController`` has no
 default gains, so its default is ``PDGravityController.from_bandwidth(robot, q_home)``, omega = 10); "tuned" is the
-best ``rms`` of a natural-frequency grid ``OMEGAS`` (``K_p = omega^2``, ``K_d = 2 omega``, scaled by ``diag M`` for
-PD, task-space ``kp = omega^2`` for the OSC), among the settings that stay stable and do not chatter.
+best ``rms`` of a natural-frequency grid ``OMEGAS`` (``K_p = omega^2``, ``K_d = 2 omega``, scaled by each joint's
+inertia with the others free for PD (``from_bandwidth(omega)``), task-space ``kp = omega^2`` for the OSC), among the
+settings that stay stable and do not chatter.
 ``default_over_tuned`` is ``rms_default / rms_tuned`` (1: the default is the grid's best). ``pd_fixed_gains`` is PD
 plus gravity with the computed-torque defaults' numbers used as torques per radian (``kp = 100, kd = 20``
-N m / rad): what a robot-free constant default of PD would do; ``pd_effective_inertia`` is ``from_bandwidth``'s
-rule on ``1 / (M^-1)_ii`` instead of ``M_ii`` (``effective_inertia_pd``, a candidate rule, not the library's).
-``pd_velocity_loop_rate`` per robot is ``velocity_loop_rate`` at the default omega: above 2, ``from_bandwidth``'s
-derivative loop is unstable in discrete time at the 10 ms control period and the default PD chatters (bounded by
-the effort limits, so never ``unstable``).
+N m / rad): what a robot-free constant default of PD would do. ``pd_velocity_loop_rate`` per robot is
+``velocity_loop_rate`` of the default PD: ``dt`` times the largest rate of ``M^-1 K_d``, above 2 the derivative loop
+is unstable in discrete time at the 10 ms control period and the command chatters (bounded by the effort limits, so
+never ``unstable``); ``from_bandwidth``'s rule keeps it at most ``2 zeta omega n dt``.
 
 ``learned_osc`` per robot: ``LearnedOSC`` at its defaults learning the figure 8 by train/osc.py's protocol
 (``learned_osc``; ``--learned-iterations``, default 12, of 2048 states x 8 commands), against the analytical law of
@@ -249,27 +249,14 @@ def controllers(robot: Robot, q_home: torch.Tensor):
                             lambda w: ComputedTorqueController(robot, kp=w**2, kd=2 * w), "joint"),
         "osc": (OperationalSpaceController(robot), lambda w: OperationalSpaceController(robot, kp=w**2), "task"),
         "pd_fixed_gains": (PDGravityController(robot, kp=100.0, kd=20.0), None, "joint"),
-        "pd_effective_inertia": (effective_inertia_pd(robot, q_home, DEFAULT_OMEGA["pd_gravity"]),
-                                 lambda w: effective_inertia_pd(robot, q_home, w), "joint"),
     }
 
 
-def effective_inertia_pd(robot: Robot, q: torch.Tensor, omega: float, zeta: float = 1.0) -> PDGravityController:
-    """PD plus gravity with ``from_bandwidth``'s rule on the effective inertia ``1 / (M^-1)_ii`` (joint i, the others
-    free) instead of ``M_ii`` (the others still): ``K = omega^2 / diag(M^-1)``, ``K_d = 2 zeta omega / diag(M^-1)``.
-    The closed-loop rates ``M^-1 K_d`` then have eigenvalues at most ``2 zeta omega n`` (those of the unit-diagonal
-    ``diag(M^-1)^-1/2 M^-1 diag(M^-1)^-1/2``), where ``from_bandwidth``'s ``2 zeta omega lambda_max(M^-1 diag M)`` is
-    unbounded on a strongly coupled arm (the candidate rule this benchmark measures; not the library's)."""
-    inertia = 1.0 / torch.linalg.inv(robot.mass_matrix(q)).diagonal()
-    return PDGravityController(robot, omega**2 * inertia, 2 * zeta * omega * inertia)
-
-
-def velocity_loop_rate(robot: Robot, q: torch.Tensor, omega: float, dt: float, zeta: float = 1.0) -> float:
-    """``dt`` times the largest rate of ``M^-1 K_d`` for ``from_bandwidth``'s ``K_d = 2 zeta omega diag M``: the
+def velocity_loop_rate(robot: Robot, q: torch.Tensor, kd: torch.Tensor, dt: float) -> float:
+    """``dt`` times the largest rate of ``M(q)^-1 K_d`` (``kd`` ``[n_dofs]``, a PD controller's derivative gains): the
     derivative feedback, held over the control period ``dt``, is unstable in discrete time above 2."""
     M = robot.mass_matrix(q)
-    rates = torch.linalg.eigvals(torch.linalg.solve(M, torch.diag(M.diagonal()))).real
-    return float(2 * zeta * omega * rates.max() * dt)
+    return float(dt * torch.linalg.eigvals(torch.linalg.solve(M, torch.diag(kd.to(M)))).real.max())
 
 
 def learned_osc(robot: Robot, q_home: torch.Tensor, amplitude: float, iterations: int, states: int = 2048,
@@ -343,7 +330,8 @@ def main(argv=None) -> dict:
             figures["robots"][name] = {
                 "n_dofs": robot.n_dofs, "reach_m": reach(name), "mass_kg": sum(m for _, _, m, *_ in ARMS[name]),
                 "effort_limits": robot.effort_limits.tolist(),
-                "pd_velocity_loop_rate": velocity_loop_rate(robot, q_home, DEFAULT_OMEGA["pd_gravity"], CONTROL_DT),
+                "pd_velocity_loop_rate": velocity_loop_rate(
+                    robot, q_home, PDGravityController.from_bandwidth(robot, q_home).kd, CONTROL_DT),
                 "results": run(name, robot)}
             if args.learned_iterations:
                 figures["robots"][name]["learned_osc"] = learned_osc(robot, q_home, TASK_FRACTION * reach(name),

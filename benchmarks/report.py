@@ -627,6 +627,32 @@ def ball_in_cup_demo_distance_table() -> str:
                           "median crossing shift (cm)"], draws) + "\n")
     return text + provenance("ball_in_cup_demo_distance")
 
+@register("controller_defaults")
+def controller_defaults_table() -> str:
+    """The controllers at their defaults on three robots nobody tuned them for, against the best of a gain grid
+    (``benchmarks/controller_defaults.py``), and LearnedOSC's last fit against the analytical law."""
+    res = read_result("controller_defaults")["results"]
+    rows, learned = [], []
+    for robot, entry in res["robots"].items():
+        for controller, per_reference in entry["results"].items():
+            for reference, figures in per_reference.items():
+                default = figures["default"]
+                rows.append([controller, robot, reference, default["rms"], default["max"], default["saturation"],
+                             default["chatter"], fmt(figures.get("tuned_omega")),
+                             figures["tuned"]["rms"] if figures.get("tuned") else None,
+                             figures.get("default_over_tuned")])
+        if entry.get("learned_osc"):
+            curve = entry["learned_osc"]
+            learned.append([robot, len(curve["learned"]), 1000 * curve["analytic_rms_m"],
+                            1000 * curve["learned"][-1]["rms_m"], curve["learned"][-1]["command_rel_err"]])
+    text = table(["controller", "robot", "reference", "rms / amplitude", "max / amplitude", "saturated",
+                  "chatter", "tuned omega", "tuned rms", "default / tuned"], rows)
+    if learned:
+        text += "\n" + table(["robot", "LearnedOSC fits", "analytical OSC rms (mm)", "learned rms (mm)",
+                              "learned command error"], learned)
+    return text + "\n" + provenance("controller_defaults")
+
+
 def render(text: str) -> str:
     """``text`` with every ``report:NAME`` block regenerated (unknown names raise a ValueError)."""
 

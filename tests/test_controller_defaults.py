@@ -77,26 +77,35 @@ def test_operational_space_defaults_track_on_every_arm(arms, kind):
         assert result["rms"] < 5e-3 and result["max"] < 1.5e-2, (name, result)
 
 
-def test_pd_from_bandwidth_chatters_where_its_derivative_loop_is_unstable_in_discrete_time(arms):
-    """PDGravityController has no default gains (kp, kd required); its default rule from_bandwidth (K = omega^2 diag M,
-    omega = 10) sets each joint's rate with the others still, but the coupled rates of M^-1 K_d reach
-    2 omega lambda_max(M^-1 diag M), and held over the 10 ms control period the derivative loop is unstable where
-    dt times that exceeds 2 (cd.velocity_loop_rate): the command then chatters at the control period, bounded by the
-    effort limits (so the env never flags it). Measured on the three arms at omega = 5 and 10: chatter exactly where
-    the rate exceeds 2 (rates 1.27-5.17; chatter 7-32 % of the commands, 2-8 % at the limits), never non-finite. The
-    same rule on the effective inertia 1 / (M^-1)_ii (rates <= 2 omega n dt) does not chatter at omega = 10."""
+def test_pd_from_bandwidth_keeps_its_derivative_loop_stable_in_discrete_time(arms, arm7):
+    """PDGravityController has no default gains (kp, kd required); its default rule from_bandwidth (omega = 10) sets
+    each joint's gains from its inertia with the other joints free, 1 / (M^-1)_ii, so that the coupled rates of
+    M^-1 K_d stay below 2 zeta omega n, and held over the 10 ms control period the derivative loop is stable
+    (cd.velocity_loop_rate < 2): no chatter on the three arms or arm7 at omega = 5 and 10. The reference that fails:
+    the same gains from M_ii (the others still; from_bandwidth's rule before), whose rates reach
+    2 omega lambda_max(M^-1 diag M): chatter exactly where dt times that exceeds 2 (measured: rates 1.27-5.17 on the
+    three arms, arm7 2.96 at omega = 10; chatter 7-32 % of the commands, bounded by the effort limits, so the env never
+    flags it)."""
     robot0 = arms["ur6"][0]
     with pytest.raises(TypeError, match="kp"):
         PDGravityController(robot0)
-    for name, (robot, q_home) in arms.items():
+    robots = {**arms, "arm7": (arm7, torch.tensor([0.0, 0.6, 0.0, 1.0, 0.0, -1.6, 0.0], dtype=torch.float64))}
+    chattered = 0
+    for name, (robot, q_home) in robots.items():
         for omega in (5.0, 10.0):
-            rate = cd.velocity_loop_rate(robot, q_home, omega, cd.CONTROL_DT)
-            result = cd.track_joint(robot, PDGravityController.from_bandwidth(robot, q_home, omega=omega),
-                                    "minimum_jerk", q_home)
+            controller = PDGravityController.from_bandwidth(robot, q_home, omega=omega)
+            rate = cd.velocity_loop_rate(robot, q_home, controller.kd, cd.CONTROL_DT)
+            assert rate <= 2 * omega * robot.n_dofs * cd.CONTROL_DT < 2, (name, omega, rate)
+            result = cd.track_joint(robot, controller, "minimum_jerk", q_home)
+            assert not result["unstable"] and result["chatter"] == 0 and result["saturation"] == 0, (name, omega)
+            inertia = robot.mass_matrix(q_home).diagonal()  # the others still
+            still = PDGravityController(robot, omega**2 * inertia, 2 * omega * inertia)
+            rate = cd.velocity_loop_rate(robot, q_home, still.kd, cd.CONTROL_DT)
+            result = cd.track_joint(robot, still, "minimum_jerk", q_home)
             assert not result["unstable"] and np.isfinite(result["rms"]), (name, omega)
             assert (result["chatter"] > 0) == (rate > 2), (name, omega, rate, result)
-        candidate = cd.track_joint(robot, cd.effective_inertia_pd(robot, q_home, 10.0), "minimum_jerk", q_home)
-        assert candidate["chatter"] == 0 and candidate["saturation"] == 0, (name, candidate)
+            chattered += result["chatter"] > 0
+    assert chattered >= 4  # the reference does fail where the rule's rate says
 
 
 def test_constant_pd_gains_do_not_transfer_between_arms(arms):

@@ -54,7 +54,7 @@ def test_pd_gravity_compensates_gravity(planar3):
     u = controller(q, zero, q, zero)
     for i in range(2):
         np.testing.assert_allclose(u[i].numpy(), _mujoco_state(planar3, q[i], zero[i]).qfrc_bias, atol=1e-9)
-    inertia = planar3.mass_matrix(q[0]).diagonal()
+    inertia = 1.0 / torch.linalg.inv(planar3.mass_matrix(q[0])).diagonal()  # each joint's, the others free
     torch.testing.assert_close(controller.kp, 144.0 * inertia)
     torch.testing.assert_close(controller.kd, 24.0 * inertia)
     with pytest.raises(ValueError, match="kp must be a scalar or"):

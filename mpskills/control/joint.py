@@ -54,16 +54,24 @@ class PDGravityController(_JointController):
 
     @classmethod
     def from_bandwidth(cls, robot, q, omega: float = 10.0, zeta: float = 1.0) -> "PDGravityController":
-        """Gains giving each joint, the others still, natural frequency ``omega`` and the controller's damping ratio ``zeta``.
+        """Gains giving each joint, the others free, natural frequency ``omega`` and the damping ratio ``zeta``.
 
-        ``K_p = omega^2 diag M(q)``, ``K_d = 2 zeta omega diag M(q)`` at the configuration ``q`` ``[n_dofs]``. The joint's
-        own viscous damping ``D`` (``robot.joint_damping``, which MuJoCo applies) adds ``D_i / (2 omega M_ii)`` to the
-        ratio: at arm7's home configuration and ``omega = 10`` it is 0.01-0.03 on the first four joints, 0.7-0.95 on
-        joints 5-6 and ~10 on the light last joint (``D / M_77`` ~ 200/s).
+        ``K_p = omega^2 m``, ``K_d = 2 zeta omega m`` with ``m_i = 1 / (M(q)^-1)_ii``, the inertia joint ``i`` meets
+        when the other joints move freely (the diagonal of ``M^-1 K_d`` is ``2 zeta omega``), at the configuration
+        ``q`` ``[n_dofs]``. The coupled rates, the eigenvalues of ``M^-1 K_d``, are then at most ``2 zeta omega n``
+        (those of the unit-diagonal ``m^1/2 M^-1 m^1/2`` are at most its trace ``n``), so the derivative feedback
+        held over a control period ``dt`` stays stable for ``dt 2 zeta omega lambda_max < 2``: at arm7's home
+        configuration, ``omega = 10`` and ``dt = 10`` ms, ``0.38``. The inertia with the other joints still,
+        ``M_ii``, is up to 8 times larger on arm7; gains from it put that rate at 2.96 there, and the command
+        chattered at the effort limits (``tests/test_controller_defaults.py``). The joint's own viscous damping ``D``
+        (``robot.joint_damping``, which MuJoCo applies) adds ``D_i / (2 omega m_i)`` to the ratio: at arm7's home
+        configuration and ``omega = 10`` it is 0.03-0.4 on the first four joints, 0.7 on joints 5-6 and ~10 on the
+        light last joint.
         """
         if omega <= 0 or zeta < 0:
             raise ValueError(f"omega must be > 0 and zeta >= 0, got {omega} and {zeta}")
-        inertia = robot.mass_matrix(torch.as_tensor(q, dtype=torch.float64)).diagonal(dim1=-2, dim2=-1)
+        inertia = torch.linalg.inv(robot.mass_matrix(torch.as_tensor(q, dtype=torch.float64))).diagonal(
+            dim1=-2, dim2=-1).reciprocal()
         return cls(robot, omega**2 * inertia, 2 * zeta * omega * inertia)
 
     def forward(self, q, qd, q_ref, qd_ref, qdd_ref=None, bias_forces=None):
