@@ -1,6 +1,7 @@
 """Unit-quaternion DMP (Ude et al., ICRA 2014): quaternion algebra against pytransform3d, the rollout against
-solve_ivp, demonstration reproduction (and against movement_primitives' CartesianDMP), goal convergence, new
-goals, temporal scaling, unit norm, batching, gradients, sign continuity and error paths."""
+solve_ivp and against the previous implementation of its integration (kept here), demonstration reproduction (and
+against movement_primitives' CartesianDMP), goal convergence, new goals, temporal scaling, unit norm, batching,
+gradients, sign continuity and error paths."""
 
 import math
 import warnings
@@ -11,6 +12,7 @@ import torch
 from scipy.integrate import solve_ivp
 
 from mpskills.primitives import (
+    OrientationTrajectory,
     QuaternionDMP,
     quat_conjugate,
     quat_continuous,
@@ -113,6 +115,121 @@ def test_rollout_matches_solve_ivp():
     assert float(_angle(dmp.rollout(750, fine).quat, reference).max()) <= 1e-4
 
 
+def _previous_integrate(dmp, n_steps, dt, tau, w, g, q0, omega0, coupling) -> OrientationTrajectory:
+    """`QuaternionDMP._integrate` as it was before its step was written out on the error's parts (30 torch calls a
+    step on packed quaternions: quat_log, quat_exp and a quat_left_matrix product), on the module's own phase: the
+    reference the rollout must equal to round-off."""
+    dtype = w.dtype
+    tau = tau.to(dtype)
+    span = 2 * quat_log(quat_multiply(g, quat_conjugate(q0)))
+    effective = w * dmp.amplitude(span)[..., None]
+    batch = torch.broadcast_shapes(effective.shape[:-2], g.shape[:-1], q0.shape[:-1], omega0.shape[:-1],
+                                   () if coupling is None else coupling.shape[:-2])
+    shape = (*batch, 3)
+    times = dmp._sample_times(n_steps, dt, tau.dtype)
+    features = torch.cat([dmp.forcing_features(n_steps, dt, tau), dmp._features_at(times, tau).to(dtype)])
+    forcing = features @ effective.expand(*shape, dmp.n_basis).reshape(-1, dmp.n_basis).T
+    inputs, at_samples = forcing.view(2, n_steps, *shape).unbind(0)
+    if coupling is not None:
+        coupling = coupling.expand(*batch, n_steps, 3).movedim(-2, 0)
+        inputs, at_samples = inputs + coupling, at_samples + coupling
+    decay = torch.exp(-dmp.alpha_z * dt / tau)
+    mean = (1 - decay) * tau / (dmp.alpha_z * dt)
+    held = inputs / dmp.alpha_z
+    half_step = -dt / (2 * tau)
+    error = quat_multiply(g, quat_conjugate(q0)).expand(*batch, 4)
+    eta = (tau * omega0).expand(shape)
+    errors, etas, logs = [], [], []
+    for k in range(n_steps):
+        errors.append(error)
+        etas.append(eta)
+        logs.append(quat_log(error))
+        attractor = torch.lerp(logs[-2], logs[-1], 1.5) if k else logs[-1]
+        fixed = torch.add(held[k], attractor, alpha=2 * dmp.beta_z)
+        gap = eta - fixed
+        rotation = torch.addcmul(fixed, gap, mean)
+        eta = torch.addcmul(fixed, gap, decay)
+        step = quat_exp(half_step * rotation)[..., None]
+        error = (quat_left_matrix(error) @ step)[..., 0]
+    errors, etas, logs = torch.stack(errors), torch.stack(etas), 2 * torch.stack(logs)
+    quat = quat_multiply(quat_conjugate(errors), g)
+    quat = quat / torch.linalg.vector_norm(quat, dim=-1, keepdim=True)
+    omega_dot = (dmp.alpha_z * (dmp.beta_z * logs - etas) + at_samples) / tau**2
+    return OrientationTrajectory(quat.movedim(0, -2), (etas / tau).movedim(0, -2), omega_dot.movedim(0, -2))
+
+
+def _previous_rollout(dmp, n_steps, dt, *, goal=None, y0=None, tau=None, weights=None, coupling=None, omega0=None):
+    return _previous_integrate(dmp, n_steps, dt, dmp._resolve_tau(tau), *dmp._resolve(goal, y0, weights, omega0),
+                               coupling)
+
+
+def _random_dmp(batch, goal_kind, dtype, seed):
+    """A quaternion DMP with random weights, start and start velocity, and a random goal, one a rotation of
+    pi - 1e-3 from the start, or the identity (start and goal the identity, no forcing, no velocity)."""
+    gen = torch.Generator().manual_seed(seed)
+    weights = 50 * torch.randn(*batch, 3, 12, generator=gen, dtype=F64)
+    y0 = quat_exp(torch.randn(*batch, 3, generator=gen, dtype=F64) / 2)
+    omega0 = torch.randn(*batch, 3, generator=gen, dtype=F64)
+    goal = quat_exp(torch.randn(*batch, 3, generator=gen, dtype=F64) / 2)
+    if goal_kind == "near pi":
+        axis = torch.randn(*batch, 3, generator=gen, dtype=F64)
+        goal = quat_multiply(quat_exp((math.pi - 1e-3) / 2 * axis / axis.norm(dim=-1, keepdim=True)), y0)
+    elif goal_kind == "identity":
+        goal = y0 = torch.tensor([1.0, 0.0, 0.0, 0.0], dtype=F64).expand(*batch, 4)
+        weights, omega0 = 0 * weights, 0 * omega0
+    return QuaternionDMP(12, weights=weights, goal=goal, y0=y0, omega0=omega0, tau=0.8, dtype=dtype)
+
+
+@pytest.mark.parametrize("batch", [(), (3,), (2, 2)])
+@pytest.mark.parametrize("goal_kind", ["random", "near pi", "identity"])
+def test_rollout_equals_the_previous_integration(batch, goal_kind):
+    """The written-out step equals the previous one (quat_log, quat_exp, quat_left_matrix on packed quaternions) to
+    round-off: measured over 500 steps <= 2.2e-15 rad in float64 and <= 1.1e-6 rad in float32, omega and omega_dot
+    to <= 9e-16 (float64) and 4.5e-7 (float32) of their largest value. With and without coupling; under no_grad (the
+    loop's inference mode, whose outputs are ordinary tensors) and recording gradients."""
+    coupling = torch.randn(*batch, 500, 3, generator=torch.Generator().manual_seed(5), dtype=F64)
+    for dtype, angle_tol, rel_tol in ((F64, 1e-13, 1e-13), (torch.float32, 1e-5, 1e-5)):
+        dmp = _random_dmp(batch, goal_kind, dtype, seed=len(batch))
+        for kwargs in ({}, {"coupling": coupling.to(dtype)}):
+            with torch.no_grad():
+                expected = _previous_rollout(dmp, 500, 0.002, **kwargs)
+                rollouts = [dmp.rollout(500, 0.002, **kwargs)]
+            assert not any(torch.is_inference(t) for t in rollouts[0])
+            if dtype == F64 and kwargs:
+                tracked = dmp.rollout(500, 0.002, **kwargs)
+                assert tracked.quat.requires_grad
+                rollouts.append(OrientationTrajectory(*(t.detach() for t in tracked)))
+            for traj in rollouts:
+                assert all(a.shape == b.shape and a.dtype == dtype for a, b in zip(traj, expected))
+                assert float(_angle(traj.quat, expected.quat).max()) <= angle_tol
+                for a, b in ((traj.omega, expected.omega), (traj.omega_dot, expected.omega_dot)):
+                    assert float((a - b).abs().max()) <= rel_tol * max(1.0, float(b.abs().max()))
+    if goal_kind == "identity":  # no rotation at all: the exact identity, finite (zero-norm guards)
+        traj = _random_dmp(batch, goal_kind, F64, seed=0).rollout(50, 0.002)
+        assert torch.equal(traj.quat, torch.tensor([1.0, 0.0, 0.0, 0.0], dtype=F64).expand_as(traj.quat))
+
+
+def test_gradients_equal_the_previous_integration_and_are_finite_at_the_identity():
+    """Autograd through the written-out step gives the previous step's gradients (w.r.t. weights, goal, y0 and tau)
+    to 1e-9 relative, also where the rollout stays exactly at the identity (zero rotation: the norms'
+    guards keep the gradients finite there)."""
+    for goal_kind in ("random", "near pi", "identity"):
+        dmp = _random_dmp((2,), goal_kind, F64, seed=7)
+        tau = torch.tensor(0.8, dtype=F64, requires_grad=True)
+        probe = torch.randn(3, 2, 60, 4, generator=torch.Generator().manual_seed(8), dtype=F64)
+
+        def objective(traj):
+            return (probe[0] * traj.quat).sum() + (probe[1, ..., :3] * traj.omega).sum() \
+                + 1e-3 * (probe[2, ..., :3] * traj.omega_dot).sum()
+
+        inputs = (dmp.weights, dmp.goal, dmp.y0, tau)
+        ours = torch.autograd.grad(objective(dmp.rollout(60, 0.01, tau=tau)), inputs)
+        previous = torch.autograd.grad(objective(_previous_rollout(dmp, 60, 0.01, tau=tau)), inputs)
+        for a, b in zip(ours, previous):
+            assert torch.isfinite(a).all()
+            torch.testing.assert_close(a, b, rtol=1e-9, atol=1e-9 * float(b.abs().max()))
+
+
 def test_reproduces_demo_converges_and_generalises():
     demo, dt = _demo()  # smooth 1 s demonstration, 101 samples
     dmp = QuaternionDMP.from_demonstration(demo, dt, 30)
@@ -181,11 +298,15 @@ def test_gradients_match_finite_differences():
     theta = dmp.get_parameters() + 0.05 * torch.randn(dmp.n_parameters, generator=torch.Generator().manual_seed(4), dtype=F64)
     tau = torch.tensor(0.45, dtype=F64)
 
-    def rollout(theta, tau):
-        traj = dmp.rollout(15, dt, tau=tau, **dmp.unflatten(theta))
+    y0 = quat_multiply(quat_exp(torch.tensor([0.05, -0.1, 0.02], dtype=F64)), dmp.y0.detach())
+    omega0 = torch.tensor([0.3, -0.2, 0.1], dtype=F64)
+
+    def rollout(theta, tau, y0, omega0):
+        traj = dmp.rollout(15, dt, tau=tau, y0=y0, omega0=omega0, **dmp.unflatten(theta))
         return traj.quat, traj.omega, traj.omega_dot
 
-    assert torch.autograd.gradcheck(rollout, (theta.requires_grad_(), tau.requires_grad_()), fast_mode=True)
+    inputs = (theta.requires_grad_(), tau.requires_grad_(), y0.requires_grad_(), omega0.requires_grad_())
+    assert torch.autograd.gradcheck(rollout, inputs, fast_mode=True)
 
 
 def test_flat_goal_is_a_rotation_vector_at_the_goal_origin():

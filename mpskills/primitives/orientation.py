@@ -17,7 +17,6 @@ from .quaternion import (
     quat_conjugate,
     quat_continuous,
     quat_exp,
-    quat_left_matrix,
     quat_log,
     quat_multiply,
     quat_normalise,
@@ -200,7 +199,16 @@ class QuaternionDMP(_DiscretePrimitive):
 
     def _integrate(self, canonical, n_steps, dt, tau, w, g, q0, omega0, coupling) -> OrientationTrajectory:
         """Step the discrete system of the class docstring, on the phase and kernels of `canonical` (this module,
-        or the position DMP of a `PoseDMP`)."""
+        or the position DMP of a `PoseDMP`).
+
+        At small batches a step costs its torch calls' dispatch, so a step is 20 calls: the error quaternion
+        `g * conj(q_k)` is carried as its scalar and vector parts (no slicing), `quat_log`, `quat_exp` (with
+        `sin |r| / |r| = sinc(|r| / pi)`) and the product with the step's exponential are written out on them, and
+        `eta` is carried times `dt / (2 tau)`, so that the step's mean `eta` is the rotation `r_k = dt / 2 omega_k`
+        (was 30 calls: the helpers on packed quaternions and a `quat_left_matrix` product). Where no gradient can
+        flow, the loop runs in `torch.inference_mode` (no autograd bookkeeping per call); the outputs are ordinary
+        tensors. Equal to the helpers' formulation to round-off (tests/test_quaternion_dmp.py keeps it as reference).
+        """
         h = dt / float(tau.detach())
         if self._step_growth(h) > 1:
             warnings.warn(f"dt / tau = {h:.3g} is beyond the stability limit (~0.24 for alpha_z = 25) of the "
@@ -223,27 +231,50 @@ class QuaternionDMP(_DiscretePrimitive):
             inputs, at_samples = inputs + coupling, at_samples + coupling
         decay = torch.exp(-self.alpha_z * dt / tau)  # exp(-alpha_z dt / tau)
         mean = (1 - decay) * tau / (self.alpha_z * dt)  # (1 / dt) int_0^dt exp(-alpha_z t / tau) dt
-        held = inputs / self.alpha_z
-        half_step = -dt / (2 * tau)
-        error = quat_multiply(g, quat_conjugate(q0)).expand(*batch, 4)  # g * conj(q_k)
-        eta = (tau * omega0).expand(shape)
-        errors, etas, logs = [], [], []  # logs: log(g * conj(q_k)) = e_k / 2
-        for k in range(n_steps):
-            errors.append(error)
-            etas.append(eta)
-            logs.append(quat_log(error))
-            attractor = torch.lerp(logs[-2], logs[-1], 1.5) if k else logs[-1]  # e(t_k + dt / 2) / 2, extrapolated
-            fixed = torch.add(held[k], attractor, alpha=2 * self.beta_z)  # eta*_k = u_k / alpha_z
-            gap = eta - fixed
-            rotation = torch.addcmul(fixed, gap, mean)  # the step's mean eta: int omega dt = dt rotation / tau
-            eta = torch.addcmul(fixed, gap, decay)
-            step = quat_exp(half_step * rotation)[..., None]
-            error = (quat_left_matrix(error) @ step)[..., 0]  # g conj(q_{k+1}) = g conj(q_k) * exp(-dt / 2 omega_k)
-        errors, etas, logs = torch.stack(errors), torch.stack(etas), 2 * torch.stack(logs)  # time-major [T, *batch, .]
-        quat = quat_multiply(quat_conjugate(errors), g)
+        # eta, eta* and the step's mean eta are carried times scale = dt / (2 tau): the mean is then the step's
+        # rotation r_k = dt / 2 omega_k itself, and e_k / 2 enters eta* with the gain beta_z dt / tau
+        scale = dt / (2 * tau)
+        held = (inputs * (scale / self.alpha_z)).unbind(0)  # scale * (f_k + C_k) / alpha_z, one view per step
+        gain = 2 * self.beta_z * scale
+        extrapolate = torch.tensor(1.5, dtype=dtype, device=w.device)  # e(t_k + dt / 2) = lerp(e_{k-1}, e_k, 3/2)
+        inv_pi = torch.tensor(1 / math.pi, dtype=dtype, device=w.device)
+        tiny = torch.finfo(dtype).tiny
+        # the error quaternion g * conj(q_k) as its scalar [*batch, 1] and vector [*batch, 3] parts
+        ew, ev = quat_multiply(g, quat_conjugate(q0)).expand(*batch, 4).split((1, 3), -1)
+        eta = (omega0 * (dt / 2)).expand(shape)  # scale * eta_0 = scale * tau omega0
+        ews, evs, etas, logs = [], [], [], []  # logs: log(g * conj(q_k)) = e_k / 2
+        norm, clamp, atan2, div, mul, lerp, addcmul, cos, sinc, dot, cross = (
+            torch.linalg.vector_norm, torch.clamp_min, torch.atan2, torch.div, torch.mul, torch.lerp, torch.addcmul,
+            torch.cos, torch.sinc, torch.sum, torch.linalg.cross)
+        grad = torch.is_grad_enabled() and any(t.requires_grad for t in (inputs, tau, g, q0, omega0))
+        with torch.inference_mode(not grad):
+            for k in range(n_steps):
+                ews.append(ew)
+                evs.append(ev)
+                etas.append(eta)
+                n = clamp(norm(ev, 2, -1, True), tiny)  # |v|, off zero (finite values and gradients at the goal)
+                log = mul(div(atan2(n, ew), n), ev)  # quat_log: atan2(|v|, w) v / |v|
+                fixed = addcmul(held[k], lerp(logs[-1], log, extrapolate) if k else log, gain)  # scale * eta*_k
+                logs.append(log)
+                rotation = lerp(fixed, eta, mean)  # r_k = scale * (eta*_k + (eta_k - eta*_k) mean)
+                eta = lerp(fixed, eta, decay)  # scale * eta_{k+1}
+                angle = norm(rotation, 2, -1, True)
+                cosine, axis = cos(angle), mul(sinc(mul(angle, inv_pi)), rotation)  # exp(-r_k) = (cosine, -axis)
+                # g conj(q_{k+1}) = g conj(q_k) * exp(-r_k): the Hamilton product with (cosine, -axis), written out
+                ew, ev = (addcmul(dot(mul(ev, axis), -1, True), cosine, ew),
+                          addcmul(addcmul(cross(axis, ev), cosine, ev), ew, axis, value=-1))
+        ew, ev, logs = torch.stack(ews), torch.stack(evs), torch.stack(logs)  # time-major [T, *batch, 1 | 3 | 3]
+        etas = torch.stack(etas)
+        # q_k = conj(g conj(q_k)) * g is linear in the error: its component j times conj(e_j) * g, summed over j
+        rows = quat_multiply(quat_conjugate(torch.eye(4, dtype=dtype, device=w.device)), g[..., None, :])
+        quat = addcmul(addcmul(addcmul(ew * rows[..., 0, :], ev[..., :1], rows[..., 1, :]), ev[..., 1:2],
+                               rows[..., 2, :]), ev[..., 2:], rows[..., 3, :])
         quat = quat / torch.linalg.vector_norm(quat, dim=-1, keepdim=True)
-        omega_dot = (self.alpha_z * (self.beta_z * logs - etas) + at_samples) / tau**2
-        return OrientationTrajectory(quat.movedim(0, -2), (etas / tau).movedim(0, -2), omega_dot.movedim(0, -2))
+        # omega = eta / tau = etas / (scale tau); omega_dot = (alpha_z (beta_z e_k - eta_k) + f(x(t_k)) + C_k) / tau^2
+        omega = etas * (2 / dt)
+        omega_dot = addcmul(addcmul(at_samples / tau**2, logs, 2 * self.alpha_z * self.beta_z / tau**2), etas,
+                            -2 * self.alpha_z / (dt * tau))
+        return OrientationTrajectory(quat.movedim(0, -2), omega.movedim(0, -2), omega_dot.movedim(0, -2))
 
     # ------------------------------------------------------------------ imitation
     @classmethod

@@ -44,7 +44,7 @@ def _left_coefficients(dtype: torch.dtype, device: torch.device) -> torch.Tensor
 def quat_left_matrix(p: torch.Tensor) -> torch.Tensor:
     """The matrix `L(p)` of left multiplication, `p * q = L(p) q`:
     `L(p) = [[w, -x, -y, -z], [x, w, -z, y], [y, z, w, -x], [z, -y, x, w]]` (one matrix product with constant
-    coefficients: the cheapest product on small batches, as in a time-stepping loop).
+    coefficients).
 
     Shapes: `p [*, 4]` -> `[*, 4, 4]`.
     """
