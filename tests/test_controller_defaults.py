@@ -126,3 +126,14 @@ def test_learned_osc_defaults_learn_the_light_arm(arms):
     result = cd.learned_osc(robot, q_home, cd.TASK_FRACTION * cd.reach("light4"), iterations=8, states=1024)
     last = result["learned"][-1]
     assert last["rms_m"] < 2 * result["analytic_rms_m"] and last["command_rel_err"] < 0.05, result
+
+
+def test_learned_osc_defaults_learn_the_heavy_arm_command(arms):
+    """LearnedOSC at its defaults on heavy7's figure 8 (3 fits of 1024 states x 8 commands, seed 0): its command is
+    within 15 % of the analytical law's on the path. Its default exploration is isotropic in the reward's metric;
+    the earlier diagonal 0.25 * effort limits explored the light wrist (60 N m on 5 kg) hundreds of times more, in the
+    metric, than the shoulder that holds 180 N m of gravity, and left 36-41 % after 3 fits (measured on seeds 0-2:
+    7.4-9.4 % now)."""
+    robot, q_home = arms["heavy7"]
+    result = cd.learned_osc(robot, q_home, cd.TASK_FRACTION * cd.reach("heavy7"), iterations=3, states=1024)
+    assert result["learned"][-1]["command_rel_err"] < 0.15, result

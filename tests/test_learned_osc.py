@@ -130,6 +130,30 @@ def test_a_fit_on_concatenated_batches_is_the_fit_on_one_batch_of_their_states(s
         Samples.concatenate([halves[0], halves[1]._replace(qdd0=torch.zeros_like(halves[1].q))])
 
 
+def test_default_exploration_is_isotropic_in_the_metric_and_bounded_by_the_effort_limits(setup):
+    """Default init_std: ``Sigma_k = s_k^2 N(c_k)^-1`` (Khatib's ``N^-1 = M``, here MuJoCo's own M at the centres), so
+    ``M^-1/2 Sigma_k M^-T/2 = s_k^2 I`` (1e-9 relative), with ``s_k`` the largest scale at which no joint's std exceeds a
+    quarter of its effort limit (the largest ratio is 1, to 1e-12). arm7: the wrist's std is then far below a quarter
+    of its effort limit (the earlier default's diagonal 0.25 * effort). An explicit init_std is the diagonal."""
+    for robot, osc in ((setup["robot"], setup["osc"]), (Robot.load("arm7"), None)):
+        osc = osc or OperationalSpaceController(robot, null_space="posture")
+        centres = robot.joint_limits.to(DT).mean(-1) + 0.3 * torch.randn(
+            5, robot.n_dofs, generator=torch.Generator().manual_seed(4), dtype=DT)
+        learner = LearnedOSC(osc, centres)
+        M, _ = MujocoForwardDynamics(robot).mass_matrix_and_bias_forces(centres, torch.zeros_like(centres))
+        L = torch.linalg.cholesky(M)
+        whitened = torch.linalg.solve_triangular(L, torch.linalg.solve_triangular(L, learner.covariance, upper=False).mT,
+                                                 upper=False)
+        scale = whitened.diagonal(dim1=-2, dim2=-1).mean(-1)
+        torch.testing.assert_close(whitened, scale[:, None, None] * torch.eye(robot.n_dofs, dtype=DT), rtol=0,
+                                   atol=1e-9 * float(scale.max()))
+        ratio = learner.covariance.diagonal(dim1=-2, dim2=-1).sqrt() / (0.25 * robot.effort_limits.to(DT))
+        torch.testing.assert_close(ratio.amax(-1), torch.ones(5, dtype=DT), rtol=1e-12, atol=0)
+    assert (ratio[:, -1] < 0.1).all()  # arm7's last joint: the light wrist
+    explicit = LearnedOSC(osc, centres, init_std=2.0).covariance
+    torch.testing.assert_close(explicit, torch.diag_embed(torch.full((5, robot.n_dofs), 4.0, dtype=DT)))
+
+
 def test_kmeans_recovers_separated_clusters():
     g = torch.Generator().manual_seed(2)
     true = torch.tensor([[0.0, 0.0], [5.0, 0.0], [0.0, 5.0]], dtype=DT)

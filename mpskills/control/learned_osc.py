@@ -133,8 +133,15 @@ class LearnedOSC(nn.Module):
     (``mpskills.learning.temperature_for_ess``). ``Sigma_k`` is the reward- and field-weighted covariance of the
     residuals (plus ``min_std^2 I``): the achieved task acceleration explains the task-space part of a command, so
     the residuals, and with them the exploration, concentrate in the task's null space, where the reward
-    discriminates. Before the first fit ``Sigma_k = diag(init_std^2)``, by default ``init_std = 0.25 *
-    robot.effort_limits`` (a robot with a joint without effort limit needs ``init_std``).
+    discriminates. Before the first fit ``Sigma_k = diag(init_std^2)``; by default the exploration is isotropic in the
+    reward's metric, ``Sigma_k = s_k^2 N(c_k)^-1`` (``N^-1 = M`` for Khatib's), with ``s_k`` the largest scale at which no
+    joint's std exceeds a quarter of its effort limit (a robot with a joint without effort limit needs ``init_std``).
+    The reward moves the mean in a direction only as far as the exploration there is large against the temperature,
+    which the most explored direction of the metric sets: a diagonal ``0.25 * robot.effort_limits`` explores a light
+    wrist of large effort limit hundreds of times more, in the metric, than the heavy joints that hold the arm up
+    (heavy7 of benchmarks/controller_defaults.py: a 400x spread of ``Sigma^1/2 N Sigma^1/2``, 61 % command error after
+    the first fit and the arm still falling after 40; with this default 21 %, and the figure 8 tracked from the sixth
+    fit on, but for one fall at the tenth).
 
     Consistency of the local models: the set of commands that achieve a task acceleration is affine (convex) at a
     state, but inverse solutions of different states do not average into a solution, so the global problem is not
@@ -190,13 +197,26 @@ class LearnedOSC(nn.Module):
         else:
             spacing = torch.tensor(1.0, dtype=torch.float64)
         self.register_buffer("bandwidth", overlap * spacing)
-        effort = torch.as_tensor(task.robot.effort_limits, dtype=torch.float64)
-        std = 0.25 * effort if init_std is None else torch.as_tensor(init_std, dtype=torch.float64)
-        if init_std is not None and (std.shape not in ((), (n,)) or not (torch.isfinite(std).all() and (std > 0).all())):
-            raise ValueError(f"init_std: expected finite values > 0 (a scalar or [{n}]), got {init_std!r}")
-        std = std.expand(n)
+        if init_std is None:
+            covariance = self._metric_exploration(torch.as_tensor(task.robot.effort_limits, dtype=torch.float64))
+        else:
+            std = torch.as_tensor(init_std, dtype=torch.float64)
+            if std.shape not in ((), (n,)) or not (torch.isfinite(std).all() and (std > 0).all()):
+                raise ValueError(f"init_std: expected finite values > 0 (a scalar or [{n}]), got {init_std!r}")
+            covariance = torch.diag_embed(std.expand(n).square()).expand(centres.shape[0], n, n).clone()
         self.register_buffer("theta", torch.zeros(centres.shape[0], self.n_features, n, dtype=torch.float64))
-        self.register_buffer("covariance", torch.diag_embed(std.square()).expand(centres.shape[0], n, n).clone())
+        self.register_buffer("covariance", covariance)
+
+    def _metric_exploration(self, effort: Tensor) -> Tensor:
+        """The default initial exploration ``Sigma_k = s_k^2 N(c_k)^-1``, ``s_k = min_i 0.25 e_i / sqrt(N(c_k)^-1_ii)``
+        (``e`` the effort limits; the robot's torch model at the centres). Infinite where a joint has no effort limit
+        (``collect`` then asks for ``init_std``). Shapes: ``effort`` ``[n]`` -> ``[K, n, n]``."""
+        if not torch.isfinite(effort).all():
+            return torch.full((self.centres.shape[0], effort.shape[0], effort.shape[0]), float("inf"), dtype=torch.float64)
+        inverse_metric_root = self.task.inverse_metric_root(self.centres, self.task.robot.mass_matrix(self.centres))
+        inverse_metric = inverse_metric_root @ inverse_metric_root.mT
+        scale = (0.25 * effort / inverse_metric.diagonal(dim1=-2, dim2=-1).sqrt()).amin(-1)  # [K]
+        return scale.square()[:, None, None] * inverse_metric
 
     @classmethod
     def from_states(cls, task: OperationalSpaceController, q: Tensor, n_models: int,
@@ -323,8 +343,8 @@ class LearnedOSC(nn.Module):
         if not torch.isfinite(self.covariance).all():  # checked here, not at construction: a skill file sets it later
             unlimited = [name for name, e in zip(self.task.robot.joint_names, self.task.robot.effort_limits.tolist())
                          if e == float("inf")]
-            raise ValueError(f"init_std: the exploration covariance is not finite (the default init_std, 0.25 * "
-                             f"robot.effort_limits, is infinite for the joints without effort limit {unlimited}); "
+            raise ValueError(f"init_std: the exploration covariance is not finite (the default is scaled by the effort "
+                             f"limits, and there are joints without effort limit {unlimited}); "
                              f"pass init_std, the initial exploration std of the torques")
         S, n = q.shape
         noise = torch.randn(S, n_actions, n, generator=generator, dtype=q.dtype, device=q.device)
