@@ -160,7 +160,8 @@ class LearnedOSC(nn.Module):
     samples) and the feedback ``x''_cmd = x''_ref + Kd (x'_ref - x') + Kp (x_ref - x)`` come from ``task``, and the
     reward uses the metric and null-space torque the analytical controller would use (computed from the model
     ``M``, ``h`` of the scene the samples are simulated in, ``MujocoForwardDynamics.mass_matrix_and_bias_forces``: the
-    learner's critic, never its actor).
+    learner's critic, never its commands; the default initial exploration takes the same metric's shape, from the
+    robot's torch model at the centres).
 
     Shapes: ``centres`` ``[K, n_dofs]``; ``theta`` ``[K, P, n_dofs]``; ``covariance`` ``[K, n_dofs, n_dofs]``; states
     ``[*batch, n_dofs]``, task accelerations ``[*batch, k]``.
