@@ -59,7 +59,7 @@ from mpskills.control import ComputedTorqueController  # noqa: E402
 from mpskills.policies import CandidateSearch, DMPPolicy, GaussianSearch, rollout_sensitivity_std  # noqa: E402
 from mpskills.primitives import DMP  # noqa: E402
 from mpskills.robots import Robot  # noqa: E402
-from mpskills.sim import load_ball_in_cup_demo, make_env  # noqa: E402
+from mpskills.sim import load_ball_in_cup_demo, make_env, rim_crossing_point  # noqa: E402
 
 SHIPPED_DRIFT = 0.14  # m: the generator's result for the shipped file (its printout; checked against the file)
 DRAW_SIGMA_Q = (0.01, 0.02, 0.04)  # the exploration scales the experiment's selection searched (rad)
@@ -148,8 +148,7 @@ def crossings(env, controller, dmp: DMP, theta: torch.Tensor, seed: int) -> tupl
     rows = torch.arange(env.num_envs)
     ball = episodes["next", "ball_rim"].double() - torch.tensor([0.0, 0.0, env.ball_radius], dtype=torch.float64)
     before, after = ball[rows, first - 1], ball[rows, first]  # the ball's lowest point, rim frame, around it
-    s = before[:, 2:] / (before[:, 2:] - after[:, 2:])  # interpolated to the plane, as the task's rim_crossing does
-    point = before[:, :2] + s * (after[:, :2] - before[:, :2])
+    point = torch.from_numpy(rim_crossing_point(before.numpy(), after.numpy())[1])  # as the task's reward takes it
     point[~crossed.any(1)] = float("nan")
     return point, episodes["next", "success"][:, -1, 0]
 

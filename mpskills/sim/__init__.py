@@ -1,6 +1,7 @@
 """mpskills.sim: TorchRL environments stepping a batch of MuJoCo simulations; the motor-skill tasks."""
 
-from mpskills.sim.ball_in_cup import BallInCupTask, build_ball_in_cup_model, load_ball_in_cup_demo, rim_crossing
+from mpskills.sim.ball_in_cup import (BallInCupTask, build_ball_in_cup_model, load_ball_in_cup_demo, rim_crossing,
+                                      rim_crossing_point)
 from mpskills.sim.env import BatchedMujocoEnv
 from mpskills.sim.registry import available_tasks, make_env, register_task
 from mpskills.sim.tasks import HOME_CONFIGURATIONS, Figure8Task, ViaPointTask, home_configuration
@@ -28,4 +29,5 @@ __all__ = [
     "make_env",
     "register_task",
     "rim_crossing",
+    "rim_crossing_point",
 ]

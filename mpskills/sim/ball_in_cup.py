@@ -48,7 +48,8 @@ from mpskills.robots.robot import URDF_DIR
 from mpskills.sim.env import BatchedMujocoEnv, _check_number
 from mpskills.sim.tball import _quiet_empty_prefix_warning
 
-__all__ = ["BALL_IN_CUP_SCENE", "BallInCupTask", "build_ball_in_cup_model", "load_ball_in_cup_demo", "rim_crossing"]
+__all__ = ["BALL_IN_CUP_SCENE", "BallInCupTask", "build_ball_in_cup_model", "load_ball_in_cup_demo", "rim_crossing",
+           "rim_crossing_point"]
 
 BALL_IN_CUP_SCENE = URDF_DIR / "ball_in_cup.xml"
 _DEMO = Path(__file__).resolve().parent / "data" / "ball_in_cup_demo.npz"
@@ -84,17 +85,26 @@ def build_ball_in_cup_model(robot, scene: str | Path = BALL_IN_CUP_SCENE) -> muj
         return root.compile()
 
 
-def rim_crossing(before: np.ndarray, after: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Downward crossings of the plane `z = 0` between two points in the rim frame -> `(crossed, d)`.
+def rim_crossing_point(before: np.ndarray, after: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Downward crossings of the plane `z = 0` between two points in the rim frame -> `(crossed, c_xy)`.
 
-    `crossed = b_z > 0 >= a_z`; `d = ||c_xy||` with `c = b + s (a - b)`, `s = b_z / (b_z - a_z)` (the task
-    passes the ball's lowest points, see the module docstring; `d` is 0 where nothing crossed). Shapes: `before, after [*batch, 3]` (numpy) -> `[*batch]` each.
+    `crossed = b_z > 0 >= a_z`; `c = b + s (a - b)` with `s = b_z / (b_z - a_z)`, the segment's point in the plane
+    (`c_xy` is 0 where nothing crossed). Shapes: `before, after [*batch, 3]` (numpy) -> `[*batch]`, `[*batch, 2]`.
     """
     b_z, a_z = before[..., 2], after[..., 2]
     crossed = (b_z > 0) & (a_z <= 0)
     s = np.where(crossed, b_z / np.where(crossed, b_z - a_z, 1.0), 0.0)
     point = before[..., :2] + s[..., None] * (after[..., :2] - before[..., :2])
-    return crossed, np.where(crossed, np.linalg.norm(point, axis=-1), 0.0)
+    return crossed, np.where(crossed[..., None], point, 0.0)
+
+
+def rim_crossing(before: np.ndarray, after: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Downward crossings of the plane `z = 0` between two points in the rim frame -> `(crossed, d)`, `d = ||c_xy||`
+    of `rim_crossing_point` (the task passes the ball's lowest points, see the module docstring; `d` is 0 where
+    nothing crossed). Shapes: `before, after [*batch, 3]` (numpy) -> `[*batch]` each.
+    """
+    crossed, point = rim_crossing_point(before, after)
+    return crossed, np.linalg.norm(point, axis=-1)
 
 
 def load_ball_in_cup_demo(path: str | Path = _DEMO) -> dict[str, torch.Tensor]:
